@@ -1,0 +1,1 @@
+//! navheads-controller
