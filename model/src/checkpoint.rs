@@ -1,0 +1,192 @@
+//! Checkpoint files: where they come from (a directory or the hub) and how tensors are read from them.
+//!
+//! A VILA checkpoint is split in three components, `llm/`, `vision_tower/` and `mm_projector/`, each
+//! with its own safetensors (the LLM sharded through `model.safetensors.index.json`). Every tensor read
+//! goes through [`Weights::get`], so a missing or mis-shaped tensor is an error naming the component,
+//! the tensor and the shape the model expected.
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::VarBuilder;
+use serde::Deserialize;
+
+use crate::error::{ModelError, Result};
+
+/// Where to load a model from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ModelSource {
+    /// A local checkpoint directory in the VILA split layout.
+    Dir(PathBuf),
+    /// A hub repository id such as `a8cheng/navila-llama3-8b-8f`, optionally `@revision`.
+    Hub { repo: String, revision: String },
+}
+
+impl ModelSource {
+    /// An existing directory wins; otherwise `owner/name[@revision]` is a hub id.
+    pub fn parse(source: &str) -> Result<Self> {
+        let path = Path::new(source);
+        if path.is_dir() {
+            return Ok(Self::Dir(path.to_path_buf()));
+        }
+        let (repo, revision) = match source.split_once('@') {
+            Some((repo, rev)) if !rev.is_empty() => (repo, rev),
+            Some(_) => return Err(ModelError::BadSource(source.into())),
+            None => (source, "main"),
+        };
+        let mut parts = repo.split('/');
+        let valid = |s: &str| {
+            !s.is_empty()
+                && s.chars()
+                    .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+        };
+        match (parts.next(), parts.next(), parts.next()) {
+            (Some(owner), Some(name), None) if valid(owner) && valid(name) => Ok(Self::Hub {
+                repo: repo.into(),
+                revision: revision.into(),
+            }),
+            _ => Err(ModelError::BadSource(source.into())),
+        }
+    }
+}
+
+#[derive(Deserialize)]
+struct ShardIndex {
+    weight_map: HashMap<String, String>,
+}
+
+/// The safetensors files of one component: the shards named by `model.safetensors.index.json`, or
+/// the single `model.safetensors`.
+pub fn component_files(component_dir: &Path) -> Result<Vec<PathBuf>> {
+    let index_path = component_dir.join("model.safetensors.index.json");
+    let files: Vec<PathBuf> = if index_path.is_file() {
+        let index: ShardIndex = crate::config::read_json(&index_path)?;
+        let unique: BTreeSet<&String> = index.weight_map.values().collect();
+        unique.into_iter().map(|f| component_dir.join(f)).collect()
+    } else {
+        vec![component_dir.join("model.safetensors")]
+    };
+    for file in &files {
+        if !file.is_file() {
+            return Err(ModelError::io(
+                file,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "safetensors file not found"),
+            ));
+        }
+    }
+    Ok(files)
+}
+
+/// Shard file names listed by an index file (used to fetch them from the hub).
+pub(crate) fn shard_names(index_path: &Path) -> Result<Vec<String>> {
+    let index: ShardIndex = crate::config::read_json(index_path)?;
+    let unique: BTreeSet<String> = index.weight_map.into_values().collect();
+    Ok(unique.into_iter().collect())
+}
+
+/// Tensor access for one checkpoint component with errors that name the tensor.
+#[derive(Clone)]
+pub(crate) struct Weights {
+    vb: VarBuilder<'static>,
+    component: String,
+}
+
+impl Weights {
+    /// Memory-maps the component's safetensors; tensors are converted to `dtype` as they are read.
+    pub fn open(root: &Path, component: &str, dtype: DType, device: &Device) -> Result<Self> {
+        let files = component_files(&root.join(component))?;
+        // SAFETY: the files are opened read-only and must not be modified while the model is loaded,
+        // the same contract as every mmap-based loader (candle, transformers).
+        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&files, dtype, device) }.map_err(
+            |e| ModelError::invalid_config(root.join(component), format!("safetensors: {e}")),
+        )?;
+        Ok(Self {
+            vb,
+            component: format!("{component}/"),
+        })
+    }
+
+    pub fn from_tensors(
+        tensors: HashMap<String, Tensor>,
+        component: &str,
+        dtype: DType,
+        device: &Device,
+    ) -> Self {
+        Self {
+            vb: VarBuilder::from_tensors(tensors, dtype, device),
+            component: format!("{component}/"),
+        }
+    }
+
+    pub fn pp(&self, prefix: impl ToString) -> Self {
+        Self {
+            vb: self.vb.pp(prefix),
+            component: self.component.clone(),
+        }
+    }
+
+    fn full_name(&self, name: &str) -> String {
+        let prefix = self.vb.prefix();
+        if prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{prefix}.{name}")
+        }
+    }
+
+    /// A tensor that must exist with exactly this shape.
+    pub fn get(&self, shape: impl Into<Shape>, name: &str) -> Result<Tensor> {
+        let shape: Shape = shape.into();
+        let tensor = self.get_any(name, shape.dims())?;
+        if tensor.dims() != shape.dims() {
+            return Err(ModelError::TensorShape {
+                component: self.component.clone(),
+                name: self.full_name(name),
+                expected: shape.dims().to_vec(),
+                found: tensor.dims().to_vec(),
+            });
+        }
+        Ok(tensor)
+    }
+
+    /// A tensor whose shape the caller checks itself (e.g. the embedding, which defines the vocabulary);
+    /// `expected` is only used in the error when the tensor is missing.
+    pub fn get_any(&self, name: &str, expected: &[usize]) -> Result<Tensor> {
+        if !self.vb.contains_tensor(name) {
+            return Err(ModelError::MissingTensor {
+                component: self.component.clone(),
+                name: self.full_name(name),
+                expected: expected.to_vec(),
+            });
+        }
+        Ok(self.vb.get_unchecked(name)?)
+    }
+
+    pub fn shape_error(&self, name: &str, expected: Vec<usize>, found: Vec<usize>) -> ModelError {
+        ModelError::TensorShape {
+            component: self.component.clone(),
+            name: self.full_name(name),
+            expected,
+            found,
+        }
+    }
+
+    pub fn linear(&self, in_dim: usize, out_dim: usize, bias: bool) -> Result<candle_nn::Linear> {
+        let weight = self.get((out_dim, in_dim), "weight")?;
+        let bias = if bias {
+            Some(self.get(out_dim, "bias")?)
+        } else {
+            None
+        };
+        Ok(candle_nn::Linear::new(weight, bias))
+    }
+
+    pub fn layer_norm(&self, dim: usize, eps: f64) -> Result<candle_nn::LayerNorm> {
+        Ok(candle_nn::LayerNorm::new(
+            self.get(dim, "weight")?,
+            self.get(dim, "bias")?,
+            eps,
+        ))
+    }
+}

@@ -1,0 +1,40 @@
+//! NaVILA (SigLIP-So400M + `mlp_downsample` + LLaMA-3-8B) on candle, loading the released checkpoint
+//! layout, with attention taps that hand out the instruction-to-frame attention of chosen heads from
+//! the normal forward pass.
+//!
+//! The door is [`Navila`]: [`Navila::load`] a checkpoint directory or hub id, [`Navila::encode_frame`]
+//! each new frame once, [`Navila::step`] over the frame history with [`StepOptions`] (taps, decoding).
+
+mod action;
+mod checkpoint;
+mod config;
+mod decode;
+mod error;
+mod hub;
+mod image;
+mod llama;
+mod navila;
+mod projector;
+mod prompt;
+mod siglip;
+mod taps;
+mod tiny;
+
+#[cfg(test)]
+mod parity_tests;
+
+pub use action::{ANSWERS, Action, ActionKind, ParseError, parse_action};
+pub use checkpoint::{ModelSource, component_files};
+pub use config::{LlamaConfig, NavilaConfig, Rope, SiglipVisionConfig, TopConfig};
+pub use decode::Decoding;
+pub use error::{ModelError, Result};
+pub use hub::{HubSettings, resolve as resolve_hub};
+pub use image::{ImageLimits, decode_image, resize_bicubic};
+pub use llama::LlamaDims;
+pub use navila::{FrameFeatures, LoadOptions, ModelSummary, Navila, StepOptions, StepOutput, StepTiming};
+pub use prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, prompt_text, select_frames};
+pub use taps::TappedAttention;
+pub use tiny::{TinyPreset, TinySpec, TinyTokenizer, make_tiny};
+
+/// Re-exported so callers can choose a device and precision without depending on candle directly.
+pub use candle_core::{DType, Device};

@@ -1,0 +1,405 @@
+//! LLaMA-3 decoder: GQA attention with RoPE (θ and llama3 frequency scaling from the config), RMSNorm,
+//! SwiGLU, untied `lm_head`, a preallocated KV cache and prefill over input embeddings.
+//!
+//! Attention is computed eagerly in f32 (as HF's eager path does) so the softmax probabilities exist;
+//! when taps are requested the tapped heads' rows are reduced to frame×token matrices right there,
+//! from the same probabilities that produce the layer's output (see [`crate::taps`]).
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::kv_cache::KvCache;
+use candle_nn::{Linear, RmsNorm};
+
+use crate::checkpoint::Weights;
+use crate::config::{LlamaConfig, Rope};
+use crate::error::{ModelError, Result};
+use crate::taps::TapPlan;
+
+/// The dimensions the decoder runs with (vocabulary from the embedding's shape).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct LlamaDims {
+    pub hidden: usize,
+    pub intermediate: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    pub vocab: usize,
+    pub rms_norm_eps: f64,
+    pub rope: Rope,
+}
+
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    fn load(w: &Weights, d: &LlamaDims) -> Result<Self> {
+        let (q_out, kv_out) = (d.heads * d.head_dim, d.kv_heads * d.head_dim);
+        Ok(Self {
+            q_proj: w.pp("q_proj").linear(d.hidden, q_out, false)?,
+            k_proj: w.pp("k_proj").linear(d.hidden, kv_out, false)?,
+            v_proj: w.pp("v_proj").linear(d.hidden, kv_out, false)?,
+            o_proj: w.pp("o_proj").linear(q_out, d.hidden, false)?,
+            heads: d.heads,
+            kv_heads: d.kv_heads,
+            head_dim: d.head_dim,
+        })
+    }
+
+    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`. Returns the layer output and, for the heads
+    /// this layer has in `taps`, their `[frames, tokens]` matrices.
+    fn forward(
+        &self,
+        x: &Tensor,
+        rope: (&Tensor, &Tensor),
+        mask: Option<&Tensor>,
+        cache: &mut KvCache,
+        taps: Option<(&TapPlan, usize)>,
+    ) -> Result<(Tensor, Vec<(usize, Tensor)>)> {
+        let (_, l, _) = x.dims3()?;
+        let (hq, hkv, hd) = (self.heads, self.kv_heads, self.head_dim);
+        let heads_first = |t: Tensor, n: usize| -> Result<Tensor> {
+            Ok(t.reshape((1, l, n, hd))?.transpose(1, 2)?.contiguous()?)
+        };
+        let q = heads_first(self.q_proj.forward(x)?, hq)?;
+        let k = heads_first(self.k_proj.forward(x)?, hkv)?;
+        let v = heads_first(self.v_proj.forward(x)?, hkv)?;
+        let q = candle_nn::rotary_emb::rope(&q, rope.0, rope.1)?;
+        let k = candle_nn::rotary_emb::rope(&k, rope.0, rope.1)?;
+        let (k, v) = cache.append(&k, &v)?;
+        let lk = k.dim(2)?;
+        // GQA without copying K/V: query head h = g·n_rep + r reads kv head g, so grouping the query
+        // heads by kv head turns the product into one batched matmul per kv head.
+        let n_rep = hq / hkv;
+        let q32 = q.to_dtype(DType::F32)?.reshape((1, hkv, n_rep * l, hd))?;
+        let k32 = k.to_dtype(DType::F32)?.contiguous()?;
+        let v32 = v.to_dtype(DType::F32)?.contiguous()?;
+        let scale = 1.0 / (hd as f64).sqrt();
+        let scores = (q32.matmul(&k32.t()?)? * scale)?.reshape((1, hq, l, lk))?;
+        let scores = match mask {
+            Some(mask) => scores.broadcast_add(mask)?,
+            None => scores,
+        };
+        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let tapped = match taps {
+            Some((plan, layer)) => plan.reduce_layer(layer, &probs)?,
+            None => Vec::new(),
+        };
+        let out = probs
+            .reshape((1, hkv, n_rep * l, lk))?
+            .matmul(&v32)?
+            .reshape((1, hq, l, hd))?
+            .to_dtype(x.dtype())?
+            .transpose(1, 2)?
+            .reshape((1, l, hq * hd))?;
+        Ok((self.o_proj.forward(&out)?, tapped))
+    }
+}
+
+struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+impl Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let gate = self.gate_proj.forward(x)?.silu()?;
+        Ok(self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)?)
+    }
+}
+
+struct Block {
+    input_layernorm: RmsNorm,
+    self_attn: Attention,
+    post_attention_layernorm: RmsNorm,
+    mlp: Mlp,
+}
+
+impl Block {
+    fn load(w: &Weights, d: &LlamaDims) -> Result<Self> {
+        let norm = |name: &str| -> Result<RmsNorm> {
+            Ok(RmsNorm::new(
+                w.pp(name).get(d.hidden, "weight")?,
+                d.rms_norm_eps,
+            ))
+        };
+        let mw = w.pp("mlp");
+        Ok(Self {
+            input_layernorm: norm("input_layernorm")?,
+            self_attn: Attention::load(&w.pp("self_attn"), d)?,
+            post_attention_layernorm: norm("post_attention_layernorm")?,
+            mlp: Mlp {
+                gate_proj: mw.pp("gate_proj").linear(d.hidden, d.intermediate, false)?,
+                up_proj: mw.pp("up_proj").linear(d.hidden, d.intermediate, false)?,
+                down_proj: mw.pp("down_proj").linear(d.intermediate, d.hidden, false)?,
+            },
+        })
+    }
+}
+
+/// Per-sequence state: one preallocated K/V buffer per layer and the position reached.
+pub struct DecodeState {
+    caches: Vec<KvCache>,
+    cos: Tensor,
+    sin: Tensor,
+    pos: usize,
+    capacity: usize,
+}
+
+pub struct Llama {
+    embed_tokens: Tensor,
+    layers: Vec<Block>,
+    norm: RmsNorm,
+    lm_head: Linear,
+    dims: LlamaDims,
+    dtype: DType,
+}
+
+impl Llama {
+    /// `w` is rooted at the LLM's safetensors (HF `LlamaForCausalLM` names).
+    pub(crate) fn load(w: &Weights, cfg: &LlamaConfig, rope: Rope, dtype: DType) -> Result<Self> {
+        let hidden = cfg.hidden_size;
+        let embed_name = "model.embed_tokens.weight";
+        let embed_tokens = w.get_any(embed_name, &[cfg.vocab_size.unwrap_or(0), hidden])?;
+        let (vocab, embed_hidden) = embed_tokens.dims2().map_err(|_| {
+            w.shape_error(embed_name, vec![0, hidden], embed_tokens.dims().to_vec())
+        })?;
+        if embed_hidden != hidden {
+            return Err(w.shape_error(embed_name, vec![vocab, hidden], vec![vocab, embed_hidden]));
+        }
+        let dims = LlamaDims {
+            hidden,
+            intermediate: cfg.intermediate_size,
+            layers: cfg.num_hidden_layers,
+            heads: cfg.num_attention_heads,
+            kv_heads: cfg.num_kv_heads(),
+            head_dim: cfg.head_dim(),
+            vocab,
+            rms_norm_eps: cfg.rms_norm_eps,
+            rope,
+        };
+        let layers = (0..dims.layers)
+            .map(|i| Block::load(&w.pp(format!("model.layers.{i}")), &dims))
+            .collect::<Result<_>>()?;
+        let norm = RmsNorm::new(w.pp("model.norm").get(hidden, "weight")?, cfg.rms_norm_eps);
+        let lm_head = if cfg.tie_word_embeddings {
+            Linear::new(embed_tokens.clone(), None)
+        } else {
+            w.pp("lm_head").linear(hidden, vocab, false)?
+        };
+        Ok(Self {
+            embed_tokens,
+            layers,
+            norm,
+            lm_head,
+            dims,
+            dtype,
+        })
+    }
+
+    pub fn dims(&self) -> &LlamaDims {
+        &self.dims
+    }
+
+    pub fn device(&self) -> &Device {
+        self.embed_tokens.device()
+    }
+
+    /// `[n, hidden]` embeddings of token ids.
+    pub fn embed(&self, ids: &[u32]) -> Result<Tensor> {
+        if let Some(bad) = ids.iter().find(|&&id| id as usize >= self.dims.vocab) {
+            return Err(ModelError::InvalidRequest(format!(
+                "token id {bad} is outside the vocabulary of {}",
+                self.dims.vocab
+            )));
+        }
+        let ids = Tensor::new(ids, self.device())?;
+        Ok(self.embed_tokens.index_select(&ids, 0)?)
+    }
+
+    /// A fresh state able to hold `capacity` positions without reallocating.
+    pub fn new_state(&self, capacity: usize) -> Result<DecodeState> {
+        let (cos, sin) = rope_tables(&self.dims, capacity, self.device())?;
+        Ok(DecodeState {
+            caches: (0..self.dims.layers)
+                .map(|_| KvCache::new(2, capacity))
+                .collect(),
+            cos: cos.to_dtype(self.dtype)?,
+            sin: sin.to_dtype(self.dtype)?,
+            pos: 0,
+            capacity,
+        })
+    }
+
+    /// Runs `[1, L, hidden]` embeddings through the decoder from the state's position and returns the
+    /// final-normed hidden states `[1, L, hidden]` plus the tapped matrices (in the plan's order).
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        state: &mut DecodeState,
+        taps: Option<&TapPlan>,
+    ) -> Result<(Tensor, Vec<Tensor>)> {
+        let (_, l, _) = x.dims3()?;
+        if state.pos + l > state.capacity {
+            return Err(ModelError::InvalidRequest(format!(
+                "sequence of {} positions exceeds the decode capacity {}",
+                state.pos + l,
+                state.capacity
+            )));
+        }
+        let cos = state.cos.narrow(0, state.pos, l)?;
+        let sin = state.sin.narrow(0, state.pos, l)?;
+        let mask = if l > 1 {
+            Some(causal_mask(l, state.pos, self.device())?)
+        } else {
+            None
+        };
+        let mut tapped: Vec<(usize, Tensor)> = Vec::new();
+        let mut x = x.to_dtype(self.dtype)?;
+        for (i, block) in self.layers.iter().enumerate() {
+            let residual = &x;
+            let h = block.input_layernorm.forward(&x)?;
+            let (h, t) = block.self_attn.forward(
+                &h,
+                (&cos, &sin),
+                mask.as_ref(),
+                &mut state.caches[i],
+                taps.map(|p| (p, i)),
+            )?;
+            tapped.extend(t);
+            let x1 = (residual + h)?;
+            let h = block.mlp.forward(&block.post_attention_layernorm.forward(&x1)?)?;
+            x = (x1 + h)?;
+        }
+        state.pos += l;
+        tapped.sort_by_key(|(order, _)| *order);
+        Ok((
+            self.norm.forward(&x)?,
+            tapped.into_iter().map(|(_, t)| t).collect(),
+        ))
+    }
+
+    /// f32 logits `[n, vocab]` of `[n, hidden]` final hidden states.
+    pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        Ok(self.lm_head.forward(hidden)?.to_dtype(DType::F32)?)
+    }
+
+    /// f32 logits of the last position of a `[1, L, hidden]` output.
+    pub fn last_logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        let l = hidden.dim(1)?;
+        self.logits(&hidden.narrow(1, l - 1, 1)?.squeeze(0)?)?
+            .squeeze(0)
+            .map_err(Into::into)
+    }
+}
+
+/// Additive mask `[L, pos+L]`: query i (at position pos+i) sees keys 0..=pos+i.
+fn causal_mask(l: usize, pos: usize, device: &Device) -> Result<Tensor> {
+    let lk = pos + l;
+    let data: Vec<f32> = (0..l)
+        .flat_map(|i| (0..lk).map(move |j| if j > pos + i { f32::NEG_INFINITY } else { 0.0 }))
+        .collect();
+    Ok(Tensor::from_vec(data, (l, lk), device)?)
+}
+
+/// Inverse frequencies as HF computes them in f32: 1/θ^(2i/d), then llama3 scaling when configured.
+pub fn inv_freq(dims: &LlamaDims) -> Vec<f32> {
+    let d = dims.head_dim;
+    let base = dims.rope.theta as f32;
+    let mut freqs: Vec<f32> = (0..d / 2)
+        .map(|i| 1.0 / base.powf((2 * i) as f32 / d as f32))
+        .collect();
+    if let Some(s) = dims.rope.llama3 {
+        let old = s.original_max_position_embeddings as f32;
+        let (factor, low, high) = (
+            s.factor as f32,
+            s.low_freq_factor as f32,
+            s.high_freq_factor as f32,
+        );
+        let low_wavelen = old / low;
+        let high_wavelen = old / high;
+        for f in &mut freqs {
+            let wavelen = 2.0 * std::f32::consts::PI / *f;
+            if wavelen > low_wavelen {
+                *f /= factor;
+            } else if wavelen >= high_wavelen {
+                let smooth = (old / wavelen - low) / (high - low);
+                *f = (1.0 - smooth) * *f / factor + smooth * *f;
+            }
+        }
+    }
+    freqs
+}
+
+/// `[capacity, d/2]` cos and sin tables in f32.
+fn rope_tables(dims: &LlamaDims, capacity: usize, device: &Device) -> Result<(Tensor, Tensor)> {
+    let freqs = inv_freq(dims);
+    let half = freqs.len();
+    let mut cos = Vec::with_capacity(capacity * half);
+    let mut sin = Vec::with_capacity(capacity * half);
+    for p in 0..capacity {
+        for f in &freqs {
+            let angle = p as f32 * f;
+            cos.push(angle.cos());
+            sin.push(angle.sin());
+        }
+    }
+    Ok((
+        Tensor::from_vec(cos, (capacity, half), device)?,
+        Tensor::from_vec(sin, (capacity, half), device)?,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Llama3Scaling;
+
+    fn dims(llama3: Option<Llama3Scaling>) -> LlamaDims {
+        LlamaDims {
+            hidden: 64,
+            intermediate: 128,
+            layers: 1,
+            heads: 4,
+            kv_heads: 2,
+            head_dim: 16,
+            vocab: 10,
+            rms_norm_eps: 1e-5,
+            rope: Rope {
+                theta: 500_000.0,
+                llama3,
+            },
+        }
+    }
+
+    #[test]
+    fn llama3_scaling_keeps_high_and_divides_low_frequencies() {
+        let plain = inv_freq(&dims(None));
+        let scaled = inv_freq(&dims(Some(Llama3Scaling {
+            factor: 8.0,
+            low_freq_factor: 1.0,
+            high_freq_factor: 4.0,
+            original_max_position_embeddings: 1024,
+        })));
+        // Wavelength 2π < 1024/4: untouched.
+        assert_eq!(plain[0], scaled[0]);
+        // The lowest frequency has a wavelength far above 1024: divided by the factor.
+        let last = plain.len() - 1;
+        assert!((scaled[last] - plain[last] / 8.0).abs() < 1e-12);
+        assert!(scaled.iter().zip(&plain).all(|(s, p)| s <= p));
+    }
+
+    #[test]
+    fn causal_mask_hides_future_keys_only() {
+        let m: Vec<Vec<f32>> = causal_mask(2, 1, &Device::Cpu).unwrap().to_vec2().unwrap();
+        assert_eq!(m[0], vec![0.0, 0.0, f32::NEG_INFINITY]);
+        assert_eq!(m[1], vec![0.0, 0.0, 0.0]);
+    }
+}

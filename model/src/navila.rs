@@ -1,0 +1,500 @@
+//! NaVILA end to end: frames → SigLIP → projector (cached per frame by the caller), prompt with
+//! image placeholders → LLaMA prefill with taps → greedy answer → action.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::OnceLock;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use image::RgbImage;
+use serde::Serialize;
+
+use crate::action::{ANSWERS, Action, ParseError, parse_action};
+use crate::checkpoint::{ModelSource, Weights};
+use crate::config::NavilaConfig;
+use crate::decode::{AnswerTrie, Decoding, generate};
+use crate::error::{ModelError, Result};
+use crate::hub::HubSettings;
+use crate::llama::{Llama, LlamaDims};
+use crate::projector::Projector;
+use crate::prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, select_frames};
+use crate::siglip::VisionTower;
+use crate::taps::{TapPlan, TappedAttention};
+
+/// Where and in which precision the model runs.
+#[derive(Debug, Clone)]
+pub struct LoadOptions {
+    /// Default: CUDA device 0 when built with the `cuda` feature and one is present, else the CPU.
+    pub device: Device,
+    /// Default: bf16 on CUDA, f32 on CPU (candle's CPU matmul has no bf16).
+    pub dtype: DType,
+    /// Hub cache and network settings for hub ids. Default: from the environment.
+    pub hub: HubSettings,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        let device = if cfg!(feature = "cuda") {
+            Device::new_cuda(0).unwrap_or(Device::Cpu)
+        } else {
+            Device::Cpu
+        };
+        let dtype = if device.is_cpu() {
+            DType::F32
+        } else {
+            DType::BF16
+        };
+        Self {
+            device,
+            dtype,
+            hub: HubSettings::from_env(),
+        }
+    }
+}
+
+/// One frame's projector output `[tokens_per_frame, hidden]`, kept on the model's device.
+/// Cloning is cheap (a shared tensor handle).
+#[derive(Debug, Clone)]
+pub struct FrameFeatures(Tensor);
+
+impl FrameFeatures {
+    /// Device memory held by this frame.
+    pub fn bytes(&self) -> usize {
+        self.0.elem_count() * self.0.dtype().size_in_bytes()
+    }
+
+    pub fn tensor(&self) -> &Tensor {
+        &self.0
+    }
+}
+
+/// What one VLA step should do besides answering.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOptions {
+    /// (layer, head) pairs to tap; empty = no extra work.
+    pub taps: Vec<(usize, usize)>,
+    pub decoding: Decoding,
+    /// Budget for free decoding (NaVILA: 32). Constrained decoding always completes its sentence.
+    pub max_new_tokens: usize,
+    /// Answer sentences constrained decoding may not produce this step.
+    pub banned_answers: Vec<String>,
+}
+
+impl Default for StepOptions {
+    fn default() -> Self {
+        Self {
+            taps: Vec::new(),
+            decoding: Decoding::Constrained,
+            max_new_tokens: 32,
+            banned_answers: Vec::new(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StepTiming {
+    pub prefill_ms: f64,
+    pub decode_ms: f64,
+}
+
+/// Everything one step produced.
+#[derive(Debug, Clone)]
+pub struct StepOutput {
+    pub prompt_token_ids: Vec<i64>,
+    pub frame_indices: Vec<Option<usize>>,
+    pub frame_spans: Vec<(usize, usize)>,
+    pub instruction_span: (usize, usize),
+    pub generated_token_ids: Vec<u32>,
+    pub text: String,
+    pub action: std::result::Result<Action, ParseError>,
+    /// Full-softmax probability of the first generated token that carries the action word
+    /// (forward/left/right/stop), else of the first token: HiVLA's `action_prob`.
+    pub action_prob: f32,
+    pub attention: TappedAttention,
+    pub timing: StepTiming,
+}
+
+/// A serializable description of the loaded model.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelSummary {
+    pub name: String,
+    pub llm: LlamaDims,
+    pub vision_hidden: usize,
+    pub vision_layers_used: usize,
+    pub image_size: usize,
+    pub frames_per_step: usize,
+    pub tokens_per_frame: usize,
+    pub dtype: String,
+    pub device: String,
+    pub parameters: usize,
+}
+
+pub struct Navila {
+    config: NavilaConfig,
+    vision: VisionTower,
+    projector: Projector,
+    llm: Llama,
+    tokenizer: PromptTokenizer,
+    answers: AnswerTrie,
+    black: OnceLock<FrameFeatures>,
+    name: String,
+    dtype: DType,
+    parameters: usize,
+}
+
+/// Component tensors for [`Navila::from_parts`].
+pub(crate) struct Parts {
+    pub llm: Weights,
+    pub vision: Weights,
+    pub projector: Weights,
+}
+
+impl Navila {
+    /// A checkpoint directory (VILA layout) or a hub id (`owner/name[@revision]`).
+    pub fn load(source: &str, opts: &LoadOptions) -> Result<Self> {
+        match ModelSource::parse(source)? {
+            ModelSource::Dir(dir) => Self::load_dir(&dir, opts),
+            ModelSource::Hub { repo, revision } => {
+                let dir = crate::hub::resolve(&repo, &revision, &opts.hub)?;
+                let mut model = Self::load_dir(&dir, opts)?;
+                model.name = repo;
+                Ok(model)
+            }
+        }
+    }
+
+    pub fn load_dir(dir: &Path, opts: &LoadOptions) -> Result<Self> {
+        let config = NavilaConfig::from_dir(dir)?;
+        let (dev, dt) = (&opts.device, opts.dtype);
+        let parts = Parts {
+            llm: Weights::open(dir, "llm", dt, dev)?,
+            vision: Weights::open(dir, "vision_tower", dt, dev)?,
+            projector: Weights::open(dir, "mm_projector", dt, dev)?,
+        };
+        let extra_stops = generation_stops(&dir.join("llm"));
+        let tokenizer =
+            PromptTokenizer::from_dir(&dir.join("llm"), config.llm.bos_token_id, &extra_stops)?;
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| dir.display().to_string());
+        Self::from_parts(config, parts, tokenizer, name, dt)
+    }
+
+    pub(crate) fn from_parts(
+        config: NavilaConfig,
+        parts: Parts,
+        tokenizer: PromptTokenizer,
+        name: String,
+        dtype: DType,
+    ) -> Result<Self> {
+        let vision = VisionTower::load(&parts.vision, &config.vision, config.vision_layers_used)?;
+        let projector = Projector::load(
+            &parts.projector,
+            config.vision.hidden_size,
+            config.llm.hidden_size,
+        )?;
+        let llm = Llama::load(&parts.llm, &config.llm, config.rope, dtype)?;
+        let answer_ids = ANSWERS
+            .iter()
+            .map(|a| tokenizer.encode_plain(a))
+            .collect::<Result<Vec<_>>>()?;
+        if let Some(bad) = answer_ids.iter().flatten().find(|&&id| id as usize >= llm.dims().vocab) {
+            return Err(ModelError::invalid_config(
+                "llm/tokenizer.json",
+                format!(
+                    "token id {bad} is outside the embedding's vocabulary of {}",
+                    llm.dims().vocab
+                ),
+            ));
+        }
+        let parameters = parameter_count(&config, llm.dims());
+        Ok(Self {
+            answers: AnswerTrie::new(&answer_ids),
+            config,
+            vision,
+            projector,
+            llm,
+            tokenizer,
+            black: OnceLock::new(),
+            name,
+            dtype,
+            parameters,
+        })
+    }
+
+    pub fn config(&self) -> &NavilaConfig {
+        &self.config
+    }
+
+    pub fn num_layers(&self) -> usize {
+        self.llm.dims().layers
+    }
+
+    pub fn num_heads(&self) -> usize {
+        self.llm.dims().heads
+    }
+
+    pub fn device(&self) -> &Device {
+        self.llm.device()
+    }
+
+    pub fn tokenizer(&self) -> &PromptTokenizer {
+        &self.tokenizer
+    }
+
+    pub fn summary(&self) -> ModelSummary {
+        ModelSummary {
+            name: self.name.clone(),
+            llm: *self.llm.dims(),
+            vision_hidden: self.config.vision.hidden_size,
+            vision_layers_used: self.config.vision_layers_used,
+            image_size: self.config.vision.image_size,
+            frames_per_step: self.config.top.num_video_frames,
+            tokens_per_frame: self.config.tokens_per_frame(),
+            dtype: format!("{:?}", self.dtype).to_lowercase(),
+            device: if self.device().is_cpu() {
+                "cpu".into()
+            } else {
+                "cuda".into()
+            },
+            parameters: self.parameters,
+        }
+    }
+
+    /// `[1, 3, S, S]` normalised pixels of one frame.
+    pub(crate) fn pixels(&self, image: &RgbImage) -> Result<Tensor> {
+        let size = self.config.vision.image_size as u32;
+        Ok(crate::image::preprocess(image, size, self.device())?
+            .unsqueeze(0)?
+            .to_dtype(self.dtype)?)
+    }
+
+    /// The selected vision layer's hidden state `[1, patches, vision_hidden]` for given pixels.
+    pub(crate) fn vision_hidden(&self, pixels: &Tensor) -> Result<Tensor> {
+        self.vision.forward(pixels)
+    }
+
+    /// Encodes one frame (decode → resize → SigLIP → projector); cache the result per episode.
+    pub fn encode_frame(&self, image: &RgbImage) -> Result<FrameFeatures> {
+        let hidden = self.vision_hidden(&self.pixels(image)?)?;
+        Ok(FrameFeatures(self.projector.forward(&hidden)?.squeeze(0)?))
+    }
+
+    /// The features of NaVILA's black pad frame (computed once).
+    pub fn black_frame(&self) -> Result<FrameFeatures> {
+        if let Some(f) = self.black.get() {
+            return Ok(f.clone());
+        }
+        let size = self.config.vision.image_size as u32;
+        let f = self.encode_frame(&RgbImage::new(size, size))?;
+        Ok(self.black.get_or_init(|| f).clone())
+    }
+
+    /// The prompt layout of a step with this instruction.
+    pub fn layout(&self, instruction: &str) -> Result<PromptLayout> {
+        self.tokenizer.layout(
+            instruction,
+            self.config.top.num_video_frames,
+            self.config.tokens_per_frame(),
+        )
+    }
+
+    /// Input embeddings `[1, L, hidden]` with each placeholder replaced by its frame's tokens.
+    fn splice(&self, layout: &PromptLayout, frames: &[FrameFeatures]) -> Result<Tensor> {
+        let tpf = self.config.tokens_per_frame();
+        let hidden = self.llm.dims().hidden;
+        let mut pieces: Vec<Tensor> = Vec::new();
+        let mut run: Vec<u32> = Vec::new();
+        let mut next_frame = frames.iter();
+        for &id in &layout.token_ids {
+            if id == IMAGE_TOKEN_INDEX {
+                if !run.is_empty() {
+                    pieces.push(self.llm.embed(&run)?);
+                    run.clear();
+                }
+                let frame = next_frame.next().ok_or_else(|| {
+                    ModelError::InvalidRequest("more image placeholders than frames".into())
+                })?;
+                if frame.0.dims() != [tpf, hidden] {
+                    return Err(ModelError::InvalidRequest(format!(
+                        "frame features have shape {:?}, this model expects [{tpf}, {hidden}]",
+                        frame.0.dims()
+                    )));
+                }
+                pieces.push(frame.0.to_dtype(self.dtype)?);
+            } else {
+                run.push(u32::try_from(id).map_err(|_| {
+                    ModelError::InvalidRequest(format!("negative token id {id} in prompt"))
+                })?);
+            }
+        }
+        if !run.is_empty() {
+            pieces.push(self.llm.embed(&run)?);
+        }
+        Ok(Tensor::cat(&pieces, 0)?.unsqueeze(0)?)
+    }
+
+    /// One VLA step over the frame history (oldest first, the current frame last).
+    pub fn step(
+        &self,
+        instruction: &str,
+        history: &[FrameFeatures],
+        opts: &StepOptions,
+    ) -> Result<StepOutput> {
+        if history.is_empty() {
+            return Err(ModelError::InvalidRequest(
+                "a step needs at least the current frame".into(),
+            ));
+        }
+        let layout = self.layout(instruction)?;
+        let frame_indices = select_frames(history.len(), self.config.top.num_video_frames);
+        let frames = frame_indices
+            .iter()
+            .map(|slot| match slot {
+                Some(i) => Ok(history[*i].clone()),
+                None => self.black_frame(),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        self.run(&layout, frame_indices, &frames, opts)
+    }
+
+    /// The step on exactly the frames given (one per placeholder), already selected.
+    pub(crate) fn run(
+        &self,
+        layout: &PromptLayout,
+        frame_indices: Vec<Option<usize>>,
+        frames: &[FrameFeatures],
+        opts: &StepOptions,
+    ) -> Result<StepOutput> {
+        let banned: Vec<bool> = ANSWERS
+            .iter()
+            .map(|a| opts.banned_answers.iter().any(|b| b == a))
+            .collect();
+        if let Some(unknown) = opts
+            .banned_answers
+            .iter()
+            .find(|b| !ANSWERS.contains(&b.as_str()))
+        {
+            return Err(ModelError::InvalidRequest(format!(
+                "banned answer {unknown:?} is not one of NaVILA's answers"
+            )));
+        }
+        let started = Instant::now();
+        let embeddings = self.splice(layout, frames)?;
+        let len = layout.expanded_len;
+        let plan = if opts.taps.is_empty() {
+            None
+        } else {
+            let spans: Vec<_> = layout.frame_spans.clone();
+            Some(TapPlan::new(
+                &opts.taps,
+                (self.llm.dims().layers, self.llm.dims().heads),
+                layout.instruction_span.clone(),
+                &spans,
+                len,
+                self.device(),
+            )?)
+        };
+        let budget = match opts.decoding {
+            Decoding::Free => opts.max_new_tokens,
+            Decoding::Constrained => 64,
+        };
+        let mut state = self.llm.new_state(len + budget + 1)?;
+        let (hidden, tapped) = self.llm.forward(&embeddings, &mut state, plan.as_ref())?;
+        let first_logits: Vec<f32> = self.llm.last_logits(&hidden)?.to_vec1()?;
+        let attention = match &plan {
+            Some(plan) => plan.collect(tapped)?,
+            None => TappedAttention::empty(layout.frame_spans.len(), layout.instruction_span.len()),
+        };
+        let prefill_ms = started.elapsed().as_secs_f64() * 1e3;
+        let started = Instant::now();
+        let generated = generate(
+            first_logits,
+            opts.decoding,
+            &self.answers,
+            &banned,
+            self.tokenizer.stop_ids(),
+            opts.max_new_tokens,
+            |id| {
+                let x = self.llm.embed(&[id])?.unsqueeze(0)?;
+                let (h, _) = self.llm.forward(&x, &mut state, None)?;
+                Ok(self.llm.last_logits(&h)?.to_vec1()?)
+            },
+        )?;
+        let decode_ms = started.elapsed().as_secs_f64() * 1e3;
+        let text = self.tokenizer.decode(&generated.ids)?.trim().to_string();
+        let action_prob = self.action_prob(&generated.ids, &generated.probs)?;
+        Ok(StepOutput {
+            prompt_token_ids: layout.token_ids.clone(),
+            frame_indices,
+            frame_spans: layout.frame_spans.iter().map(|s| (s.start, s.end)).collect(),
+            instruction_span: (layout.instruction_span.start, layout.instruction_span.end),
+            generated_token_ids: generated.ids,
+            action: parse_action(&text),
+            text,
+            action_prob,
+            attention,
+            timing: StepTiming {
+                prefill_ms,
+                decode_ms,
+            },
+        })
+    }
+
+    fn action_prob(&self, ids: &[u32], probs: &[f32]) -> Result<f32> {
+        for (id, p) in ids.iter().zip(probs) {
+            let piece = self.tokenizer.decode(&[*id])?.to_lowercase();
+            if ["forward", "left", "right", "stop"].iter().any(|w| piece.contains(w)) {
+                return Ok(*p);
+            }
+        }
+        Ok(probs.first().copied().unwrap_or(0.0))
+    }
+
+    /// The LLM, for tests that check it against the reference.
+    #[cfg(test)]
+    pub(crate) fn llm(&self) -> &Llama {
+        &self.llm
+    }
+
+    #[cfg(test)]
+    pub(crate) fn splice_for_test(&self, layout: &PromptLayout, frames: &[FrameFeatures]) -> Result<Tensor> {
+        self.splice(layout, frames)
+    }
+}
+
+/// `eos_token_id` of `generation_config.json`, which HF's `generate` stops on besides the keyword.
+fn generation_stops(llm_dir: &Path) -> Vec<u32> {
+    #[derive(serde::Deserialize)]
+    struct GenerationConfig {
+        eos_token_id: Option<crate::config::TokenIds>,
+    }
+    crate::config::read_json::<GenerationConfig>(&llm_dir.join("generation_config.json"))
+        .ok()
+        .and_then(|g| g.eos_token_id)
+        .map(|ids| ids.to_vec())
+        .unwrap_or_default()
+}
+
+fn parameter_count(config: &NavilaConfig, d: &LlamaDims) -> usize {
+    let v = &config.vision;
+    let (vh, vi) = (v.hidden_size, v.intermediate_size);
+    let patches = v.grid() * v.grid();
+    let vision = vh * 3 * v.patch_size * v.patch_size
+        + vh
+        + patches * vh
+        + config.vision_layers_used * (4 * (vh * vh + vh) + 2 * vh * vi + vi + vh + 4 * vh);
+    let merged = 4 * vh;
+    let projector = 2 * merged + merged * d.hidden + d.hidden + d.hidden * d.hidden + d.hidden;
+    let q = d.heads * d.head_dim;
+    let kv = d.kv_heads * d.head_dim;
+    let layer = d.hidden * (q + 2 * kv) + q * d.hidden + 3 * d.hidden * d.intermediate + 2 * d.hidden;
+    let heads = if config.llm.tie_word_embeddings { 1 } else { 2 };
+    let llm = d.vocab * d.hidden * heads + d.layers * layer + d.hidden;
+    vision + projector + llm
+}
+
+/// Tensors by name for a component built in memory.
+pub(crate) type TensorMap = HashMap<String, Tensor>;

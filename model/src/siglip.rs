@@ -1,0 +1,148 @@
+//! The SigLIP vision tower up to the layer VILA selects (`mm_vision_select_layer`, −2 for NaVILA):
+//! patch embedding, learned position embedding, pre-LN encoder blocks. Neither the post-layernorm
+//! nor the attention-pool head is loaded: VILA never runs them (reference/navila.md §2.2).
+
+use candle_core::{Module, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, Linear};
+
+use crate::checkpoint::Weights;
+use crate::config::SiglipVisionConfig;
+use crate::error::Result;
+
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    out_proj: Linear,
+    heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    fn load(w: &Weights, cfg: &SiglipVisionConfig) -> Result<Self> {
+        let h = cfg.hidden_size;
+        Ok(Self {
+            q_proj: w.pp("q_proj").linear(h, h, true)?,
+            k_proj: w.pp("k_proj").linear(h, h, true)?,
+            v_proj: w.pp("v_proj").linear(h, h, true)?,
+            out_proj: w.pp("out_proj").linear(h, h, true)?,
+            heads: cfg.num_attention_heads,
+            head_dim: h / cfg.num_attention_heads,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        let split = |t: Tensor| -> Result<Tensor> {
+            Ok(t.reshape((b, n, self.heads, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()?)
+        };
+        let q = split(self.q_proj.forward(x)?)?;
+        let k = split(self.k_proj.forward(x)?)?;
+        let v = split(self.v_proj.forward(x)?)?;
+        let scale = (self.head_dim as f64).powf(-0.5);
+        let scores = (q.matmul(&k.t()?)? * scale)?;
+        let probs = candle_nn::ops::softmax_last_dim(&scores.to_dtype(candle_core::DType::F32)?)?
+            .to_dtype(v.dtype())?;
+        let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
+        Ok(self.out_proj.forward(&out)?)
+    }
+}
+
+struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+    exact_gelu: bool,
+}
+
+impl Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.fc1.forward(x)?;
+        let h = if self.exact_gelu {
+            h.gelu_erf()?
+        } else {
+            h.gelu()?
+        };
+        Ok(self.fc2.forward(&h)?)
+    }
+}
+
+struct EncoderLayer {
+    layer_norm1: LayerNorm,
+    self_attn: Attention,
+    layer_norm2: LayerNorm,
+    mlp: Mlp,
+}
+
+impl EncoderLayer {
+    fn load(w: &Weights, cfg: &SiglipVisionConfig) -> Result<Self> {
+        let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
+        Ok(Self {
+            layer_norm1: w.pp("layer_norm1").layer_norm(h, cfg.layer_norm_eps)?,
+            self_attn: Attention::load(&w.pp("self_attn"), cfg)?,
+            layer_norm2: w.pp("layer_norm2").layer_norm(h, cfg.layer_norm_eps)?,
+            mlp: Mlp {
+                fc1: w.pp("mlp.fc1").linear(h, i, true)?,
+                fc2: w.pp("mlp.fc2").linear(i, h, true)?,
+                // HF's "gelu" is the exact erf form; "gelu_pytorch_tanh"/"gelu_new" the tanh one.
+                exact_gelu: cfg.hidden_act == "gelu",
+            },
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = (x + self.self_attn.forward(&self.layer_norm1.forward(x)?)?)?;
+        Ok((&x + self.mlp.forward(&self.layer_norm2.forward(&x)?)?)?)
+    }
+}
+
+/// SigLIP truncated after `layers_used` encoder layers.
+pub struct VisionTower {
+    patch_embedding: Conv2d,
+    position_embedding: Tensor,
+    layers: Vec<EncoderLayer>,
+}
+
+impl VisionTower {
+    /// `w` is rooted at the vision tower's safetensors (`vision_model.*` names).
+    pub(crate) fn load(w: &Weights, cfg: &SiglipVisionConfig, layers_used: usize) -> Result<Self> {
+        let w = w.pp("vision_model");
+        let emb = w.pp("embeddings");
+        let (h, p) = (cfg.hidden_size, cfg.patch_size);
+        let patches = cfg.grid() * cfg.grid();
+        let conv_w = emb
+            .pp("patch_embedding")
+            .get((h, cfg.num_channels, p, p), "weight")?;
+        let conv_b = emb.pp("patch_embedding").get(h, "bias")?;
+        let patch_embedding = Conv2d::new(
+            conv_w,
+            Some(conv_b),
+            Conv2dConfig {
+                stride: p,
+                ..Default::default()
+            },
+        );
+        let position_embedding = emb.pp("position_embedding").get((patches, h), "weight")?;
+        let enc = w.pp("encoder.layers");
+        let layers = (0..layers_used)
+            .map(|i| EncoderLayer::load(&enc.pp(i), cfg))
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            patch_embedding,
+            position_embedding,
+            layers,
+        })
+    }
+
+    /// `[B, 3, S, S]` pixels → `[B, patches, hidden]` hidden state of the selected layer.
+    pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
+        let x = self.patch_embedding.forward(pixels)?; // [B, C, g, g]
+        let x = x.flatten_from(2)?.transpose(1, 2)?; // row-major patches: token = row * g + col
+        let mut x = x.broadcast_add(&self.position_embedding)?.contiguous()?;
+        for layer in &self.layers {
+            x = layer.forward(&x)?;
+        }
+        Ok(x)
+    }
+}

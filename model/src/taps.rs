@@ -1,0 +1,174 @@
+//! Attention taps: the instruction-to-frame attention of chosen (layer, head) pairs, taken from the
+//! softmax probabilities of the normal prefill pass.
+//!
+//! For a tapped head the probabilities of the instruction queries (normalised over the whole causal
+//! row, in f32) are pooled over each frame's keys with one small matmul against a pooling matrix:
+//! `A[k][j] = mean over frame k's keys of p(query j → key)`. Layers without tapped heads, and passes
+//! without taps, do no extra work at all.
+
+use std::ops::Range;
+
+use candle_core::{DType, Device, Tensor};
+use serde::Serialize;
+
+use crate::error::{ModelError, Result};
+
+/// The tapped matrices of one forward pass.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TappedAttention {
+    /// (layer, head) in the order requested.
+    pub heads: Vec<(usize, usize)>,
+    /// T: frames (0 = oldest, T−1 = current).
+    pub frames: usize,
+    /// N: instruction tokens.
+    pub tokens: usize,
+    /// `[head][frame][token]`, row-major.
+    pub values: Vec<f32>,
+}
+
+impl TappedAttention {
+    pub fn empty(frames: usize, tokens: usize) -> Self {
+        Self {
+            heads: Vec::new(),
+            frames,
+            tokens,
+            values: Vec::new(),
+        }
+    }
+
+    /// The `[frame][token]` matrix of the i-th requested head.
+    pub fn head(&self, i: usize) -> &[f32] {
+        let n = self.frames * self.tokens;
+        &self.values[i * n..(i + 1) * n]
+    }
+}
+
+/// What to tap during one prefill, prepared once before the pass.
+pub struct TapPlan {
+    heads: Vec<(usize, usize)>,
+    /// Per layer: (head, position in `heads`).
+    per_layer: Vec<Vec<(usize, usize)>>,
+    query: Range<usize>,
+    /// `[keys, frames]`: 1/len(span) at each frame's key positions, zero elsewhere.
+    pool: Tensor,
+    frames: usize,
+}
+
+impl TapPlan {
+    /// Validates the request against the model's shape; `keys` is the prefill length.
+    pub fn new(
+        heads: &[(usize, usize)],
+        (layers, heads_per_layer): (usize, usize),
+        query: Range<usize>,
+        frame_spans: &[Range<usize>],
+        keys: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        let mut per_layer = vec![Vec::new(); layers];
+        for (order, &(layer, head)) in heads.iter().enumerate() {
+            if layer >= layers || head >= heads_per_layer {
+                return Err(ModelError::InvalidRequest(format!(
+                    "tap ({layer}, {head}) is outside the model's {layers} layers × {heads_per_layer} heads"
+                )));
+            }
+            per_layer[layer].push((head, order));
+        }
+        if query.is_empty() || query.end > keys {
+            return Err(ModelError::InvalidRequest(format!(
+                "query span {query:?} is empty or outside the {keys}-token sequence"
+            )));
+        }
+        let frames = frame_spans.len();
+        let mut pool = vec![0f32; keys * frames];
+        for (k, span) in frame_spans.iter().enumerate() {
+            if span.is_empty() || span.end > keys {
+                return Err(ModelError::InvalidRequest(format!(
+                    "frame span {span:?} is empty or outside the {keys}-token sequence"
+                )));
+            }
+            let w = 1.0 / span.len() as f32;
+            for key in span.clone() {
+                pool[key * frames + k] = w;
+            }
+        }
+        Ok(Self {
+            heads: heads.to_vec(),
+            per_layer,
+            query,
+            pool: Tensor::from_vec(pool, (keys, frames), device)?,
+            frames,
+        })
+    }
+
+    /// `probs`: `[1, heads, L, L]` f32 softmax probabilities of `layer` (prefill). Returns
+    /// (request order, `[frames, tokens]`) for this layer's tapped heads.
+    pub(crate) fn reduce_layer(&self, layer: usize, probs: &Tensor) -> Result<Vec<(usize, Tensor)>> {
+        let Some(wanted) = self.per_layer.get(layer) else {
+            return Ok(Vec::new());
+        };
+        let n = self.query.len();
+        wanted
+            .iter()
+            .map(|&(head, order)| {
+                let rows = probs
+                    .narrow(1, head, 1)?
+                    .narrow(2, self.query.start, n)?
+                    .squeeze(0)?
+                    .squeeze(0)?
+                    .contiguous()?;
+                // [N, keys] · [keys, T] → [N, T] → [T, N]
+                let matrix = rows.matmul(&self.pool)?.t()?.contiguous()?;
+                Ok((order, matrix))
+            })
+            .collect()
+    }
+
+    /// Gathers the per-head matrices (already in request order) into host memory, once per pass.
+    pub(crate) fn collect(&self, matrices: Vec<Tensor>) -> Result<TappedAttention> {
+        let n = self.query.len();
+        let values = if matrices.is_empty() {
+            Vec::new()
+        } else {
+            Tensor::stack(&matrices, 0)?
+                .to_dtype(DType::F32)?
+                .flatten_all()?
+                .to_vec1()?
+        };
+        Ok(TappedAttention {
+            heads: self.heads.clone(),
+            frames: self.frames,
+            tokens: n,
+            values,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One layer, two heads, 5 keys; frames at keys [0,2) and [3,5); query = position 4.
+    #[test]
+    fn pooled_matrix_is_the_mean_over_each_frames_keys() {
+        let dev = Device::Cpu;
+        let plan = TapPlan::new(&[(0, 1)], (1, 2), 4..5, &[0..2, 3..5], 5, &dev).unwrap();
+        let mut p = vec![0f32; 2 * 5 * 5];
+        // head 1, query row 4: probabilities 0.1 0.5 0.2 0.05 0.15
+        p[25 + 20..25 + 25].copy_from_slice(&[0.1, 0.5, 0.2, 0.05, 0.15]);
+        let probs = Tensor::from_vec(p, (1, 2, 5, 5), &dev).unwrap();
+        let out = plan.reduce_layer(0, &probs).unwrap();
+        let tapped = plan.collect(out.into_iter().map(|(_, t)| t).collect()).unwrap();
+        assert_eq!((tapped.frames, tapped.tokens), (2, 1));
+        // frame 0: (0.1 + 0.5)/2 = 0.3; frame 1: (0.05 + 0.15)/2 = 0.1; key 2 belongs to no frame.
+        assert!((tapped.values[0] - 0.3).abs() < 1e-7);
+        assert!((tapped.values[1] - 0.1).abs() < 1e-7);
+    }
+
+    #[test]
+    fn out_of_range_taps_are_refused() {
+        let dev = Device::Cpu;
+        assert!(TapPlan::new(&[(2, 0)], (2, 4), 0..1, &[0..1], 3, &dev).is_err());
+        assert!(TapPlan::new(&[(0, 4)], (2, 4), 0..1, &[0..1], 3, &dev).is_err());
+        assert!(TapPlan::new(&[(0, 0)], (2, 4), 0..4, &[0..1], 3, &dev).is_err());
+    }
+}

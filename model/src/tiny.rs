@@ -1,0 +1,474 @@
+//! Tiny NaVILA checkpoints with deterministic weights: written to disk in the real VILA layout
+//! (`navheads make-tiny`) or built in memory (the server's embedded default).
+//!
+//! Weights come from our own seeded generator (candle's CPU RNG cannot be seeded): each tensor's
+//! stream is seeded from the checkpoint seed and the tensor's name, so the values do not depend on
+//! the order tensors are built in.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use serde_json::{Value, json};
+use tokenizers::Tokenizer;
+
+use crate::checkpoint::Weights;
+use crate::config::{LlamaConfig, NavilaConfig, ProjectorConfig, SiglipVisionConfig, TopConfig};
+use crate::error::{ModelError, Result};
+use crate::navila::{Navila, Parts, TensorMap};
+use crate::prompt::PromptTokenizer;
+
+/// Model size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TinyPreset {
+    /// SigLIP 32-wide × 3 layers, LLaMA 64-wide × 2 layers (4 heads, 2 KV heads): milliseconds per step.
+    #[default]
+    Tiny,
+    /// Real shapes at ~100M parameters with the Llama-3 tokenizer: 384×384 frames, 196 tokens each,
+    /// SigLIP 256-wide × 12 used layers, LLaMA 384-wide × 8 layers (6 heads of 64, 2 KV heads).
+    Small,
+}
+
+/// Which tokenizer the checkpoint ships.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum TinyTokenizer {
+    /// A byte-level BPE of the 256 byte symbols plus Llama-3's special tokens, generated offline.
+    #[default]
+    Generated,
+    /// A Llama-3 `tokenizer.json`, with `[PAD]` appended as NaVILA's training adds it.
+    Llama3(PathBuf),
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct TinySpec {
+    pub seed: u64,
+    pub preset: TinyPreset,
+    pub tokenizer: TinyTokenizer,
+}
+
+struct Dims {
+    vision_hidden: usize,
+    vision_intermediate: usize,
+    vision_layers: usize,
+    vision_heads: usize,
+    hidden: usize,
+    intermediate: usize,
+    layers: usize,
+    heads: usize,
+    kv_heads: usize,
+    weight_std: f32,
+}
+
+impl Dims {
+    fn of(preset: TinyPreset) -> Self {
+        match preset {
+            TinyPreset::Tiny => Self {
+                vision_hidden: 32,
+                vision_intermediate: 64,
+                vision_layers: 3,
+                vision_heads: 4,
+                hidden: 64,
+                intermediate: 128,
+                layers: 2,
+                heads: 4,
+                kv_heads: 2,
+                weight_std: 0.1,
+            },
+            TinyPreset::Small => Self {
+                vision_hidden: 256,
+                vision_intermediate: 1024,
+                vision_layers: 13,
+                vision_heads: 4,
+                hidden: 384,
+                intermediate: 1024,
+                layers: 8,
+                heads: 6,
+                kv_heads: 2,
+                weight_std: 0.04,
+            },
+        }
+    }
+}
+
+/// SplitMix64 with Box–Muller normals: tiny, fast and reproducible across platforms.
+struct Rng(u64);
+
+impl Rng {
+    fn for_tensor(seed: u64, name: &str) -> Self {
+        // FNV-1a of the name, mixed with the seed.
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in name.bytes() {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+        Self(h ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15))
+    }
+
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    fn uniform(&mut self) -> f64 {
+        // 53 random bits in (0, 1].
+        ((self.next_u64() >> 11) as f64 + 1.0) / (1u64 << 53) as f64
+    }
+
+    fn normal(&mut self) -> f32 {
+        let (u1, u2) = (self.uniform(), self.uniform());
+        ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+    }
+}
+
+struct Builder {
+    seed: u64,
+    tensors: TensorMap,
+}
+
+impl Builder {
+    fn add(&mut self, name: &str, shape: &[usize], mean: f32, std: f32) -> Result<()> {
+        let mut rng = Rng::for_tensor(self.seed, name);
+        let n: usize = shape.iter().product();
+        let data: Vec<f32> = (0..n).map(|_| mean + std * rng.normal()).collect();
+        self.tensors.insert(
+            name.to_string(),
+            Tensor::from_vec(data, shape, &Device::Cpu)?,
+        );
+        Ok(())
+    }
+}
+
+const SPECIALS: [&str; 6] = [
+    "<|begin_of_text|>",
+    "<|end_of_text|>",
+    "<|start_header_id|>",
+    "<|end_header_id|>",
+    "<|eot_id|>",
+    "[PAD]",
+];
+
+/// GPT-2's byte-to-symbol table in its own order (printable bytes first).
+fn byte_symbols() -> Vec<char> {
+    let mut printable: Vec<u32> = (u32::from(b'!')..=u32::from(b'~'))
+        .chain(0xA1..=0xAC)
+        .chain(0xAE..=0xFF)
+        .collect();
+    let mut symbols: Vec<char> = printable.iter().filter_map(|&b| char::from_u32(b)).collect();
+    let mut extra = 0;
+    for b in 0..256u32 {
+        if !printable.contains(&b) {
+            printable.push(b);
+            symbols.push(char::from_u32(256 + extra).expect("valid code point"));
+            extra += 1;
+        }
+    }
+    symbols
+}
+
+fn generated_tokenizer() -> Value {
+    let vocab: serde_json::Map<String, Value> = byte_symbols()
+        .into_iter()
+        .enumerate()
+        .map(|(i, c)| (c.to_string(), json!(i)))
+        .collect();
+    let added: Vec<Value> = SPECIALS
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            json!({"id": 256 + i, "content": t, "single_word": false, "lstrip": false,
+                   "rstrip": false, "normalized": false, "special": true})
+        })
+        .collect();
+    let byte_level = |prefix: bool, trim: bool| {
+        json!({"type": "ByteLevel", "add_prefix_space": prefix, "trim_offsets": trim, "use_regex": true})
+    };
+    json!({
+        "version": "1.0",
+        "truncation": null,
+        "padding": null,
+        "added_tokens": added,
+        "normalizer": null,
+        "pre_tokenizer": byte_level(false, true),
+        // Like the Llama-3 file on PyPI: no BOS added, so the single-BOS branch of the prompt rule runs.
+        "post_processor": byte_level(true, false),
+        "decoder": byte_level(true, true),
+        "model": {"type": "BPE", "dropout": null, "unk_token": null,
+                  "continuing_subword_prefix": null, "end_of_word_suffix": null, "fuse_unk": false,
+                  "byte_fallback": false, "ignore_merges": false, "vocab": vocab, "merges": []}
+    })
+}
+
+fn llama3_with_pad(path: &Path) -> Result<Value> {
+    let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+    let mut json: Value = serde_json::from_str(&text).map_err(|source| ModelError::Config {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let tokenizer = Tokenizer::from_bytes(text.as_bytes()).map_err(|e| ModelError::Tokenizer {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    if tokenizer.token_to_id("[PAD]").is_none() {
+        let id = tokenizer.get_vocab_size(true);
+        let added = json
+            .get_mut("added_tokens")
+            .and_then(Value::as_array_mut)
+            .ok_or_else(|| ModelError::Tokenizer {
+                path: path.to_path_buf(),
+                message: "no added_tokens list".into(),
+            })?;
+        added.push(json!({"id": id, "content": "[PAD]", "single_word": false, "lstrip": false,
+                          "rstrip": false, "normalized": false, "special": true}));
+    }
+    Ok(json)
+}
+
+/// A complete tiny checkpoint held in memory.
+struct TinyCheckpoint {
+    top: Value,
+    llm: Value,
+    vision: Value,
+    projector: Value,
+    tokenizer: Value,
+    llm_tensors: TensorMap,
+    vision_tensors: TensorMap,
+    projector_tensors: TensorMap,
+}
+
+fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
+    let d = Dims::of(spec.preset);
+    let tokenizer_json = match &spec.tokenizer {
+        TinyTokenizer::Generated => generated_tokenizer(),
+        TinyTokenizer::Llama3(path) => llama3_with_pad(path)?,
+    };
+    let tokenizer = Tokenizer::from_bytes(tokenizer_json.to_string().as_bytes()).map_err(|e| {
+        ModelError::Tokenizer {
+            path: "generated tokenizer.json".into(),
+            message: e.to_string(),
+        }
+    })?;
+    let vocab = tokenizer.get_vocab_size(true);
+    let id = |t: &str| tokenizer.token_to_id(t);
+    let (bos, eos) = (id("<|begin_of_text|>"), id("<|end_of_text|>"));
+    let head_dim = d.hidden / d.heads;
+    let llm = json!({
+        "architectures": ["LlamaForCausalLM"], "model_type": "llama",
+        "hidden_size": d.hidden, "intermediate_size": d.intermediate,
+        "num_hidden_layers": d.layers, "num_attention_heads": d.heads,
+        "num_key_value_heads": d.kv_heads, "hidden_act": "silu", "rms_norm_eps": 1e-5,
+        "rope_theta": 500000.0, "rope_scaling": null, "max_position_embeddings": 8192,
+        "tie_word_embeddings": false, "attention_bias": false, "vocab_size": vocab,
+        "bos_token_id": bos, "eos_token_id": eos, "torch_dtype": "float32"
+    });
+    let vision = json!({
+        "architectures": ["SiglipVisionModel"], "model_type": "siglip_vision_model",
+        "hidden_size": d.vision_hidden, "intermediate_size": d.vision_intermediate,
+        "num_hidden_layers": d.vision_layers, "num_attention_heads": d.vision_heads,
+        "image_size": 384, "patch_size": 14, "num_channels": 3,
+        "hidden_act": "gelu_pytorch_tanh", "layer_norm_eps": 1e-6, "torch_dtype": "float32"
+    });
+    let projector = json!({
+        "architectures": ["MultimodalProjector"], "mm_projector_type": "mlp_downsample",
+        "model_type": "v2l_projector", "torch_dtype": "float32"
+    });
+    let with_path = |v: &Value, p: &str| {
+        let mut v = v.clone();
+        v["_name_or_path"] = json!(p);
+        v
+    };
+    let top = json!({
+        "architectures": ["LlavaLlamaModel"], "model_type": "llava_llama",
+        "hidden_size": d.hidden, "mm_hidden_size": d.vision_hidden,
+        "mm_vision_select_layer": -2, "mm_vision_select_feature": "cls_patch",
+        "image_aspect_ratio": "resize", "num_video_frames": 8,
+        "mm_use_im_start_end": false, "mm_use_im_patch_token": false,
+        "model_dtype": "torch.float32", "navheads_tiny_seed": spec.seed,
+        "llm_cfg": with_path(&llm, "./llm"),
+        "vision_tower_cfg": with_path(&vision, "./vision_tower"),
+        "mm_projector_cfg": with_path(&projector, "./mm_projector")
+    });
+
+    let std = d.weight_std;
+    let mut b = Builder {
+        seed: spec.seed,
+        tensors: HashMap::new(),
+    };
+    let (vh, vi) = (d.vision_hidden, d.vision_intermediate);
+    b.add("vision_model.embeddings.patch_embedding.weight", &[vh, 3, 14, 14], 0.0, std)?;
+    b.add("vision_model.embeddings.patch_embedding.bias", &[vh], 0.0, 0.02)?;
+    b.add("vision_model.embeddings.position_embedding.weight", &[729, vh], 0.0, std)?;
+    for l in 0..d.vision_layers {
+        let p = format!("vision_model.encoder.layers.{l}");
+        for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+            b.add(&format!("{p}.self_attn.{proj}.weight"), &[vh, vh], 0.0, std)?;
+            b.add(&format!("{p}.self_attn.{proj}.bias"), &[vh], 0.0, 0.02)?;
+        }
+        for norm in ["layer_norm1", "layer_norm2"] {
+            b.add(&format!("{p}.{norm}.weight"), &[vh], 1.0, 0.1)?;
+            b.add(&format!("{p}.{norm}.bias"), &[vh], 0.0, 0.02)?;
+        }
+        b.add(&format!("{p}.mlp.fc1.weight"), &[vi, vh], 0.0, std)?;
+        b.add(&format!("{p}.mlp.fc1.bias"), &[vi], 0.0, 0.02)?;
+        b.add(&format!("{p}.mlp.fc2.weight"), &[vh, vi], 0.0, std)?;
+        b.add(&format!("{p}.mlp.fc2.bias"), &[vh], 0.0, 0.02)?;
+    }
+    // Stored but never run, as in the released checkpoint.
+    b.add("vision_model.post_layernorm.weight", &[vh], 1.0, 0.1)?;
+    b.add("vision_model.post_layernorm.bias", &[vh], 0.0, 0.02)?;
+    let vision_tensors = std::mem::take(&mut b.tensors);
+
+    let merged = 4 * vh;
+    b.add("layers.1.weight", &[merged], 1.0, 0.1)?;
+    b.add("layers.1.bias", &[merged], 0.0, 0.02)?;
+    b.add("layers.2.weight", &[d.hidden, merged], 0.0, std)?;
+    b.add("layers.2.bias", &[d.hidden], 0.0, 0.02)?;
+    b.add("layers.4.weight", &[d.hidden, d.hidden], 0.0, std)?;
+    b.add("layers.4.bias", &[d.hidden], 0.0, 0.02)?;
+    let projector_tensors = std::mem::take(&mut b.tensors);
+
+    let (h, q, kv) = (d.hidden, d.heads * head_dim, d.kv_heads * head_dim);
+    b.add("model.embed_tokens.weight", &[vocab, h], 0.0, std)?;
+    for l in 0..d.layers {
+        let p = format!("model.layers.{l}");
+        b.add(&format!("{p}.input_layernorm.weight"), &[h], 1.0, 0.1)?;
+        b.add(&format!("{p}.post_attention_layernorm.weight"), &[h], 1.0, 0.1)?;
+        b.add(&format!("{p}.self_attn.q_proj.weight"), &[q, h], 0.0, std)?;
+        b.add(&format!("{p}.self_attn.k_proj.weight"), &[kv, h], 0.0, std)?;
+        b.add(&format!("{p}.self_attn.v_proj.weight"), &[kv, h], 0.0, std)?;
+        b.add(&format!("{p}.self_attn.o_proj.weight"), &[h, q], 0.0, std)?;
+        b.add(&format!("{p}.mlp.gate_proj.weight"), &[d.intermediate, h], 0.0, std)?;
+        b.add(&format!("{p}.mlp.up_proj.weight"), &[d.intermediate, h], 0.0, std)?;
+        b.add(&format!("{p}.mlp.down_proj.weight"), &[h, d.intermediate], 0.0, std)?;
+    }
+    b.add("model.norm.weight", &[h], 1.0, 0.1)?;
+    b.add("lm_head.weight", &[vocab, h], 0.0, std)?;
+    let llm_tensors = std::mem::take(&mut b.tensors);
+
+    Ok(TinyCheckpoint {
+        top,
+        llm,
+        vision,
+        projector,
+        tokenizer: tokenizer_json,
+        llm_tensors,
+        vision_tensors,
+        projector_tensors,
+    })
+}
+
+fn from_value<T: serde::de::DeserializeOwned>(value: Value, what: &str) -> Result<T> {
+    serde_json::from_value(value).map_err(|source| ModelError::Config {
+        path: what.into(),
+        source,
+    })
+}
+
+fn write_json(path: &Path, value: &Value) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).expect("JSON values always serialize");
+    std::fs::write(path, text).map_err(|e| ModelError::io(path, e))
+}
+
+fn save(path: &Path, tensors: &TensorMap) -> Result<()> {
+    candle_core::safetensors::save(tensors, path)
+        .map_err(|e| ModelError::io(path, std::io::Error::other(e.to_string())))
+}
+
+/// Writes a complete VILA-layout checkpoint to `dir` (created if needed). The LLM is sharded in two
+/// files with an index, like the released checkpoint.
+pub fn make_tiny(dir: &Path, spec: &TinySpec) -> Result<()> {
+    let ckpt = build(spec)?;
+    for sub in ["llm", "vision_tower", "mm_projector"] {
+        let p = dir.join(sub);
+        std::fs::create_dir_all(&p).map_err(|e| ModelError::io(&p, e))?;
+    }
+    write_json(&dir.join("config.json"), &ckpt.top)?;
+    write_json(&dir.join("llm/config.json"), &ckpt.llm)?;
+    write_json(
+        &dir.join("llm/generation_config.json"),
+        &json!({"bos_token_id": ckpt.llm["bos_token_id"], "eos_token_id": ckpt.llm["eos_token_id"]}),
+    )?;
+    write_json(&dir.join("llm/tokenizer.json"), &ckpt.tokenizer)?;
+    write_json(
+        &dir.join("llm/tokenizer_config.json"),
+        &json!({"bos_token": "<|begin_of_text|>", "eos_token": "<|end_of_text|>", "pad_token": "[PAD]",
+                "model_max_length": 4096, "padding_side": "right"}),
+    )?;
+    write_json(
+        &dir.join("llm/special_tokens_map.json"),
+        &json!({"bos_token": "<|begin_of_text|>", "eos_token": "<|end_of_text|>", "pad_token": "[PAD]"}),
+    )?;
+    write_json(&dir.join("vision_tower/config.json"), &ckpt.vision)?;
+    write_json(
+        &dir.join("vision_tower/preprocessor_config.json"),
+        &json!({"do_resize": true, "size": {"height": 384, "width": 384}, "resample": 3,
+                "do_rescale": true, "rescale_factor": 1.0 / 255.0, "do_normalize": true,
+                "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5],
+                "image_processor_type": "SiglipImageProcessor"}),
+    )?;
+    write_json(&dir.join("mm_projector/config.json"), &ckpt.projector)?;
+    save(&dir.join("vision_tower/model.safetensors"), &ckpt.vision_tensors)?;
+    save(&dir.join("mm_projector/model.safetensors"), &ckpt.projector_tensors)?;
+
+    let files = ["model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors"];
+    let mut shards: [TensorMap; 2] = [HashMap::new(), HashMap::new()];
+    let mut weight_map = serde_json::Map::new();
+    let mut total = 0usize;
+    for (name, tensor) in &ckpt.llm_tensors {
+        let second = name.starts_with("lm_head") || name.starts_with("model.norm")
+            || name.starts_with("model.layers.1");
+        let i = usize::from(second);
+        total += tensor.elem_count() * 4;
+        weight_map.insert(name.clone(), json!(files[i]));
+        shards[i].insert(name.clone(), tensor.clone());
+    }
+    for (file, shard) in files.iter().zip(&shards) {
+        save(&dir.join("llm").join(file), shard)?;
+    }
+    write_json(
+        &dir.join("llm/model.safetensors.index.json"),
+        &json!({"metadata": {"total_size": total}, "weight_map": weight_map}),
+    )?;
+    Ok(())
+}
+
+impl Navila {
+    /// The default tiny model built in memory (seed 0, generated tokenizer): no file, no download.
+    /// Its answers are meaningless; it exists so the whole system runs anywhere.
+    pub fn embedded_tiny() -> Result<Self> {
+        Self::tiny(&TinySpec::default())
+    }
+
+    /// Any tiny checkpoint, built in memory on the CPU.
+    pub fn tiny(spec: &TinySpec) -> Result<Self> {
+        let ckpt = build(spec)?;
+        let top: TopConfig = from_value(ckpt.top, "config.json")?;
+        let llm: LlamaConfig = from_value(ckpt.llm, "llm/config.json")?;
+        let vision: SiglipVisionConfig = from_value(ckpt.vision, "vision_tower/config.json")?;
+        let projector: ProjectorConfig = from_value(ckpt.projector, "mm_projector/config.json")?;
+        let config = NavilaConfig::assemble(
+            top,
+            llm,
+            vision,
+            projector,
+            Path::new("config.json"),
+            Path::new("llm/config.json"),
+        )?;
+        let tokenizer = Tokenizer::from_bytes(ckpt.tokenizer.to_string().as_bytes()).map_err(|e| {
+            ModelError::Tokenizer {
+                path: "generated tokenizer.json".into(),
+                message: e.to_string(),
+            }
+        })?;
+        let bos = tokenizer.token_to_id("<|begin_of_text|>");
+        let tokenizer = PromptTokenizer::new(tokenizer, bos, &[]);
+        let dev = Device::Cpu;
+        let parts = Parts {
+            llm: Weights::from_tensors(ckpt.llm_tensors, "llm", DType::F32, &dev),
+            vision: Weights::from_tensors(ckpt.vision_tensors, "vision_tower", DType::F32, &dev),
+            projector: Weights::from_tensors(ckpt.projector_tensors, "mm_projector", DType::F32, &dev),
+        };
+        Self::from_parts(config, parts, tokenizer, "navheads-tiny".into(), DType::F32)
+    }
+}
