@@ -3,8 +3,8 @@
 //!
 //! The resize re-implements Pillow's `Image.resize(…, BICUBIC)` (the filter NaVILA's preprocessing
 //! runs through): a separable convolution with the a = −0.5 cubic kernel whose support widens with the
-//! down-scale factor (antialiasing), fixed-point coefficients with 22 fractional bits, horizontal pass
-//! then vertical pass, each rounded to 8 bits. The parity test checks it pixel for pixel against Pillow.
+//! down-scale factor (antialiasing), fixed-point coefficients with 22 fractional bits, two separable
+//! passes in Pillow's order, each rounded to 8 bits. The parity test checks it pixel for pixel against Pillow.
 
 use std::io::Cursor;
 
@@ -164,13 +164,17 @@ pub fn resize_bicubic(image: &RgbImage, width: u32, height: u32) -> RgbImage {
     let (out_w, out_h) = (width as usize, height as usize);
     let mut data = image.as_raw().clone();
     let mut size = (in_w, in_h);
-    if out_w != in_w {
-        data = resample_axis(&data, size, out_w, true);
-        size = (out_w, in_h);
-    }
-    if out_h != in_h {
-        data = resample_axis(&data, size, out_h, false);
-        size = (size.0, out_h);
+    // Pillow runs the pass with the smaller intermediate image first: vertical first exactly when
+    // in_w·out_h < out_w·in_h (ties go horizontal first). The order changes the 8-bit rounding.
+    let vertical_first = in_w * out_h < out_w * in_h;
+    for horizontal in [!vertical_first, vertical_first] {
+        if horizontal && out_w != in_w {
+            data = resample_axis(&data, size, out_w, true);
+            size = (out_w, size.1);
+        } else if !horizontal && out_h != in_h {
+            data = resample_axis(&data, size, out_h, false);
+            size = (size.0, out_h);
+        }
     }
     RgbImage::from_raw(size.0 as u32, size.1 as u32, data)
         .expect("buffer length is width * height * 3 by construction")

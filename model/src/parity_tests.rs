@@ -1,0 +1,187 @@
+//! Parity with an independent implementation: HF transformers (eager attention) plus a PyTorch
+//! statement of `mlp_downsample`, run by `tests/fixtures/make_parity_fixture.py` on a tiny seeded
+//! checkpoint. The checkpoint is loaded through the same loader users use.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use serde::Deserialize;
+
+use crate::decode::Decoding;
+use crate::image::{ImageLimits, decode_image, resize_bicubic};
+use crate::navila::{LoadOptions, Navila, StepOptions};
+
+fn fixture_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity")
+}
+
+#[derive(Deserialize)]
+struct Expected {
+    instruction: String,
+    prompt_token_ids: Vec<i64>,
+    frame_spans: Vec<(usize, usize)>,
+    instruction_span: (usize, usize),
+    tap_heads: Vec<(usize, usize)>,
+    generated_token_ids: Vec<u32>,
+    rope_scaling: serde_json::Value,
+    images: Vec<String>,
+}
+
+struct Fixture {
+    expected: Expected,
+    tensors: HashMap<String, Tensor>,
+    model: Navila,
+    frames: Vec<image::RgbImage>,
+}
+
+fn fixture() -> Fixture {
+    let dir = fixture_dir();
+    let text = std::fs::read_to_string(dir.join("expected.json")).unwrap();
+    let expected: Expected = serde_json::from_str(&text).unwrap();
+    let tensors = candle_core::safetensors::load(dir.join("expected.safetensors"), &Device::Cpu).unwrap();
+    let opts = LoadOptions {
+        device: Device::Cpu,
+        dtype: DType::F32,
+        ..LoadOptions::default()
+    };
+    let model = Navila::load(dir.join("checkpoint").to_str().unwrap(), &opts).unwrap();
+    let frames = expected
+        .images
+        .iter()
+        .map(|f| decode_image(&std::fs::read(dir.join("images").join(f)).unwrap(), &ImageLimits::default()).unwrap())
+        .collect();
+    Fixture {
+        expected,
+        tensors,
+        model,
+        frames,
+    }
+}
+
+/// Largest |a − b| − rtol·|b| over all elements (≤ atol passes).
+fn assert_close(name: &str, actual: &Tensor, expected: &Tensor, atol: f32, rtol: f32) {
+    assert_eq!(actual.dims(), expected.dims(), "{name}: shape");
+    let a: Vec<f32> = actual.flatten_all().unwrap().to_vec1().unwrap();
+    let b: Vec<f32> = expected.flatten_all().unwrap().to_vec1().unwrap();
+    let (mut worst, mut at) = (0f32, 0);
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        let excess = (x - y).abs() - rtol * y.abs();
+        if excess > worst {
+            (worst, at) = (excess, i);
+        }
+    }
+    assert!(
+        worst <= atol,
+        "{name}: element {at} is {} vs {} (excess {worst})",
+        a[at],
+        b[at]
+    );
+}
+
+#[test]
+fn resize_matches_pillow_pixel_for_pixel() {
+    let f = fixture();
+    for k in [0usize, 5] {
+        // Frame 0 is down-scaled, frame 5 up-scaled; frame 6 (100×700) takes Pillow's vertical-first
+        // order and is covered by the projector comparison of every frame below.
+        let ours = resize_bicubic(&f.frames[k], 384, 384);
+        let theirs: Vec<u8> = f.tensors[&format!("resized_u8_{k}")].flatten_all().unwrap().to_vec1().unwrap();
+        let differing = ours.as_raw().iter().zip(&theirs).filter(|(a, b)| a != b).count();
+        assert_eq!(differing, 0, "frame {k}: {differing} bytes differ from Pillow");
+    }
+}
+
+#[test]
+fn vision_tower_and_projector_match_transformers() {
+    let f = fixture();
+    let hidden = f.model.vision_hidden(&f.model.pixels(&f.frames[0]).unwrap()).unwrap();
+    assert_close("vision_hidden_0", &hidden.squeeze(0).unwrap(), &f.tensors["vision_hidden_0"], 1e-4, 1e-4);
+    let projected: Vec<Tensor> = f
+        .frames
+        .iter()
+        .map(|img| f.model.encode_frame(img).unwrap().tensor().clone())
+        .collect();
+    let projected = Tensor::stack(&projected, 0).unwrap();
+    assert_close("projector_out", &projected, &f.tensors["projector_out"], 1e-4, 1e-4);
+}
+
+#[test]
+fn prompt_ids_and_spans_match_navila_rule() {
+    let f = fixture();
+    let layout = f.model.layout(&f.expected.instruction).unwrap();
+    assert_eq!(layout.token_ids, f.expected.prompt_token_ids);
+    let spans: Vec<(usize, usize)> = layout.frame_spans.iter().map(|s| (s.start, s.end)).collect();
+    assert_eq!(spans, f.expected.frame_spans);
+    assert_eq!(
+        (layout.instruction_span.start, layout.instruction_span.end),
+        f.expected.instruction_span
+    );
+}
+
+#[test]
+fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
+    let f = fixture();
+    let layout = f.model.layout(&f.expected.instruction).unwrap();
+    let frames: Vec<_> = f.frames.iter().map(|img| f.model.encode_frame(img).unwrap()).collect();
+    let out = f
+        .model
+        .run(
+            &layout,
+            (0..8).map(Some).collect(),
+            &frames,
+            &StepOptions {
+                taps: f.expected.tap_heads.clone(),
+                decoding: Decoding::Free,
+                max_new_tokens: 32,
+                banned_answers: vec![],
+            },
+        )
+        .unwrap();
+    assert_eq!(out.generated_token_ids, f.expected.generated_token_ids);
+    let a = &out.attention;
+    let taps = Tensor::from_vec(a.values.clone(), (a.heads.len(), a.frames, a.tokens), &Device::Cpu).unwrap();
+    assert_close("taps", &taps, &f.tensors["taps"], 1e-6, 1e-4);
+
+    // Prefill logits at the last 8 positions, then decode logits step by step through the KV cache.
+    let llm = f.model.llm();
+    let embeddings = f.model.splice_for_test(&layout, &frames).unwrap();
+    let mut state = llm.new_state(layout.expanded_len + 40).unwrap();
+    let (hidden, _) = llm.forward(&embeddings, &mut state, None).unwrap();
+    let l = hidden.dim(1).unwrap();
+    let tail = llm.logits(&hidden.narrow(1, l - 8, 8).unwrap().squeeze(0).unwrap()).unwrap();
+    assert_close("logits_tail", &tail, &f.tensors["logits_tail"], 1e-4, 1e-4);
+    let mut rows = vec![llm.last_logits(&hidden).unwrap()];
+    for &id in &f.expected.generated_token_ids[..f.expected.generated_token_ids.len() - 1] {
+        let x = llm.embed(&[id]).unwrap().unsqueeze(0).unwrap();
+        let (h, _) = llm.forward(&x, &mut state, None).unwrap();
+        rows.push(llm.last_logits(&h).unwrap());
+    }
+    let decode = Tensor::stack(&rows, 0).unwrap();
+    assert_close("decode_logits", &decode, &f.tensors["decode_logits"], 1e-4, 1e-4);
+}
+
+#[test]
+fn llama3_rope_scaling_matches_transformers() {
+    let f = fixture();
+    let dir = fixture_dir().join("checkpoint");
+    let mut config = crate::config::NavilaConfig::from_dir(&dir).unwrap();
+    config.llm.rope_scaling = Some(serde_json::from_value(f.expected.rope_scaling.clone()).unwrap());
+    let rope = config.llm.rope(&dir).unwrap();
+    assert!(rope.llama3.is_some());
+    let weights = crate::checkpoint::Weights::open(&dir, "llm", DType::F32, &Device::Cpu).unwrap();
+    let llm = crate::llama::Llama::load(&weights, &config.llm, rope, DType::F32).unwrap();
+    let layout = f.model.layout(&f.expected.instruction).unwrap();
+    let frames: Vec<_> = f.frames.iter().map(|img| f.model.encode_frame(img).unwrap()).collect();
+    let embeddings = f.model.splice_for_test(&layout, &frames).unwrap();
+    let mut state = llm.new_state(layout.expanded_len).unwrap();
+    let (hidden, _) = llm.forward(&embeddings, &mut state, None).unwrap();
+    assert_close(
+        "logits_last_rope_scaled",
+        &llm.last_logits(&hidden).unwrap(),
+        &f.tensors["logits_last_rope_scaled"],
+        1e-4,
+        1e-4,
+    );
+}
+
