@@ -2,6 +2,10 @@
 
 use clap::{Parser, Subcommand};
 
+mod heads_arg;
+mod make_tiny;
+mod probe;
+
 #[derive(Parser)]
 #[command(name = "navheads", version, about = "VLA navigation with attention-based anomaly detection")]
 struct Cli {
@@ -10,9 +14,17 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
-enum Command {}
+enum Command {
+    /// Run one full VLA step on given frames and print the answer, spans, taps and timings.
+    Probe(probe::ProbeArgs),
+    /// Write a tiny NaVILA checkpoint (real VILA layout, deterministic weights) for tests and demos.
+    MakeTiny(make_tiny::MakeTinyArgs),
+}
 
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    match cli.command {}
+    match cli.command {
+        Command::Probe(args) => probe::run(args),
+        Command::MakeTiny(args) => make_tiny::run(args),
+    }
 }
