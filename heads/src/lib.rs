@@ -38,9 +38,10 @@ pub mod r2r;
 pub mod scores;
 pub mod select;
 pub mod stats;
-//TMP pub mod study;
+pub mod study;
+mod report;
 pub mod sweep;
-//TMP pub mod synth;
+pub mod synth;
 
 pub use action::ActionName;
 pub use config::{DetectorConfig, Direction, HeadId};

@@ -308,31 +308,54 @@ impl NavheadsFile {
                 fill_from_sidecar(&dir.join(name), &mut steps, opts)?;
             }
         }
-        // The pose is logged before each action; the position after step t's action is the pose of
-        // step t+1, and the summary's final pose after the last one.
-        let final_pos = summary.and_then(|s| s.final_pose).or(steps.last().map(|s| s.pose));
-        let mut positions: Vec<[f64; 3]> = steps.iter().skip(1).map(|s| pose_xyz(&s.pose)).collect();
-        if let Some(p) = final_pos {
-            positions.push(pose_xyz(&p));
-        }
-        let steps = steps
-            .into_iter()
-            .zip(positions)
-            .map(|(s, position)| finish_step(s, position, opts))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| HeadsError::Format {
-                path: self.lines.path.clone(),
-                line: 0,
-                message: format!("episode {}: {e}", header.episode_id),
-            })?;
-        Ok(LoggedEpisode {
-            episode_id: header.episode_id,
-            source_episode_id: header.source_episode_id,
-            instruction: Some(header.instruction),
-            success: summary.map(|s| s.success),
-            spl: summary.map(|s| s.spl),
-            steps,
+        assemble(header, steps, summary, opts).map_err(|e| HeadsError::Format {
+            path: self.lines.path.clone(),
+            line: 0,
+            message: e.to_string(),
         })
+    }
+}
+
+/// Turns an episode's records into what the study reads (no sidecar lookup).
+fn assemble(
+    header: super::EpisodeHeader,
+    steps: Vec<RawStep>,
+    summary: Option<&super::EpisodeSummary>,
+    opts: &ReadOptions,
+) -> Result<LoggedEpisode, HeadsError> {
+    // The pose is logged before each action; the position after step t's action is the pose of
+    // step t+1, and the summary's final pose (else the last pose) after the last one.
+    let final_pos = summary.and_then(|s| s.final_pose).or(steps.last().map(|s| s.pose));
+    let mut positions: Vec<[f64; 3]> = steps.iter().skip(1).map(|s| pose_xyz(&s.pose)).collect();
+    if let Some(p) = final_pos {
+        positions.push(pose_xyz(&p));
+    }
+    let steps = steps
+        .into_iter()
+        .zip(positions)
+        .map(|(s, position)| finish_step(s, position, opts))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| HeadsError::Data(format!("episode {}: {e}", header.episode_id)))?;
+    Ok(LoggedEpisode {
+        episode_id: header.episode_id,
+        source_episode_id: header.source_episode_id,
+        instruction: Some(header.instruction),
+        success: summary.map(|s| s.success),
+        spl: summary.map(|s| s.spl),
+        steps,
+    })
+}
+
+impl LoggedEpisode {
+    /// Builds an episode from records held in memory (as [`read_logs`] would, without a sidecar).
+    pub fn from_records(
+        header: super::EpisodeHeader,
+        steps: Vec<StepRecord>,
+        summary: Option<&super::EpisodeSummary>,
+        opts: &ReadOptions,
+    ) -> Result<Self, HeadsError> {
+        let raw = steps.into_iter().map(|s| filter_step(s, opts)).collect::<Result<Vec<_>, _>>()?;
+        assemble(header, raw, summary, opts)
     }
 }
 
