@@ -67,6 +67,8 @@ pub enum ErrorCode {
     EpisodeFinished,
     /// 409: rollback asked for before any inference step established a checkpoint.
     NoCheckpoint,
+    /// 409: the episode records every head into an append-only sidecar, which cannot be rolled back.
+    RollbackNotSupported,
     /// 413: the request body is over the server's body limit.
     PayloadTooLarge,
     /// 413: the image header declares dimensions over the limit (checked before decoding).
@@ -109,7 +111,7 @@ impl ErrorCode {
             Unauthorized => 401,
             EpisodeNotFound | NotFound => 404,
             MethodNotAllowed => 405,
-            EpisodeBusy | EpisodeFinished | NoCheckpoint => 409,
+            EpisodeBusy | EpisodeFinished | NoCheckpoint | RollbackNotSupported => 409,
             PayloadTooLarge | ImageTooLarge => 413,
             InvalidBody | InvalidField | InvalidImage | InvalidDetector | FrameLimitExceeded => 422,
             QueueFull | EpisodeLimitExceeded | CacheFull => 429,
@@ -131,6 +133,7 @@ impl ErrorCode {
             EpisodeBusy => "episode_busy",
             EpisodeFinished => "episode_finished",
             NoCheckpoint => "no_checkpoint",
+            RollbackNotSupported => "rollback_not_supported",
             PayloadTooLarge => "payload_too_large",
             ImageTooLarge => "image_too_large",
             InvalidBody => "invalid_body",
@@ -319,8 +322,9 @@ pub struct Anomaly {
     pub state: AnomalyState,
     /// true only at the step where the alarm fires (patience reached).
     pub fired: bool,
-    /// R_t = E_t / mean of the previous W values of E (paper eq. for R_t); 1 until the buffer has data.
-    pub r_t: f64,
+    /// R_t (Eq. 5): E_t over the mean of the previous W values of E; `null` during the warm-up
+    /// (until W earlier values are buffered).
+    pub r_t: Option<f64>,
     /// E_t: the mean normalized entropy of the K heads at this step.
     pub e_t: f64,
     /// Consecutive steps R_t has been on the anomalous side of τ.
@@ -370,7 +374,8 @@ pub struct Attention {
 /// 200 answer to a step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct StepResponse {
-    /// Inference steps so far in this episode (this one included); unchanged by `infer: false`.
+    /// 0-based index of this inference step, as in the episode log; for `infer: false`, the index
+    /// the next inference step will get.
     pub step: u64,
     /// Frames in the history after this request.
     pub frames: usize,
@@ -397,8 +402,8 @@ pub struct StepResponse {
 pub struct RollbackResponse {
     /// The checkpoint restored (drive back to its pose).
     pub checkpoint: Checkpoint,
-    /// The step counter after the rollback (= `checkpoint.step`).
-    pub step: u64,
+    /// The index the next inference step will get (`checkpoint.step + 1`).
+    pub next_step: u64,
     /// History length after the rollback (= `checkpoint.frames`).
     pub frames: usize,
     /// The answer the next inference step may not give, if the episode bans after rollback.
@@ -423,7 +428,7 @@ pub struct FinishRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct FinishResponse {
     pub episode_id: String,
-    /// Inference steps taken.
+    /// Inference steps run, rolled-back ones included.
     pub steps: u64,
     /// Frames posted (including `infer: false` ones and frames later rolled back).
     pub frames_posted: u64,
@@ -469,7 +474,8 @@ pub struct EpisodeResponse {
     pub episode_id: String,
     pub instruction: String,
     pub status: EpisodeStatus,
-    pub step: u64,
+    /// The index the next inference step will get (= inference steps in the current history).
+    pub next_step: u64,
     pub frames: usize,
     /// Memory held by this episode's cached frame features, bytes.
     pub cache_bytes: usize,
@@ -479,6 +485,7 @@ pub struct EpisodeResponse {
     /// The last inference step's verdict.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub anomaly: Option<Anomaly>,
+    /// The most recent events, oldest first (at most the server's trace cap, 1,000).
     pub trace: Vec<TraceEvent>,
 }
 
@@ -535,6 +542,7 @@ mod tests {
             EpisodeBusy,
             EpisodeFinished,
             NoCheckpoint,
+            RollbackNotSupported,
             PayloadTooLarge,
             ImageTooLarge,
             InvalidBody,

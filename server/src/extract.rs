@@ -1,0 +1,73 @@
+//! The JSON body extractor: the body limit and every parse failure become contract errors
+//! (axum's own `Json` answers plain text and insists on a content type).
+
+use axum::body::Bytes;
+use axum::extract::{FromRequest, Request};
+use axum::http::StatusCode;
+use serde::de::DeserializeOwned;
+
+use crate::api::ErrorCode;
+use crate::error::ApiError;
+
+/// A request body parsed as JSON whatever its content type (robots and `curl -d` send it without
+/// `application/json` often enough that refusing would help nobody).
+#[derive(Debug)]
+pub struct ApiJson<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
+        let bytes = Bytes::from_request(req, state).await.map_err(|rejection| {
+            if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                ApiError::new(ErrorCode::PayloadTooLarge, "request body is over the server's body limit (`--body-limit-mib`)")
+            } else {
+                ApiError::new(ErrorCode::MalformedJson, format!("cannot read the request body: {}", rejection.body_text()))
+            }
+        })?;
+        parse_json(&bytes).map(ApiJson)
+    }
+}
+
+/// Parses a body: bad syntax is 400 `malformed_json`, a schema mismatch (missing field, wrong type,
+/// unknown enum value) is 422 `invalid_body`.
+pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    serde_json::from_slice(bytes).map_err(|e| {
+        use serde_json::error::Category;
+        match e.classify() {
+            Category::Data => ApiError::new(ErrorCode::InvalidBody, format!("request body does not match the schema: {e}")),
+            Category::Syntax | Category::Eof | Category::Io => {
+                ApiError::new(ErrorCode::MalformedJson, format!("request body is not valid JSON: {e}"))
+            }
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::api::CreateEpisodeRequest;
+
+    #[test]
+    fn syntax_is_400_and_schema_is_422() {
+        let cases: [(&[u8], ErrorCode); 5] = [
+            (b"{\"instruction\": ", ErrorCode::MalformedJson),
+            (b"", ErrorCode::MalformedJson),
+            (b"not json", ErrorCode::MalformedJson),
+            (b"{}", ErrorCode::InvalidBody),
+            (b"{\"instruction\": 3}", ErrorCode::InvalidBody),
+        ];
+        for (body, code) in cases {
+            let err = parse_json::<CreateEpisodeRequest>(body).unwrap_err();
+            assert_eq!(err.code, code, "{}", String::from_utf8_lossy(body));
+        }
+        let err = parse_json::<CreateEpisodeRequest>(b"{}").unwrap_err();
+        assert!(err.message.contains("instruction"), "{}", err.message);
+    }
+
+    #[test]
+    fn valid_body_parses() {
+        let req: CreateEpisodeRequest = parse_json(br#"{"instruction": "go"}"#).unwrap();
+        assert_eq!(req.instruction, "go");
+    }
+}

@@ -1,0 +1,273 @@
+//! The inference worker: one OS thread that owns the model and runs jobs in arrival order from a
+//! bounded queue (mistral.rs / TGI practice). It is the only code that touches [`Navila`].
+//!
+//! - A full queue refuses at once (429 `queue_full`), it never blocks the caller.
+//! - Every job carries its request's deadline; a job whose deadline passed, or whose caller has
+//!   gone, is skipped rather than run for nobody.
+//! - [`Worker::close`] lets the queue drain: jobs already accepted still run, then the thread ends.
+//! - The worker reports readiness only after a real forward pass (encode + step with a tap).
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use image::RgbImage;
+use navheads_model::{Decoding, FrameFeatures, ModelError, Navila, StepOptions, StepOutput};
+use prometheus_client::metrics::gauge::Gauge;
+use tokio::sync::{mpsc, oneshot, watch};
+
+use crate::api::ErrorCode;
+use crate::config::ModelChoice;
+use crate::error::ApiError;
+
+/// What the server knows about the loaded model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelInfo {
+    pub name: String,
+    /// Directory or hub id, or `embedded`.
+    pub source: String,
+    pub embedded_tiny: bool,
+    pub dtype: String,
+    pub device: String,
+    pub layers: usize,
+    pub heads: usize,
+    /// Input side of the vision tower, pixels.
+    pub image_size: u32,
+    /// Memory one cached frame holds, measured on the warm-up frame.
+    pub frame_bytes: usize,
+    /// The model crate's summary, serialized.
+    pub summary: serde_json::Value,
+}
+
+/// Where the worker is in its life.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WorkerStatus {
+    /// Loading the model or running the warm-up pass.
+    Starting,
+    /// Warm and serving.
+    Ready(Arc<ModelInfo>),
+    /// Loading or warm-up failed; the message says why.
+    Failed(String),
+}
+
+/// One unit of model work.
+#[derive(Debug)]
+pub enum Job {
+    /// Encode a frame only (`infer: false`).
+    Encode { image: RgbImage },
+    /// Encode the current frame, then one VLA step over `history` + that frame.
+    Step { instruction: Arc<str>, history: Vec<FrameFeatures>, image: RgbImage, options: StepOptions },
+}
+
+/// What a job produced.
+#[derive(Debug)]
+pub struct JobOutput {
+    /// The new frame's features.
+    pub frame: FrameFeatures,
+    /// The step's output, for [`Job::Step`].
+    pub step: Option<StepOutput>,
+    /// SigLIP + projector time, ms.
+    pub vision_ms: f64,
+    /// Time spent waiting in the queue, ms.
+    pub queue_ms: f64,
+}
+
+struct Envelope {
+    job: Job,
+    enqueued: Instant,
+    deadline: Instant,
+    reply: oneshot::Sender<Result<JobOutput, ApiError>>,
+}
+
+/// The handle requests use to reach the worker thread.
+#[derive(Debug)]
+pub struct Worker {
+    tx: Mutex<Option<mpsc::Sender<Envelope>>>,
+    depth: Gauge,
+    status: watch::Receiver<WorkerStatus>,
+}
+
+/// Settings of the worker thread.
+#[derive(Debug, Clone)]
+pub struct WorkerOptions {
+    /// Jobs that may wait behind the running one.
+    pub queue: usize,
+    /// Pause before each job (test hook, see `ServeConfig::worker_delay`).
+    pub delay: Duration,
+}
+
+impl Worker {
+    /// Starts the thread: it loads `model`, warms up, then serves the queue. `depth` tracks the
+    /// number of waiting jobs.
+    pub fn spawn(model: ModelChoice, options: WorkerOptions, depth: Gauge) -> std::io::Result<(Arc<Worker>, JoinHandle<()>)> {
+        let (tx, rx) = mpsc::channel(options.queue);
+        let (status_tx, status) = watch::channel(WorkerStatus::Starting);
+        let thread_depth = depth.clone();
+        let thread = std::thread::Builder::new()
+            .name("navheads-inference".into())
+            .spawn(move || run_thread(model, options.delay, rx, status_tx, thread_depth))?;
+        Ok((Arc::new(Worker { tx: Mutex::new(Some(tx)), depth, status }), thread))
+    }
+
+    /// The current status.
+    pub fn status(&self) -> WorkerStatus {
+        self.status.borrow().clone()
+    }
+
+    /// A receiver that sees every status change.
+    pub fn watch_status(&self) -> watch::Receiver<WorkerStatus> {
+        self.status.clone()
+    }
+
+    /// The model info once warm, else 503 `not_ready`.
+    pub fn ready(&self) -> Result<Arc<ModelInfo>, ApiError> {
+        match &*self.status.borrow() {
+            WorkerStatus::Ready(info) => Ok(Arc::clone(info)),
+            WorkerStatus::Starting => {
+                Err(ApiError::new(ErrorCode::NotReady, "the model is still loading or running its warm-up pass"))
+            }
+            WorkerStatus::Failed(why) => Err(ApiError::new(ErrorCode::NotReady, format!("the model failed to start: {why}"))),
+        }
+    }
+
+    /// Queues `job` and waits for it until `deadline`.
+    pub async fn run(&self, job: Job, deadline: Instant) -> Result<JobOutput, ApiError> {
+        let (reply, answer) = oneshot::channel();
+        let envelope = Envelope { job, enqueued: Instant::now(), deadline, reply };
+        {
+            let guard = self.tx.lock().map_err(|_| ApiError::internal("worker handle poisoned"))?;
+            let Some(tx) = guard.as_ref() else {
+                return Err(ApiError::new(ErrorCode::ShuttingDown, "the server is draining for shutdown"));
+            };
+            self.depth.inc();
+            if let Err(e) = tx.try_send(envelope) {
+                self.depth.dec();
+                return Err(match e {
+                    mpsc::error::TrySendError::Full(_) => ApiError::new(
+                        ErrorCode::QueueFull,
+                        "the inference queue is full (`--queue`); retry after the current steps finish",
+                    ),
+                    mpsc::error::TrySendError::Closed(_) => {
+                        ApiError::new(ErrorCode::ShuttingDown, "the inference worker has stopped")
+                    }
+                });
+            }
+        }
+        match tokio::time::timeout_at(deadline.into(), answer).await {
+            Err(_) => Err(deadline_error()),
+            Ok(Err(_)) => Err(ApiError::internal("the inference worker stopped before answering")),
+            Ok(Ok(result)) => result,
+        }
+    }
+
+    /// Stops accepting jobs; accepted ones still run, then the thread ends.
+    pub fn close(&self) {
+        if let Ok(mut guard) = self.tx.lock() {
+            guard.take();
+        }
+    }
+}
+
+fn deadline_error() -> ApiError {
+    ApiError::new(ErrorCode::DeadlineExceeded, "the request's deadline (`--deadline-ms`) passed before the worker answered")
+}
+
+fn run_thread(
+    choice: ModelChoice,
+    delay: Duration,
+    mut rx: mpsc::Receiver<Envelope>,
+    status: watch::Sender<WorkerStatus>,
+    depth: Gauge,
+) {
+    let started = catch_unwind(AssertUnwindSafe(|| start_model(&choice)))
+        .unwrap_or_else(|_| Err("the model panicked while loading".to_string()));
+    let model = match started {
+        Ok((model, info)) => {
+            tracing::info!(
+                model = %info.name, device = %info.device, dtype = %info.dtype,
+                frame_bytes = info.frame_bytes, "model warm"
+            );
+            status.send_replace(WorkerStatus::Ready(Arc::new(info)));
+            model
+        }
+        Err(why) => {
+            tracing::error!("model failed to start: {why}");
+            status.send_replace(WorkerStatus::Failed(why));
+            return;
+        }
+    };
+    while let Some(envelope) = rx.blocking_recv() {
+        depth.dec();
+        let queue_ms = envelope.enqueued.elapsed().as_secs_f64() * 1e3;
+        if !delay.is_zero() {
+            std::thread::sleep(delay);
+        }
+        if envelope.reply.is_closed() {
+            continue;
+        }
+        if Instant::now() >= envelope.deadline {
+            let _ = envelope.reply.send(Err(deadline_error()));
+            continue;
+        }
+        let result = catch_unwind(AssertUnwindSafe(|| run_job(&model, envelope.job)))
+            .unwrap_or_else(|_| Err(ApiError::internal("the model panicked on this step")));
+        let _ = envelope.reply.send(result.map(|mut out| {
+            out.queue_ms = queue_ms;
+            out
+        }));
+    }
+    tracing::info!("inference worker drained and stopped");
+}
+
+fn start_model(choice: &ModelChoice) -> Result<(Navila, ModelInfo), String> {
+    let (model, source, embedded_tiny) = match choice {
+        ModelChoice::EmbeddedTiny => (Navila::embedded_tiny(), "embedded".to_string(), true),
+        ModelChoice::Load(source) => (Navila::load(source, &Default::default()), source.clone(), false),
+    };
+    let model = model.map_err(|e| e.to_string())?;
+    let info = warm_up(&model, source, embedded_tiny).map_err(|e| format!("warm-up forward pass: {e}"))?;
+    Ok((model, info))
+}
+
+/// A real forward pass: a black frame through the vision tower and a tapped step over it.
+fn warm_up(model: &Navila, source: String, embedded_tiny: bool) -> Result<ModelInfo, ModelError> {
+    let summary = model.summary();
+    let size = summary.image_size as u32;
+    let frame = model.encode_frame(&RgbImage::new(size, size))?;
+    let options = StepOptions { taps: vec![(0, 0)], decoding: Decoding::Constrained, ..Default::default() };
+    model.step("Walk forward and stop.", std::slice::from_ref(&frame), &options)?;
+    Ok(ModelInfo {
+        name: summary.name.clone(),
+        source,
+        embedded_tiny,
+        dtype: summary.dtype.clone(),
+        device: summary.device.clone(),
+        layers: model.num_layers(),
+        heads: model.num_heads(),
+        image_size: size,
+        frame_bytes: frame.bytes(),
+        summary: serde_json::to_value(&summary).unwrap_or(serde_json::Value::Null),
+    })
+}
+
+fn run_job(model: &Navila, job: Job) -> Result<JobOutput, ApiError> {
+    let model_error = |e: ModelError| ApiError::internal(format!("model: {e}"));
+    let encode = |image: &RgbImage| {
+        let started = Instant::now();
+        let frame = model.encode_frame(image).map_err(model_error)?;
+        Ok::<_, ApiError>((frame, started.elapsed().as_secs_f64() * 1e3))
+    };
+    match job {
+        Job::Encode { image } => {
+            let (frame, vision_ms) = encode(&image)?;
+            Ok(JobOutput { frame, step: None, vision_ms, queue_ms: 0.0 })
+        }
+        Job::Step { instruction, mut history, image, options } => {
+            let (frame, vision_ms) = encode(&image)?;
+            history.push(frame.clone());
+            let out = model.step(&instruction, &history, &options).map_err(model_error)?;
+            Ok(JobOutput { frame, step: Some(out), vision_ms, queue_ms: 0.0 })
+        }
+    }
+}
