@@ -40,7 +40,12 @@ impl Check {
         if value.is_finite() && value > 0.0 {
             Ok(())
         } else {
-            Err(ConfigError::new(self.0, parameter, value, "must be finite and > 0"))
+            Err(ConfigError::new(
+                self.0,
+                parameter,
+                value,
+                "must be finite and > 0",
+            ))
         }
     }
 
@@ -48,7 +53,12 @@ impl Check {
         if value.is_finite() && value >= 0.0 {
             Ok(())
         } else {
-            Err(ConfigError::new(self.0, parameter, value, "must be finite and >= 0"))
+            Err(ConfigError::new(
+                self.0,
+                parameter,
+                value,
+                "must be finite and >= 0",
+            ))
         }
     }
 
@@ -56,7 +66,12 @@ impl Check {
         if value.is_finite() && value > 0.0 && value <= 1.0 {
             Ok(())
         } else {
-            Err(ConfigError::new(self.0, parameter, value, "must lie in (0, 1]"))
+            Err(ConfigError::new(
+                self.0,
+                parameter,
+                value,
+                "must lie in (0, 1]",
+            ))
         }
     }
 

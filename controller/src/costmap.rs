@@ -71,7 +71,12 @@ impl CostmapConfig {
                 "must be finite",
             ));
         }
-        c.less("z_min_m", self.z_min_m.into(), "z_max_m", self.z_max_m.into())?;
+        c.less(
+            "z_min_m",
+            self.z_min_m.into(),
+            "z_max_m",
+            self.z_max_m.into(),
+        )?;
         if !self.z_max_m.is_finite() {
             return Err(ConfigError::new(
                 "CostmapConfig",
@@ -297,7 +302,10 @@ mod tests {
         assert_eq!(at(m.policy_input(), 43, 53), 1.0);
         let hot = hot_cells(m.policy_input());
         assert_eq!(hot.len(), 9);
-        assert!(hot.iter().all(|&(i, j)| i.abs_diff(43) <= 1 && j.abs_diff(53) <= 1));
+        assert!(
+            hot.iter()
+                .all(|&(i, j)| i.abs_diff(43) <= 1 && j.abs_diff(53) <= 1)
+        );
         // Ahead is up: a point further ahead has a smaller row; further left, a smaller column.
         let mut m2 = map();
         m2.update(&pose2(0.0, 0.0, 0.0), &[Point3::new(2.0, 1.0, 0.5)]);
@@ -309,12 +317,12 @@ mod tests {
     fn filters_height_self_mask_and_non_finite_points() {
         let mut m = map();
         let points = [
-            Point3::new(1.0, 0.0, 0.05),      // below the band
-            Point3::new(1.0, 0.0, 1.2),       // above the band
-            Point3::new(0.5, 0.3, 0.5),       // inside the 1.10 × 0.80 box
-            Point3::new(f32::NAN, 0.0, 0.5),  // garbage
-            Point3::new(10.0, 0.0, 0.5),      // off the map
-            Point3::new(0.56, 0.0, 0.10),     // just outside the box, on the band edge
+            Point3::new(1.0, 0.0, 0.05),     // below the band
+            Point3::new(1.0, 0.0, 1.2),      // above the band
+            Point3::new(0.5, 0.3, 0.5),      // inside the 1.10 × 0.80 box
+            Point3::new(f32::NAN, 0.0, 0.5), // garbage
+            Point3::new(10.0, 0.0, 0.5),     // off the map
+            Point3::new(0.56, 0.0, 0.10),    // just outside the box, on the band edge
         ];
         m.update(&pose2(0.0, 0.0, 0.0), &points);
         assert_eq!(hot_cells(m.stored()), vec![(64, 75)]);

@@ -38,7 +38,10 @@ mod tests {
         assert!(mean.abs() < 0.01, "mean {mean}");
         let spread = a.iter().map(|v| v * v).sum::<f32>() / a.len() as f32;
         // Uniform on [−b, b) has variance b²/3.
-        assert!((spread - 0.125f32.powi(2) / 3.0).abs() < 0.001, "variance {spread}");
+        assert!(
+            (spread - 0.125f32.powi(2) / 3.0).abs() < 0.001,
+            "variance {spread}"
+        );
     }
 
     #[test]

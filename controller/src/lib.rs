@@ -8,25 +8,46 @@
 //! - [`motion`]: VLA actions as subgoals and closed-loop rotations.
 //! - [`recorder`]: the driven path, for retracing.
 //! - [`rollback`]: the Navigating → Recovering → Aligning → Restoring state machine.
+//! - [`robot`]: the `Robot` trait a simulator or a real driver implements.
+//! - [`pilot`]: one control tick: sense, decide, smooth, apply.
+//! - [`sim`]: the 2-D simulator (terrain, LiDAR, camera, parallel environments).
+//! - [`train`]: reward, curriculum, PPO and behaviour cloning for the policy.
+//!
+//! Talking to the planner:
+//! - [`client`]: the blocking HTTP client on `navheads_server::api` types.
+//! - [`watchdog`]: the worker-thread link with timeouts, backoff and stale-answer rejection.
+//! - [`navigator`]: the episode loop tying planner answers, motion and rollback together.
 //!
 //! Support: [`geometry`] (planar poses on nalgebra), [`init`] (seeded weights), [`config`]
 //! (the validation error every config returns).
+pub mod client;
 pub mod config;
 pub mod costmap;
 pub mod geometry;
 pub mod init;
 pub mod kinematics;
 pub mod motion;
+pub mod navigator;
+pub mod pilot;
 pub mod policy;
 pub mod recorder;
+pub mod robot;
 pub mod rollback;
+pub mod sim;
 pub mod smoother;
+pub mod train;
+pub mod watchdog;
 
+pub use client::{ClientConfig, PlannerClient};
 pub use config::ConfigError;
 pub use costmap::{Costmap, CostmapConfig};
 pub use kinematics::Twist;
 pub use motion::{MotionCommand, MotionConfig};
+pub use navigator::{Navigator, TickOutcome};
+pub use pilot::{Pilot, PilotConfig};
 pub use policy::{Actor, Critic, Policy, PolicyConfig, PolicyError};
 pub use recorder::{RecorderConfig, TrajectoryRecorder};
+pub use robot::{CameraFrame, Robot};
 pub use rollback::{Rollback, RollbackConfig, RollbackPath, RollbackPhase};
 pub use smoother::{LimitMode, Smoother, SmootherConfig};
+pub use watchdog::{PlannerLink, WatchdogConfig};

@@ -155,7 +155,11 @@ pub struct Motion {
 
 impl Motion {
     /// Starts `command` from `pose`; fails if `cfg` does not validate.
-    pub fn start(command: MotionCommand, pose: &Pose2, cfg: &MotionConfig) -> Result<Self, ConfigError> {
+    pub fn start(
+        command: MotionCommand,
+        pose: &Pose2,
+        cfg: &MotionConfig,
+    ) -> Result<Self, ConfigError> {
         cfg.validate()?;
         let kind = match command {
             MotionCommand::Forward { distance_m } => Kind::Forward {
@@ -233,7 +237,10 @@ mod tests {
             other => panic!("{other:?}"),
         }
         // 0.14 m short of the subgoal counts as arrived; 0.16 does not.
-        assert!(matches!(m.step(&pose2(1.0, 1.59, 0.0), 0.1), Progress::Active(_)));
+        assert!(matches!(
+            m.step(&pose2(1.0, 1.59, 0.0), 0.1),
+            Progress::Active(_)
+        ));
         assert_eq!(
             m.step(&pose2(1.0, 1.61, 0.0), 0.1),
             Progress::Finished(Outcome::Arrived)
@@ -269,8 +276,15 @@ mod tests {
         }
         assert!((yaw - (start_yaw + FRAC_PI_2)).abs() < 0.05);
         // Right turns rotate clockwise.
-        let mut r = start(MotionCommand::Turn { angle_rad: -PI / 6.0 }, &pose2(0.0, 0.0, 0.0));
-        assert!(matches!(r.step(&pose2(0.0, 0.0, 0.0), 0.1), Progress::Active(Directive::Rotate(w)) if w < 0.0));
+        let mut r = start(
+            MotionCommand::Turn {
+                angle_rad: -PI / 6.0,
+            },
+            &pose2(0.0, 0.0, 0.0),
+        );
+        assert!(
+            matches!(r.step(&pose2(0.0, 0.0, 0.0), 0.1), Progress::Active(Directive::Rotate(w)) if w < 0.0)
+        );
     }
 
     #[test]

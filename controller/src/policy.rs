@@ -111,8 +111,8 @@ pub fn seeded_parameters(
             // Weights and biases alternate; a bias shares the fan-in of the weight before it.
             let fan_in = shapes[index & !1].1[1..].iter().product::<usize>();
             let values = uniform_fan_in(seed, index as u64, len, fan_in);
-            let t = Tensor::from_vec(values, shape.as_slice(), device)
-                .map_err(ctx("seeded init"))?;
+            let t =
+                Tensor::from_vec(values, shape.as_slice(), device).map_err(ctx("seeded init"))?;
             Ok((name.clone(), t))
         })
         .collect()
@@ -241,12 +241,13 @@ fn read_weights(
         path: path.to_path_buf(),
         source,
     })?;
-    let vb = VarBuilder::from_buffered_safetensors(bytes, DType::F32, device).map_err(|source| {
-        PolicyError::Load {
-            path: path.to_path_buf(),
-            source,
-        }
-    })?;
+    let vb =
+        VarBuilder::from_buffered_safetensors(bytes, DType::F32, device).map_err(|source| {
+            PolicyError::Load {
+                path: path.to_path_buf(),
+                source,
+            }
+        })?;
     Ok(if prefix.is_empty() { vb } else { vb.pp(prefix) })
 }
 
@@ -441,7 +442,11 @@ impl Policy {
     }
 
     /// The command toward `goal_in_robot` (m, robot frame) on a policy-orientation costmap.
-    pub fn act(&self, policy_input: &[f32], goal_in_robot: Vector2<f64>) -> Result<Twist, PolicyError> {
+    pub fn act(
+        &self,
+        policy_input: &[f32],
+        goal_in_robot: Vector2<f64>,
+    ) -> Result<Twist, PolicyError> {
         if policy_input.len() != CELLS {
             return Err(PolicyError::InputShape {
                 name: "costmap",
@@ -470,8 +475,14 @@ mod tests {
     #[test]
     fn parameter_counts_match_the_paper_code() {
         let dev = Device::Cpu;
-        assert_eq!(Actor::seeded(0, &dev).unwrap().num_parameters(), ACTOR_PARAMETERS);
-        assert_eq!(Critic::seeded(0, &dev).unwrap().num_parameters(), CRITIC_PARAMETERS);
+        assert_eq!(
+            Actor::seeded(0, &dev).unwrap().num_parameters(),
+            ACTOR_PARAMETERS
+        );
+        assert_eq!(
+            Critic::seeded(0, &dev).unwrap().num_parameters(),
+            CRITIC_PARAMETERS
+        );
         let listed: usize = parameter_shapes(2)
             .iter()
             .map(|(_, s)| s.iter().product::<usize>())
@@ -488,13 +499,20 @@ mod tests {
         maps[2 * CELLS..].iter_mut().for_each(|v| *v = 0.5);
         let costmap = Tensor::from_vec(maps, (3, 1, GRID, GRID), &dev).unwrap();
         let goal = Tensor::from_vec(vec![0.5f32, 0.0, 0.5, 0.0, -0.3, 0.8], (3, 2), &dev).unwrap();
-        let a = actor.forward(&costmap, &goal).unwrap().to_vec2::<f32>().unwrap();
+        let a = actor
+            .forward(&costmap, &goal)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
         assert_eq!(a.len(), 3);
         assert!(a.iter().flatten().all(|v| v.abs() < 1.0));
         assert_ne!(a[0], a[1]);
         // Batch rows are independent: sample 2 alone gives the same answer.
         let one = actor
-            .forward(&costmap.narrow(0, 2, 1).unwrap(), &goal.narrow(0, 2, 1).unwrap())
+            .forward(
+                &costmap.narrow(0, 2, 1).unwrap(),
+                &goal.narrow(0, 2, 1).unwrap(),
+            )
             .unwrap()
             .to_vec2::<f32>()
             .unwrap();
@@ -509,7 +527,10 @@ mod tests {
         let goal = Tensor::zeros((2, 2), DType::F32, &dev).unwrap();
         assert!(matches!(
             actor.forward(&costmap, &goal),
-            Err(PolicyError::InputShape { name: "costmap", .. })
+            Err(PolicyError::InputShape {
+                name: "costmap",
+                ..
+            })
         ));
         let costmap = Tensor::zeros((2, 1, GRID, GRID), DType::F32, &dev).unwrap();
         let goal = Tensor::zeros((3, 2), DType::F32, &dev).unwrap();
@@ -528,9 +549,15 @@ mod tests {
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
         let actor = Actor::new(vb.pp("policy")).unwrap();
         let critic = Critic::new(vb.pp("value")).unwrap();
-        assert_eq!(varmap.all_vars().len(), 32, "no vars were created beyond the seeded ones");
+        assert_eq!(
+            varmap.all_vars().len(),
+            32,
+            "no vars were created beyond the seeded ones"
+        );
         let costmap = Tensor::from_vec(
-            (0..2 * CELLS).map(|k| ((k * 7919) % 13) as f32 / 13.0).collect(),
+            (0..2 * CELLS)
+                .map(|k| ((k * 7919) % 13) as f32 / 13.0)
+                .collect(),
             (2, 1, GRID, GRID),
             &dev,
         )
@@ -538,13 +565,21 @@ mod tests {
         let goal = Tensor::from_vec(vec![0.4f32, -0.2, 0.1, 0.9], (2, 2), &dev).unwrap();
         let a = actor.forward(&costmap, &goal).unwrap();
         let v = critic.forward(&costmap, &goal).unwrap();
-        let loss = (a.sqr().unwrap().sum_all().unwrap() + v.sqr().unwrap().sum_all().unwrap())
-            .unwrap();
+        let loss =
+            (a.sqr().unwrap().sum_all().unwrap() + v.sqr().unwrap().sum_all().unwrap()).unwrap();
         let grads = loss.backward().unwrap();
         let data = varmap.data().lock().unwrap();
         for (name, var) in data.iter() {
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
-            let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("no gradient for {name}"));
+            let norm = g
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(norm > 0.0 && norm.is_finite(), "{name}: |grad|² = {norm}");
         }
     }
@@ -565,7 +600,10 @@ mod tests {
     #[test]
     fn action_scaling_and_dead_zone() {
         let close = |t: Twist, v: f64, omega: f64| {
-            assert!((t.v - v).abs() < 1e-7 && (t.omega - omega).abs() < 1e-7, "{t:?}");
+            assert!(
+                (t.v - v).abs() < 1e-7 && (t.omega - omega).abs() < 1e-7,
+                "{t:?}"
+            );
         };
         let robot = PolicyConfig::default();
         close(robot.scale_action([0.8, 0.1]), 0.4, 0.0);

@@ -121,7 +121,10 @@ impl TrajectoryRecorder {
             if !path.is_empty() {
                 path.remove(0);
             }
-            while path.last().is_some_and(|p| (p - target).norm() < spacing / 2.0) {
+            while path
+                .last()
+                .is_some_and(|p| (p - target).norm() < spacing / 2.0)
+            {
                 path.pop();
             }
         }

@@ -224,7 +224,10 @@ impl Rollback {
 
     /// The server restored its state: back to navigating, and the recorder forgets the branch
     /// driven after the checkpoint.
-    pub fn server_restored(&mut self, recorder: &mut TrajectoryRecorder) -> Result<(), RollbackError> {
+    pub fn server_restored(
+        &mut self,
+        recorder: &mut TrajectoryRecorder,
+    ) -> Result<(), RollbackError> {
         match self.phase {
             Phase::Restoring { keep, .. } => {
                 recorder.truncate(keep);
@@ -274,7 +277,10 @@ mod tests {
         assert_eq!(rb.step(&pose2(3.0, 0.0, 0.0)), RollbackStep::Idle);
         let checkpoint = pose2(1.0, 0.0, 0.3);
         rb.begin(checkpoint, &recorder).unwrap();
-        assert!(matches!(rb.begin(checkpoint, &recorder), Err(RollbackError::Busy(_))));
+        assert!(matches!(
+            rb.begin(checkpoint, &recorder),
+            Err(RollbackError::Busy(_))
+        ));
         // Far away, facing away: the goal is behind the robot (−x in its frame).
         match rb.step(&pose2(3.0, 0.0, 0.0)) {
             RollbackStep::Act(Directive::Goal(g)) => {
@@ -284,17 +290,26 @@ mod tests {
         }
         assert_eq!(rb.phase(), RollbackPhase::Recovering);
         // 0.12 m off is not yet there (0.10 m tolerance).
-        assert!(matches!(rb.step(&pose2(1.12, 0.0, 3.1)), RollbackStep::Act(Directive::Goal(_))));
+        assert!(matches!(
+            rb.step(&pose2(1.12, 0.0, 3.1)),
+            RollbackStep::Act(Directive::Goal(_))
+        ));
         // Within 0.10 m: align, turning the short way from 3.1 rad to 0.3 rad (clockwise).
         match rb.step(&pose2(1.05, 0.0, 3.1)) {
             RollbackStep::Act(Directive::Rotate(w)) => assert!(w < 0.0),
             other => panic!("{other:?}"),
         }
         assert_eq!(rb.phase(), RollbackPhase::Aligning);
-        assert!(matches!(rb.step(&pose2(1.05, 0.0, 0.4)), RollbackStep::Act(Directive::Rotate(_))));
+        assert!(matches!(
+            rb.step(&pose2(1.05, 0.0, 0.4)),
+            RollbackStep::Act(Directive::Rotate(_))
+        ));
         assert_eq!(rb.step(&pose2(1.05, 0.0, 0.33)), RollbackStep::CallServer);
         assert_eq!(rb.phase(), RollbackPhase::Restoring);
-        assert_eq!(rb.step(&pose2(1.05, 0.0, 0.33)), RollbackStep::Act(Directive::Hold));
+        assert_eq!(
+            rb.step(&pose2(1.05, 0.0, 0.33)),
+            RollbackStep::Act(Directive::Hold)
+        );
         // A failed call is retried once per failure.
         rb.server_failed().unwrap();
         assert_eq!(rb.step(&pose2(1.05, 0.0, 0.33)), RollbackStep::CallServer);
@@ -325,11 +340,18 @@ mod tests {
                 RollbackStep::Act(Directive::Goal(g)) => {
                     let world = pose.transform_vector(&g);
                     let step = world.normalize() * world.norm().min(0.05);
-                    pose = pose2(pose.translation.x + step.x, pose.translation.y + step.y, 0.0);
-                    visited_corner |= (pose.translation.x - 2.0).abs() < 0.2
-                        && pose.translation.y.abs() < 0.2;
+                    pose = pose2(
+                        pose.translation.x + step.x,
+                        pose.translation.y + step.y,
+                        0.0,
+                    );
+                    visited_corner |=
+                        (pose.translation.x - 2.0).abs() < 0.2 && pose.translation.y.abs() < 0.2;
                     // Retracing never cuts the corner through the unknown middle.
-                    assert!(pose.translation.x > 1.8 || pose.translation.y < 0.2, "{pose}");
+                    assert!(
+                        pose.translation.x > 1.8 || pose.translation.y < 0.2,
+                        "{pose}"
+                    );
                 }
                 RollbackStep::CallServer => break,
                 RollbackStep::Act(_) => {}

@@ -130,7 +130,8 @@ impl Axis {
     /// The parameters s for which s·target lies in [lo, hi], or `None`.
     fn ray(&self, target: f64) -> Option<(f64, f64)> {
         if target == 0.0 {
-            return (self.lo <= 0.0 && self.hi >= 0.0).then_some((f64::NEG_INFINITY, f64::INFINITY));
+            return (self.lo <= 0.0 && self.hi >= 0.0)
+                .then_some((f64::NEG_INFINITY, f64::INFINITY));
         }
         let (a, b) = (self.lo / target, self.hi / target);
         Some((a.min(b), a.max(b)))
@@ -220,7 +221,9 @@ impl Smoother {
         self.since_command_s += dt;
         let c = &self.cfg;
         // Eq. 7: saturation.
-        let v_hat = target.v.clamp(-c.max_linear_velocity, c.max_linear_velocity);
+        let v_hat = target
+            .v
+            .clamp(-c.max_linear_velocity, c.max_linear_velocity);
         let w_hat = target
             .omega
             .clamp(-c.max_angular_velocity, c.max_angular_velocity);
@@ -427,7 +430,10 @@ mod tests {
         // A sharp turn while fast: the (0.25, 0.5) ray is out of reach this tick.
         s.command(Twist::new(0.25, 0.5)).unwrap();
         let t = s.step(0.1);
-        assert!((t.v - 0.4).abs() < 1e-12 && (t.omega - 0.2).abs() < 1e-12, "{t:?}");
+        assert!(
+            (t.v - 0.4).abs() < 1e-12 && (t.omega - 0.2).abs() < 1e-12,
+            "{t:?}"
+        );
     }
 
     #[test]

@@ -1,0 +1,259 @@
+//! The robot loop of one episode (DESIGN.md "One VLA step, end to end", steps 1 and 7): ask the
+//! planner, turn its action into motion, drive it through the pilot, and on `anomaly.fired` roll
+//! back to the checkpoint and have the server restore its history. Any tick without an action to
+//! execute holds zero through the smoother.
+
+use navheads_server::api::StepResponse;
+
+use crate::client::{ClientError, motion_command, planar_pose};
+use crate::config::ConfigError;
+use crate::geometry::Pose2;
+use crate::motion::{Directive, Motion, MotionConfig, Outcome, Progress};
+use crate::pilot::{Pilot, PilotError};
+use crate::recorder::TrajectoryRecorder;
+use crate::robot::Robot;
+use crate::rollback::{Rollback, RollbackPhase, RollbackStep};
+use crate::watchdog::{CallKind, LinkEvent, LinkStats, PlannerLink};
+
+/// A failure that ends the episode.
+#[derive(Debug, thiserror::Error)]
+pub enum NavigatorError<E: std::error::Error + 'static> {
+    /// Sensing or driving failed.
+    #[error(transparent)]
+    Pilot(#[from] PilotError<E>),
+    /// The server refused a request in a way retrying cannot fix.
+    #[error("planner: {0}")]
+    Planner(#[from] ClientError),
+    /// The planner's answer broke the contract.
+    #[error("planner answer at step {step}: {reason}")]
+    Answer { step: u64, reason: &'static str },
+}
+
+/// What the episode has done so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NavigatorStats {
+    /// Control ticks run.
+    pub ticks: u64,
+    /// Ticks that held zero because no action was available.
+    pub held_ticks: u64,
+    /// Step answers executed.
+    pub actions: u64,
+    /// Rollbacks started on `anomaly.fired`.
+    pub rollbacks: u64,
+    /// Motions abandoned for taking too long.
+    pub motion_timeouts: u64,
+}
+
+/// Whether the episode goes on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TickOutcome {
+    /// Keep ticking.
+    Running,
+    /// The planner said `stop` and the robot has stopped.
+    Stopped,
+}
+
+enum Task {
+    NeedPlan,
+    AwaitingPlan,
+    Moving(Motion),
+    Done,
+}
+
+/// One episode's loop state.
+pub struct Navigator {
+    pilot: Pilot,
+    link: PlannerLink,
+    episode: String,
+    motion: MotionConfig,
+    rollback: Rollback,
+    recorder: TrajectoryRecorder,
+    task: Task,
+    rollback_call_pending: bool,
+    stats: NavigatorStats,
+}
+
+impl Navigator {
+    /// Drives episode `episode` (already created on the server). Fails if `motion` does not
+    /// validate.
+    pub fn new(
+        pilot: Pilot,
+        link: PlannerLink,
+        episode: impl Into<String>,
+        motion: MotionConfig,
+        rollback: Rollback,
+        recorder: TrajectoryRecorder,
+    ) -> Result<Self, ConfigError> {
+        motion.validate()?;
+        Ok(Self {
+            pilot,
+            link,
+            episode: episode.into(),
+            motion,
+            rollback,
+            recorder,
+            task: Task::NeedPlan,
+            rollback_call_pending: false,
+            stats: NavigatorStats::default(),
+        })
+    }
+
+    /// Counters of the loop.
+    pub fn stats(&self) -> NavigatorStats {
+        self.stats
+    }
+
+    /// Counters of the planner link.
+    pub fn link_stats(&self) -> LinkStats {
+        self.link.stats()
+    }
+
+    /// The rollback phase.
+    pub fn rollback_phase(&self) -> RollbackPhase {
+        self.rollback.phase()
+    }
+
+    /// The recorded trajectory.
+    pub fn recorder(&self) -> &TrajectoryRecorder {
+        &self.recorder
+    }
+
+    /// The pilot (costmap, last command).
+    pub fn pilot(&self) -> &Pilot {
+        &self.pilot
+    }
+
+    /// One control tick.
+    pub fn tick<R: Robot>(
+        &mut self,
+        robot: &mut R,
+    ) -> Result<TickOutcome, NavigatorError<R::Error>> {
+        self.stats.ticks += 1;
+        let pose = self.pilot.sense(robot)?;
+        self.recorder.record(&pose);
+        self.handle_link(&pose)?;
+        let directive = match self.rollback.step(&pose) {
+            RollbackStep::Act(d) => d,
+            RollbackStep::CallServer => {
+                self.rollback_call_pending = true;
+                Directive::Hold
+            }
+            RollbackStep::Idle => self.navigate(robot, &pose)?,
+        };
+        if self.rollback_call_pending && self.link.request_rollback(&self.episode, &pose) {
+            self.rollback_call_pending = false;
+        }
+        if directive == Directive::Hold {
+            self.stats.held_ticks += 1;
+        }
+        self.pilot.drive(robot, directive)?;
+        let stopped =
+            matches!(self.task, Task::Done) && self.pilot.last_command() == crate::Twist::ZERO;
+        Ok(if stopped {
+            TickOutcome::Stopped
+        } else {
+            TickOutcome::Running
+        })
+    }
+
+    fn handle_link<E: std::error::Error + 'static>(
+        &mut self,
+        pose: &Pose2,
+    ) -> Result<(), NavigatorError<E>> {
+        match self.link.poll(pose) {
+            LinkEvent::Idle | LinkEvent::Waiting => {}
+            LinkEvent::Retry { kind, .. } => match kind {
+                CallKind::Step => self.task = Task::NeedPlan,
+                CallKind::Rollback => self.rollback_call_pending = true,
+            },
+            LinkEvent::Step(resp) => self.on_step(&resp, pose)?,
+            LinkEvent::Rollback(_) => {
+                // Only a state machine waiting in Restoring asked for this; anything else would be
+                // a bug in the link's bookkeeping, which drops answers it did not ask for.
+                if self.rollback.server_restored(&mut self.recorder).is_ok() {
+                    self.task = Task::NeedPlan;
+                }
+            }
+            LinkEvent::Failed { error, .. } => return Err(NavigatorError::Planner(error)),
+        }
+        // An answer for a request that was superseded is dropped by the link; one that arrives
+        // while nothing awaits it (e.g. after a timeout) never reaches here.
+        if matches!(self.task, Task::AwaitingPlan) && self.link.ready() {
+            self.task = Task::NeedPlan;
+        }
+        Ok(())
+    }
+
+    fn on_step<E: std::error::Error + 'static>(
+        &mut self,
+        resp: &StepResponse,
+        pose: &Pose2,
+    ) -> Result<(), NavigatorError<E>> {
+        if !matches!(self.task, Task::AwaitingPlan) {
+            return Ok(());
+        }
+        let fired = resp.anomaly.as_ref().is_some_and(|a| a.fired);
+        if fired {
+            let checkpoint = resp.checkpoint.as_ref().ok_or(NavigatorError::Answer {
+                step: resp.step,
+                reason: "anomaly fired without a checkpoint",
+            })?;
+            // The paper's bridge sends the robot back instead of executing the action.
+            if self
+                .rollback
+                .begin(planar_pose(&checkpoint.pose), &self.recorder)
+                .is_ok()
+            {
+                self.stats.rollbacks += 1;
+            }
+            self.task = Task::NeedPlan;
+            return Ok(());
+        }
+        let action = resp.action.as_ref().ok_or(NavigatorError::Answer {
+            step: resp.step,
+            reason: "an inference step answered without an action",
+        })?;
+        self.stats.actions += 1;
+        // Validated at construction, so starting a motion cannot fail here.
+        self.task = match Motion::start(motion_command(action), pose, &self.motion) {
+            Ok(m) => Task::Moving(m),
+            Err(_) => Task::NeedPlan,
+        };
+        Ok(())
+    }
+
+    fn navigate<R: Robot>(
+        &mut self,
+        robot: &mut R,
+        pose: &Pose2,
+    ) -> Result<Directive, NavigatorError<R::Error>> {
+        let dt = self.pilot.dt();
+        match &mut self.task {
+            Task::Moving(motion) => match motion.step(pose, dt) {
+                Progress::Active(d) => return Ok(d),
+                Progress::Finished(Outcome::Stopped) => self.task = Task::Done,
+                Progress::Finished(outcome) => {
+                    if outcome == Outcome::TimedOut {
+                        self.stats.motion_timeouts += 1;
+                    }
+                    self.task = Task::NeedPlan;
+                }
+            },
+            Task::NeedPlan => {
+                if self.link.ready() {
+                    let frame = robot
+                        .camera()
+                        .map_err(|e| NavigatorError::Pilot(PilotError::Robot(e)))?;
+                    let odometry = robot
+                        .odometry()
+                        .map_err(|e| NavigatorError::Pilot(PilotError::Robot(e)))?;
+                    if self.link.request_step(&self.episode, &frame, &odometry)? {
+                        self.task = Task::AwaitingPlan;
+                    }
+                }
+            }
+            Task::AwaitingPlan | Task::Done => {}
+        }
+        Ok(Directive::Hold)
+    }
+}
