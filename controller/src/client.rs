@@ -86,6 +86,7 @@ pub struct PlannerClient {
     agent: ureq::Agent,
     base: String,
     auth: Option<String>,
+    request_timeout_s: f64,
 }
 
 impl PlannerClient {
@@ -110,7 +111,13 @@ impl PlannerClient {
             agent,
             base: cfg.base_url.trim_end_matches('/').to_string(),
             auth: cfg.api_key.as_ref().map(|k| format!("Bearer {k}")),
+            request_timeout_s: cfg.request_timeout_s,
         })
+    }
+
+    /// The whole-request limit (s).
+    pub fn request_timeout_s(&self) -> f64 {
+        self.request_timeout_s
     }
 
     /// `GET /readyz`: true once the model has run a forward pass.

@@ -148,9 +148,23 @@ pub struct PlannerLink {
 }
 
 impl PlannerLink {
-    /// Starts the worker; fails if `cfg` does not validate.
+    /// Starts the worker.
+    /// Fails if `cfg` does not validate, or if its answer timeout is shorter than the client's
+    /// request timeout (the single worker would still be blocked on the abandoned call).
     pub fn new(client: PlannerClient, cfg: WatchdogConfig) -> Result<Self, ConfigError> {
         cfg.validate()?;
+        if cfg.answer_timeout_s < client.request_timeout_s() {
+            return Err(ConfigError::new(
+                "WatchdogConfig",
+                "answer_timeout_s",
+                format!(
+                    "{} (< ClientConfig.request_timeout_s = {})",
+                    cfg.answer_timeout_s,
+                    client.request_timeout_s()
+                ),
+                "must be at least the client's request timeout",
+            ));
+        }
         let (jobs, job_rx) = mpsc::channel::<(u64, Job)>();
         let (reply_tx, replies) = mpsc::channel();
         // The worker ends when the link (the job sender) is dropped; a call in progress then

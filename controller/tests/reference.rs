@@ -46,7 +46,10 @@ fn actor_and_critic_forward_match_pytorch() {
     assert!(da < 2e-5, "actor differs from torch by {da}");
     assert!(dv < 2e-5, "critic differs from torch by {dv}");
     // A different seed is a different network: the comparison above is not vacuous.
-    let other = Actor::seeded(2027, &dev).unwrap().forward(costmap, goal).unwrap();
+    let other = Actor::seeded(2027, &dev)
+        .unwrap()
+        .forward(costmap, goal)
+        .unwrap();
     assert!(max_abs_diff(&other, &t["policy.action"]) > 1e-3);
 }
 
@@ -54,8 +57,16 @@ fn actor_and_critic_forward_match_pytorch() {
 fn costmap_sequence_matches_pytorch_grid_sample() {
     let t = fixture();
     let poses = t["costmap.poses"].to_vec2::<f32>().unwrap();
-    let stored = t["costmap.stored"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let policy = t["costmap.policy_input"].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let stored = t["costmap.stored"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let policy = t["costmap.policy_input"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let mut map = Costmap::new(CostmapConfig::default()).unwrap();
     for (step, p) in poses.iter().enumerate() {
         let points: Vec<Point3<f32>> = t[&format!("costmap.points_{step}")]
@@ -71,7 +82,10 @@ fn costmap_sequence_matches_pytorch_grid_sample() {
         // Float rounding may flip a nearest-neighbour choice whose source lies within ~1e-6 of a
         // cell edge; allow one such cell per step, everything else exact.
         let differ = |got: &[f32], want: &[f32]| {
-            got.iter().zip(want).filter(|(a, b)| (*a - *b).abs() > 1e-6).count()
+            got.iter()
+                .zip(want)
+                .filter(|(a, b)| (*a - *b).abs() > 1e-6)
+                .count()
         };
         let ds = differ(map.stored(), expect_stored);
         assert!(ds <= 1, "step {step}: {ds} stored cells differ from torch");

@@ -1,0 +1,218 @@
+//! The planner link against loopback servers that never answer, answer late, or refuse.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::{
+    KinematicRobot, ORIGIN, ScriptedServer, SilentServer, pilot, pilot_with, step_answer,
+};
+use navheads_controller::geometry::pose2;
+use navheads_controller::kinematics::Twist;
+use navheads_controller::motion::MotionConfig;
+use navheads_controller::robot::Robot;
+use navheads_controller::watchdog::{CallKind, LinkEvent};
+use navheads_controller::{
+    ClientConfig, Navigator, PilotConfig, PlannerClient, PlannerLink, RecorderConfig, Rollback,
+    RollbackConfig, SmootherConfig, TrajectoryRecorder, WatchdogConfig,
+};
+use navheads_server::api::ActionKind;
+
+fn link(url: &str, answer_timeout_s: f64) -> PlannerLink {
+    let client = PlannerClient::new(&ClientConfig {
+        base_url: url.to_string(),
+        request_timeout_s: answer_timeout_s,
+        ..ClientConfig::default()
+    })
+    .unwrap();
+    PlannerLink::new(
+        client,
+        WatchdogConfig {
+            answer_timeout_s,
+            backoff_initial_s: 0.1,
+            backoff_factor: 3.0,
+            ..WatchdogConfig::default()
+        },
+    )
+    .unwrap()
+}
+
+/// Polls until something other than Waiting arrives (bounded).
+fn wait(link: &mut PlannerLink, at: &navheads_controller::geometry::Pose2) -> LinkEvent {
+    let start = Instant::now();
+    loop {
+        match link.poll(at) {
+            LinkEvent::Waiting => {}
+            other => return other,
+        }
+        assert!(start.elapsed() < Duration::from_secs(10), "no event");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn silent_server_holds_zero_and_retries_with_growing_backoff() {
+    let server = SilentServer::start();
+    let mut robot = KinematicRobot::at(1.0, 2.0, 0.3);
+    let mut nav = Navigator::new(
+        pilot(),
+        link(&server.url, 0.2),
+        "ep",
+        MotionConfig::default(),
+        Rollback::new(RollbackConfig::default(), MotionConfig::default()).unwrap(),
+        TrajectoryRecorder::new(RecorderConfig::default()).unwrap(),
+    )
+    .unwrap();
+    let start = Instant::now();
+    while server.accepts.lock().unwrap().len() < 4 {
+        nav.tick(&mut robot).unwrap();
+        std::thread::sleep(Duration::from_millis(10));
+        assert!(start.elapsed() < Duration::from_secs(10), "no retries");
+    }
+    // Every command the robot got was zero; it never moved.
+    assert!(!robot.commands.is_empty());
+    assert!(robot.commands.iter().all(|c| *c == Twist::ZERO));
+    assert_eq!((robot.x, robot.y, robot.yaw), (1.0, 2.0, 0.3));
+    assert_eq!(nav.stats().actions, 0);
+    assert_eq!(nav.stats().held_ticks, nav.stats().ticks);
+    let stats = nav.link_stats();
+    assert!(
+        stats.sent >= 4 && stats.timeouts + stats.retryable_errors >= 3,
+        "{stats:?}"
+    );
+    // Gaps between attempts: 0.2 s of waiting plus a backoff of 0.1, 0.3, 0.9 s.
+    let t = server.accepts.lock().unwrap().clone();
+    let gaps: Vec<f64> = t.windows(2).map(|w| (w[1] - w[0]).as_secs_f64()).collect();
+    assert!(gaps[1] > gaps[0] + 0.1, "{gaps:?}");
+    assert!(gaps[2] > gaps[1] + 0.3, "{gaps:?}");
+}
+
+#[test]
+fn a_moving_robot_ramps_down_while_the_answer_is_late() {
+    // Held through the smoother, not cut: with a 1 rad/s² decel limit a 0.5 rad/s turn winds
+    // down over five ticks while the answer is outstanding.
+    let server = SilentServer::start();
+    let mut robot = KinematicRobot::at(0.0, 0.0, 0.0);
+    let mut p = pilot_with(PilotConfig {
+        smoother: SmootherConfig {
+            max_angular_decel: 1.0,
+            ..SmootherConfig::default()
+        },
+        ..PilotConfig::default()
+    });
+    for _ in 0..10 {
+        p.sense(&mut robot).unwrap();
+        p.drive(
+            &mut robot,
+            navheads_controller::motion::Directive::Rotate(0.5),
+        )
+        .unwrap();
+    }
+    let mut link = link(&server.url, 0.2);
+    let pose = p.sense(&mut robot).unwrap();
+    let frame = robot.camera().unwrap();
+    let odom = robot.odometry().unwrap();
+    assert!(link.request_step("ep", &frame, &odom).unwrap());
+    assert!(matches!(link.poll(&pose), LinkEvent::Waiting));
+    let held: Vec<f64> = (0..6)
+        .map(|_| {
+            p.drive(&mut robot, navheads_controller::motion::Directive::Hold)
+                .unwrap()
+                .omega
+        })
+        .collect();
+    for (got, want) in held.iter().zip([0.4, 0.3, 0.2, 0.1, 0.0, 0.0]) {
+        assert!((got - want).abs() < 1e-9, "{held:?}");
+    }
+    assert!(matches!(
+        wait(&mut link, &pose),
+        LinkEvent::Retry {
+            kind: CallKind::Step,
+            ..
+        }
+    ));
+}
+
+#[test]
+fn stale_answer_for_a_pose_the_robot_left_is_dropped() {
+    let server = ScriptedServer::start(Box::new(|_| {
+        (
+            200,
+            step_answer(
+                0,
+                Some((ActionKind::Forward, Some(0.5), None)),
+                false,
+                ORIGIN,
+            ),
+            Duration::from_millis(50),
+        )
+    }));
+    let mut link = link(&server.url, 5.0);
+    let mut robot = KinematicRobot::at(0.0, 0.0, 0.0);
+    let frame = robot.camera().unwrap();
+    let odom = robot.odometry().unwrap();
+    assert!(link.request_step("ep", &frame, &odom).unwrap());
+    // Pushed 0.5 m while waiting: the answer was planned for another place.
+    let event = wait(&mut link, &pose2(0.5, 0.0, 0.0));
+    assert!(matches!(event, LinkEvent::Idle), "{event:?}");
+    assert_eq!(link.stats().stale, 1);
+    // Asked again from where it stands, the answer is used.
+    assert!(link.ready());
+    assert!(link.request_step("ep", &frame, &odom).unwrap());
+    assert!(matches!(
+        wait(&mut link, &pose2(0.02, 0.0, 0.01)),
+        LinkEvent::Step(_)
+    ));
+    assert_eq!(server.seen.lock().unwrap()[0].path, "/v1/episodes/ep/steps");
+}
+
+#[test]
+fn busy_server_is_retried_and_a_bad_request_is_not() {
+    let server = ScriptedServer::start(Box::new(|seen| {
+        let body = |code: &str| format!(r#"{{"error": {{"code": "{code}", "message": "x"}}}}"#);
+        match seen.path.as_str() {
+            "/v1/episodes/busy/steps" => (503, body("not_ready"), Duration::ZERO),
+            _ => (404, body("episode_not_found"), Duration::ZERO),
+        }
+    }));
+    let mut link = link(&server.url, 5.0);
+    let mut robot = KinematicRobot::at(0.0, 0.0, 0.0);
+    let frame = robot.camera().unwrap();
+    let odom = robot.odometry().unwrap();
+    let here = pose2(0.0, 0.0, 0.0);
+    link.request_step("busy", &frame, &odom).unwrap();
+    assert!(matches!(
+        wait(&mut link, &here),
+        LinkEvent::Retry {
+            kind: CallKind::Step,
+            ..
+        }
+    ));
+    // Backing off: no new request may go out yet.
+    assert!(!link.ready());
+    assert!(!link.request_step("busy", &frame, &odom).unwrap());
+    std::thread::sleep(Duration::from_millis(150));
+    assert!(link.request_step("gone", &frame, &odom).unwrap());
+    match wait(&mut link, &here) {
+        LinkEvent::Failed { error, .. } => {
+            assert!(!error.is_retryable());
+            assert!(error.to_string().contains("episode_not_found"), "{error}");
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn answer_timeout_must_cover_the_request_timeout() {
+    let client = PlannerClient::new(&ClientConfig::default()).unwrap();
+    let err = PlannerLink::new(
+        client,
+        WatchdogConfig {
+            answer_timeout_s: 1.0,
+            ..WatchdogConfig::default()
+        },
+    )
+    .err()
+    .unwrap();
+    assert_eq!(err.parameter, "answer_timeout_s");
+}
