@@ -33,7 +33,7 @@ pub use image::{ImageLimits, decode_image, resize_bicubic};
 pub use llama::LlamaDims;
 pub use navila::{FrameFeatures, LoadOptions, ModelSummary, Navila, StepOptions, StepOutput, StepTiming};
 pub use prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, prompt_text, select_frames};
-pub use taps::TappedAttention;
+pub use taps::{TapPlan, TappedAttention};
 pub use tiny::{TinyPreset, TinySpec, TinyTokenizer, make_tiny};
 
 /// Re-exported so callers can choose a device and precision without depending on candle directly.

@@ -5,6 +5,8 @@
 //! when taps are requested the tapped heads' rows are reduced to frame×token matrices right there,
 //! from the same probabilities that produce the layer's output (see [`crate::taps`]).
 
+use std::ops::Range;
+
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::kv_cache::KvCache;
 use candle_nn::{Linear, RmsNorm};
@@ -52,13 +54,13 @@ impl Attention {
         })
     }
 
-    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`. Returns the layer output and, for the heads
-    /// this layer has in `taps`, their `[frames, tokens]` matrices.
+    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`, attended in the given query chunks. Returns
+    /// the layer output and, for the heads this layer has in `taps`, their `[frames, tokens]` matrices.
     fn forward(
         &self,
         x: &Tensor,
         rope: (&Tensor, &Tensor),
-        mask: Option<&Tensor>,
+        chunks: &[QueryChunk],
         cache: &mut KvCache,
         taps: Option<(&TapPlan, usize)>,
     ) -> Result<(Tensor, Vec<(usize, Tensor)>)> {
@@ -73,33 +75,83 @@ impl Attention {
         let q = candle_nn::rotary_emb::rope(&q, rope.0, rope.1)?;
         let k = candle_nn::rotary_emb::rope(&k, rope.0, rope.1)?;
         let (k, v) = cache.append(&k, &v)?;
-        let lk = k.dim(2)?;
-        // GQA without copying K/V: query head h = g·n_rep + r reads kv head g, so grouping the query
-        // heads by kv head turns the product into one batched matmul per kv head.
-        let n_rep = hq / hkv;
-        let q32 = q.to_dtype(DType::F32)?.reshape((1, hkv, n_rep * l, hd))?;
+        let pos = k.dim(2)? - l;
         let k32 = k.to_dtype(DType::F32)?.contiguous()?;
         let v32 = v.to_dtype(DType::F32)?.contiguous()?;
         let scale = 1.0 / (hd as f64).sqrt();
-        let scores = (q32.matmul(&k32.t()?)? * scale)?.reshape((1, hq, l, lk))?;
-        let scores = match mask {
-            Some(mask) => scores.broadcast_add(mask)?,
-            None => scores,
-        };
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
-        let tapped = match taps {
-            Some((plan, layer)) => plan.reduce_layer(layer, &probs)?,
-            None => Vec::new(),
-        };
-        let out = probs
-            .reshape((1, hkv, n_rep * l, lk))?
-            .matmul(&v32)?
-            .reshape((1, hq, l, hd))?
+        // GQA without copying K/V: query head h = g·n_rep + r reads kv head g, so grouping the query
+        // heads by kv head turns the product into one batched matmul per kv head.
+        let n_rep = hq / hkv;
+        let mut outputs = Vec::with_capacity(chunks.len());
+        let mut tapped = Vec::new();
+        for chunk in chunks {
+            let (start, c) = (chunk.rows.start, chunk.rows.len());
+            // Causality: this chunk's queries see keys up to its last position only.
+            let keys = pos + chunk.rows.end;
+            let qc = q
+                .narrow(2, start, c)?
+                .to_dtype(DType::F32)?
+                .contiguous()?
+                .reshape((1, hkv, n_rep * c, hd))?;
+            let kc = k32.narrow(2, 0, keys)?;
+            let scores = (qc.matmul(&kc.t()?)? * scale)?.reshape((1, hq, c, keys))?;
+            let scores = match &chunk.mask {
+                Some(mask) => scores.broadcast_add(mask)?,
+                None => scores,
+            };
+            let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+            if let Some((plan, layer)) = taps
+                && plan.query() == &(pos + start..pos + chunk.rows.end)
+            {
+                tapped = plan.reduce_layer(layer, &probs)?;
+            }
+            outputs.push(
+                probs
+                    .reshape((1, hkv, n_rep * c, keys))?
+                    .matmul(&v32.narrow(2, 0, keys)?)?
+                    .reshape((1, hq, c, hd))?,
+            );
+        }
+        let out = Tensor::cat(&outputs, 2)?
             .to_dtype(x.dtype())?
             .transpose(1, 2)?
             .reshape((1, l, hq * hd))?;
         Ok((self.o_proj.forward(&out)?, tapped))
     }
+}
+
+/// Queries attended together, with the additive causal mask of their keys (none for one token).
+struct QueryChunk {
+    rows: Range<usize>,
+    mask: Option<Tensor>,
+}
+
+/// Query rows per attention chunk: bounds the score buffer to `CHUNK × keys` instead of `L × L`,
+/// lets early chunks skip the keys they cannot see (about half the work of a causal prefill), and
+/// keeps the tapped query span in one chunk of its own.
+const CHUNK: usize = 512;
+
+fn query_chunks(l: usize, pos: usize, tapped: Option<&Range<usize>>, device: &Device) -> Result<Vec<QueryChunk>> {
+    let mut bounds: Vec<usize> = (0..l).step_by(CHUNK).chain([l]).collect();
+    if let Some(q) = tapped {
+        let (s, e) = (q.start.saturating_sub(pos).min(l), q.end.saturating_sub(pos).min(l));
+        bounds.retain(|&b| b <= s || b >= e);
+        bounds.extend([s, e]);
+        bounds.sort_unstable();
+        bounds.dedup();
+    }
+    bounds
+        .windows(2)
+        .map(|w| {
+            let rows = w[0]..w[1];
+            let mask = if l > 1 {
+                Some(causal_mask(rows.clone(), pos, device)?)
+            } else {
+                None
+            };
+            Ok(QueryChunk { rows, mask })
+        })
+        .collect()
 }
 
 struct Mlp {
@@ -256,11 +308,7 @@ impl Llama {
         }
         let cos = state.cos.narrow(0, state.pos, l)?;
         let sin = state.sin.narrow(0, state.pos, l)?;
-        let mask = if l > 1 {
-            Some(causal_mask(l, state.pos, self.device())?)
-        } else {
-            None
-        };
+        let chunks = query_chunks(l, state.pos, taps.map(TapPlan::query), self.device())?;
         let mut tapped: Vec<(usize, Tensor)> = Vec::new();
         let mut x = x.to_dtype(self.dtype)?;
         for (i, block) in self.layers.iter().enumerate() {
@@ -269,7 +317,7 @@ impl Llama {
             let (h, t) = block.self_attn.forward(
                 &h,
                 (&cos, &sin),
-                mask.as_ref(),
+                &chunks,
                 &mut state.caches[i],
                 taps.map(|p| (p, i)),
             )?;
@@ -300,13 +348,14 @@ impl Llama {
     }
 }
 
-/// Additive mask `[L, pos+L]`: query i (at position pos+i) sees keys 0..=pos+i.
-fn causal_mask(l: usize, pos: usize, device: &Device) -> Result<Tensor> {
-    let lk = pos + l;
-    let data: Vec<f32> = (0..l)
-        .flat_map(|i| (0..lk).map(move |j| if j > pos + i { f32::NEG_INFINITY } else { 0.0 }))
+/// Additive mask `[rows, pos + rows.end]`: query row i (at position pos + i) sees keys 0..=pos + i.
+fn causal_mask(rows: Range<usize>, pos: usize, device: &Device) -> Result<Tensor> {
+    let keys = pos + rows.end;
+    let n = rows.len();
+    let data: Vec<f32> = rows
+        .flat_map(|i| (0..keys).map(move |j| if j > pos + i { f32::NEG_INFINITY } else { 0.0 }))
         .collect();
-    Ok(Tensor::from_vec(data, (l, lk), device)?)
+    Ok(Tensor::from_vec(data, (n, keys), device)?)
 }
 
 /// Inverse frequencies as HF computes them in f32: 1/θ^(2i/d), then llama3 scaling when configured.
@@ -398,8 +447,25 @@ mod tests {
 
     #[test]
     fn causal_mask_hides_future_keys_only() {
-        let m: Vec<Vec<f32>> = causal_mask(2, 1, &Device::Cpu).unwrap().to_vec2().unwrap();
+        let m: Vec<Vec<f32>> = causal_mask(0..2, 1, &Device::Cpu).unwrap().to_vec2().unwrap();
         assert_eq!(m[0], vec![0.0, 0.0, f32::NEG_INFINITY]);
         assert_eq!(m[1], vec![0.0, 0.0, 0.0]);
+        // A later chunk: rows 1..2 see all keys up to their own position.
+        let m: Vec<Vec<f32>> = causal_mask(1..2, 1, &Device::Cpu).unwrap().to_vec2().unwrap();
+        assert_eq!(m, vec![vec![0.0, 0.0, 0.0]]);
+    }
+
+    #[test]
+    fn chunks_cover_all_rows_and_isolate_the_tapped_span() {
+        let dev = Device::Cpu;
+        let rows = |c: &[QueryChunk]| c.iter().map(|c| c.rows.clone()).collect::<Vec<_>>();
+        assert_eq!(rows(&query_chunks(1200, 0, None, &dev).unwrap()), vec![0..512, 512..1024, 1024..1200]);
+        assert_eq!(
+            rows(&query_chunks(1200, 0, Some(&(500..530)), &dev).unwrap()),
+            vec![0..500, 500..530, 530..1024, 1024..1200]
+        );
+        let one = query_chunks(1, 7, None, &dev).unwrap();
+        assert_eq!(rows(&one), vec![0..1]);
+        assert!(one[0].mask.is_none());
     }
 }

@@ -43,7 +43,8 @@ impl TappedAttention {
     }
 }
 
-/// What to tap during one prefill, prepared once before the pass.
+/// What to tap during one prefill, prepared once before the pass. [`crate::Navila::step`] builds
+/// one from its `StepOptions`; it is public so the cost of a tap can be measured on its own.
 pub struct TapPlan {
     heads: Vec<(usize, usize)>,
     /// Per layer: (head, position in `heads`).
@@ -100,31 +101,39 @@ impl TapPlan {
         })
     }
 
-    /// `probs`: `[1, heads, L, L]` f32 softmax probabilities of `layer` (prefill). Returns
-    /// (request order, `[frames, tokens]`) for this layer's tapped heads.
-    pub(crate) fn reduce_layer(&self, layer: usize, probs: &Tensor) -> Result<Vec<(usize, Tensor)>> {
-        let Some(wanted) = self.per_layer.get(layer) else {
+    /// The query span (instruction tokens) in the expanded sequence.
+    pub fn query(&self) -> &Range<usize> {
+        &self.query
+    }
+
+    /// `probs`: `[1, heads, N, keys]` f32 softmax probabilities of `layer` for exactly the query
+    /// span's rows, over the keys they can see (frames lie before the instruction, so every frame
+    /// key is among them). Returns (request order, `[frames, tokens]`) for this layer's tapped heads.
+    pub fn reduce_layer(&self, layer: usize, probs: &Tensor) -> Result<Vec<(usize, Tensor)>> {
+        let Some(wanted) = self.per_layer.get(layer).filter(|w| !w.is_empty()) else {
             return Ok(Vec::new());
         };
-        let n = self.query.len();
+        let (_, _, n, keys) = probs.dims4()?;
+        if n != self.query.len() || keys > self.pool.dim(0)? {
+            return Err(ModelError::InvalidRequest(format!(
+                "tap rows {n}×{keys} do not match the planned span {:?}",
+                self.query
+            )));
+        }
+        let pool = self.pool.narrow(0, 0, keys)?;
         wanted
             .iter()
             .map(|&(head, order)| {
-                let rows = probs
-                    .narrow(1, head, 1)?
-                    .narrow(2, self.query.start, n)?
-                    .squeeze(0)?
-                    .squeeze(0)?
-                    .contiguous()?;
+                let rows = probs.narrow(1, head, 1)?.squeeze(0)?.squeeze(0)?.contiguous()?;
                 // [N, keys] · [keys, T] → [N, T] → [T, N]
-                let matrix = rows.matmul(&self.pool)?.t()?.contiguous()?;
+                let matrix = rows.matmul(&pool)?.t()?.contiguous()?;
                 Ok((order, matrix))
             })
             .collect()
     }
 
     /// Gathers the per-head matrices (already in request order) into host memory, once per pass.
-    pub(crate) fn collect(&self, matrices: Vec<Tensor>) -> Result<TappedAttention> {
+    pub fn collect(&self, matrices: Vec<Tensor>) -> Result<TappedAttention> {
         let n = self.query.len();
         let values = if matrices.is_empty() {
             Vec::new()
@@ -152,10 +161,10 @@ mod tests {
     fn pooled_matrix_is_the_mean_over_each_frames_keys() {
         let dev = Device::Cpu;
         let plan = TapPlan::new(&[(0, 1)], (1, 2), 4..5, &[0..2, 3..5], 5, &dev).unwrap();
-        let mut p = vec![0f32; 2 * 5 * 5];
+        let mut p = vec![0f32; 2 * 5];
         // head 1, query row 4: probabilities 0.1 0.5 0.2 0.05 0.15
-        p[25 + 20..25 + 25].copy_from_slice(&[0.1, 0.5, 0.2, 0.05, 0.15]);
-        let probs = Tensor::from_vec(p, (1, 2, 5, 5), &dev).unwrap();
+        p[5..10].copy_from_slice(&[0.1, 0.5, 0.2, 0.05, 0.15]);
+        let probs = Tensor::from_vec(p, (1, 2, 1, 5), &dev).unwrap();
         let out = plan.reduce_layer(0, &probs).unwrap();
         let tapped = plan.collect(out.into_iter().map(|(_, t)| t).collect()).unwrap();
         assert_eq!((tapped.frames, tapped.tokens), (2, 1));
