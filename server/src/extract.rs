@@ -2,8 +2,9 @@
 //! (axum's own `Json` answers plain text and insists on a content type).
 
 use axum::body::Bytes;
-use axum::extract::{FromRequest, Request};
+use axum::extract::{FromRequest, FromRequestParts, Path, Request};
 use axum::http::StatusCode;
+use axum::http::request::Parts;
 use serde::de::DeserializeOwned;
 
 use crate::api::ErrorCode;
@@ -26,6 +27,20 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
             }
         })?;
         parse_json(&bytes).map(ApiJson)
+    }
+}
+
+/// The `{id}` of an episode route (a path that does not decode names no episode: 404).
+#[derive(Debug)]
+pub struct EpisodeId(pub String);
+
+impl<S: Send + Sync> FromRequestParts<S> for EpisodeId {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
+        Path::<String>::from_request_parts(parts, state).await.map(|Path(id)| EpisodeId(id)).map_err(|e| {
+            ApiError::new(ErrorCode::EpisodeNotFound, format!("the episode id in the path is unreadable: {}", e.body_text()))
+        })
     }
 }
 

@@ -5,23 +5,34 @@
 //! |---|---|
 //! | [`api`] | the wire types of the contract (what clients depend on) |
 //! | [`config`] | [`ServeConfig`]: every knob, defaults, validation |
-//! | [`error`] | [`ApiError`]: error code → status and the contract's error body |
-//! | [`extract`] | the JSON body extractor (body limit, 400 vs 422) |
+//! | [`server`] | [`serve`], [`RunningServer`]: life cycle, readiness, drain on shutdown |
+//! | [`handlers`] | the routes and the OpenAPI document generated from them |
+//! | [`episode`] | one episode: frames, detector, checkpoint, rollback ban, trace, log |
+//! | [`store`] | the live episodes: ids, limit, per-episode locking, idle eviction |
+//! | [`worker`] | the inference worker thread (the only code that touches the model) |
+//! | [`cache`] | the frame-feature cache budget |
+//! | [`logs`] | episode logs (JSONL + safetensors sidecar) in the study's format |
 //! | [`validate`] | request validation: images, poses, instructions, detector configs |
+//! | [`extract`] | the JSON body and path extractors (body limit, 400 vs 422) |
+//! | [`error`] | [`ApiError`]: error code → status and the contract's error body |
 //! | [`auth`] | `--api-key` bearer check in constant time |
 //! | [`metrics`] | Prometheus metrics |
-//! | [`cache`] | frame-feature cache budget |
-//! | [`worker`] | the inference worker thread (the only code that touches the model) |
 
 pub mod api;
 pub mod auth;
 pub mod cache;
 pub mod config;
+pub mod episode;
 pub mod error;
 pub mod extract;
+pub mod handlers;
+pub mod logs;
 pub mod metrics;
+pub mod server;
+pub mod store;
 pub mod validate;
 pub mod worker;
 
 pub use config::{ModelChoice, ServeConfig};
 pub use error::ApiError;
+pub use server::{RunningServer, ServeError, serve};

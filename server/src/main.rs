@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 mod heads_arg;
 mod make_tiny;
 mod probe;
+mod serve_cmd;
 
 #[derive(Parser)]
 #[command(name = "navheads", version, about = "VLA navigation with attention-based anomaly detection")]
@@ -15,6 +16,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Serve the HTTP action API: VLA steps with anomaly detection, checkpoints and rollback.
+    Serve(serve_cmd::ServeArgs),
     /// Run one full VLA step on given frames and print the answer, spans, taps and timings.
     Probe(probe::ProbeArgs),
     /// Write a tiny NaVILA checkpoint (real VILA layout, deterministic weights) for tests and demos.
@@ -24,6 +27,7 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Serve(args) => serve_cmd::run(args),
         Command::Probe(args) => probe::run(args),
         Command::MakeTiny(args) => make_tiny::run(args),
     }

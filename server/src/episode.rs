@@ -1,0 +1,528 @@
+//! One episode's state: its cached frame history, its detector and safe checkpoint, the step
+//! counter, the pending rollback ban, its trace and its log. HTTP-free: handlers call these methods
+//! while holding the episode's lock, so one episode's requests never interleave.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::time::Instant;
+
+use navheads_heads::log::{EpisodeHeader, RecordHeads as LogRecordHeads, StepRecord};
+use navheads_heads::{ActionName, Decision, Detector, DetectorConfig, FrameInstructionMatrix, HeadId, State};
+use navheads_model::{ANSWERS, Decoding as ModelDecoding, FrameFeatures, StepOptions, StepOutput};
+
+use crate::api::{
+    self, Action, ActionKind, Anomaly, AnomalyState, Attention, Checkpoint, Decoding, EpisodeResponse, EpisodeStatus,
+    ErrorCode, FinishRequest, FinishResponse, Pose, RecordHeads, RollbackResponse, TraceEvent,
+};
+use crate::cache::CachedFrame;
+use crate::config::TRACE_CAP;
+use crate::error::ApiError;
+use crate::logs::{self, EpisodeLog};
+use crate::validate::detector_spec;
+
+/// HiVLA maps an answer that names no action to one forward primitive (reference/navila.md §3.6).
+const FALLBACK_FORWARD_M: f64 = 0.25;
+
+/// What the server attaches to each safe checkpoint: the history length and the answer given at
+/// that step, so a rollback can truncate the frames and ban that answer once.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Attachment {
+    frames: usize,
+    answer: Option<String>,
+}
+
+/// Settings an episode is created with (already validated).
+#[derive(Debug, Clone)]
+pub struct EpisodeSettings {
+    pub instruction: String,
+    pub detector: DetectorConfig,
+    pub record_heads: RecordHeads,
+    pub ban_after_rollback: bool,
+    pub max_frames: usize,
+    /// Every head of the model, for `record_heads: all`.
+    pub all_heads: Vec<HeadId>,
+}
+
+/// What one inference step hands back to the handler.
+#[derive(Debug)]
+pub struct AppliedStep {
+    pub response: api::StepResponse,
+    /// The detector fired on this step.
+    pub fired: bool,
+    /// Writing the log failed (the step itself stands).
+    pub log_error: Option<String>,
+}
+
+/// An episode.
+#[derive(Debug)]
+pub struct Episode {
+    id: String,
+    instruction: Arc<str>,
+    detector: Detector<Attachment>,
+    record_heads: RecordHeads,
+    ban_after_rollback: bool,
+    max_frames: usize,
+    all_heads: Vec<HeadId>,
+    frames: Vec<CachedFrame>,
+    next_step: usize,
+    pending_ban: Option<String>,
+    last_anomaly: Option<Anomaly>,
+    finished: bool,
+    trace: VecDeque<TraceEvent>,
+    steps_run: u64,
+    frames_posted: u64,
+    anomalies_fired: u64,
+    rollbacks: u64,
+    log: Option<EpisodeLog>,
+    last_used: Instant,
+}
+
+impl Episode {
+    /// A new episode; with `log_dir`, its log is created and the header written.
+    pub fn new(
+        id: String,
+        settings: EpisodeSettings,
+        log_dir: Option<&std::path::Path>,
+        model_name: &str,
+    ) -> Result<Self, ApiError> {
+        let EpisodeSettings { instruction, detector, record_heads, ban_after_rollback, max_frames, all_heads } =
+            settings;
+        let log = match log_dir {
+            Some(dir) => {
+                let (heads, sidecar, log_heads) = match record_heads {
+                    RecordHeads::Selected => (detector.heads.clone(), None, LogRecordHeads::Selected),
+                    RecordHeads::All => (all_heads.clone(), Some(all_heads.as_slice()), LogRecordHeads::All),
+                };
+                let header = EpisodeHeader {
+                    episode_id: id.clone(),
+                    source_episode_id: None,
+                    instruction: instruction.clone(),
+                    detector: Some(detector.clone()),
+                    heads,
+                    record_heads: log_heads,
+                    sidecar: None,
+                    model: Some(model_name.to_string()),
+                };
+                let log = EpisodeLog::create(dir, header, sidecar)
+                    .map_err(|e| ApiError::internal(format!("cannot create the episode log: {e}")))?;
+                Some(log)
+            }
+            None => None,
+        };
+        let detector = Detector::new(detector)
+            .map_err(|e| ApiError::new(ErrorCode::InvalidDetector, format!("`detector`: {e}")))?;
+        Ok(Episode {
+            id,
+            instruction: instruction.into(),
+            detector,
+            record_heads,
+            ban_after_rollback,
+            max_frames,
+            all_heads,
+            frames: Vec::new(),
+            next_step: 0,
+            pending_ban: None,
+            last_anomaly: None,
+            finished: false,
+            trace: VecDeque::new(),
+            steps_run: 0,
+            frames_posted: 0,
+            anomalies_fired: 0,
+            rollbacks: 0,
+            log,
+            last_used: Instant::now(),
+        })
+    }
+
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+
+    pub fn instruction(&self) -> Arc<str> {
+        Arc::clone(&self.instruction)
+    }
+
+    /// When a request last touched this episode.
+    pub fn last_used(&self) -> Instant {
+        self.last_used
+    }
+
+    pub fn touch(&mut self) {
+        self.last_used = Instant::now();
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.finished
+    }
+
+    /// Frames in the history.
+    pub fn frames(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// Whether one more frame may be posted: 409 once finished, 422 at the frame limit.
+    pub fn check_can_post(&self) -> Result<(), ApiError> {
+        if self.finished {
+            return Err(self.finished_error());
+        }
+        if self.frames.len() >= self.max_frames {
+            return Err(ApiError::new(
+                ErrorCode::FrameLimitExceeded,
+                format!(
+                    "episode {:?} holds {} frames, its limit (`--max-frames`); finish it, roll back, or start a new one",
+                    self.id,
+                    self.frames.len()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    fn finished_error(&self) -> ApiError {
+        ApiError::new(ErrorCode::EpisodeFinished, format!("episode {:?} is finished", self.id))
+    }
+
+    /// The cached features of the history, oldest first.
+    pub fn history(&self) -> Vec<FrameFeatures> {
+        self.frames.iter().map(CachedFrame::features).collect()
+    }
+
+    /// The options of this episode's next inference step: its taps, the decoding asked for, and the
+    /// answer banned after a rollback (if any; it stays pending until a step succeeds).
+    pub fn step_options(&self, decoding: Decoding) -> StepOptions {
+        let taps = match self.record_heads {
+            RecordHeads::Selected => self.detector.config().heads.clone(),
+            RecordHeads::All => self.all_heads.clone(),
+        };
+        StepOptions {
+            taps,
+            decoding: match decoding {
+                Decoding::Constrained => ModelDecoding::Constrained,
+                Decoding::Free => ModelDecoding::Free,
+            },
+            banned_answers: self.pending_ban.iter().cloned().collect(),
+            ..StepOptions::default()
+        }
+    }
+
+    /// Appends a frame without inference (`infer: false`).
+    pub fn append_frame(&mut self, frame: CachedFrame, pose: Pose) -> api::StepResponse {
+        self.frames.push(frame);
+        self.frames_posted += 1;
+        self.push_trace(TraceEvent::Frame { step: self.next_step as u64, frames: self.frames.len(), pose });
+        api::StepResponse {
+            step: self.next_step as u64,
+            frames: self.frames.len(),
+            action: None,
+            anomaly: None,
+            checkpoint: self.checkpoint(),
+            banned_answer: None,
+            timing_ms: api::TimingMs::default(),
+            attention: None,
+        }
+    }
+
+    /// Applies one inference step's output: detector update, history, counters, trace, log.
+    /// `timing_ms.detect` is filled in; the handler fills the other timings.
+    pub fn apply_step(
+        &mut self,
+        frame: CachedFrame,
+        pose: Pose,
+        out: &StepOutput,
+        return_attention: bool,
+    ) -> Result<AppliedStep, ApiError> {
+        let step = self.next_step;
+        let action = wire_action(out);
+        let answer = out.action.as_ref().ok().map(|a| a.sentence()).filter(|s| ANSWERS.contains(&s.as_str()));
+        let tapped = tapped_matrices(out)?;
+        let detector_matrices = self.detector_matrices(&out.attention.heads, &tapped)?;
+        let detect_started = Instant::now();
+        let attachment = Attachment { frames: self.frames.len() + 1, answer };
+        let decision = self
+            .detector
+            .update(step, heads_pose(&pose), &detector_matrices, attachment)
+            .map_err(|e| ApiError::internal(format!("detector: {e}")))?;
+        let detect_ms = detect_started.elapsed().as_secs_f64() * 1e3;
+
+        let banned_answer = self.pending_ban.take();
+        self.frames.push(frame);
+        self.frames_posted += 1;
+        self.next_step += 1;
+        self.steps_run += 1;
+        if decision.fired {
+            self.anomalies_fired += 1;
+        }
+        let anomaly = wire_anomaly(&decision);
+        self.last_anomaly = Some(anomaly.clone());
+        self.push_trace(TraceEvent::Step {
+            step: step as u64,
+            frames: self.frames.len(),
+            pose,
+            action: action.clone(),
+            anomaly: anomaly.clone(),
+        });
+
+        let log_error = self.log_step(step, &pose, out, &action, decision, &tapped).err();
+        let attention = return_attention.then(|| wire_attention(&self.detector.config().heads, &detector_matrices));
+        Ok(AppliedStep {
+            response: api::StepResponse {
+                step: step as u64,
+                frames: self.frames.len(),
+                action: Some(action),
+                anomaly: Some(anomaly),
+                checkpoint: self.checkpoint(),
+                banned_answer,
+                timing_ms: api::TimingMs { detect: detect_ms, ..Default::default() },
+                attention,
+            },
+            fired: decision.fired,
+            log_error,
+        })
+    }
+
+    /// The detector's matrices, in its head order, picked out of the tapped ones.
+    fn detector_matrices(
+        &self,
+        tapped_heads: &[(usize, usize)],
+        tapped: &[FrameInstructionMatrix],
+    ) -> Result<Vec<FrameInstructionMatrix>, ApiError> {
+        self.detector
+            .config()
+            .heads
+            .iter()
+            .map(|head| {
+                tapped_heads.iter().position(|h| h == head).map(|i| tapped[i].clone()).ok_or_else(|| {
+                    ApiError::internal(format!("the model returned no attention for head [{}, {}]", head.0, head.1))
+                })
+            })
+            .collect()
+    }
+
+    fn log_step(
+        &mut self,
+        step: usize,
+        pose: &Pose,
+        out: &StepOutput,
+        action: &Action,
+        decision: Decision,
+        tapped: &[FrameInstructionMatrix],
+    ) -> Result<(), String> {
+        let Some(log) = &mut self.log else { return Ok(()) };
+        let record = StepRecord {
+            episode_id: self.id.clone(),
+            step,
+            action: action_name(action.kind),
+            action_prob: Some(f64::from(out.action_prob)),
+            pose: heads_pose(pose),
+            raw_text: Some(out.text.clone()),
+            anomaly: Some(decision),
+            matrices: Default::default(),
+            metrics_per_head: Default::default(),
+        };
+        log.step(record, &out.attention.heads, tapped).map_err(|e| e.to_string())
+    }
+
+    /// The safe checkpoint in wire form.
+    pub fn checkpoint(&self) -> Option<Checkpoint> {
+        self.detector.checkpoint().map(|cp| Checkpoint {
+            step: cp.step as u64,
+            pose: Pose { x: cp.pose.x, y: cp.pose.y, z: cp.pose.z, yaw: cp.pose.yaw },
+            frames: cp.attachment.frames,
+        })
+    }
+
+    /// Returns history, detector buffer and step counter to the safe checkpoint; unless the episode
+    /// opted out, the checkpoint step's answer is banned for the next inference step. The second
+    /// value is a log-write failure, if any.
+    pub fn rollback(&mut self) -> Result<(RollbackResponse, Option<String>), ApiError> {
+        if self.finished {
+            return Err(self.finished_error());
+        }
+        if self.record_heads == RecordHeads::All {
+            return Err(ApiError::new(
+                ErrorCode::RollbackNotSupported,
+                format!(
+                    "episode {:?} records every head into an append-only sidecar; rollback would leave it inconsistent",
+                    self.id
+                ),
+            ));
+        }
+        let checkpoint = self.detector.checkpoint().cloned().ok_or_else(|| {
+            ApiError::new(
+                ErrorCode::NoCheckpoint,
+                format!("episode {:?} has no safe checkpoint yet (no inference step has run)", self.id),
+            )
+        })?;
+        self.detector.restore(&checkpoint).map_err(|e| ApiError::internal(format!("detector restore: {e}")))?;
+        self.frames.truncate(checkpoint.attachment.frames);
+        self.next_step = checkpoint.step + 1;
+        self.pending_ban = if self.ban_after_rollback { checkpoint.attachment.answer.clone() } else { None };
+        self.last_anomaly = None;
+        self.rollbacks += 1;
+        let wire = self.checkpoint().ok_or_else(|| ApiError::internal("checkpoint vanished on restore"))?;
+        self.push_trace(TraceEvent::Rollback { checkpoint: wire.clone() });
+        let log_error = match &mut self.log {
+            Some(log) => log.rollback(checkpoint.step).err().map(|e| e.to_string()),
+            None => None,
+        };
+        let response = RollbackResponse {
+            checkpoint: wire,
+            next_step: self.next_step as u64,
+            frames: self.frames.len(),
+            banned_answer: self.pending_ban.clone(),
+        };
+        Ok((response, log_error))
+    }
+
+    /// Closes the episode: frees its frames, writes the summary and closes the log.
+    pub fn finish(&mut self, req: &FinishRequest) -> Result<(FinishResponse, Option<String>), ApiError> {
+        if self.finished {
+            return Err(self.finished_error());
+        }
+        if !(0.0..=1.0).contains(&req.spl) {
+            return Err(ApiError::invalid_field("spl", format!("must be in [0, 1], got {}", req.spl)));
+        }
+        self.finished = true;
+        self.frames.clear();
+        self.pending_ban = None;
+        self.push_trace(TraceEvent::Finish { success: req.success, spl: req.spl });
+        let (log_path, log_error) = match self.log.take() {
+            Some(log) => match log.finish(logs::summary(&self.id, req.success, req.spl, &req.extra)) {
+                Ok(path) => (Some(path.display().to_string()), None),
+                Err(e) => (None, Some(e.to_string())),
+            },
+            None => (None, None),
+        };
+        let response = FinishResponse {
+            episode_id: self.id.clone(),
+            steps: self.steps_run,
+            frames_posted: self.frames_posted,
+            anomalies_fired: self.anomalies_fired,
+            rollbacks: self.rollbacks,
+            log_path,
+        };
+        Ok((response, log_error))
+    }
+
+    /// Frees the frames and closes the log without a summary (delete, eviction, shutdown).
+    pub fn close(&mut self) -> Option<String> {
+        self.frames.clear();
+        self.log.take().and_then(|log| log.close().err().map(|e| e.to_string()))
+    }
+
+    /// The state and trace, for `GET /v1/episodes/{id}`.
+    pub fn view(&self) -> EpisodeResponse {
+        EpisodeResponse {
+            episode_id: self.id.clone(),
+            instruction: self.instruction.to_string(),
+            status: if self.finished { EpisodeStatus::Finished } else { EpisodeStatus::Active },
+            next_step: self.next_step as u64,
+            frames: self.frames.len(),
+            cache_bytes: self.frames.iter().map(CachedFrame::bytes).sum(),
+            detector: detector_spec(self.detector.config()),
+            checkpoint: self.checkpoint(),
+            anomaly: self.last_anomaly.clone(),
+            trace: self.trace.iter().cloned().collect(),
+        }
+    }
+
+    /// The settings echo of the create answer.
+    pub fn created(&self) -> api::CreateEpisodeResponse {
+        api::CreateEpisodeResponse {
+            episode_id: self.id.clone(),
+            instruction: self.instruction.to_string(),
+            detector: detector_spec(self.detector.config()),
+            record_heads: self.record_heads,
+            ban_after_rollback: self.ban_after_rollback,
+            max_frames: self.max_frames,
+        }
+    }
+
+    fn push_trace(&mut self, event: TraceEvent) {
+        if self.trace.len() == TRACE_CAP {
+            self.trace.pop_front();
+        }
+        self.trace.push_back(event);
+    }
+}
+
+/// The tapped matrices, one per requested head, as the detector's matrix type.
+fn tapped_matrices(out: &StepOutput) -> Result<Vec<FrameInstructionMatrix>, ApiError> {
+    let att = &out.attention;
+    let per = att.frames * att.tokens;
+    if att.values.len() != per * att.heads.len() {
+        return Err(ApiError::internal(format!(
+            "the model returned {} attention values for {} heads x {} frames x {} tokens",
+            att.values.len(),
+            att.heads.len(),
+            att.frames,
+            att.tokens
+        )));
+    }
+    att.values
+        .chunks_exact(per.max(1))
+        .take(att.heads.len())
+        .map(|values| FrameInstructionMatrix::new(att.frames, att.tokens, values.to_vec()))
+        .collect::<Result<_, _>>()
+        .map_err(|e| ApiError::internal(format!("tapped attention: {e}")))
+}
+
+fn wire_action(out: &StepOutput) -> Action {
+    match &out.action {
+        Ok(a) => Action {
+            kind: match a.kind {
+                navheads_model::ActionKind::Forward => ActionKind::Forward,
+                navheads_model::ActionKind::TurnLeft => ActionKind::TurnLeft,
+                navheads_model::ActionKind::TurnRight => ActionKind::TurnRight,
+                navheads_model::ActionKind::Stop => ActionKind::Stop,
+            },
+            distance_m: a.distance_m.map(f64::from),
+            angle_deg: a.angle_deg.map(f64::from),
+            raw_text: out.text.clone(),
+            fallback: false,
+        },
+        Err(_) => Action {
+            kind: ActionKind::Forward,
+            distance_m: Some(FALLBACK_FORWARD_M),
+            angle_deg: None,
+            raw_text: out.text.clone(),
+            fallback: true,
+        },
+    }
+}
+
+fn wire_anomaly(d: &Decision) -> Anomaly {
+    Anomaly {
+        state: match d.state {
+            State::Normal => AnomalyState::Normal,
+            State::Anomaly => AnomalyState::Anomaly,
+        },
+        fired: d.fired,
+        r_t: d.r_t,
+        e_t: d.e_t,
+        consecutive: d.consecutive,
+    }
+}
+
+fn wire_attention(heads: &[HeadId], matrices: &[FrameInstructionMatrix]) -> Attention {
+    let (frames, tokens) = matrices.first().map_or((0, 0), |m| (m.frames, m.tokens));
+    Attention {
+        heads: heads.iter().map(|(l, h)| [*l, *h]).collect(),
+        frames,
+        tokens,
+        values: matrices.iter().map(|m| m.rows().map(<[f32]>::to_vec).collect()).collect(),
+    }
+}
+
+fn action_name(kind: ActionKind) -> ActionName {
+    match kind {
+        ActionKind::Forward => ActionName::Forward,
+        ActionKind::TurnLeft => ActionName::TurnLeft,
+        ActionKind::TurnRight => ActionName::TurnRight,
+        ActionKind::Stop => ActionName::Stop,
+    }
+}
+
+fn heads_pose(p: &Pose) -> navheads_heads::Pose {
+    navheads_heads::Pose { x: p.x, y: p.y, z: p.z, yaw: p.yaw }
+}

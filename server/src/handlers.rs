@@ -1,0 +1,340 @@
+//! The HTTP handlers, the router, and the OpenAPI document generated from the handlers' own
+//! annotations (utoipa-axum registers route and documentation together, so they cannot drift).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::Json;
+use axum::extract::{MatchedPath, Request, State};
+use axum::http::{StatusCode, header};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::Router;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use crate::api::{
+    CreateEpisodeRequest, CreateEpisodeResponse, EpisodeResponse, ErrorBody, ErrorCode, FinishRequest, FinishResponse,
+    HealthResponse, ModelResponse, ReadyResponse, RollbackResponse, StepRequest, StepResponse, TimingMs,
+    routes as paths,
+};
+use crate::episode::{Episode, EpisodeSettings};
+use crate::error::ApiError;
+use crate::extract::{ApiJson, EpisodeId};
+use crate::metrics::Stage;
+use crate::server::AppState;
+use crate::validate::{check_instruction, check_pose, decode_step_image, detector_config, detector_spec};
+use crate::worker::Job;
+
+type AppResult<T> = Result<T, ApiError>;
+type St = State<Arc<AppState>>;
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "navheads HTTP action API",
+        version = "1",
+        description = "NaVILA actions with attention-head anomaly detection, safe checkpoints and rollback. \
+                       Errors are always {\"error\": {\"code\", \"message\"}}."
+    ),
+    components(schemas(ErrorBody, ErrorCode)),
+    modifiers(&BearerAuth),
+    tags((name = "service", description = "health, readiness, metrics, this document"),
+         (name = "episodes", description = "the action API a robot drives"))
+)]
+struct ApiDoc;
+
+struct BearerAuth;
+
+impl Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+/// The whole app: routes, auth on `/v1/*`, body limit, metrics, JSON 404/405. Also returns the
+/// OpenAPI document of exactly these routes.
+pub fn router(state: Arc<AppState>) -> (Router, utoipa::openapi::OpenApi) {
+    let v1 = OpenApiRouter::new()
+        .routes(routes!(get_model))
+        .routes(routes!(create_episode))
+        .routes(routes!(get_episode, delete_episode))
+        .routes(routes!(post_step))
+        .routes(routes!(rollback))
+        .routes(routes!(finish))
+        .route_layer(middleware::from_fn_with_state(Arc::clone(&state), require_api_key));
+    let (router, openapi) = OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .routes(routes!(healthz))
+        .routes(routes!(readyz))
+        .routes(routes!(metrics))
+        .routes(routes!(openapi_json))
+        .merge(v1)
+        .split_for_parts();
+    let router = router
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(axum::extract::DefaultBodyLimit::max(state.config.body_limit))
+        .layer(middleware::from_fn_with_state(Arc::clone(&state), track_request))
+        .with_state(state);
+    (router, openapi)
+}
+
+async fn not_found(req: Request) -> ApiError {
+    ApiError::new(ErrorCode::NotFound, format!("no route {} {}", req.method(), req.uri().path()))
+}
+
+async fn method_not_allowed(req: Request) -> ApiError {
+    ApiError::new(ErrorCode::MethodNotAllowed, format!("{} is not allowed on {}", req.method(), req.uri().path()))
+}
+
+async fn require_api_key(State(state): St, req: Request, next: Next) -> Response {
+    if let Some(key) = &state.api_key {
+        let presented = req.headers().get(header::AUTHORIZATION).map(|v| v.as_bytes());
+        if !key.accepts(presented) {
+            return ApiError::new(ErrorCode::Unauthorized, "`/v1/*` needs `Authorization: Bearer <key>` with the server's key")
+                .into_response();
+        }
+    }
+    next.run(req).await
+}
+
+async fn track_request(State(state): St, req: Request, next: Next) -> Response {
+    let route = req.extensions().get::<MatchedPath>().map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
+    let method = req.method().to_string();
+    let started = Instant::now();
+    let response = next.run(req).await;
+    state.metrics.observe_request(&method, &route, response.status().as_u16(), started.elapsed().as_secs_f64());
+    response
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(get, path = paths::HEALTHZ, tag = "service", responses((status = 200, body = HealthResponse)))]
+async fn healthz() -> Json<HealthResponse> {
+    Json(HealthResponse { status: "ok".into() })
+}
+
+/// Readiness: 200 only once the model has completed a real forward pass (and not while draining).
+#[utoipa::path(get, path = paths::READYZ, tag = "service", responses(
+    (status = 200, body = ReadyResponse),
+    (status = 503, body = ErrorBody, description = "`not_ready` or `shutting_down`"),
+))]
+async fn readyz(State(state): St) -> AppResult<Json<ReadyResponse>> {
+    state.accepting()?;
+    state.ready()?;
+    Ok(Json(ReadyResponse { status: "ready".into() }))
+}
+
+/// Prometheus metrics (OpenMetrics text).
+#[utoipa::path(get, path = paths::METRICS, tag = "service", responses((status = 200, content_type = "application/openmetrics-text", body = String)))]
+async fn metrics(State(state): St) -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], state.metrics.render())
+}
+
+/// This document.
+#[utoipa::path(get, path = paths::OPENAPI, tag = "service", responses((status = 200, content_type = "application/json", body = Object)))]
+async fn openapi_json(State(state): St) -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "application/json")], state.openapi_json())
+}
+
+/// The served model and the server's detector.
+#[utoipa::path(get, path = paths::MODEL, tag = "episodes", security(("bearer" = [])), responses(
+    (status = 200, body = ModelResponse),
+    (status = 401, body = ErrorBody), (status = 503, body = ErrorBody),
+))]
+async fn get_model(State(state): St) -> AppResult<Json<ModelResponse>> {
+    let ready = state.ready()?;
+    let m = &ready.model;
+    Ok(Json(ModelResponse {
+        name: m.name.clone(),
+        source: m.source.clone(),
+        embedded_tiny: m.embedded_tiny,
+        dtype: m.dtype.clone(),
+        device: m.device.clone(),
+        config: m.summary.clone(),
+        detector: detector_spec(&ready.detector),
+        frame_bytes: m.frame_bytes,
+        max_frames: state.config.max_frames,
+    }))
+}
+
+/// Starts an episode.
+#[utoipa::path(post, path = paths::EPISODES, tag = "episodes", security(("bearer" = [])), request_body = CreateEpisodeRequest, responses(
+    (status = 201, body = CreateEpisodeResponse),
+    (status = 400, body = ErrorBody, description = "`malformed_json`"),
+    (status = 401, body = ErrorBody),
+    (status = 413, body = ErrorBody),
+    (status = 422, body = ErrorBody, description = "`invalid_body`, `invalid_field`, `invalid_detector`"),
+    (status = 429, body = ErrorBody, description = "`episode_limit_exceeded`"),
+    (status = 503, body = ErrorBody),
+))]
+async fn create_episode(
+    State(state): St,
+    ApiJson(req): ApiJson<CreateEpisodeRequest>,
+) -> AppResult<(StatusCode, [(header::HeaderName, String); 1], Json<CreateEpisodeResponse>)> {
+    state.accepting()?;
+    let ready = state.ready()?;
+    check_instruction(&req.instruction, state.config.max_instruction_bytes)?;
+    let detector = match &req.detector {
+        Some(spec) => detector_config(spec, ready.model.layers, ready.model.heads)?,
+        None => ready.detector.clone(),
+    };
+    let settings = EpisodeSettings {
+        instruction: req.instruction,
+        detector,
+        record_heads: req.record_heads.unwrap_or_default(),
+        ban_after_rollback: req.ban_after_rollback.unwrap_or(true),
+        max_frames: state.config.max_frames,
+        all_heads: (0..ready.model.layers).flat_map(|l| (0..ready.model.heads).map(move |h| (l, h))).collect(),
+    };
+    let log_dir = state.config.log_dir.clone();
+    let model_name = ready.model.name.clone();
+    let slot = state.episodes.create(|id| Episode::new(id, settings, log_dir.as_deref(), &model_name))?;
+    let created = slot.lock().await.created();
+    let location = paths::episode_path(paths::EPISODE, &created.episode_id);
+    tracing::info!(episode = %created.episode_id, "episode created");
+    Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(created)))
+}
+
+/// The episode's state and trace.
+#[utoipa::path(get, path = paths::EPISODE, tag = "episodes", security(("bearer" = [])),
+    params(("id" = String, Path, description = "episode id")), responses(
+    (status = 200, body = EpisodeResponse),
+    (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+))]
+async fn get_episode(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<Json<EpisodeResponse>> {
+    let slot = state.episodes.get(&id)?;
+    let deadline = Instant::now() + state.config.deadline;
+    let mut episode = tokio::time::timeout_at(deadline.into(), slot.lock()).await.map_err(|_| {
+        ApiError::new(ErrorCode::DeadlineExceeded, format!("episode {id:?} stayed busy past the request deadline"))
+    })?;
+    episode.touch();
+    Ok(Json(episode.view()))
+}
+
+/// Deletes the episode and frees its frames (its log is closed, not removed).
+#[utoipa::path(delete, path = paths::EPISODE, tag = "episodes", security(("bearer" = [])),
+    params(("id" = String, Path, description = "episode id")), responses(
+    (status = 204, description = "deleted"),
+    (status = 401, body = ErrorBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody),
+))]
+async fn delete_episode(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<StatusCode> {
+    if let Some(e) = state.episodes.delete(&id)? {
+        state.log_failed(&id, &e);
+    }
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// One step: the robot's current frame and pose in, the action, anomaly block and checkpoint out.
+#[utoipa::path(post, path = paths::STEPS, tag = "episodes", security(("bearer" = [])),
+    params(("id" = String, Path, description = "episode id")), request_body = StepRequest, responses(
+    (status = 200, body = StepResponse),
+    (status = 400, body = ErrorBody, description = "`malformed_json`, `bad_base64`"),
+    (status = 401, body = ErrorBody),
+    (status = 404, body = ErrorBody),
+    (status = 409, body = ErrorBody, description = "`episode_busy`, `episode_finished`"),
+    (status = 413, body = ErrorBody, description = "`payload_too_large`, `image_too_large`"),
+    (status = 422, body = ErrorBody, description = "`invalid_body`, `invalid_field`, `invalid_image`, `frame_limit_exceeded`"),
+    (status = 429, body = ErrorBody, description = "`queue_full`, `cache_full`"),
+    (status = 503, body = ErrorBody, description = "`not_ready`, `deadline_exceeded`, `shutting_down`"),
+))]
+async fn post_step(State(state): St, EpisodeId(id): EpisodeId, ApiJson(req): ApiJson<StepRequest>) -> AppResult<Json<StepResponse>> {
+    let started = Instant::now();
+    let deadline = started + state.config.deadline;
+    state.accepting()?;
+    let ready = state.ready()?;
+    check_pose(&req.pose)?;
+    let mut episode = state.episodes.lock(&id)?;
+    episode.check_can_post()?;
+
+    let limits = state.config.image_limits;
+    let image_b64 = req.image;
+    let decode_started = Instant::now();
+    let image = tokio::task::spawn_blocking(move || decode_step_image(&image_b64, &limits))
+        .await
+        .map_err(|e| ApiError::internal(format!("image decoding task failed: {e}")))??;
+    let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
+    state.metrics.observe_stage(Stage::Decode, decode_ms / 1e3);
+
+    let reservation = state.cache.reserve(ready.model.frame_bytes)?;
+    let options = episode.step_options(req.decoding);
+    let job = if req.infer {
+        Job::Step { instruction: episode.instruction(), history: episode.history(), image, options }
+    } else {
+        Job::Encode { image }
+    };
+    let output = state.worker.run(job, deadline).await?;
+    let frame = reservation.hold(output.frame);
+
+    let mut response = match &output.step {
+        Some(step) => {
+            let applied = episode.apply_step(frame, req.pose, step, req.return_attention)?;
+            state.metrics.inference_steps.inc();
+            if applied.fired {
+                state.metrics.anomalies_fired.inc();
+                tracing::warn!(episode = %id, step = applied.response.step, "anomaly detector fired");
+            }
+            if let Some(e) = &applied.log_error {
+                state.log_failed(&id, e);
+            }
+            let mut response = applied.response;
+            response.timing_ms.llm = step.timing.prefill_ms + step.timing.decode_ms;
+            response
+        }
+        None => episode.append_frame(frame, req.pose),
+    };
+    response.timing_ms = TimingMs {
+        vision: decode_ms + output.vision_ms,
+        queue: output.queue_ms,
+        total: started.elapsed().as_secs_f64() * 1e3,
+        ..response.timing_ms
+    };
+    let t = &response.timing_ms;
+    for (stage, ms) in [(Stage::Queue, t.queue), (Stage::Vision, output.vision_ms), (Stage::Llm, t.llm), (Stage::Detect, t.detect)] {
+        state.metrics.observe_stage(stage, ms / 1e3);
+    }
+    state.metrics.observe_stage(Stage::Step, t.total / 1e3);
+    Ok(Json(response))
+}
+
+/// Restores frame history, detector buffer and step counter to the safe checkpoint.
+#[utoipa::path(post, path = paths::ROLLBACK, tag = "episodes", security(("bearer" = [])),
+    params(("id" = String, Path, description = "episode id")), responses(
+    (status = 200, body = RollbackResponse),
+    (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+    (status = 409, body = ErrorBody, description = "`episode_busy`, `episode_finished`, `no_checkpoint`, `rollback_not_supported`"),
+))]
+async fn rollback(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<Json<RollbackResponse>> {
+    state.accepting()?;
+    let mut episode = state.episodes.lock(&id)?;
+    let (response, log_error) = episode.rollback()?;
+    state.metrics.rollbacks.inc();
+    if let Some(e) = log_error {
+        state.log_failed(&id, &e);
+    }
+    tracing::info!(episode = %id, to_step = response.checkpoint.step, "rolled back");
+    Ok(Json(response))
+}
+
+/// Closes the episode and writes its summary to the log.
+#[utoipa::path(post, path = paths::FINISH, tag = "episodes", security(("bearer" = [])),
+    params(("id" = String, Path, description = "episode id")), request_body = FinishRequest, responses(
+    (status = 200, body = FinishResponse),
+    (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+    (status = 409, body = ErrorBody, description = "`episode_busy`, `episode_finished`"),
+    (status = 422, body = ErrorBody),
+))]
+async fn finish(State(state): St, EpisodeId(id): EpisodeId, ApiJson(req): ApiJson<FinishRequest>) -> AppResult<Json<FinishResponse>> {
+    let mut episode = state.episodes.lock(&id)?;
+    let (response, log_error) = episode.finish(&req)?;
+    if let Some(e) = log_error {
+        state.log_failed(&id, &e);
+    }
+    tracing::info!(episode = %id, success = req.success, spl = req.spl, "episode finished");
+    Ok(Json(response))
+}

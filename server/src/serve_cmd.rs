@@ -1,0 +1,180 @@
+//! `navheads serve`: the HTTP action API (see `navheads_server` and `shared/DESIGN.md`).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use navheads_heads::{DetectorConfig, Direction};
+use navheads_model::ImageLimits;
+use navheads_server::{ModelChoice, ServeConfig};
+
+use crate::heads_arg::parse_heads;
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum DirectionArg {
+    Above,
+    Below,
+}
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Checkpoint directory or hub id (e.g. a8cheng/navila-llama3-8b-8f). Without it the server runs
+    /// an embedded tiny model built at start-up, whose actions are meaningless.
+    #[arg(long)]
+    model: Option<String>,
+    /// Address to listen on (loopback by default; expose deliberately).
+    #[arg(long, default_value_t = ServeConfig::default().bind)]
+    bind: SocketAddr,
+    /// Detector config file: the wire form {"heads", "window", "patience", "threshold", "direction"?}
+    /// or the best_config.json of `navheads study sweep`.
+    #[arg(long, conflicts_with_all = ["heads", "window", "patience", "threshold", "direction"])]
+    detector: Option<PathBuf>,
+    /// Navigation heads as LAYER:HEAD,… (default: the paper's 21:12,16:1,14:1).
+    #[arg(long)]
+    heads: Option<String>,
+    /// W: past steps in R_t's rolling mean (default 10).
+    #[arg(long)]
+    window: Option<usize>,
+    /// P: consecutive suspicious steps before the alarm (default 9).
+    #[arg(long)]
+    patience: Option<usize>,
+    /// τ: threshold on R_t (default 0.95).
+    #[arg(long)]
+    threshold: Option<f64>,
+    /// Which side of τ is suspicious (default above).
+    #[arg(long, value_enum)]
+    direction: Option<DirectionArg>,
+    /// Write episode logs (JSONL, safetensors sidecars) into this folder.
+    #[arg(long)]
+    log_dir: Option<PathBuf>,
+    /// Require `Authorization: Bearer KEY` on /v1/*.
+    #[arg(long, env = "NAVHEADS_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Inference jobs that may wait behind the running one; more get 429.
+    #[arg(long, default_value_t = ServeConfig::default().queue)]
+    queue: usize,
+    /// Live episodes held; more get 429.
+    #[arg(long, default_value_t = ServeConfig::default().max_episodes)]
+    max_episodes: usize,
+    /// Frames one episode may hold; more get 422.
+    #[arg(long, default_value_t = ServeConfig::default().max_frames)]
+    max_frames: usize,
+    /// Memory budget of all cached frame features, MiB; a full cache answers 429.
+    #[arg(long, default_value_t = ServeConfig::default().cache_mib)]
+    cache_mib: usize,
+    /// Evict an episode idle this long, seconds.
+    #[arg(long, default_value_t = ServeConfig::default().episode_ttl.as_secs())]
+    episode_ttl_s: u64,
+    /// Longest a request waits for the inference worker, milliseconds (then 503).
+    #[arg(long, default_value_t = ServeConfig::default().deadline.as_millis() as u64)]
+    deadline_ms: u64,
+    /// Largest request body, MiB (then 413).
+    #[arg(long, default_value_t = ServeConfig::default().body_limit >> 20)]
+    body_limit_mib: usize,
+    /// Largest image width and height, pixels, checked from the header before decoding (then 413).
+    #[arg(long, default_value_t = ImageLimits::default().max_width)]
+    max_image_side: u32,
+}
+
+impl ServeArgs {
+    fn detector(&self) -> anyhow::Result<Option<DetectorConfig>> {
+        if let Some(path) = &self.detector {
+            let cfg = DetectorConfig::from_json_file(path)
+                .with_context(|| format!("reading --detector {}", path.display()))?;
+            return Ok(Some(cfg));
+        }
+        if self.heads.is_none()
+            && self.window.is_none()
+            && self.patience.is_none()
+            && self.threshold.is_none()
+            && self.direction.is_none()
+        {
+            return Ok(None);
+        }
+        let paper = DetectorConfig::default();
+        let heads = match &self.heads {
+            Some(text) => parse_heads(text).map_err(|e| anyhow::anyhow!("--heads: {e}"))?,
+            None => paper.heads.clone(),
+        };
+        let cfg = DetectorConfig {
+            heads,
+            window: self.window.unwrap_or(paper.window),
+            patience: self.patience.unwrap_or(paper.patience),
+            threshold: self.threshold.unwrap_or(paper.threshold),
+            direction: match self.direction {
+                Some(DirectionArg::Below) => Direction::Below,
+                Some(DirectionArg::Above) | None => Direction::Above,
+            },
+        };
+        cfg.validate().context("detector flags")?;
+        Ok(Some(cfg))
+    }
+
+    fn config(&self) -> anyhow::Result<ServeConfig> {
+        let cfg = ServeConfig {
+            bind: self.bind,
+            model: self.model.clone().map_or(ModelChoice::EmbeddedTiny, ModelChoice::Load),
+            detector: self.detector()?,
+            log_dir: self.log_dir.clone(),
+            api_key: self.api_key.clone(),
+            queue: self.queue,
+            max_episodes: self.max_episodes,
+            max_frames: self.max_frames,
+            cache_mib: self.cache_mib,
+            episode_ttl: Duration::from_secs(self.episode_ttl_s),
+            deadline: Duration::from_millis(self.deadline_ms),
+            body_limit: self.body_limit_mib.saturating_mul(1 << 20),
+            image_limits: ImageLimits { max_width: self.max_image_side, max_height: self.max_image_side },
+            ..ServeConfig::default()
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let config = args.config()?;
+    if !config.bind.ip().is_loopback() && config.api_key.is_none() {
+        tracing::warn!("listening on {} without --api-key: anyone who can reach it can drive the robot", config.bind);
+    }
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("building the runtime")?;
+    runtime.block_on(async move {
+        let listener =
+            tokio::net::TcpListener::bind(config.bind).await.with_context(|| format!("binding {}", config.bind))?;
+        navheads_server::serve(config, listener, shutdown_signal()).await?;
+        Ok(())
+    })
+}
+
+/// SIGTERM or Ctrl-C.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!("cannot listen for Ctrl-C: {e}");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut term) => {
+                term.recv().await;
+            }
+            Err(e) => {
+                tracing::error!("cannot listen for SIGTERM: {e}");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {}
+        () = terminate => {}
+    }
+}

@@ -1,0 +1,153 @@
+//! The live episodes: ids, the episode limit, per-episode locking and idle eviction.
+//!
+//! Each episode sits behind its own async mutex. A step, rollback, finish or delete takes it with
+//! `try_lock`: a second concurrent request on the same episode is answered 409 `episode_busy`
+//! instead of racing or queueing behind the first. Reads (`GET`) wait for it.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::gauge::Gauge;
+use tokio::sync::{Mutex as AsyncMutex, OwnedMutexGuard};
+
+use crate::api::ErrorCode;
+use crate::episode::Episode;
+use crate::error::ApiError;
+
+type Slot = Arc<AsyncMutex<Episode>>;
+
+/// All episodes of the server.
+#[derive(Debug)]
+pub struct EpisodeStore {
+    episodes: Mutex<HashMap<String, Slot>>,
+    max: usize,
+    ttl: Duration,
+    /// Ids are `ep-<start time, hex seconds>-<counter>`: unique across restarts of one log folder,
+    /// sortable, and safe as file names.
+    prefix: String,
+    counter: AtomicU64,
+    active: Gauge,
+    evicted: Counter,
+}
+
+impl EpisodeStore {
+    pub fn new(max: usize, ttl: Duration, active: Gauge, evicted: Counter) -> Self {
+        let started = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
+        EpisodeStore {
+            episodes: Mutex::new(HashMap::new()),
+            max,
+            ttl,
+            prefix: format!("ep-{started:x}"),
+            counter: AtomicU64::new(0),
+            active,
+            evicted,
+        }
+    }
+
+    fn map(&self) -> std::sync::MutexGuard<'_, HashMap<String, Slot>> {
+        // A panic while holding this lock leaves only a map of Arcs behind: still consistent.
+        self.episodes.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// Creates an episode with a fresh id. When the store is full, idle episodes are evicted and
+    /// then the oldest finished one is dropped; if that frees nothing, 429 `episode_limit_exceeded`.
+    pub fn create(&self, build: impl FnOnce(String) -> Result<Episode, ApiError>) -> Result<Slot, ApiError> {
+        let mut map = self.map();
+        if map.len() >= self.max {
+            self.evict_locked(&mut map, Instant::now());
+        }
+        if map.len() >= self.max {
+            let oldest_finished = map
+                .iter()
+                .filter_map(|(id, slot)| slot.try_lock().ok().filter(|ep| ep.is_finished()).map(|ep| (ep.last_used(), id.clone())))
+                .min();
+            if let Some((_, id)) = oldest_finished {
+                map.remove(&id);
+            }
+        }
+        if map.len() >= self.max {
+            return Err(ApiError::new(
+                ErrorCode::EpisodeLimitExceeded,
+                format!("the server holds its limit of {} live episodes (`--max-episodes`); finish or delete one", self.max),
+            ));
+        }
+        let id = format!("{}-{:06}", self.prefix, self.counter.fetch_add(1, Ordering::Relaxed));
+        let slot = Arc::new(AsyncMutex::new(build(id.clone())?));
+        map.insert(id, Arc::clone(&slot));
+        self.active.set(map.len() as i64);
+        Ok(slot)
+    }
+
+    /// The episode, or 404.
+    pub fn get(&self, id: &str) -> Result<Slot, ApiError> {
+        self.map().get(id).cloned().ok_or_else(|| ApiError::episode_not_found(id))
+    }
+
+    /// The episode locked for a mutating request: 404 if unknown, 409 if another request holds it.
+    pub fn lock(&self, id: &str) -> Result<OwnedMutexGuard<Episode>, ApiError> {
+        let slot = self.get(id)?;
+        let mut guard = slot.try_lock_owned().map_err(|_| ApiError::episode_busy(id))?;
+        guard.touch();
+        Ok(guard)
+    }
+
+    /// Removes an episode (404 if unknown, 409 if busy) and closes it.
+    pub fn delete(&self, id: &str) -> Result<Option<String>, ApiError> {
+        let mut guard = self.lock(id)?;
+        let mut map = self.map();
+        map.remove(id);
+        self.active.set(map.len() as i64);
+        Ok(guard.close())
+    }
+
+    /// Evicts every episode idle longer than the TTL (busy ones are in use, so not idle); returns
+    /// how many went.
+    pub fn evict_idle(&self) -> usize {
+        let mut map = self.map();
+        self.evict_locked(&mut map, Instant::now())
+    }
+
+    fn evict_locked(&self, map: &mut HashMap<String, Slot>, now: Instant) -> usize {
+        let mut gone = Vec::new();
+        for (id, slot) in map.iter() {
+            if let Ok(mut ep) = slot.try_lock()
+                && now.duration_since(ep.last_used()) >= self.ttl
+            {
+                if let Some(e) = ep.close() {
+                    tracing::error!(episode = %id, "closing the log of an evicted episode: {e}");
+                }
+                gone.push(id.clone());
+            }
+        }
+        for id in &gone {
+            map.remove(id);
+            tracing::info!(episode = %id, "evicted after {:?} idle", self.ttl);
+        }
+        self.evicted.inc_by(gone.len() as u64);
+        self.active.set(map.len() as i64);
+        gone.len()
+    }
+
+    /// Closes every episode (shutdown): frames freed, logs closed, sidecars assembled.
+    pub async fn close_all(&self) {
+        let slots: Vec<(String, Slot)> = self.map().drain().collect();
+        self.active.set(0);
+        for (id, slot) in slots {
+            if let Some(e) = slot.lock().await.close() {
+                tracing::error!(episode = %id, "closing the log at shutdown: {e}");
+            }
+        }
+    }
+
+    /// Episodes held.
+    pub fn len(&self) -> usize {
+        self.map().len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
