@@ -1,1 +1,30 @@
-fn main() {}
+//! `navheads-robot`: the robot-side tool. Debug commands replay logs through the costmap and the
+//! policy, so both can be checked from outside.
+
+mod cli;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "navheads-robot",
+    version,
+    about = "Robot side of navheads: costmap, RL policy, smoother, rollback"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    CostmapReplay(cli::costmap_replay::Args),
+    PolicyEval(cli::policy_eval::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::CostmapReplay(args) => cli::costmap_replay::run(&args),
+        Command::PolicyEval(args) => cli::policy_eval::run(&args),
+    }
+}
