@@ -10,7 +10,11 @@ mod stats;
 mod tap8b;
 
 #[derive(Parser)]
-#[command(name = "navheads-bench", version, about = "navheads benchmarks (tables on stdout, --json for machines)")]
+#[command(
+    name = "navheads-bench",
+    version,
+    about = "navheads benchmarks (tables on stdout, --json for machines)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

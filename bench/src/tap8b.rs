@@ -77,7 +77,11 @@ pub fn run(args: Tap8bArgs) -> Result<()> {
     let taps = [(0usize, 3usize), (0, 12), (0, 21)];
     // The instruction rows of one layer's probabilities, as the chunked eager attention leaves them
     // (values do not matter for the cost).
-    let probs = Tensor::full(1.0 / query.end as f32, (1, HEADS, query.len(), query.end), &dev)?;
+    let probs = Tensor::full(
+        1.0 / query.end as f32,
+        (1, HEADS, query.len(), query.end),
+        &dev,
+    )?;
     let mut plan = TapPlan::new(&taps, (1, HEADS), query.clone(), &spans, keys, &dev)?;
     let build = time_us(args.runs, || {
         plan = TapPlan::new(&taps, (1, HEADS), query.clone(), &spans, keys, &dev)?;
@@ -85,7 +89,11 @@ pub fn run(args: Tap8bArgs) -> Result<()> {
     })?;
     let mut reduced = Vec::new();
     let reduce = time_us(args.runs, || {
-        reduced = plan.reduce_layer(0, &probs)?.into_iter().map(|(_, t)| t).collect();
+        reduced = plan
+            .reduce_layer(0, &probs)?
+            .into_iter()
+            .map(|(_, t)| t)
+            .collect();
         Ok(())
     })?;
     let mut attention = plan.collect(reduced.clone())?;
@@ -101,7 +109,13 @@ pub fn run(args: Tap8bArgs) -> Result<()> {
     let mut step = 0;
     let detect = time_us(args.runs, || {
         let matrices = (0..taps.len())
-            .map(|h| FrameInstructionMatrix::new(attention.frames, attention.tokens, attention.head(h).to_vec()))
+            .map(|h| {
+                FrameInstructionMatrix::new(
+                    attention.frames,
+                    attention.tokens,
+                    attention.head(h).to_vec(),
+                )
+            })
             .collect::<Result<Vec<_>, _>>()?;
         step += 1;
         detector.update(step, Pose::default(), &matrices, ())?;
@@ -114,7 +128,15 @@ pub fn run(args: Tap8bArgs) -> Result<()> {
     let k = Tensor::randn(0f32, 1.0, (KV_HEADS, keys, HEAD_DIM), &dev)?;
     let kv_of = |h: usize| h / (HEADS / KV_HEADS);
     let mask: Vec<f32> = (0..n)
-        .flat_map(|i| (0..keys).map(move |j| if j > query.start + i { f32::NEG_INFINITY } else { 0.0 }))
+        .flat_map(|i| {
+            (0..keys).map(move |j| {
+                if j > query.start + i {
+                    f32::NEG_INFINITY
+                } else {
+                    0.0
+                }
+            })
+        })
         .collect();
     let mask = Tensor::from_vec(mask, (n, keys), &dev)?;
     let mut pool = vec![0f32; keys * FRAMES];
@@ -127,9 +149,14 @@ pub fn run(args: Tap8bArgs) -> Result<()> {
     let recompute = time_us(args.runs, || {
         for (i, &(_, h)) in taps.iter().enumerate() {
             let kh = k.get(kv_of(h))?;
-            let scores = (q.get(i)?.matmul(&kh.t()?)? / (HEAD_DIM as f64).sqrt())?.broadcast_add(&mask)?;
+            let scores =
+                (q.get(i)?.matmul(&kh.t()?)? / (HEAD_DIM as f64).sqrt())?.broadcast_add(&mask)?;
             let p = candle_nn::ops::softmax_last_dim(&scores)?;
-            let _ = p.matmul(&pool)?.t()?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            let _ = p
+                .matmul(&pool)?
+                .t()?
+                .to_dtype(DType::F32)?
+                .to_vec2::<f32>()?;
         }
         Ok(())
     })?;
@@ -145,7 +172,11 @@ pub fn run(args: Tap8bArgs) -> Result<()> {
     if args.json {
         let rows: Vec<Stage> = stages
             .iter()
-            .map(|(stage, s)| Stage { stage, median_us: s.median, p90_us: s.p90 })
+            .map(|(stage, s)| Stage {
+                stage,
+                median_us: s.median,
+                p90_us: s.p90,
+            })
             .collect();
         let doc = serde_json::json!({
             "shapes": {"heads": HEADS, "kv_heads": KV_HEADS, "head_dim": HEAD_DIM, "keys": keys,
@@ -157,10 +188,18 @@ pub fn run(args: Tap8bArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&doc)?);
         return Ok(());
     }
-    println!("NaVILA-8B shapes: {HEADS} heads ({KV_HEADS} KV), head_dim {HEAD_DIM}, {keys} keys, {n} instruction tokens, {FRAMES} frames\n");
+    println!(
+        "NaVILA-8B shapes: {HEADS} heads ({KV_HEADS} KV), head_dim {HEAD_DIM}, {keys} keys, {n} instruction tokens, {FRAMES} frames\n"
+    );
     let rows: Vec<Vec<String>> = stages
         .iter()
-        .map(|(name, s)| vec![name.to_string(), format!("{:.1}", s.median), format!("{:.1}", s.p90)])
+        .map(|(name, s)| {
+            vec![
+                name.to_string(),
+                format!("{:.1}", s.median),
+                format!("{:.1}", s.p90),
+            ]
+        })
         .collect();
     print!("{}", table(&["stage", "median µs", "p90 µs"], &rows));
     println!(

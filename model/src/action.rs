@@ -75,7 +75,7 @@ fn number(re: &Regex, text: &str) -> Option<u64> {
 /// Values that are not a multiple of the primitive snap to the nearest trained value (ties go to the
 /// smaller one, as `min(…, key=abs diff)` does).
 fn snap(value: u64, step: u32, trained: [u32; 3]) -> u32 {
-    if value % u64::from(step) == 0 && value > 0 {
+    if value.is_multiple_of(u64::from(step)) && value > 0 {
         return u32::try_from(value).unwrap_or(u32::MAX);
     }
     *trained
@@ -172,7 +172,9 @@ mod tests {
     fn class_order_snapping_and_defaults() {
         // "stop" wins even when a move is named too.
         assert_eq!(
-            parse_action("The next action is move forward 50 cm, then stop").unwrap().kind,
+            parse_action("The next action is move forward 50 cm, then stop")
+                .unwrap()
+                .kind,
             ActionKind::Stop
         );
         let a = parse_action("The next action is move forward 60 cm.").unwrap();
@@ -184,7 +186,10 @@ mod tests {
         let a = parse_action("The next action is turn left 20 degree.").unwrap();
         assert_eq!(a.angle_deg, Some(15.0));
         let a = parse_action("The next action is turn right 40 degree.").unwrap();
-        assert_eq!((a.kind, a.angle_deg, a.primitives()), (ActionKind::TurnRight, Some(45.0), 3));
+        assert_eq!(
+            (a.kind, a.angle_deg, a.primitives()),
+            (ActionKind::TurnRight, Some(45.0), 3)
+        );
         // "stopped" is not the word "stop".
         assert!(parse_action("I stopped and looked around").is_err());
         assert!(parse_action("").is_err());

@@ -98,9 +98,10 @@ impl Weights {
         let files = component_files(&root.join(component))?;
         // SAFETY: the files are opened read-only and must not be modified while the model is loaded,
         // the same contract as every mmap-based loader (candle, transformers).
-        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&files, dtype, device) }.map_err(
-            |e| ModelError::invalid_config(root.join(component), format!("safetensors: {e}")),
-        )?;
+        let vb =
+            unsafe { VarBuilder::from_mmaped_safetensors(&files, dtype, device) }.map_err(|e| {
+                ModelError::invalid_config(root.join(component), format!("safetensors: {e}"))
+            })?;
         Ok(Self {
             vb,
             component: format!("{component}/"),

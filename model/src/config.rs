@@ -156,27 +156,33 @@ impl LlamaConfig {
             Some(s) if s.rope_type == "llama3" => {
                 let need = |v: Option<f64>, name: &str| {
                     v.ok_or_else(|| {
-                        ModelError::invalid_config(path, format!("llama3 rope scaling needs `{name}`"))
+                        ModelError::invalid_config(
+                            path,
+                            format!("llama3 rope scaling needs `{name}`"),
+                        )
                     })
                 };
                 Some(Llama3Scaling {
                     factor: need(s.factor, "factor")?,
                     low_freq_factor: need(s.low_freq_factor, "low_freq_factor")?,
                     high_freq_factor: need(s.high_freq_factor, "high_freq_factor")?,
-                    original_max_position_embeddings: s.original_max_position_embeddings.ok_or_else(
-                        || {
+                    original_max_position_embeddings: s
+                        .original_max_position_embeddings
+                        .ok_or_else(|| {
                             ModelError::invalid_config(
                                 path,
                                 "llama3 rope scaling needs `original_max_position_embeddings`",
                             )
-                        },
-                    )?,
+                        })?,
                 })
             }
             Some(s) => {
                 return Err(ModelError::invalid_config(
                     path,
-                    format!("rope type `{}` is not supported (default, llama3)", s.rope_type),
+                    format!(
+                        "rope type `{}` is not supported (default, llama3)",
+                        s.rope_type
+                    ),
                 ));
             }
         };
@@ -186,20 +192,29 @@ impl LlamaConfig {
     fn validate(&self, path: &Path) -> Result<()> {
         let bad = |m: String| Err(ModelError::invalid_config(path, m));
         if self.num_attention_heads == 0 || self.num_hidden_layers == 0 || self.hidden_size == 0 {
-            return bad("hidden_size, num_attention_heads and num_hidden_layers must be > 0".into());
+            return bad(
+                "hidden_size, num_attention_heads and num_hidden_layers must be > 0".into(),
+            );
         }
-        if self.num_kv_heads() == 0 || self.num_attention_heads % self.num_kv_heads() != 0 {
+        if self.num_kv_heads() == 0 || !self.num_attention_heads.is_multiple_of(self.num_kv_heads())
+        {
             return bad(format!(
                 "num_attention_heads {} is not a multiple of num_key_value_heads {}",
                 self.num_attention_heads,
                 self.num_kv_heads()
             ));
         }
-        if self.head_dim() % 2 != 0 {
-            return bad(format!("head_dim {} must be even for RoPE", self.head_dim()));
+        if !self.head_dim().is_multiple_of(2) {
+            return bad(format!(
+                "head_dim {} must be even for RoPE",
+                self.head_dim()
+            ));
         }
         if self.hidden_act != "silu" {
-            return bad(format!("hidden_act `{}` is not supported (silu)", self.hidden_act));
+            return bad(format!(
+                "hidden_act `{}` is not supported (silu)",
+                self.hidden_act
+            ));
         }
         if self.attention_bias || self.mlp_bias {
             return bad("attention_bias / mlp_bias are not supported (LLaMA has none)".into());
@@ -250,7 +265,9 @@ impl SiglipVisionConfig {
                 self.image_size, self.patch_size
             ));
         }
-        if self.num_attention_heads == 0 || self.hidden_size % self.num_attention_heads != 0 {
+        if self.num_attention_heads == 0
+            || !self.hidden_size.is_multiple_of(self.num_attention_heads)
+        {
             return bad(format!(
                 "hidden_size {} is not a multiple of num_attention_heads {}",
                 self.hidden_size, self.num_attention_heads
@@ -263,7 +280,10 @@ impl SiglipVisionConfig {
             return bad(format!("hidden_act `{}` is not supported", self.hidden_act));
         }
         if self.num_channels != 3 {
-            return bad(format!("num_channels {} (RGB = 3 expected)", self.num_channels));
+            return bad(format!(
+                "num_channels {} (RGB = 3 expected)",
+                self.num_channels
+            ));
         }
         Ok(())
     }

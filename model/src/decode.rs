@@ -122,12 +122,15 @@ pub(crate) fn generate(
         }
         Decoding::Constrained => {
             if banned.len() != trie.answers {
-                return Err(ModelError::InvalidRequest("ban list does not match the answers".into()));
+                return Err(ModelError::InvalidRequest(
+                    "ban list does not match the answers".into(),
+                ));
             }
             let alive = trie.alive(banned);
             if !alive[0] {
                 return Err(ModelError::InvalidRequest(
-                    "every answer is banned: constrained decoding has nothing left to produce".into(),
+                    "every answer is banned: constrained decoding has nothing left to produce"
+                        .into(),
                 ));
             }
             let mut at = 0;
@@ -209,24 +212,42 @@ mod tests {
         .unwrap();
         assert_eq!(g.ids, vec![1, 2, 3]);
         assert!(
-            generate(vec![0.; 10], Decoding::Constrained, &trie(), &[true; 3], &[], 32, |_| Ok(
-                vec![0.; 10]
-            ))
+            generate(
+                vec![0.; 10],
+                Decoding::Constrained,
+                &trie(),
+                &[true; 3],
+                &[],
+                32,
+                |_| Ok(vec![0.; 10])
+            )
             .is_err()
         );
     }
 
     #[test]
     fn free_stops_on_stop_token_or_budget() {
-        let g = generate(vec![0., 1., 0.], Decoding::Free, &trie(), &[false; 3], &[1], 32, |_| {
-            Ok(vec![0.; 3])
-        })
+        let g = generate(
+            vec![0., 1., 0.],
+            Decoding::Free,
+            &trie(),
+            &[false; 3],
+            &[1],
+            32,
+            |_| Ok(vec![0.; 3]),
+        )
         .unwrap();
         assert_eq!(g.ids, vec![1]);
         assert!((g.probs[0] - (1f32.exp() / (2.0 + 1f32.exp()))).abs() < 1e-6);
-        let g = generate(vec![0., 0., 1.], Decoding::Free, &trie(), &[false; 3], &[1], 4, |_| {
-            Ok(vec![0., 0., 1.])
-        })
+        let g = generate(
+            vec![0., 0., 1.],
+            Decoding::Free,
+            &trie(),
+            &[false; 3],
+            &[1],
+            4,
+            |_| Ok(vec![0., 0., 1.]),
+        )
         .unwrap();
         assert_eq!(g.ids, vec![2, 2, 2, 2]);
     }

@@ -29,7 +29,10 @@ impl HubSettings {
             PathBuf::from(home).join("hub")
         } else {
             let home = non_empty_env("HOME").unwrap_or_else(|| ".".into());
-            PathBuf::from(home).join(".cache").join("huggingface").join("hub")
+            PathBuf::from(home)
+                .join(".cache")
+                .join("huggingface")
+                .join("hub")
         };
         let offline = non_empty_env("HF_HUB_OFFLINE")
             .map(|v| matches!(v.to_ascii_lowercase().as_str(), "1" | "true" | "yes" | "on"))
@@ -75,7 +78,9 @@ pub fn resolve(repo: &str, revision: &str, settings: &HubSettings) -> Result<Pat
                     "not in the local cache and HF_HUB_OFFLINE is set".into(),
                 )
             }),
-            Fetcher::Api(api) => api.get(file).map_err(|e| hub_error(repo, file, e.to_string())),
+            Fetcher::Api(api) => api
+                .get(file)
+                .map_err(|e| hub_error(repo, file, e.to_string())),
         }
     };
     let try_fetch = |file: &str| fetch(file).ok();

@@ -210,7 +210,10 @@ mod tests {
         for (i, o) in [(512, 384), (100, 384), (384, 384), (7, 3)] {
             for (_, w) in coefficients(i, o) {
                 let sum: i32 = w.iter().sum();
-                assert!((sum - (1 << PRECISION_BITS)).abs() <= w.len() as i32, "{i}->{o}: {sum}");
+                assert!(
+                    (sum - (1 << PRECISION_BITS)).abs() <= w.len() as i32,
+                    "{i}->{o}: {sum}"
+                );
             }
         }
     }
@@ -235,7 +238,9 @@ mod tests {
         let err = decode_image(&bytes, &limits).unwrap_err().to_string();
         assert!(err.contains("64x32"), "{err}");
         assert_eq!(
-            decode_image(&bytes, &ImageLimits::default()).unwrap().dimensions(),
+            decode_image(&bytes, &ImageLimits::default())
+                .unwrap()
+                .dimensions(),
             (64, 32)
         );
         assert!(decode_image(b"not an image", &ImageLimits::default()).is_err());

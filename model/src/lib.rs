@@ -31,7 +31,9 @@ pub use error::{ModelError, Result};
 pub use hub::{HubSettings, resolve as resolve_hub};
 pub use image::{ImageLimits, decode_image, resize_bicubic};
 pub use llama::LlamaDims;
-pub use navila::{FrameFeatures, LoadOptions, ModelSummary, Navila, StepOptions, StepOutput, StepTiming};
+pub use navila::{
+    FrameFeatures, LoadOptions, ModelSummary, Navila, StepOptions, StepOutput, StepTiming,
+};
 pub use prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, prompt_text, select_frames};
 pub use taps::{TapPlan, TappedAttention};
 pub use tiny::{TinyPreset, TinySpec, TinyTokenizer, make_tiny};

@@ -131,10 +131,18 @@ struct QueryChunk {
 /// keeps the tapped query span in one chunk of its own.
 const CHUNK: usize = 512;
 
-fn query_chunks(l: usize, pos: usize, tapped: Option<&Range<usize>>, device: &Device) -> Result<Vec<QueryChunk>> {
+fn query_chunks(
+    l: usize,
+    pos: usize,
+    tapped: Option<&Range<usize>>,
+    device: &Device,
+) -> Result<Vec<QueryChunk>> {
     let mut bounds: Vec<usize> = (0..l).step_by(CHUNK).chain([l]).collect();
     if let Some(q) = tapped {
-        let (s, e) = (q.start.saturating_sub(pos).min(l), q.end.saturating_sub(pos).min(l));
+        let (s, e) = (
+            q.start.saturating_sub(pos).min(l),
+            q.end.saturating_sub(pos).min(l),
+        );
         bounds.retain(|&b| b <= s || b >= e);
         bounds.extend([s, e]);
         bounds.sort_unstable();
@@ -163,7 +171,9 @@ struct Mlp {
 impl Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let gate = self.gate_proj.forward(x)?.silu()?;
-        Ok(self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)?)
+        Ok(self
+            .down_proj
+            .forward(&(gate * self.up_proj.forward(x)?)?)?)
     }
 }
 
@@ -323,7 +333,9 @@ impl Llama {
             )?;
             tapped.extend(t);
             let x1 = (residual + h)?;
-            let h = block.mlp.forward(&block.post_attention_layernorm.forward(&x1)?)?;
+            let h = block
+                .mlp
+                .forward(&block.post_attention_layernorm.forward(&x1)?)?;
             x = (x1 + h)?;
         }
         state.pos += l;
@@ -447,11 +459,17 @@ mod tests {
 
     #[test]
     fn causal_mask_hides_future_keys_only() {
-        let m: Vec<Vec<f32>> = causal_mask(0..2, 1, &Device::Cpu).unwrap().to_vec2().unwrap();
+        let m: Vec<Vec<f32>> = causal_mask(0..2, 1, &Device::Cpu)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
         assert_eq!(m[0], vec![0.0, 0.0, f32::NEG_INFINITY]);
         assert_eq!(m[1], vec![0.0, 0.0, 0.0]);
         // A later chunk: rows 1..2 see all keys up to their own position.
-        let m: Vec<Vec<f32>> = causal_mask(1..2, 1, &Device::Cpu).unwrap().to_vec2().unwrap();
+        let m: Vec<Vec<f32>> = causal_mask(1..2, 1, &Device::Cpu)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
         assert_eq!(m, vec![vec![0.0, 0.0, 0.0]]);
     }
 
@@ -459,7 +477,10 @@ mod tests {
     fn chunks_cover_all_rows_and_isolate_the_tapped_span() {
         let dev = Device::Cpu;
         let rows = |c: &[QueryChunk]| c.iter().map(|c| c.rows.clone()).collect::<Vec<_>>();
-        assert_eq!(rows(&query_chunks(1200, 0, None, &dev).unwrap()), vec![0..512, 512..1024, 1024..1200]);
+        assert_eq!(
+            rows(&query_chunks(1200, 0, None, &dev).unwrap()),
+            vec![0..512, 512..1024, 1024..1200]
+        );
         assert_eq!(
             rows(&query_chunks(1200, 0, Some(&(500..530)), &dev).unwrap()),
             vec![0..500, 500..530, 530..1024, 1024..1200]

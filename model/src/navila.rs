@@ -200,7 +200,11 @@ impl Navila {
             .iter()
             .map(|a| tokenizer.encode_plain(a))
             .collect::<Result<Vec<_>>>()?;
-        if let Some(bad) = answer_ids.iter().flatten().find(|&&id| id as usize >= llm.dims().vocab) {
+        if let Some(bad) = answer_ids
+            .iter()
+            .flatten()
+            .find(|&&id| id as usize >= llm.dims().vocab)
+        {
             return Err(ModelError::invalid_config(
                 "llm/tokenizer.json",
                 format!(
@@ -429,7 +433,11 @@ impl Navila {
         Ok(StepOutput {
             prompt_token_ids: layout.token_ids.clone(),
             frame_indices,
-            frame_spans: layout.frame_spans.iter().map(|s| (s.start, s.end)).collect(),
+            frame_spans: layout
+                .frame_spans
+                .iter()
+                .map(|s| (s.start, s.end))
+                .collect(),
             instruction_span: (layout.instruction_span.start, layout.instruction_span.end),
             generated_token_ids: generated.ids,
             action: parse_action(&text),
@@ -446,7 +454,10 @@ impl Navila {
     fn action_prob(&self, ids: &[u32], probs: &[f32]) -> Result<f32> {
         for (id, p) in ids.iter().zip(probs) {
             let piece = self.tokenizer.decode(&[*id])?.to_lowercase();
-            if ["forward", "left", "right", "stop"].iter().any(|w| piece.contains(w)) {
+            if ["forward", "left", "right", "stop"]
+                .iter()
+                .any(|w| piece.contains(w))
+            {
                 return Ok(*p);
             }
         }
@@ -460,7 +471,11 @@ impl Navila {
     }
 
     #[cfg(test)]
-    pub(crate) fn splice_for_test(&self, layout: &PromptLayout, frames: &[FrameFeatures]) -> Result<Tensor> {
+    pub(crate) fn splice_for_test(
+        &self,
+        layout: &PromptLayout,
+        frames: &[FrameFeatures],
+    ) -> Result<Tensor> {
         self.splice(layout, frames)
     }
 }
@@ -490,7 +505,8 @@ fn parameter_count(config: &NavilaConfig, d: &LlamaDims) -> usize {
     let projector = 2 * merged + merged * d.hidden + d.hidden + d.hidden * d.hidden + d.hidden;
     let q = d.heads * d.head_dim;
     let kv = d.kv_heads * d.head_dim;
-    let layer = d.hidden * (q + 2 * kv) + q * d.hidden + 3 * d.hidden * d.intermediate + 2 * d.hidden;
+    let layer =
+        d.hidden * (q + 2 * kv) + q * d.hidden + 3 * d.hidden * d.intermediate + 2 * d.hidden;
     let heads = if config.llm.tie_word_embeddings { 1 } else { 2 };
     let llm = d.vocab * d.hidden * heads + d.layers * layer + d.hidden;
     vision + projector + llm

@@ -39,7 +39,8 @@ fn fixture() -> Fixture {
     let dir = fixture_dir();
     let text = std::fs::read_to_string(dir.join("expected.json")).unwrap();
     let expected: Expected = serde_json::from_str(&text).unwrap();
-    let tensors = candle_core::safetensors::load(dir.join("expected.safetensors"), &Device::Cpu).unwrap();
+    let tensors =
+        candle_core::safetensors::load(dir.join("expected.safetensors"), &Device::Cpu).unwrap();
     let opts = LoadOptions {
         device: Device::Cpu,
         dtype: DType::F32,
@@ -49,7 +50,13 @@ fn fixture() -> Fixture {
     let frames = expected
         .images
         .iter()
-        .map(|f| decode_image(&std::fs::read(dir.join("images").join(f)).unwrap(), &ImageLimits::default()).unwrap())
+        .map(|f| {
+            decode_image(
+                &std::fs::read(dir.join("images").join(f)).unwrap(),
+                &ImageLimits::default(),
+            )
+            .unwrap()
+        })
         .collect();
     Fixture {
         expected,
@@ -86,24 +93,51 @@ fn resize_matches_pillow_pixel_for_pixel() {
         // Frame 0 is down-scaled, frame 5 up-scaled; frame 6 (100×700) takes Pillow's vertical-first
         // order and is covered by the projector comparison of every frame below.
         let ours = resize_bicubic(&f.frames[k], 384, 384);
-        let theirs: Vec<u8> = f.tensors[&format!("resized_u8_{k}")].flatten_all().unwrap().to_vec1().unwrap();
-        let differing = ours.as_raw().iter().zip(&theirs).filter(|(a, b)| a != b).count();
-        assert_eq!(differing, 0, "frame {k}: {differing} bytes differ from Pillow");
+        let theirs: Vec<u8> = f.tensors[&format!("resized_u8_{k}")]
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let differing = ours
+            .as_raw()
+            .iter()
+            .zip(&theirs)
+            .filter(|(a, b)| a != b)
+            .count();
+        assert_eq!(
+            differing, 0,
+            "frame {k}: {differing} bytes differ from Pillow"
+        );
     }
 }
 
 #[test]
 fn vision_tower_and_projector_match_transformers() {
     let f = fixture();
-    let hidden = f.model.vision_hidden(&f.model.pixels(&f.frames[0]).unwrap()).unwrap();
-    assert_close("vision_hidden_0", &hidden.squeeze(0).unwrap(), &f.tensors["vision_hidden_0"], 1e-4, 1e-4);
+    let hidden = f
+        .model
+        .vision_hidden(&f.model.pixels(&f.frames[0]).unwrap())
+        .unwrap();
+    assert_close(
+        "vision_hidden_0",
+        &hidden.squeeze(0).unwrap(),
+        &f.tensors["vision_hidden_0"],
+        1e-4,
+        1e-4,
+    );
     let projected: Vec<Tensor> = f
         .frames
         .iter()
         .map(|img| f.model.encode_frame(img).unwrap().tensor().clone())
         .collect();
     let projected = Tensor::stack(&projected, 0).unwrap();
-    assert_close("projector_out", &projected, &f.tensors["projector_out"], 1e-4, 1e-4);
+    assert_close(
+        "projector_out",
+        &projected,
+        &f.tensors["projector_out"],
+        1e-4,
+        1e-4,
+    );
 }
 
 #[test]
@@ -111,7 +145,11 @@ fn prompt_ids_and_spans_match_navila_rule() {
     let f = fixture();
     let layout = f.model.layout(&f.expected.instruction).unwrap();
     assert_eq!(layout.token_ids, f.expected.prompt_token_ids);
-    let spans: Vec<(usize, usize)> = layout.frame_spans.iter().map(|s| (s.start, s.end)).collect();
+    let spans: Vec<(usize, usize)> = layout
+        .frame_spans
+        .iter()
+        .map(|s| (s.start, s.end))
+        .collect();
     assert_eq!(spans, f.expected.frame_spans);
     assert_eq!(
         (layout.instruction_span.start, layout.instruction_span.end),
@@ -123,7 +161,11 @@ fn prompt_ids_and_spans_match_navila_rule() {
 fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
     let f = fixture();
     let layout = f.model.layout(&f.expected.instruction).unwrap();
-    let frames: Vec<_> = f.frames.iter().map(|img| f.model.encode_frame(img).unwrap()).collect();
+    let frames: Vec<_> = f
+        .frames
+        .iter()
+        .map(|img| f.model.encode_frame(img).unwrap())
+        .collect();
     let out = f
         .model
         .run(
@@ -140,7 +182,12 @@ fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
         .unwrap();
     assert_eq!(out.generated_token_ids, f.expected.generated_token_ids);
     let a = &out.attention;
-    let taps = Tensor::from_vec(a.values.clone(), (a.heads.len(), a.frames, a.tokens), &Device::Cpu).unwrap();
+    let taps = Tensor::from_vec(
+        a.values.clone(),
+        (a.heads.len(), a.frames, a.tokens),
+        &Device::Cpu,
+    )
+    .unwrap();
     assert_close("taps", &taps, &f.tensors["taps"], 1e-6, 1e-4);
 
     // Prefill logits at the last 8 positions, then decode logits step by step through the KV cache.
@@ -149,7 +196,9 @@ fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
     let mut state = llm.new_state(layout.expanded_len + 40).unwrap();
     let (hidden, _) = llm.forward(&embeddings, &mut state, None).unwrap();
     let l = hidden.dim(1).unwrap();
-    let tail = llm.logits(&hidden.narrow(1, l - 8, 8).unwrap().squeeze(0).unwrap()).unwrap();
+    let tail = llm
+        .logits(&hidden.narrow(1, l - 8, 8).unwrap().squeeze(0).unwrap())
+        .unwrap();
     assert_close("logits_tail", &tail, &f.tensors["logits_tail"], 1e-4, 1e-4);
     let mut rows = vec![llm.last_logits(&hidden).unwrap()];
     for &id in &f.expected.generated_token_ids[..f.expected.generated_token_ids.len() - 1] {
@@ -158,7 +207,13 @@ fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
         rows.push(llm.last_logits(&h).unwrap());
     }
     let decode = Tensor::stack(&rows, 0).unwrap();
-    assert_close("decode_logits", &decode, &f.tensors["decode_logits"], 1e-4, 1e-4);
+    assert_close(
+        "decode_logits",
+        &decode,
+        &f.tensors["decode_logits"],
+        1e-4,
+        1e-4,
+    );
 }
 
 #[test]
@@ -166,13 +221,18 @@ fn llama3_rope_scaling_matches_transformers() {
     let f = fixture();
     let dir = fixture_dir().join("checkpoint");
     let mut config = crate::config::NavilaConfig::from_dir(&dir).unwrap();
-    config.llm.rope_scaling = Some(serde_json::from_value(f.expected.rope_scaling.clone()).unwrap());
+    config.llm.rope_scaling =
+        Some(serde_json::from_value(f.expected.rope_scaling.clone()).unwrap());
     let rope = config.llm.rope(&dir).unwrap();
     assert!(rope.llama3.is_some());
     let weights = crate::checkpoint::Weights::open(&dir, "llm", DType::F32, &Device::Cpu).unwrap();
     let llm = crate::llama::Llama::load(&weights, &config.llm, rope, DType::F32).unwrap();
     let layout = f.model.layout(&f.expected.instruction).unwrap();
-    let frames: Vec<_> = f.frames.iter().map(|img| f.model.encode_frame(img).unwrap()).collect();
+    let frames: Vec<_> = f
+        .frames
+        .iter()
+        .map(|img| f.model.encode_frame(img).unwrap())
+        .collect();
     let embeddings = f.model.splice_for_test(&layout, &frames).unwrap();
     let mut state = llm.new_state(layout.expanded_len).unwrap();
     let (hidden, _) = llm.forward(&embeddings, &mut state, None).unwrap();
@@ -184,4 +244,3 @@ fn llama3_rope_scaling_matches_transformers() {
         1e-4,
     );
 }
-

@@ -73,7 +73,12 @@ mod tests {
             .unwrap()
             .reshape((1, 9, 1))
             .unwrap();
-        let y: Vec<Vec<f32>> = downsample(&x).unwrap().squeeze(0).unwrap().to_vec2().unwrap();
+        let y: Vec<Vec<f32>> = downsample(&x)
+            .unwrap()
+            .squeeze(0)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
         // Grid rows: [1 2 3 0] [4 5 6 0] [7 8 9 0] [0 0 0 0].
         // Token 0 = column pair 0, row pair 0: (1, 2, 4, 5).
         // Token 1 = column pair 0, row pair 1: (7, 8, 0, 0).

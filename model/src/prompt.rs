@@ -152,7 +152,9 @@ impl PromptTokenizer {
         tokens_per_frame: usize,
     ) -> Result<PromptLayout> {
         if instruction.trim().is_empty() {
-            return Err(ModelError::InvalidRequest("the instruction is empty".into()));
+            return Err(ModelError::InvalidRequest(
+                "the instruction is empty".into(),
+            ));
         }
         if instruction.contains("<image>") || instruction.contains("<|") {
             return Err(ModelError::InvalidRequest(
@@ -167,9 +169,8 @@ impl PromptTokenizer {
             .collect::<Result<Vec<_>>>()?;
         // tokenizer_image_token: when chunk 0 starts with BOS, emit that BOS once and drop the first
         // token of every chunk (chunk 0 included); otherwise keep every chunk whole.
-        let offset = usize::from(
-            self.bos.is_some() && encodings[0].get_ids().first().copied() == self.bos,
-        );
+        let offset =
+            usize::from(self.bos.is_some() && encodings[0].get_ids().first().copied() == self.bos);
         let last_chunk_start = text.len() - chunks[chunks.len() - 1].len();
         let mut token_ids: Vec<i64> = Vec::new();
         if offset == 1 {
@@ -181,7 +182,8 @@ impl PromptTokenizer {
                 token_ids.push(IMAGE_TOKEN_INDEX);
             }
             let is_last = c == encodings.len() - 1;
-            for (t, (&id, &(start, end))) in enc.get_ids().iter().zip(enc.get_offsets()).enumerate() {
+            for (t, (&id, &(start, end))) in enc.get_ids().iter().zip(enc.get_offsets()).enumerate()
+            {
                 if t < offset {
                     continue;
                 }
@@ -196,8 +198,9 @@ impl PromptTokenizer {
                 token_ids.push(i64::from(id));
             }
         }
-        let instruction_unexpanded = instruction_unexpanded
-            .ok_or_else(|| ModelError::InvalidRequest("the instruction produced no tokens".into()))?;
+        let instruction_unexpanded = instruction_unexpanded.ok_or_else(|| {
+            ModelError::InvalidRequest("the instruction produced no tokens".into())
+        })?;
         let extra = tokens_per_frame - 1;
         let mut frame_spans = Vec::with_capacity(num_frames);
         for (i, &id) in token_ids.iter().enumerate() {
@@ -210,7 +213,8 @@ impl PromptTokenizer {
         Ok(PromptLayout {
             text,
             expanded_len: token_ids.len() + shift,
-            instruction_span: instruction_unexpanded.start + shift..instruction_unexpanded.end + shift,
+            instruction_span: instruction_unexpanded.start + shift
+                ..instruction_unexpanded.end + shift,
             frame_spans,
             token_ids,
         })
@@ -241,7 +245,9 @@ mod tests {
         let (text, span) = prompt_text("Go to the kitchen.", 8);
         assert_eq!(text.matches("<image>").count(), 8);
         assert_eq!(&text[span], "Go to the kitchen.");
-        assert!(text.starts_with("<|begin_of_text|><|start_header_id|>system<|end_header_id|>\n\n"));
+        assert!(
+            text.starts_with("<|begin_of_text|><|start_header_id|>system<|end_header_id|>\n\n")
+        );
         assert!(text.ends_with("<|eot_id|><|start_header_id|>assistant<|end_header_id|>\n\n"));
         assert!(text.contains("observations <image>\n<image>\n<image>\n<image>\n<image>\n<image>\n<image>\n, and current observation <image>\n. Your assigned task is: \"Go to the kitchen.\" Analyze"));
     }

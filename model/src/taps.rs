@@ -124,7 +124,11 @@ impl TapPlan {
         wanted
             .iter()
             .map(|&(head, order)| {
-                let rows = probs.narrow(1, head, 1)?.squeeze(0)?.squeeze(0)?.contiguous()?;
+                let rows = probs
+                    .narrow(1, head, 1)?
+                    .squeeze(0)?
+                    .squeeze(0)?
+                    .contiguous()?;
                 // [N, keys] · [keys, T] → [N, T] → [T, N]
                 let matrix = rows.matmul(&pool)?.t()?.contiguous()?;
                 Ok((order, matrix))
@@ -166,7 +170,9 @@ mod tests {
         p[5..10].copy_from_slice(&[0.1, 0.5, 0.2, 0.05, 0.15]);
         let probs = Tensor::from_vec(p, (1, 2, 1, 5), &dev).unwrap();
         let out = plan.reduce_layer(0, &probs).unwrap();
-        let tapped = plan.collect(out.into_iter().map(|(_, t)| t).collect()).unwrap();
+        let tapped = plan
+            .collect(out.into_iter().map(|(_, t)| t).collect())
+            .unwrap();
         assert_eq!((tapped.frames, tapped.tokens), (2, 1));
         // frame 0: (0.1 + 0.5)/2 = 0.3; frame 1: (0.05 + 0.15)/2 = 0.1; key 2 belongs to no frame.
         assert!((tapped.values[0] - 0.3).abs() < 1e-7);
@@ -176,8 +182,9 @@ mod tests {
     #[test]
     fn out_of_range_taps_are_refused() {
         let dev = Device::Cpu;
-        assert!(TapPlan::new(&[(2, 0)], (2, 4), 0..1, &[0..1], 3, &dev).is_err());
-        assert!(TapPlan::new(&[(0, 4)], (2, 4), 0..1, &[0..1], 3, &dev).is_err());
-        assert!(TapPlan::new(&[(0, 0)], (2, 4), 0..4, &[0..1], 3, &dev).is_err());
+        let frame = vec![std::ops::Range { start: 0, end: 1 }];
+        assert!(TapPlan::new(&[(2, 0)], (2, 4), 0..1, &frame, 3, &dev).is_err());
+        assert!(TapPlan::new(&[(0, 4)], (2, 4), 0..1, &frame, 3, &dev).is_err());
+        assert!(TapPlan::new(&[(0, 0)], (2, 4), 0..4, &frame, 3, &dev).is_err());
     }
 }

@@ -155,7 +155,10 @@ fn byte_symbols() -> Vec<char> {
         .chain(0xA1..=0xAC)
         .chain(0xAE..=0xFF)
         .collect();
-    let mut symbols: Vec<char> = printable.iter().filter_map(|&b| char::from_u32(b)).collect();
+    let mut symbols: Vec<char> = printable
+        .iter()
+        .filter_map(|&b| char::from_u32(b))
+        .collect();
     let mut extra = 0;
     for b in 0..256u32 {
         if !printable.contains(&b) {
@@ -181,9 +184,7 @@ fn generated_tokenizer() -> Value {
                    "rstrip": false, "normalized": false, "special": true})
         })
         .collect();
-    let byte_level = |prefix: bool, trim: bool| {
-        json!({"type": "ByteLevel", "add_prefix_space": prefix, "trim_offsets": trim, "use_regex": true})
-    };
+    let byte_level = |prefix: bool, trim: bool| json!({"type": "ByteLevel", "add_prefix_space": prefix, "trim_offsets": trim, "use_regex": true});
     json!({
         "version": "1.0",
         "truncation": null,
@@ -219,8 +220,10 @@ fn llama3_with_pad(path: &Path) -> Result<Value> {
                 path: path.to_path_buf(),
                 message: "no added_tokens list".into(),
             })?;
-        added.push(json!({"id": id, "content": "[PAD]", "single_word": false, "lstrip": false,
-                          "rstrip": false, "normalized": false, "special": true}));
+        added.push(
+            json!({"id": id, "content": "[PAD]", "single_word": false, "lstrip": false,
+                          "rstrip": false, "normalized": false, "special": true}),
+        );
     }
     Ok(json)
 }
@@ -296,9 +299,24 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
         tensors: HashMap::new(),
     };
     let (vh, vi) = (d.vision_hidden, d.vision_intermediate);
-    b.add("vision_model.embeddings.patch_embedding.weight", &[vh, 3, 14, 14], 0.0, std)?;
-    b.add("vision_model.embeddings.patch_embedding.bias", &[vh], 0.0, 0.02)?;
-    b.add("vision_model.embeddings.position_embedding.weight", &[729, vh], 0.0, std)?;
+    b.add(
+        "vision_model.embeddings.patch_embedding.weight",
+        &[vh, 3, 14, 14],
+        0.0,
+        std,
+    )?;
+    b.add(
+        "vision_model.embeddings.patch_embedding.bias",
+        &[vh],
+        0.0,
+        0.02,
+    )?;
+    b.add(
+        "vision_model.embeddings.position_embedding.weight",
+        &[729, vh],
+        0.0,
+        std,
+    )?;
     for l in 0..d.vision_layers {
         let p = format!("vision_model.encoder.layers.{l}");
         for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
@@ -333,14 +351,34 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
     for l in 0..d.layers {
         let p = format!("model.layers.{l}");
         b.add(&format!("{p}.input_layernorm.weight"), &[h], 1.0, 0.1)?;
-        b.add(&format!("{p}.post_attention_layernorm.weight"), &[h], 1.0, 0.1)?;
+        b.add(
+            &format!("{p}.post_attention_layernorm.weight"),
+            &[h],
+            1.0,
+            0.1,
+        )?;
         b.add(&format!("{p}.self_attn.q_proj.weight"), &[q, h], 0.0, std)?;
         b.add(&format!("{p}.self_attn.k_proj.weight"), &[kv, h], 0.0, std)?;
         b.add(&format!("{p}.self_attn.v_proj.weight"), &[kv, h], 0.0, std)?;
         b.add(&format!("{p}.self_attn.o_proj.weight"), &[h, q], 0.0, std)?;
-        b.add(&format!("{p}.mlp.gate_proj.weight"), &[d.intermediate, h], 0.0, std)?;
-        b.add(&format!("{p}.mlp.up_proj.weight"), &[d.intermediate, h], 0.0, std)?;
-        b.add(&format!("{p}.mlp.down_proj.weight"), &[h, d.intermediate], 0.0, std)?;
+        b.add(
+            &format!("{p}.mlp.gate_proj.weight"),
+            &[d.intermediate, h],
+            0.0,
+            std,
+        )?;
+        b.add(
+            &format!("{p}.mlp.up_proj.weight"),
+            &[d.intermediate, h],
+            0.0,
+            std,
+        )?;
+        b.add(
+            &format!("{p}.mlp.down_proj.weight"),
+            &[h, d.intermediate],
+            0.0,
+            std,
+        )?;
     }
     b.add("model.norm.weight", &[h], 1.0, 0.1)?;
     b.add("lm_head.weight", &[vocab, h], 0.0, std)?;
@@ -408,15 +446,25 @@ pub fn make_tiny(dir: &Path, spec: &TinySpec) -> Result<()> {
                 "image_processor_type": "SiglipImageProcessor"}),
     )?;
     write_json(&dir.join("mm_projector/config.json"), &ckpt.projector)?;
-    save(&dir.join("vision_tower/model.safetensors"), &ckpt.vision_tensors)?;
-    save(&dir.join("mm_projector/model.safetensors"), &ckpt.projector_tensors)?;
+    save(
+        &dir.join("vision_tower/model.safetensors"),
+        &ckpt.vision_tensors,
+    )?;
+    save(
+        &dir.join("mm_projector/model.safetensors"),
+        &ckpt.projector_tensors,
+    )?;
 
-    let files = ["model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors"];
+    let files = [
+        "model-00001-of-00002.safetensors",
+        "model-00002-of-00002.safetensors",
+    ];
     let mut shards: [TensorMap; 2] = [HashMap::new(), HashMap::new()];
     let mut weight_map = serde_json::Map::new();
     let mut total = 0usize;
     for (name, tensor) in &ckpt.llm_tensors {
-        let second = name.starts_with("lm_head") || name.starts_with("model.norm")
+        let second = name.starts_with("lm_head")
+            || name.starts_with("model.norm")
             || name.starts_with("model.layers.1");
         let i = usize::from(second);
         total += tensor.elem_count() * 4;
@@ -455,19 +503,25 @@ impl Navila {
             Path::new("config.json"),
             Path::new("llm/config.json"),
         )?;
-        let tokenizer = Tokenizer::from_bytes(ckpt.tokenizer.to_string().as_bytes()).map_err(|e| {
-            ModelError::Tokenizer {
-                path: "generated tokenizer.json".into(),
-                message: e.to_string(),
-            }
-        })?;
+        let tokenizer =
+            Tokenizer::from_bytes(ckpt.tokenizer.to_string().as_bytes()).map_err(|e| {
+                ModelError::Tokenizer {
+                    path: "generated tokenizer.json".into(),
+                    message: e.to_string(),
+                }
+            })?;
         let bos = tokenizer.token_to_id("<|begin_of_text|>");
         let tokenizer = PromptTokenizer::new(tokenizer, bos, &[]);
         let dev = Device::Cpu;
         let parts = Parts {
             llm: Weights::from_tensors(ckpt.llm_tensors, "llm", DType::F32, &dev),
             vision: Weights::from_tensors(ckpt.vision_tensors, "vision_tower", DType::F32, &dev),
-            projector: Weights::from_tensors(ckpt.projector_tensors, "mm_projector", DType::F32, &dev),
+            projector: Weights::from_tensors(
+                ckpt.projector_tensors,
+                "mm_projector",
+                DType::F32,
+                &dev,
+            ),
         };
         Self::from_parts(config, parts, tokenizer, "navheads-tiny".into(), DType::F32)
     }

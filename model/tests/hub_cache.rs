@@ -41,7 +41,10 @@ fn offline_and_not_cached_says_so() {
         .err()
         .unwrap()
         .to_string();
-    assert!(err.contains("a8cheng/navila-llama3-8b-8f") && err.contains("HF_HUB_OFFLINE"), "{err}");
+    assert!(
+        err.contains("a8cheng/navila-llama3-8b-8f") && err.contains("HF_HUB_OFFLINE"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -80,8 +80,16 @@ fn prompt_ids_match_navila_for_both_tokenizer_variants() {
         let tok = tokenizer(json);
         for case in &fixture.variants[variant] {
             let layout = tok.layout(&case.instruction, 8, 196).unwrap();
-            assert_eq!(layout.token_ids, case.prompt_token_ids, "{variant}: {:?}", case.instruction);
-            let spans: Vec<_> = layout.frame_spans.iter().map(|s| (s.start, s.end)).collect();
+            assert_eq!(
+                layout.token_ids, case.prompt_token_ids,
+                "{variant}: {:?}",
+                case.instruction
+            );
+            let spans: Vec<_> = layout
+                .frame_spans
+                .iter()
+                .map(|s| (s.start, s.end))
+                .collect();
             assert_eq!(spans, case.frame_spans, "{variant}");
             assert_eq!(
                 (layout.instruction_span.start, layout.instruction_span.end),
@@ -115,13 +123,22 @@ fn constrained_decoding_with_the_real_tokenizer_always_parses() {
         })
         .unwrap();
         assert_eq!(model.summary().llm.vocab, 128_257);
-        let img = image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([(x * 3) as u8, (y * 5) as u8, 7]));
+        let img =
+            image::RgbImage::from_fn(64, 48, |x, y| image::Rgb([(x * 3) as u8, (y * 5) as u8, 7]));
         let frame = model.encode_frame(&img).unwrap();
         let out = model
-            .step("Go up the stairs and stop by the plant.", &[frame], &StepOptions::default())
+            .step(
+                "Go up the stairs and stop by the plant.",
+                &[frame],
+                &StepOptions::default(),
+            )
             .unwrap();
         let action = out.action.unwrap();
-        assert!(navheads_model::ANSWERS.contains(&out.text.as_str()), "{}", out.text);
+        assert!(
+            navheads_model::ANSWERS.contains(&out.text.as_str()),
+            "{}",
+            out.text
+        );
         assert_eq!(action.sentence(), out.text);
     }
 }
