@@ -6,6 +6,7 @@ mod heads_arg;
 mod make_tiny;
 mod probe;
 mod serve_cmd;
+mod study;
 
 #[derive(Parser)]
 #[command(name = "navheads", version, about = "VLA navigation with attention-based anomaly detection")]
@@ -22,6 +23,13 @@ enum Command {
     Probe(probe::ProbeArgs),
     /// Write a tiny NaVILA checkpoint (real VILA layout, deterministic weights) for tests and demos.
     MakeTiny(make_tiny::MakeTinyArgs),
+    /// Offline study on episode logs: label phases, rank heads (I_diag, Cohen's d), sweep
+    /// (K, W, P, τ), compare with baselines and draw a report; the sweep's best_config.json is a
+    /// detector config for `serve`.
+    Study {
+        #[command(subcommand)]
+        command: study::StudyCommand,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -30,5 +38,6 @@ fn main() -> anyhow::Result<()> {
         Command::Serve(args) => serve_cmd::run(args),
         Command::Probe(args) => probe::run(args),
         Command::MakeTiny(args) => make_tiny::run(args),
+        Command::Study { command } => study::run(command),
     }
 }

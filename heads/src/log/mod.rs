@@ -11,7 +11,9 @@ use std::io::{BufRead, BufReader};
 use std::path::Path;
 
 pub use hivla::HivlaRow;
-pub use reader::{HeadObservation, LogFormat, LoggedEpisode, LoggedStep, ReadOptions, log_files, read_logs};
+pub use reader::{
+    HeadObservation, LogFormat, LogItem, LogIter, LoggedEpisode, LoggedStep, ReadOptions, log_files, read_logs,
+};
 pub use records::{EpisodeHeader, EpisodeSummary, LogRecord, RecordHeads, RollbackRecord, StepRecord};
 pub use sidecar::{Sidecar, SidecarWriter, read_sidecar};
 pub use writer::EpisodeLogWriter;

@@ -106,6 +106,9 @@ pub fn read_logs(paths: &[PathBuf], format: Option<LogFormat>, opts: ReadOptions
     Ok(LogIter { files: log_files(paths)?.into(), format, opts, current: None })
 }
 
+/// One item of [`LogIter`].
+pub type LogItem = Result<LoggedEpisode, HeadsError>;
+
 /// Iterator returned by [`read_logs`]. After an error it yields nothing more from that file.
 pub struct LogIter {
     files: VecDeque<PathBuf>,
@@ -115,7 +118,7 @@ pub struct LogIter {
 }
 
 impl Iterator for LogIter {
-    type Item = Result<LoggedEpisode, HeadsError>;
+    type Item = LogItem;
 
     fn next(&mut self) -> Option<Self::Item> {
         loop {
@@ -298,12 +301,16 @@ impl NavheadsFile {
     ) -> Result<LoggedEpisode, HeadsError> {
         let OpenEpisode { header, mut steps } = ep;
         if let Some(name) = &header.sidecar {
-            let wanted_missing = steps.iter().any(|s| {
-                let missing_metrics = s.heads.values().any(|(m, x)| m.is_none() && x.is_none());
-                let missing_matrix = opts.matrices && s.heads.values().any(|(_, x)| x.is_none());
-                missing_metrics || missing_matrix || s.heads.is_empty()
+            // Only open the sidecar when a wanted head lacks data inline.
+            let lacking = |e: Option<&(Option<HeadMetrics>, Option<FrameInstructionMatrix>)>| match e {
+                None => true,
+                Some((m, x)) => (m.is_none() && x.is_none()) || (opts.matrices && x.is_none()),
+            };
+            let needs_sidecar = steps.iter().any(|s| match &opts.heads {
+                Some(set) => set.iter().any(|h| lacking(s.heads.get(h))),
+                None => s.heads.is_empty() || s.heads.values().any(|e| lacking(Some(e))),
             });
-            if wanted_missing {
+            if needs_sidecar {
                 let dir = self.lines.path.parent().unwrap_or(Path::new("."));
                 fill_from_sidecar(&dir.join(name), &mut steps, opts)?;
             }
