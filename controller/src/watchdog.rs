@@ -3,7 +3,7 @@
 //! an answer that is stale (for an abandoned request, or for a pose the robot has since left) is
 //! dropped, never executed. While anything is outstanding the loop holds zero through the smoother.
 
-use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
+use std::sync::mpsc::{self, Receiver, Sender};
 use std::thread;
 use std::time::{Duration, Instant};
 
@@ -124,8 +124,8 @@ enum Job {
 }
 
 enum Reply {
-    Step(Result<StepResponse, ClientError>),
-    Rollback(Result<RollbackResponse, ClientError>),
+    Step(Box<Result<StepResponse, ClientError>>),
+    Rollback(Box<Result<RollbackResponse, ClientError>>),
 }
 
 struct Outstanding {
@@ -174,8 +174,12 @@ impl PlannerLink {
             .spawn(move || {
                 for (id, job) in job_rx {
                     let reply = match job {
-                        Job::Step(episode, req) => Reply::Step(client.step(&episode, &req)),
-                        Job::Rollback(episode) => Reply::Rollback(client.rollback(&episode)),
+                        Job::Step(episode, req) => {
+                            Reply::Step(Box::new(client.step(&episode, &req)))
+                        }
+                        Job::Rollback(episode) => {
+                            Reply::Rollback(Box::new(client.rollback(&episode)))
+                        }
                     };
                     if reply_tx.send((id, reply)).is_err() {
                         break;
@@ -263,11 +267,7 @@ impl PlannerLink {
 
     /// Collects what arrived; `pose` is where the robot is now (for the staleness check).
     pub fn poll(&mut self, pose: &Pose2) -> LinkEvent {
-        loop {
-            let (id, reply) = match self.replies.try_recv() {
-                Ok(r) => r,
-                Err(TryRecvError::Empty | TryRecvError::Disconnected) => break,
-            };
+        while let Ok((id, reply)) = self.replies.try_recv() {
             let Some(out) = self.outstanding.as_ref().filter(|o| o.id == id) else {
                 // The answer to an abandoned request: whatever it says, it is stale.
                 self.stats.stale += 1;
@@ -277,16 +277,16 @@ impl PlannerLink {
             let drift = (pose.translation.vector - out.pose.translation.vector).norm();
             let turn = wrap_angle(yaw(pose) - yaw(&out.pose)).abs();
             let result = match reply {
-                Reply::Step(Ok(resp)) => {
-                    if drift > self.cfg.max_drift_m || turn > self.cfg.max_drift_rad {
+                Reply::Step(r) => match *r {
+                    Ok(_) if drift > self.cfg.max_drift_m || turn > self.cfg.max_drift_rad => {
                         self.stats.stale += 1;
                         self.outstanding = None;
                         return LinkEvent::Idle;
                     }
-                    Ok(LinkEvent::Step(Box::new(resp)))
-                }
-                Reply::Rollback(Ok(resp)) => Ok(LinkEvent::Rollback(Box::new(resp))),
-                Reply::Step(Err(e)) | Reply::Rollback(Err(e)) => Err(e),
+                    Ok(resp) => Ok(LinkEvent::Step(Box::new(resp))),
+                    Err(e) => Err(e),
+                },
+                Reply::Rollback(r) => (*r).map(|resp| LinkEvent::Rollback(Box::new(resp))),
             };
             return match result {
                 Ok(event) => {
