@@ -10,6 +10,8 @@
 //! - [`rollback`]: the Navigating → Recovering → Aligning → Restoring state machine.
 //! - [`robot`]: the `Robot` trait a simulator or a real driver implements.
 //! - [`pilot`]: one control tick: sense, decide, smooth, apply.
+//! - [`eval`]: the Table 9 protocol for the policy and every planner.
+//! - [`planners`]: APF, DWA, MPPI and TEB on the same costmap and goal.
 //! - [`sim`]: the 2-D simulator (terrain, LiDAR, camera, parallel environments).
 //! - [`train`]: reward, curriculum, PPO and behaviour cloning for the policy.
 //!
@@ -23,12 +25,14 @@
 pub mod client;
 pub mod config;
 pub mod costmap;
+pub mod eval;
 pub mod geometry;
 pub mod init;
 pub mod kinematics;
 pub mod motion;
 pub mod navigator;
 pub mod pilot;
+pub mod planners;
 pub mod policy;
 pub mod recorder;
 pub mod robot;

@@ -3,4 +3,5 @@
 //! the learning-curve log.
 
 pub mod curriculum;
+pub mod expert;
 pub mod reward;
