@@ -52,6 +52,6 @@ mod tests {
         assert_eq!(unit_uniform(0, 0, 1), 0.133_123_04);
         assert_eq!(unit_uniform(0, 0, 2), 0.182_379_36);
         assert_eq!(unit_uniform(42, 5, 0), 0.711_219_1);
-        assert_eq!(unit_uniform(42, 5, 1), -0.514_128_4);
+        assert_eq!(unit_uniform(42, 5, 1), -0.514_128_45);
     }
 }
