@@ -461,7 +461,11 @@ pub enum TraceEvent {
         anomaly: Anomaly,
     },
     /// A frame appended with `infer: false`.
-    Frame { step: u64, frames: usize, pose: Pose },
+    Frame {
+        step: u64,
+        frames: usize,
+        pose: Pose,
+    },
     /// A rollback to `checkpoint`.
     Rollback { checkpoint: Checkpoint },
     /// The finish outcome.
@@ -568,10 +572,9 @@ mod tests {
 
     #[test]
     fn step_request_defaults() {
-        let req: StepRequest = serde_json::from_str(
-            r#"{"image": "AAAA", "pose": {"x": 1.0, "y": 2.0, "yaw": 0.5}}"#,
-        )
-        .unwrap();
+        let req: StepRequest =
+            serde_json::from_str(r#"{"image": "AAAA", "pose": {"x": 1.0, "y": 2.0, "yaw": 0.5}}"#)
+                .unwrap();
         assert!(req.infer);
         assert_eq!(req.decoding, Decoding::Constrained);
         assert!(!req.return_attention);

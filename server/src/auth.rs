@@ -19,12 +19,16 @@ impl std::fmt::Debug for ApiKey {
 
 impl ApiKey {
     pub fn new(key: &str) -> Self {
-        ApiKey { digest: Sha256::digest(key.as_bytes()).into() }
+        ApiKey {
+            digest: Sha256::digest(key.as_bytes()).into(),
+        }
     }
 
     /// Whether an `Authorization` header value carries this key as a bearer token.
     pub fn accepts(&self, authorization: Option<&[u8]>) -> bool {
-        let Some(token) = authorization.and_then(bearer_token) else { return false };
+        let Some(token) = authorization.and_then(bearer_token) else {
+            return false;
+        };
         let presented: [u8; 32] = Sha256::digest(token).into();
         presented.ct_eq(&self.digest).into()
     }

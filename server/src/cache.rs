@@ -28,19 +28,30 @@ pub struct FrameCache {
 impl FrameCache {
     /// A budget of `limit` bytes, reported through the two gauges.
     pub fn new(limit: usize, bytes_gauge: Gauge, frames_gauge: Gauge) -> Arc<Self> {
-        Arc::new(FrameCache { limit, used: AtomicUsize::new(0), frames: AtomicUsize::new(0), bytes_gauge, frames_gauge })
+        Arc::new(FrameCache {
+            limit,
+            used: AtomicUsize::new(0),
+            frames: AtomicUsize::new(0),
+            bytes_gauge,
+            frames_gauge,
+        })
     }
 
     /// Reserves room for one frame of `bytes`, or refuses with 429 `cache_full`.
     pub fn reserve(self: &Arc<Self>, bytes: usize) -> Result<Reservation, ApiError> {
-        let granted = self.used.fetch_update(Ordering::AcqRel, Ordering::Acquire, |used| {
-            used.checked_add(bytes).filter(|total| *total <= self.limit)
-        });
+        let granted = self
+            .used
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |used| {
+                used.checked_add(bytes).filter(|total| *total <= self.limit)
+            });
         match granted {
             Ok(_) => {
                 let frames = self.frames.fetch_add(1, Ordering::AcqRel) + 1;
                 self.publish(frames);
-                Ok(Reservation { cache: Arc::clone(self), bytes })
+                Ok(Reservation {
+                    cache: Arc::clone(self),
+                    bytes,
+                })
             }
             Err(used) => Err(ApiError::new(
                 ErrorCode::CacheFull,
@@ -70,8 +81,10 @@ impl FrameCache {
     }
 
     fn publish(&self, frames: usize) {
-        self.frames_gauge.set(i64::try_from(frames).unwrap_or(i64::MAX));
-        self.bytes_gauge.set(i64::try_from(self.used()).unwrap_or(i64::MAX));
+        self.frames_gauge
+            .set(i64::try_from(frames).unwrap_or(i64::MAX));
+        self.bytes_gauge
+            .set(i64::try_from(self.used()).unwrap_or(i64::MAX));
     }
 }
 
@@ -90,7 +103,10 @@ impl Reservation {
 
     /// Binds the encoded frame to this reservation.
     pub fn hold(self, features: FrameFeatures) -> CachedFrame {
-        CachedFrame { features, _reservation: self }
+        CachedFrame {
+            features,
+            _reservation: self,
+        }
     }
 }
 
@@ -139,7 +155,10 @@ mod tests {
         let c = cache.reserve(400).unwrap();
         assert_eq!(c.bytes(), 400);
         drop((b, c));
-        assert_eq!((cache.used(), cache.frames(), bytes.get(), frames.get()), (0, 0, 0, 0));
+        assert_eq!(
+            (cache.used(), cache.frames(), bytes.get(), frames.get()),
+            (0, 0, 0, 0)
+        );
     }
 
     #[test]

@@ -26,7 +26,10 @@ pub struct ConfigError {
 
 impl ConfigError {
     fn new(parameter: &'static str, message: impl Into<String>) -> Self {
-        ConfigError { parameter, message: message.into() }
+        ConfigError {
+            parameter,
+            message: message.into(),
+        }
     }
 }
 
@@ -105,7 +108,11 @@ impl ServeConfig {
     /// Checks every parameter; the error names the first bad one.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let at_least_one = |parameter, value: usize| {
-            if value == 0 { Err(ConfigError::new(parameter, "must be at least 1")) } else { Ok(()) }
+            if value == 0 {
+                Err(ConfigError::new(parameter, "must be at least 1"))
+            } else {
+                Ok(())
+            }
         };
         at_least_one("queue", self.queue)?;
         at_least_one("max_episodes", self.max_episodes)?;
@@ -113,7 +120,10 @@ impl ServeConfig {
         at_least_one("cache_mib", self.cache_mib)?;
         at_least_one("max_instruction_bytes", self.max_instruction_bytes)?;
         if self.body_limit < 1024 {
-            return Err(ConfigError::new("body_limit", format!("{} bytes cannot hold a frame", self.body_limit)));
+            return Err(ConfigError::new(
+                "body_limit",
+                format!("{} bytes cannot hold a frame", self.body_limit),
+            ));
         }
         if self.episode_ttl.is_zero() {
             return Err(ConfigError::new("episode_ttl", "must be longer than 0 s"));
@@ -121,12 +131,20 @@ impl ServeConfig {
         if self.deadline.is_zero() {
             return Err(ConfigError::new("deadline", "must be longer than 0 ms"));
         }
-        let ImageLimits { max_width, max_height } = self.image_limits;
+        let ImageLimits {
+            max_width,
+            max_height,
+        } = self.image_limits;
         if max_width == 0 || max_height == 0 {
-            return Err(ConfigError::new("image_limits", format!("{max_width}x{max_height} admits no image")));
+            return Err(ConfigError::new(
+                "image_limits",
+                format!("{max_width}x{max_height} admits no image"),
+            ));
         }
         if let Some(detector) = &self.detector {
-            detector.validate().map_err(|e| ConfigError::new("detector", e.to_string()))?;
+            detector
+                .validate()
+                .map_err(|e| ConfigError::new("detector", e.to_string()))?;
         }
         if let Some(key) = &self.api_key
             && key.trim().is_empty()
@@ -152,23 +170,80 @@ mod tests {
         cfg.validate().unwrap();
         assert!(cfg.bind.ip().is_loopback());
         assert_eq!(cfg.body_limit, 8 * 1024 * 1024);
-        assert_eq!((cfg.image_limits.max_width, cfg.image_limits.max_height), (4096, 4096));
+        assert_eq!(
+            (cfg.image_limits.max_width, cfg.image_limits.max_height),
+            (4096, 4096)
+        );
     }
 
     #[test]
     fn each_bad_parameter_is_named() {
         let base = ServeConfig::default();
         let cases: Vec<(ServeConfig, &str)> = vec![
-            (ServeConfig { queue: 0, ..base.clone() }, "queue"),
-            (ServeConfig { max_episodes: 0, ..base.clone() }, "max_episodes"),
-            (ServeConfig { max_frames: 0, ..base.clone() }, "max_frames"),
-            (ServeConfig { cache_mib: 0, ..base.clone() }, "cache_mib"),
-            (ServeConfig { body_limit: 10, ..base.clone() }, "body_limit"),
-            (ServeConfig { episode_ttl: Duration::ZERO, ..base.clone() }, "episode_ttl"),
-            (ServeConfig { deadline: Duration::ZERO, ..base.clone() }, "deadline"),
-            (ServeConfig { api_key: Some(" ".into()), ..base.clone() }, "api_key"),
             (
-                ServeConfig { detector: Some(DetectorConfig { window: 0, ..DetectorConfig::default() }), ..base.clone() },
+                ServeConfig {
+                    queue: 0,
+                    ..base.clone()
+                },
+                "queue",
+            ),
+            (
+                ServeConfig {
+                    max_episodes: 0,
+                    ..base.clone()
+                },
+                "max_episodes",
+            ),
+            (
+                ServeConfig {
+                    max_frames: 0,
+                    ..base.clone()
+                },
+                "max_frames",
+            ),
+            (
+                ServeConfig {
+                    cache_mib: 0,
+                    ..base.clone()
+                },
+                "cache_mib",
+            ),
+            (
+                ServeConfig {
+                    body_limit: 10,
+                    ..base.clone()
+                },
+                "body_limit",
+            ),
+            (
+                ServeConfig {
+                    episode_ttl: Duration::ZERO,
+                    ..base.clone()
+                },
+                "episode_ttl",
+            ),
+            (
+                ServeConfig {
+                    deadline: Duration::ZERO,
+                    ..base.clone()
+                },
+                "deadline",
+            ),
+            (
+                ServeConfig {
+                    api_key: Some(" ".into()),
+                    ..base.clone()
+                },
+                "api_key",
+            ),
+            (
+                ServeConfig {
+                    detector: Some(DetectorConfig {
+                        window: 0,
+                        ..DetectorConfig::default()
+                    }),
+                    ..base.clone()
+                },
                 "detector",
             ),
         ];

@@ -7,12 +7,15 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use navheads_heads::log::{EpisodeHeader, RecordHeads as LogRecordHeads, StepRecord};
-use navheads_heads::{ActionName, Decision, Detector, DetectorConfig, FrameInstructionMatrix, HeadId, State};
+use navheads_heads::{
+    ActionName, Decision, Detector, DetectorConfig, FrameInstructionMatrix, HeadId, State,
+};
 use navheads_model::{ANSWERS, Decoding as ModelDecoding, FrameFeatures, StepOptions, StepOutput};
 
 use crate::api::{
-    self, Action, ActionKind, Anomaly, AnomalyState, Attention, Checkpoint, Decoding, EpisodeResponse, EpisodeStatus,
-    ErrorCode, FinishRequest, FinishResponse, Pose, RecordHeads, RollbackResponse, TraceEvent,
+    self, Action, ActionKind, Anomaly, AnomalyState, Attention, Checkpoint, Decoding,
+    EpisodeResponse, EpisodeStatus, ErrorCode, FinishRequest, FinishResponse, Pose, RecordHeads,
+    RollbackResponse, TraceEvent,
 };
 use crate::cache::CachedFrame;
 use crate::config::TRACE_CAP;
@@ -85,13 +88,25 @@ impl Episode {
         log_dir: Option<&std::path::Path>,
         model_name: &str,
     ) -> Result<Self, ApiError> {
-        let EpisodeSettings { instruction, detector, record_heads, ban_after_rollback, max_frames, all_heads } =
-            settings;
+        let EpisodeSettings {
+            instruction,
+            detector,
+            record_heads,
+            ban_after_rollback,
+            max_frames,
+            all_heads,
+        } = settings;
         let log = match log_dir {
             Some(dir) => {
                 let (heads, sidecar, log_heads) = match record_heads {
-                    RecordHeads::Selected => (detector.heads.clone(), None, LogRecordHeads::Selected),
-                    RecordHeads::All => (all_heads.clone(), Some(all_heads.as_slice()), LogRecordHeads::All),
+                    RecordHeads::Selected => {
+                        (detector.heads.clone(), None, LogRecordHeads::Selected)
+                    }
+                    RecordHeads::All => (
+                        all_heads.clone(),
+                        Some(all_heads.as_slice()),
+                        LogRecordHeads::All,
+                    ),
                 };
                 let header = EpisodeHeader {
                     episode_id: id.clone(),
@@ -103,8 +118,9 @@ impl Episode {
                     sidecar: None,
                     model: Some(model_name.to_string()),
                 };
-                let log = EpisodeLog::create(dir, header, sidecar)
-                    .map_err(|e| ApiError::internal(format!("cannot create the episode log: {e}")))?;
+                let log = EpisodeLog::create(dir, header, sidecar).map_err(|e| {
+                    ApiError::internal(format!("cannot create the episode log: {e}"))
+                })?;
                 Some(log)
             }
             None => None,
@@ -179,7 +195,10 @@ impl Episode {
     }
 
     fn finished_error(&self) -> ApiError {
-        ApiError::new(ErrorCode::EpisodeFinished, format!("episode {:?} is finished", self.id))
+        ApiError::new(
+            ErrorCode::EpisodeFinished,
+            format!("episode {:?} is finished", self.id),
+        )
     }
 
     /// The cached features of the history, oldest first.
@@ -209,7 +228,11 @@ impl Episode {
     pub fn append_frame(&mut self, frame: CachedFrame, pose: Pose) -> api::StepResponse {
         self.frames.push(frame);
         self.frames_posted += 1;
-        self.push_trace(TraceEvent::Frame { step: self.next_step as u64, frames: self.frames.len(), pose });
+        self.push_trace(TraceEvent::Frame {
+            step: self.next_step as u64,
+            frames: self.frames.len(),
+            pose,
+        });
         api::StepResponse {
             step: self.next_step as u64,
             frames: self.frames.len(),
@@ -233,11 +256,19 @@ impl Episode {
     ) -> Result<AppliedStep, ApiError> {
         let step = self.next_step;
         let action = wire_action(out);
-        let answer = out.action.as_ref().ok().map(|a| a.sentence()).filter(|s| ANSWERS.contains(&s.as_str()));
+        let answer = out
+            .action
+            .as_ref()
+            .ok()
+            .map(|a| a.sentence())
+            .filter(|s| ANSWERS.contains(&s.as_str()));
         let tapped = tapped_matrices(out)?;
         let detector_matrices = self.detector_matrices(&out.attention.heads, &tapped)?;
         let detect_started = Instant::now();
-        let attachment = Attachment { frames: self.frames.len() + 1, answer };
+        let attachment = Attachment {
+            frames: self.frames.len() + 1,
+            answer,
+        };
         let decision = self
             .detector
             .update(step, heads_pose(&pose), &detector_matrices, attachment)
@@ -262,8 +293,11 @@ impl Episode {
             anomaly: anomaly.clone(),
         });
 
-        let log_error = self.log_step(step, &pose, out, &action, decision, &tapped).err();
-        let attention = return_attention.then(|| wire_attention(&self.detector.config().heads, &detector_matrices));
+        let log_error = self
+            .log_step(step, &pose, out, &action, decision, &tapped)
+            .err();
+        let attention = return_attention
+            .then(|| wire_attention(&self.detector.config().heads, &detector_matrices));
         Ok(AppliedStep {
             response: api::StepResponse {
                 step: step as u64,
@@ -272,7 +306,10 @@ impl Episode {
                 anomaly: Some(anomaly),
                 checkpoint: self.checkpoint(),
                 banned_answer,
-                timing_ms: api::TimingMs { detect: detect_ms, ..Default::default() },
+                timing_ms: api::TimingMs {
+                    detect: detect_ms,
+                    ..Default::default()
+                },
                 attention,
             },
             fired: decision.fired,
@@ -291,9 +328,16 @@ impl Episode {
             .heads
             .iter()
             .map(|head| {
-                tapped_heads.iter().position(|h| h == head).map(|i| tapped[i].clone()).ok_or_else(|| {
-                    ApiError::internal(format!("the model returned no attention for head [{}, {}]", head.0, head.1))
-                })
+                tapped_heads
+                    .iter()
+                    .position(|h| h == head)
+                    .map(|i| tapped[i].clone())
+                    .ok_or_else(|| {
+                        ApiError::internal(format!(
+                            "the model returned no attention for head [{}, {}]",
+                            head.0, head.1
+                        ))
+                    })
             })
             .collect()
     }
@@ -307,7 +351,9 @@ impl Episode {
         decision: Decision,
         tapped: &[FrameInstructionMatrix],
     ) -> Result<(), String> {
-        let Some(log) = &mut self.log else { return Ok(()) };
+        let Some(log) = &mut self.log else {
+            return Ok(());
+        };
         let record = StepRecord {
             episode_id: self.id.clone(),
             step,
@@ -319,14 +365,20 @@ impl Episode {
             matrices: Default::default(),
             metrics_per_head: Default::default(),
         };
-        log.step(record, &out.attention.heads, tapped).map_err(|e| e.to_string())
+        log.step(record, &out.attention.heads, tapped)
+            .map_err(|e| e.to_string())
     }
 
     /// The safe checkpoint in wire form.
     pub fn checkpoint(&self) -> Option<Checkpoint> {
         self.detector.checkpoint().map(|cp| Checkpoint {
             step: cp.step as u64,
-            pose: Pose { x: cp.pose.x, y: cp.pose.y, z: cp.pose.z, yaw: cp.pose.yaw },
+            pose: Pose {
+                x: cp.pose.x,
+                y: cp.pose.y,
+                z: cp.pose.z,
+                yaw: cp.pose.yaw,
+            },
             frames: cp.attachment.frames,
         })
     }
@@ -350,17 +402,30 @@ impl Episode {
         let checkpoint = self.detector.checkpoint().cloned().ok_or_else(|| {
             ApiError::new(
                 ErrorCode::NoCheckpoint,
-                format!("episode {:?} has no safe checkpoint yet (no inference step has run)", self.id),
+                format!(
+                    "episode {:?} has no safe checkpoint yet (no inference step has run)",
+                    self.id
+                ),
             )
         })?;
-        self.detector.restore(&checkpoint).map_err(|e| ApiError::internal(format!("detector restore: {e}")))?;
+        self.detector
+            .restore(&checkpoint)
+            .map_err(|e| ApiError::internal(format!("detector restore: {e}")))?;
         self.frames.truncate(checkpoint.attachment.frames);
         self.next_step = checkpoint.step + 1;
-        self.pending_ban = if self.ban_after_rollback { checkpoint.attachment.answer.clone() } else { None };
+        self.pending_ban = if self.ban_after_rollback {
+            checkpoint.attachment.answer.clone()
+        } else {
+            None
+        };
         self.last_anomaly = None;
         self.rollbacks += 1;
-        let wire = self.checkpoint().ok_or_else(|| ApiError::internal("checkpoint vanished on restore"))?;
-        self.push_trace(TraceEvent::Rollback { checkpoint: wire.clone() });
+        let wire = self
+            .checkpoint()
+            .ok_or_else(|| ApiError::internal("checkpoint vanished on restore"))?;
+        self.push_trace(TraceEvent::Rollback {
+            checkpoint: wire.clone(),
+        });
         let log_error = match &mut self.log {
             Some(log) => log.rollback(checkpoint.step).err().map(|e| e.to_string()),
             None => None,
@@ -375,22 +440,33 @@ impl Episode {
     }
 
     /// Closes the episode: frees its frames, writes the summary and closes the log.
-    pub fn finish(&mut self, req: &FinishRequest) -> Result<(FinishResponse, Option<String>), ApiError> {
+    pub fn finish(
+        &mut self,
+        req: &FinishRequest,
+    ) -> Result<(FinishResponse, Option<String>), ApiError> {
         if self.finished {
             return Err(self.finished_error());
         }
         if !(0.0..=1.0).contains(&req.spl) {
-            return Err(ApiError::invalid_field("spl", format!("must be in [0, 1], got {}", req.spl)));
+            return Err(ApiError::invalid_field(
+                "spl",
+                format!("must be in [0, 1], got {}", req.spl),
+            ));
         }
         self.finished = true;
         self.frames.clear();
         self.pending_ban = None;
-        self.push_trace(TraceEvent::Finish { success: req.success, spl: req.spl });
+        self.push_trace(TraceEvent::Finish {
+            success: req.success,
+            spl: req.spl,
+        });
         let (log_path, log_error) = match self.log.take() {
-            Some(log) => match log.finish(logs::summary(&self.id, req.success, req.spl, &req.extra)) {
-                Ok(path) => (Some(path.display().to_string()), None),
-                Err(e) => (None, Some(e.to_string())),
-            },
+            Some(log) => {
+                match log.finish(logs::summary(&self.id, req.success, req.spl, &req.extra)) {
+                    Ok(path) => (Some(path.display().to_string()), None),
+                    Err(e) => (None, Some(e.to_string())),
+                }
+            }
             None => (None, None),
         };
         let response = FinishResponse {
@@ -407,7 +483,9 @@ impl Episode {
     /// Frees the frames and closes the log without a summary (delete, eviction, shutdown).
     pub fn close(&mut self) -> Option<String> {
         self.frames.clear();
-        self.log.take().and_then(|log| log.close().err().map(|e| e.to_string()))
+        self.log
+            .take()
+            .and_then(|log| log.close().err().map(|e| e.to_string()))
     }
 
     /// The state and trace, for `GET /v1/episodes/{id}`.
@@ -415,7 +493,11 @@ impl Episode {
         EpisodeResponse {
             episode_id: self.id.clone(),
             instruction: self.instruction.to_string(),
-            status: if self.finished { EpisodeStatus::Finished } else { EpisodeStatus::Active },
+            status: if self.finished {
+                EpisodeStatus::Finished
+            } else {
+                EpisodeStatus::Active
+            },
             next_step: self.next_step as u64,
             frames: self.frames.len(),
             cache_bytes: self.frames.iter().map(CachedFrame::bytes).sum(),
@@ -510,7 +592,10 @@ fn wire_attention(heads: &[HeadId], matrices: &[FrameInstructionMatrix]) -> Atte
         heads: heads.iter().map(|(l, h)| [*l, *h]).collect(),
         frames,
         tokens,
-        values: matrices.iter().map(|m| m.rows().map(<[f32]>::to_vec).collect()).collect(),
+        values: matrices
+            .iter()
+            .map(|m| m.rows().map(<[f32]>::to_vec).collect())
+            .collect(),
     }
 }
 
@@ -524,5 +609,10 @@ fn action_name(kind: ActionKind) -> ActionName {
 }
 
 fn heads_pose(p: &Pose) -> navheads_heads::Pose {
-    navheads_heads::Pose { x: p.x, y: p.y, z: p.z, yaw: p.yaw }
+    navheads_heads::Pose {
+        x: p.x,
+        y: p.y,
+        z: p.z,
+        yaw: p.yaw,
+    }
 }

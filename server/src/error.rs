@@ -17,7 +17,10 @@ pub struct ApiError {
 
 impl ApiError {
     pub fn new(code: ErrorCode, message: impl Into<String>) -> Self {
-        ApiError { code, message: message.into() }
+        ApiError {
+            code,
+            message: message.into(),
+        }
     }
 
     pub fn episode_not_found(id: &str) -> Self {
@@ -30,7 +33,9 @@ impl ApiError {
     pub fn episode_busy(id: &str) -> Self {
         Self::new(
             ErrorCode::EpisodeBusy,
-            format!("episode {id:?} is still processing another request; steps of one episode run in order"),
+            format!(
+                "episode {id:?} is still processing another request; steps of one episode run in order"
+            ),
         )
     }
 
@@ -48,7 +53,12 @@ impl ApiError {
     }
 
     fn body(&self) -> ErrorBody {
-        ErrorBody { error: ErrorDetail { code: self.code, message: self.message.clone() } }
+        ErrorBody {
+            error: ErrorDetail {
+                code: self.code,
+                message: self.message.clone(),
+            },
+        }
     }
 }
 
@@ -57,10 +67,17 @@ impl IntoResponse for ApiError {
         let mut response = (self.status(), Json(self.body())).into_response();
         match self.code {
             ErrorCode::Unauthorized => {
-                response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+                response
+                    .headers_mut()
+                    .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
             }
-            ErrorCode::QueueFull | ErrorCode::CacheFull | ErrorCode::EpisodeLimitExceeded | ErrorCode::NotReady => {
-                response.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+            ErrorCode::QueueFull
+            | ErrorCode::CacheFull
+            | ErrorCode::EpisodeLimitExceeded
+            | ErrorCode::NotReady => {
+                response
+                    .headers_mut()
+                    .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
             }
             _ => {}
         }
@@ -74,10 +91,13 @@ mod tests {
 
     #[tokio::test]
     async fn response_has_status_and_contract_body() {
-        let response = ApiError::new(ErrorCode::QueueFull, "the inference queue is full").into_response();
+        let response =
+            ApiError::new(ErrorCode::QueueFull, "the inference queue is full").into_response();
         assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS);
         assert_eq!(response.headers()[header::RETRY_AFTER], "1");
-        let bytes = axum::body::to_bytes(response.into_body(), 1 << 16).await.unwrap();
+        let bytes = axum::body::to_bytes(response.into_body(), 1 << 16)
+            .await
+            .unwrap();
         let body: ErrorBody = serde_json::from_slice(&bytes).unwrap();
         assert_eq!(body.error.code, ErrorCode::QueueFull);
         assert_eq!(body.error.message, "the inference queue is full");
@@ -97,7 +117,11 @@ mod tests {
             (ErrorCode::NotReady, 503),
         ];
         for (code, status) in cases {
-            assert_eq!(ApiError::new(code, "x").status().as_u16(), status, "{code:?}");
+            assert_eq!(
+                ApiError::new(code, "x").status().as_u16(),
+                status,
+                "{code:?}"
+            );
         }
     }
 

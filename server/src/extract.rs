@@ -21,9 +21,15 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for ApiJson<T> {
     async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
         let bytes = Bytes::from_request(req, state).await.map_err(|rejection| {
             if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                ApiError::new(ErrorCode::PayloadTooLarge, "request body is over the server's body limit (`--body-limit-mib`)")
+                ApiError::new(
+                    ErrorCode::PayloadTooLarge,
+                    "request body is over the server's body limit (`--body-limit-mib`)",
+                )
             } else {
-                ApiError::new(ErrorCode::MalformedJson, format!("cannot read the request body: {}", rejection.body_text()))
+                ApiError::new(
+                    ErrorCode::MalformedJson,
+                    format!("cannot read the request body: {}", rejection.body_text()),
+                )
             }
         })?;
         parse_json(&bytes).map(ApiJson)
@@ -38,9 +44,18 @@ impl<S: Send + Sync> FromRequestParts<S> for EpisodeId {
     type Rejection = ApiError;
 
     async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
-        Path::<String>::from_request_parts(parts, state).await.map(|Path(id)| EpisodeId(id)).map_err(|e| {
-            ApiError::new(ErrorCode::EpisodeNotFound, format!("the episode id in the path is unreadable: {}", e.body_text()))
-        })
+        Path::<String>::from_request_parts(parts, state)
+            .await
+            .map(|Path(id)| EpisodeId(id))
+            .map_err(|e| {
+                ApiError::new(
+                    ErrorCode::EpisodeNotFound,
+                    format!(
+                        "the episode id in the path is unreadable: {}",
+                        e.body_text()
+                    ),
+                )
+            })
     }
 }
 
@@ -50,10 +65,14 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
     serde_json::from_slice(bytes).map_err(|e| {
         use serde_json::error::Category;
         match e.classify() {
-            Category::Data => ApiError::new(ErrorCode::InvalidBody, format!("request body does not match the schema: {e}")),
-            Category::Syntax | Category::Eof | Category::Io => {
-                ApiError::new(ErrorCode::MalformedJson, format!("request body is not valid JSON: {e}"))
-            }
+            Category::Data => ApiError::new(
+                ErrorCode::InvalidBody,
+                format!("request body does not match the schema: {e}"),
+            ),
+            Category::Syntax | Category::Eof | Category::Io => ApiError::new(
+                ErrorCode::MalformedJson,
+                format!("request body is not valid JSON: {e}"),
+            ),
         }
     })
 }

@@ -16,16 +16,18 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use crate::api::{
-    CreateEpisodeRequest, CreateEpisodeResponse, EpisodeResponse, ErrorBody, ErrorCode, FinishRequest, FinishResponse,
-    HealthResponse, ModelResponse, ReadyResponse, RollbackResponse, StepRequest, StepResponse, TimingMs,
-    routes as paths,
+    CreateEpisodeRequest, CreateEpisodeResponse, EpisodeResponse, ErrorBody, ErrorCode,
+    FinishRequest, FinishResponse, HealthResponse, ModelResponse, ReadyResponse, RollbackResponse,
+    StepRequest, StepResponse, TimingMs, routes as paths,
 };
 use crate::episode::{Episode, EpisodeSettings};
 use crate::error::ApiError;
 use crate::extract::{ApiJson, EpisodeId};
 use crate::metrics::Stage;
 use crate::server::AppState;
-use crate::validate::{check_instruction, check_pose, decode_step_image, detector_config, detector_spec};
+use crate::validate::{
+    check_instruction, check_pose, decode_step_image, detector_config, detector_spec,
+};
 use crate::worker::Job;
 
 type AppResult<T> = Result<T, ApiError>;
@@ -68,7 +70,10 @@ pub fn router(state: Arc<AppState>) -> (Router, utoipa::openapi::OpenApi) {
         .routes(routes!(post_step))
         .routes(routes!(rollback))
         .routes(routes!(finish))
-        .route_layer(middleware::from_fn_with_state(Arc::clone(&state), require_api_key));
+        .route_layer(middleware::from_fn_with_state(
+            Arc::clone(&state),
+            require_api_key,
+        ));
     let (router, openapi) = OpenApiRouter::with_openapi(ApiDoc::openapi())
         .routes(routes!(healthz))
         .routes(routes!(readyz))
@@ -79,44 +84,71 @@ pub fn router(state: Arc<AppState>) -> (Router, utoipa::openapi::OpenApi) {
     let router = router
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
-        .layer(axum::extract::DefaultBodyLimit::max(state.config.body_limit))
-        .layer(middleware::from_fn_with_state(Arc::clone(&state), track_request))
+        .layer(axum::extract::DefaultBodyLimit::max(
+            state.config.body_limit,
+        ))
+        .layer(middleware::from_fn_with_state(
+            Arc::clone(&state),
+            track_request,
+        ))
         .with_state(state);
     (router, openapi)
 }
 
 async fn not_found(req: Request) -> ApiError {
-    ApiError::new(ErrorCode::NotFound, format!("no route {} {}", req.method(), req.uri().path()))
+    ApiError::new(
+        ErrorCode::NotFound,
+        format!("no route {} {}", req.method(), req.uri().path()),
+    )
 }
 
 async fn method_not_allowed(req: Request) -> ApiError {
-    ApiError::new(ErrorCode::MethodNotAllowed, format!("{} is not allowed on {}", req.method(), req.uri().path()))
+    ApiError::new(
+        ErrorCode::MethodNotAllowed,
+        format!("{} is not allowed on {}", req.method(), req.uri().path()),
+    )
 }
 
 async fn require_api_key(State(state): St, req: Request, next: Next) -> Response {
     if let Some(key) = &state.api_key {
-        let presented = req.headers().get(header::AUTHORIZATION).map(|v| v.as_bytes());
+        let presented = req
+            .headers()
+            .get(header::AUTHORIZATION)
+            .map(|v| v.as_bytes());
         if !key.accepts(presented) {
-            return ApiError::new(ErrorCode::Unauthorized, "`/v1/*` needs `Authorization: Bearer <key>` with the server's key")
-                .into_response();
+            return ApiError::new(
+                ErrorCode::Unauthorized,
+                "`/v1/*` needs `Authorization: Bearer <key>` with the server's key",
+            )
+            .into_response();
         }
     }
     next.run(req).await
 }
 
 async fn track_request(State(state): St, req: Request, next: Next) -> Response {
-    let route = req.extensions().get::<MatchedPath>().map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
     let method = req.method().to_string();
     let started = Instant::now();
     let response = next.run(req).await;
-    state.metrics.observe_request(&method, &route, response.status().as_u16(), started.elapsed().as_secs_f64());
+    state.metrics.observe_request(
+        &method,
+        &route,
+        response.status().as_u16(),
+        started.elapsed().as_secs_f64(),
+    );
     response
 }
 
 /// Liveness: the process answers.
 #[utoipa::path(get, path = paths::HEALTHZ, tag = "service", responses((status = 200, body = HealthResponse)))]
 async fn healthz() -> Json<HealthResponse> {
-    Json(HealthResponse { status: "ok".into() })
+    Json(HealthResponse {
+        status: "ok".into(),
+    })
 }
 
 /// Readiness: 200 only once the model has completed a real forward pass (and not while draining).
@@ -127,19 +159,30 @@ async fn healthz() -> Json<HealthResponse> {
 async fn readyz(State(state): St) -> AppResult<Json<ReadyResponse>> {
     state.accepting()?;
     state.ready()?;
-    Ok(Json(ReadyResponse { status: "ready".into() }))
+    Ok(Json(ReadyResponse {
+        status: "ready".into(),
+    }))
 }
 
 /// Prometheus metrics (OpenMetrics text).
 #[utoipa::path(get, path = paths::METRICS, tag = "service", responses((status = 200, content_type = "application/openmetrics-text", body = String)))]
 async fn metrics(State(state): St) -> impl IntoResponse {
-    ([(header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], state.metrics.render())
+    (
+        [(
+            header::CONTENT_TYPE,
+            "application/openmetrics-text; version=1.0.0; charset=utf-8",
+        )],
+        state.metrics.render(),
+    )
 }
 
 /// This document.
 #[utoipa::path(get, path = paths::OPENAPI, tag = "service", responses((status = 200, content_type = "application/json", body = Object)))]
 async fn openapi_json(State(state): St) -> impl IntoResponse {
-    ([(header::CONTENT_TYPE, "application/json")], state.openapi_json())
+    (
+        [(header::CONTENT_TYPE, "application/json")],
+        state.openapi_json(),
+    )
 }
 
 /// The served model and the server's detector.
@@ -176,7 +219,11 @@ async fn get_model(State(state): St) -> AppResult<Json<ModelResponse>> {
 async fn create_episode(
     State(state): St,
     ApiJson(req): ApiJson<CreateEpisodeRequest>,
-) -> AppResult<(StatusCode, [(header::HeaderName, String); 1], Json<CreateEpisodeResponse>)> {
+) -> AppResult<(
+    StatusCode,
+    [(header::HeaderName, String); 1],
+    Json<CreateEpisodeResponse>,
+)> {
     state.accepting()?;
     let ready = state.ready()?;
     check_instruction(&req.instruction, state.config.max_instruction_bytes)?;
@@ -190,15 +237,23 @@ async fn create_episode(
         record_heads: req.record_heads.unwrap_or_default(),
         ban_after_rollback: req.ban_after_rollback.unwrap_or(true),
         max_frames: state.config.max_frames,
-        all_heads: (0..ready.model.layers).flat_map(|l| (0..ready.model.heads).map(move |h| (l, h))).collect(),
+        all_heads: (0..ready.model.layers)
+            .flat_map(|l| (0..ready.model.heads).map(move |h| (l, h)))
+            .collect(),
     };
     let log_dir = state.config.log_dir.clone();
     let model_name = ready.model.name.clone();
-    let slot = state.episodes.create(|id| Episode::new(id, settings, log_dir.as_deref(), &model_name))?;
+    let slot = state
+        .episodes
+        .create(|id| Episode::new(id, settings, log_dir.as_deref(), &model_name))?;
     let created = slot.lock().await.created();
     let location = paths::episode_path(paths::EPISODE, &created.episode_id);
     tracing::info!(episode = %created.episode_id, "episode created");
-    Ok((StatusCode::CREATED, [(header::LOCATION, location)], Json(created)))
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, location)],
+        Json(created),
+    ))
 }
 
 /// The episode's state and trace.
@@ -207,12 +262,20 @@ async fn create_episode(
     (status = 200, body = EpisodeResponse),
     (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
 ))]
-async fn get_episode(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<Json<EpisodeResponse>> {
+async fn get_episode(
+    State(state): St,
+    EpisodeId(id): EpisodeId,
+) -> AppResult<Json<EpisodeResponse>> {
     let slot = state.episodes.get(&id)?;
     let deadline = Instant::now() + state.config.deadline;
-    let mut episode = tokio::time::timeout_at(deadline.into(), slot.lock()).await.map_err(|_| {
-        ApiError::new(ErrorCode::DeadlineExceeded, format!("episode {id:?} stayed busy past the request deadline"))
-    })?;
+    let mut episode = tokio::time::timeout_at(deadline.into(), slot.lock())
+        .await
+        .map_err(|_| {
+            ApiError::new(
+                ErrorCode::DeadlineExceeded,
+                format!("episode {id:?} stayed busy past the request deadline"),
+            )
+        })?;
     episode.touch();
     Ok(Json(episode.view()))
 }
@@ -243,7 +306,11 @@ async fn delete_episode(State(state): St, EpisodeId(id): EpisodeId) -> AppResult
     (status = 429, body = ErrorBody, description = "`queue_full`, `cache_full`"),
     (status = 503, body = ErrorBody, description = "`not_ready`, `deadline_exceeded`, `shutting_down`"),
 ))]
-async fn post_step(State(state): St, EpisodeId(id): EpisodeId, ApiJson(req): ApiJson<StepRequest>) -> AppResult<Json<StepResponse>> {
+async fn post_step(
+    State(state): St,
+    EpisodeId(id): EpisodeId,
+    ApiJson(req): ApiJson<StepRequest>,
+) -> AppResult<Json<StepResponse>> {
     let started = Instant::now();
     let deadline = started + state.config.deadline;
     state.accepting()?;
@@ -264,7 +331,12 @@ async fn post_step(State(state): St, EpisodeId(id): EpisodeId, ApiJson(req): Api
     let reservation = state.cache.reserve(ready.model.frame_bytes)?;
     let options = episode.step_options(req.decoding);
     let job = if req.infer {
-        Job::Step { instruction: episode.instruction(), history: episode.history(), image, options }
+        Job::Step {
+            instruction: episode.instruction(),
+            history: episode.history(),
+            image,
+            options,
+        }
     } else {
         Job::Encode { image }
     };
@@ -295,7 +367,12 @@ async fn post_step(State(state): St, EpisodeId(id): EpisodeId, ApiJson(req): Api
         ..response.timing_ms
     };
     let t = &response.timing_ms;
-    for (stage, ms) in [(Stage::Queue, t.queue), (Stage::Vision, output.vision_ms), (Stage::Llm, t.llm), (Stage::Detect, t.detect)] {
+    for (stage, ms) in [
+        (Stage::Queue, t.queue),
+        (Stage::Vision, output.vision_ms),
+        (Stage::Llm, t.llm),
+        (Stage::Detect, t.detect),
+    ] {
         state.metrics.observe_stage(stage, ms / 1e3);
     }
     state.metrics.observe_stage(Stage::Step, t.total / 1e3);
@@ -329,7 +406,11 @@ async fn rollback(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<Json<
     (status = 409, body = ErrorBody, description = "`episode_busy`, `episode_finished`"),
     (status = 422, body = ErrorBody),
 ))]
-async fn finish(State(state): St, EpisodeId(id): EpisodeId, ApiJson(req): ApiJson<FinishRequest>) -> AppResult<Json<FinishResponse>> {
+async fn finish(
+    State(state): St,
+    EpisodeId(id): EpisodeId,
+    ApiJson(req): ApiJson<FinishRequest>,
+) -> AppResult<Json<FinishResponse>> {
     let mut episode = state.episodes.lock(&id)?;
     let (response, log_error) = episode.finish(&req)?;
     if let Some(e) = log_error {

@@ -9,7 +9,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use navheads_heads::log::{
-    EpisodeHeader, EpisodeLogWriter, EpisodeSummary, LogRecord, RollbackRecord, SidecarWriter, StepRecord,
+    EpisodeHeader, EpisodeLogWriter, EpisodeSummary, LogRecord, RollbackRecord, SidecarWriter,
+    StepRecord,
 };
 use navheads_heads::{FrameInstructionMatrix, HeadId, HeadMetrics, HeadsError, config::head_key};
 
@@ -24,7 +25,11 @@ pub struct EpisodeLog {
 impl EpisodeLog {
     /// Creates `<dir>/<episode_id>.jsonl` and writes the header; with `sidecar_heads`, also starts
     /// the sidecar for those heads (the header names it).
-    pub fn create(dir: &Path, mut header: EpisodeHeader, sidecar_heads: Option<&[HeadId]>) -> Result<Self, HeadsError> {
+    pub fn create(
+        dir: &Path,
+        mut header: EpisodeHeader,
+        sidecar_heads: Option<&[HeadId]>,
+    ) -> Result<Self, HeadsError> {
         let id = header.episode_id.clone();
         let sidecar = match sidecar_heads {
             Some(heads) => {
@@ -37,7 +42,11 @@ impl EpisodeLog {
         };
         let mut jsonl = EpisodeLogWriter::create(dir.join(format!("{id}.jsonl")))?;
         jsonl.write(&LogRecord::Header(header))?;
-        Ok(EpisodeLog { episode_id: id, jsonl, sidecar })
+        Ok(EpisodeLog {
+            episode_id: id,
+            jsonl,
+            sidecar,
+        })
     }
 
     /// The JSONL file.
@@ -53,12 +62,19 @@ impl EpisodeLog {
         heads: &[HeadId],
         matrices: &[FrameInstructionMatrix],
     ) -> Result<(), HeadsError> {
-        record.metrics_per_head =
-            heads.iter().zip(matrices).map(|(h, m)| (head_key(*h), HeadMetrics::from_matrix(m))).collect();
+        record.metrics_per_head = heads
+            .iter()
+            .zip(matrices)
+            .map(|(h, m)| (head_key(*h), HeadMetrics::from_matrix(m)))
+            .collect();
         match &mut self.sidecar {
             Some(sidecar) => sidecar.push_step(record.step, matrices)?,
             None => {
-                record.matrices = heads.iter().zip(matrices).map(|(h, m)| (head_key(*h), m.clone())).collect();
+                record.matrices = heads
+                    .iter()
+                    .zip(matrices)
+                    .map(|(h, m)| (head_key(*h), m.clone()))
+                    .collect();
             }
         }
         self.jsonl.write(&LogRecord::Step(record))
@@ -66,7 +82,10 @@ impl EpisodeLog {
 
     /// Records that the steps after `to_step` were undone.
     pub fn rollback(&mut self, to_step: usize) -> Result<(), HeadsError> {
-        let record = RollbackRecord { episode_id: self.episode_id.clone(), to_step };
+        let record = RollbackRecord {
+            episode_id: self.episode_id.clone(),
+            to_step,
+        };
         self.jsonl.write(&LogRecord::Rollback(record))
     }
 
@@ -98,7 +117,9 @@ pub fn summary(
         episode_id: episode_id.into(),
         success,
         spl,
-        final_pose: extra.get("final_pose").and_then(|v| serde_json::from_value(v.clone()).ok()),
+        final_pose: extra
+            .get("final_pose")
+            .and_then(|v| serde_json::from_value(v.clone()).ok()),
         distance_to_goal: number("distance_to_goal"),
         ndtw: number("ndtw"),
     }
@@ -129,7 +150,10 @@ mod tests {
             step,
             action: ActionName::Forward,
             action_prob: Some(0.5),
-            pose: Pose { x, ..Pose::default() },
+            pose: Pose {
+                x,
+                ..Pose::default()
+            },
             raw_text: Some("The next action is move forward 25 cm.".into()),
             anomaly: None,
             matrices: BTreeMap::new(),
@@ -145,22 +169,41 @@ mod tests {
     fn jsonl_log_reads_back_with_rollback_and_summary() {
         let dir = tempfile::tempdir().unwrap();
         let heads = vec![(1, 0)];
-        let mut log = EpisodeLog::create(dir.path(), header("ep1", heads.clone(), RecordHeads::Selected), None).unwrap();
+        let mut log = EpisodeLog::create(
+            dir.path(),
+            header("ep1", heads.clone(), RecordHeads::Selected),
+            None,
+        )
+        .unwrap();
         for step in 0..3 {
-            log.step(record("ep1", step, step as f64), &heads, &[matrix(step as f32)]).unwrap();
+            log.step(
+                record("ep1", step, step as f64),
+                &heads,
+                &[matrix(step as f32)],
+            )
+            .unwrap();
         }
         log.rollback(1).unwrap();
-        log.step(record("ep1", 2, 9.0), &heads, &[matrix(5.0)]).unwrap();
+        log.step(record("ep1", 2, 9.0), &heads, &[matrix(5.0)])
+            .unwrap();
         let extra = BTreeMap::from([("ndtw".to_string(), serde_json::json!(0.5))]);
         let path = log.finish(summary("ep1", true, 0.75, &extra)).unwrap();
         assert_eq!(path, dir.path().join("ep1.jsonl"));
 
-        let opts = ReadOptions { heads: None, matrices: true };
-        let episodes: Vec<_> = read_logs(&[dir.path().to_path_buf()], None, opts).unwrap().collect();
+        let opts = ReadOptions {
+            heads: None,
+            matrices: true,
+        };
+        let episodes: Vec<_> = read_logs(&[dir.path().to_path_buf()], None, opts)
+            .unwrap()
+            .collect();
         assert_eq!(episodes.len(), 1);
         let ep = episodes[0].as_ref().unwrap();
         assert_eq!((ep.success, ep.spl), (Some(true), Some(0.75)));
-        assert_eq!(ep.steps.iter().map(|s| s.step).collect::<Vec<_>>(), vec![0, 1, 2]);
+        assert_eq!(
+            ep.steps.iter().map(|s| s.step).collect::<Vec<_>>(),
+            vec![0, 1, 2]
+        );
         let last = &ep.steps[2].heads[&(1, 0)];
         assert_eq!(last.matrix.as_ref().unwrap(), &matrix(5.0));
     }
@@ -169,12 +212,24 @@ mod tests {
     fn all_heads_go_to_the_sidecar() {
         let dir = tempfile::tempdir().unwrap();
         let heads = vec![(0, 0), (0, 1)];
-        let mut log = EpisodeLog::create(dir.path(), header("ep2", heads.clone(), RecordHeads::All), Some(&heads)).unwrap();
-        log.step(record("ep2", 0, 0.0), &heads, &[matrix(1.0), matrix(2.0)]).unwrap();
+        let mut log = EpisodeLog::create(
+            dir.path(),
+            header("ep2", heads.clone(), RecordHeads::All),
+            Some(&heads),
+        )
+        .unwrap();
+        log.step(record("ep2", 0, 0.0), &heads, &[matrix(1.0), matrix(2.0)])
+            .unwrap();
         log.close().unwrap();
         let text = std::fs::read_to_string(dir.path().join("ep2.jsonl")).unwrap();
-        assert!(text.contains("\"sidecar\":\"ep2.heads.safetensors\""), "{text}");
-        assert!(!text.contains("\"matrices\""), "matrices must not be inline: {text}");
+        assert!(
+            text.contains("\"sidecar\":\"ep2.heads.safetensors\""),
+            "{text}"
+        );
+        assert!(
+            !text.contains("\"matrices\""),
+            "matrices must not be inline: {text}"
+        );
         let sidecar = read_sidecar(dir.path().join("ep2.heads.safetensors")).unwrap();
         assert_eq!(sidecar.heads, heads);
         assert_eq!(sidecar.steps[0].1[1], matrix(2.0));

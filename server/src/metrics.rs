@@ -113,8 +113,10 @@ impl Metrics {
     pub fn new() -> Self {
         let mut registry = Registry::with_prefix("navheads");
         let requests = Family::<RequestLabels, Counter>::default();
-        let request_duration = HistogramFamily::<RouteLabels>::new_with_constructor(duration_histogram);
-        let stage_duration = HistogramFamily::<StageLabels>::new_with_constructor(duration_histogram);
+        let request_duration =
+            HistogramFamily::<RouteLabels>::new_with_constructor(duration_histogram);
+        let stage_duration =
+            HistogramFamily::<StageLabels>::new_with_constructor(duration_histogram);
         let m = Metrics {
             requests,
             request_duration,
@@ -130,7 +132,11 @@ impl Metrics {
             log_errors: Counter::default(),
             registry: Registry::default(),
         };
-        registry.register("http_requests", "HTTP requests answered", m.requests.clone());
+        registry.register(
+            "http_requests",
+            "HTTP requests answered",
+            m.requests.clone(),
+        );
         registry.register(
             "http_request_duration_seconds",
             "Wall time per HTTP request, seconds",
@@ -141,27 +147,71 @@ impl Metrics {
             "Time per step stage (decode, queue, vision, llm, detect, step), seconds",
             m.stage_duration.clone(),
         );
-        registry.register("queue_depth", "Inference jobs waiting for the worker", m.queue_depth.clone());
-        registry.register("active_episodes", "Episodes held by the server", m.active_episodes.clone());
-        registry.register("cached_frames", "Frame features cached over all episodes", m.cached_frames.clone());
-        registry.register("frame_cache_bytes", "Memory held by cached frame features, bytes", m.cache_bytes.clone());
-        registry.register("inference_steps", "VLA inference steps run", m.inference_steps.clone());
-        registry.register("anomalies_fired", "Detector alarms fired", m.anomalies_fired.clone());
+        registry.register(
+            "queue_depth",
+            "Inference jobs waiting for the worker",
+            m.queue_depth.clone(),
+        );
+        registry.register(
+            "active_episodes",
+            "Episodes held by the server",
+            m.active_episodes.clone(),
+        );
+        registry.register(
+            "cached_frames",
+            "Frame features cached over all episodes",
+            m.cached_frames.clone(),
+        );
+        registry.register(
+            "frame_cache_bytes",
+            "Memory held by cached frame features, bytes",
+            m.cache_bytes.clone(),
+        );
+        registry.register(
+            "inference_steps",
+            "VLA inference steps run",
+            m.inference_steps.clone(),
+        );
+        registry.register(
+            "anomalies_fired",
+            "Detector alarms fired",
+            m.anomalies_fired.clone(),
+        );
         registry.register("rollbacks", "Episode rollbacks", m.rollbacks.clone());
-        registry.register("episodes_evicted", "Episodes evicted after their idle TTL", m.episodes_evicted.clone());
-        registry.register("log_errors", "Episode-log writes that failed", m.log_errors.clone());
+        registry.register(
+            "episodes_evicted",
+            "Episodes evicted after their idle TTL",
+            m.episodes_evicted.clone(),
+        );
+        registry.register(
+            "log_errors",
+            "Episode-log writes that failed",
+            m.log_errors.clone(),
+        );
         Metrics { registry, ..m }
     }
 
     /// Records one stage's duration.
     pub fn observe_stage(&self, stage: Stage, seconds: f64) {
-        self.stage_duration.get_or_create(&StageLabels { stage }).observe(seconds);
+        self.stage_duration
+            .get_or_create(&StageLabels { stage })
+            .observe(seconds);
     }
 
     /// Records one answered request.
     pub fn observe_request(&self, method: &str, route: &str, status: u16, seconds: f64) {
-        self.requests.get_or_create(&RequestLabels { method: method.into(), route: route.into(), status }).inc();
-        self.request_duration.get_or_create(&RouteLabels { route: route.into() }).observe(seconds);
+        self.requests
+            .get_or_create(&RequestLabels {
+                method: method.into(),
+                route: route.into(),
+                status,
+            })
+            .inc();
+        self.request_duration
+            .get_or_create(&RouteLabels {
+                route: route.into(),
+            })
+            .observe(seconds);
     }
 
     /// The Prometheus text exposition of every metric.

@@ -1,5 +1,6 @@
 //! `navheads serve`: the HTTP action API (see `navheads_server` and `shared/DESIGN.md`).
 
+use std::io::IsTerminal;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -115,7 +116,10 @@ impl ServeArgs {
     fn config(&self) -> anyhow::Result<ServeConfig> {
         let cfg = ServeConfig {
             bind: self.bind,
-            model: self.model.clone().map_or(ModelChoice::EmbeddedTiny, ModelChoice::Load),
+            model: self
+                .model
+                .clone()
+                .map_or(ModelChoice::EmbeddedTiny, ModelChoice::Load),
             detector: self.detector()?,
             log_dir: self.log_dir.clone(),
             api_key: self.api_key.clone(),
@@ -126,7 +130,10 @@ impl ServeArgs {
             episode_ttl: Duration::from_secs(self.episode_ttl_s),
             deadline: Duration::from_millis(self.deadline_ms),
             body_limit: self.body_limit_mib.saturating_mul(1 << 20),
-            image_limits: ImageLimits { max_width: self.max_image_side, max_height: self.max_image_side },
+            image_limits: ImageLimits {
+                max_width: self.max_image_side,
+                max_height: self.max_image_side,
+            },
             ..ServeConfig::default()
         };
         cfg.validate()?;
@@ -137,15 +144,26 @@ impl ServeArgs {
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .init();
     let config = args.config()?;
     if !config.bind.ip().is_loopback() && config.api_key.is_none() {
-        tracing::warn!("listening on {} without --api-key: anyone who can reach it can drive the robot", config.bind);
+        tracing::warn!(
+            "listening on {} without --api-key: anyone who can reach it can drive the robot",
+            config.bind
+        );
     }
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("building the runtime")?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("building the runtime")?;
     runtime.block_on(async move {
-        let listener =
-            tokio::net::TcpListener::bind(config.bind).await.with_context(|| format!("binding {}", config.bind))?;
+        let listener = tokio::net::TcpListener::bind(config.bind)
+            .await
+            .with_context(|| format!("binding {}", config.bind))?;
         navheads_server::serve(config, listener, shutdown_signal()).await?;
         Ok(())
     })

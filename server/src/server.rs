@@ -29,7 +29,10 @@ pub enum ServeError {
     #[error(transparent)]
     Config(#[from] ConfigError),
     #[error("{what}: {source}")]
-    Io { what: String, source: std::io::Error },
+    Io {
+        what: String,
+        source: std::io::Error,
+    },
     #[error("the model failed to start: {0}")]
     Model(String),
     #[error("the server's detector does not fit the model: {0}")]
@@ -40,7 +43,10 @@ pub enum ServeError {
 
 impl ServeError {
     fn io(what: impl Into<String>, source: std::io::Error) -> Self {
-        ServeError::Io { what: what.into(), source }
+        ServeError::Io {
+            what: what.into(),
+            source,
+        }
     }
 }
 
@@ -72,7 +78,10 @@ impl AppState {
         match self.ready.get() {
             Some(ready) => Ok(ready),
             None => Err(self.worker.ready().err().unwrap_or_else(|| {
-                ApiError::new(ErrorCode::NotReady, "the model is warm but the server detector is not set up yet")
+                ApiError::new(
+                    ErrorCode::NotReady,
+                    "the model is warm but the server detector is not set up yet",
+                )
             })),
         }
     }
@@ -80,7 +89,10 @@ impl AppState {
     /// 503 `shutting_down` once draining has begun.
     pub fn accepting(&self) -> Result<(), ApiError> {
         if self.draining.load(Ordering::Acquire) {
-            Err(ApiError::new(ErrorCode::ShuttingDown, "the server is draining for shutdown"))
+            Err(ApiError::new(
+                ErrorCode::ShuttingDown,
+                "the server is draining for shutdown",
+            ))
         } else {
             Ok(())
         }
@@ -99,7 +111,10 @@ impl AppState {
 
 /// The server's detector for this model: the configured one (it must fit), or the paper's default;
 /// on a model too small for the paper's heads, the paper's W, P, τ on the last layer's first heads.
-pub fn resolve_detector(configured: Option<&DetectorConfig>, model: &ModelInfo) -> Result<DetectorConfig, String> {
+pub fn resolve_detector(
+    configured: Option<&DetectorConfig>,
+    model: &ModelInfo,
+) -> Result<DetectorConfig, String> {
     if let Some(cfg) = configured {
         check_detector(cfg, model.layers, model.heads).map_err(|e| e.message)?;
         return Ok(cfg.clone());
@@ -110,7 +125,13 @@ pub fn resolve_detector(configured: Option<&DetectorConfig>, model: &ModelInfo) 
     }
     let last = model.layers.saturating_sub(1);
     let heads: Vec<_> = (0..model.heads.min(3)).map(|h| (last, h)).collect();
-    let cfg = DetectorConfig { heads, window: PAPER_WINDOW, patience: PAPER_PATIENCE, threshold: PAPER_THRESHOLD, ..paper };
+    let cfg = DetectorConfig {
+        heads,
+        window: PAPER_WINDOW,
+        patience: PAPER_PATIENCE,
+        threshold: PAPER_THRESHOLD,
+        ..paper
+    };
     check_detector(&cfg, model.layers, model.heads).map_err(|e| e.message)?;
     tracing::warn!(
         "the paper's heads [21,12], [16,1], [14,1] do not exist in this {}x{} model; the default detector uses {:?}",
@@ -130,7 +151,8 @@ pub async fn serve(
 ) -> Result<(), ServeError> {
     config.validate()?;
     if let Some(dir) = &config.log_dir {
-        std::fs::create_dir_all(dir).map_err(|e| ServeError::io(format!("creating --log-dir {}", dir.display()), e))?;
+        std::fs::create_dir_all(dir)
+            .map_err(|e| ServeError::io(format!("creating --log-dir {}", dir.display()), e))?;
     }
     if config.model == ModelChoice::EmbeddedTiny {
         warn_embedded_tiny();
@@ -138,12 +160,19 @@ pub async fn serve(
     let metrics = Arc::new(Metrics::new());
     let (worker, worker_thread) = Worker::spawn(
         config.model.clone(),
-        WorkerOptions { queue: config.queue, delay: config.worker_delay },
+        WorkerOptions {
+            queue: config.queue,
+            delay: config.worker_delay,
+        },
         metrics.queue_depth.clone(),
     )
     .map_err(|e| ServeError::io("starting the inference thread", e))?;
     let state = Arc::new(AppState {
-        cache: FrameCache::new(config.cache_bytes(), metrics.cache_bytes.clone(), metrics.cached_frames.clone()),
+        cache: FrameCache::new(
+            config.cache_bytes(),
+            metrics.cache_bytes.clone(),
+            metrics.cached_frames.clone(),
+        ),
         episodes: EpisodeStore::new(
             config.max_episodes,
             config.episode_ttl,
@@ -164,7 +193,9 @@ pub async fn serve(
     let (fatal_tx, fatal_rx) = oneshot::channel::<ServeError>();
     let readiness = tokio::spawn(watch_readiness(Arc::clone(&state), fatal_tx));
     let evictor = tokio::spawn(evict_idle(Arc::clone(&state)));
-    let addr = listener.local_addr().map_err(|e| ServeError::io("reading the bound address", e))?;
+    let addr = listener
+        .local_addr()
+        .map_err(|e| ServeError::io("reading the bound address", e))?;
     tracing::info!("listening on http://{addr}");
 
     let draining_state = Arc::clone(&state);
@@ -182,7 +213,9 @@ pub async fn serve(
         }
         draining_state.draining.store(true, Ordering::Release);
     };
-    let served = axum::serve(listener, app).with_graceful_shutdown(stop).await;
+    let served = axum::serve(listener, app)
+        .with_graceful_shutdown(stop)
+        .await;
 
     readiness.abort();
     evictor.abort();
@@ -226,7 +259,9 @@ async fn watch_readiness(state: Arc<AppState>, fatal: oneshot::Sender<ServeError
             WorkerStatus::Failed(why) => break Some(ServeError::Model(why)),
             WorkerStatus::Starting => {
                 if status.changed().await.is_err() {
-                    break Some(ServeError::Model("the inference thread ended during start-up".into()));
+                    break Some(ServeError::Model(
+                        "the inference thread ended during start-up".into(),
+                    ));
                 }
             }
         }
@@ -237,7 +272,8 @@ async fn watch_readiness(state: Arc<AppState>, fatal: oneshot::Sender<ServeError
 }
 
 async fn evict_idle(state: Arc<AppState>) {
-    let period = (state.config.episode_ttl / 4).clamp(Duration::from_millis(50), Duration::from_secs(30));
+    let period =
+        (state.config.episode_ttl / 4).clamp(Duration::from_millis(50), Duration::from_secs(30));
     let mut tick = tokio::time::interval(period);
     loop {
         tick.tick().await;
@@ -259,9 +295,14 @@ impl RunningServer {
     pub fn start(config: ServeConfig) -> Result<Self, ServeError> {
         config.validate()?;
         let bind = config.bind;
-        let listener = std::net::TcpListener::bind(bind).map_err(|e| ServeError::io(format!("binding {bind}"), e))?;
-        listener.set_nonblocking(true).map_err(|e| ServeError::io("configuring the listener", e))?;
-        let addr = listener.local_addr().map_err(|e| ServeError::io("reading the bound address", e))?;
+        let listener = std::net::TcpListener::bind(bind)
+            .map_err(|e| ServeError::io(format!("binding {bind}"), e))?;
+        listener
+            .set_nonblocking(true)
+            .map_err(|e| ServeError::io("configuring the listener", e))?;
+        let addr = listener
+            .local_addr()
+            .map_err(|e| ServeError::io("reading the bound address", e))?;
         let (stop, stopped) = oneshot::channel::<()>();
         let thread = std::thread::Builder::new()
             .name("navheads-server".into())
@@ -281,7 +322,11 @@ impl RunningServer {
                 })
             })
             .map_err(|e| ServeError::io("starting the server thread", e))?;
-        Ok(RunningServer { addr, stop: Some(stop), thread: Some(thread) })
+        Ok(RunningServer {
+            addr,
+            stop: Some(stop),
+            thread: Some(thread),
+        })
     }
 
     pub fn addr(&self) -> SocketAddr {

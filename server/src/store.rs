@@ -35,7 +35,9 @@ pub struct EpisodeStore {
 
 impl EpisodeStore {
     pub fn new(max: usize, ttl: Duration, active: Gauge, evicted: Counter) -> Self {
-        let started = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
+        let started = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs());
         EpisodeStore {
             episodes: Mutex::new(HashMap::new()),
             max,
@@ -49,12 +51,17 @@ impl EpisodeStore {
 
     fn map(&self) -> std::sync::MutexGuard<'_, HashMap<String, Slot>> {
         // A panic while holding this lock leaves only a map of Arcs behind: still consistent.
-        self.episodes.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.episodes
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
     /// Creates an episode with a fresh id. When the store is full, idle episodes are evicted and
     /// then the oldest finished one is dropped; if that frees nothing, 429 `episode_limit_exceeded`.
-    pub fn create(&self, build: impl FnOnce(String) -> Result<Episode, ApiError>) -> Result<Slot, ApiError> {
+    pub fn create(
+        &self,
+        build: impl FnOnce(String) -> Result<Episode, ApiError>,
+    ) -> Result<Slot, ApiError> {
         let mut map = self.map();
         if map.len() >= self.max {
             self.evict_locked(&mut map, Instant::now());
@@ -62,7 +69,12 @@ impl EpisodeStore {
         if map.len() >= self.max {
             let oldest_finished = map
                 .iter()
-                .filter_map(|(id, slot)| slot.try_lock().ok().filter(|ep| ep.is_finished()).map(|ep| (ep.last_used(), id.clone())))
+                .filter_map(|(id, slot)| {
+                    slot.try_lock()
+                        .ok()
+                        .filter(|ep| ep.is_finished())
+                        .map(|ep| (ep.last_used(), id.clone()))
+                })
                 .min();
             if let Some((_, id)) = oldest_finished {
                 map.remove(&id);
@@ -71,10 +83,17 @@ impl EpisodeStore {
         if map.len() >= self.max {
             return Err(ApiError::new(
                 ErrorCode::EpisodeLimitExceeded,
-                format!("the server holds its limit of {} live episodes (`--max-episodes`); finish or delete one", self.max),
+                format!(
+                    "the server holds its limit of {} live episodes (`--max-episodes`); finish or delete one",
+                    self.max
+                ),
             ));
         }
-        let id = format!("{}-{:06}", self.prefix, self.counter.fetch_add(1, Ordering::Relaxed));
+        let id = format!(
+            "{}-{:06}",
+            self.prefix,
+            self.counter.fetch_add(1, Ordering::Relaxed)
+        );
         let slot = Arc::new(AsyncMutex::new(build(id.clone())?));
         map.insert(id, Arc::clone(&slot));
         self.active.set(map.len() as i64);
@@ -83,13 +102,18 @@ impl EpisodeStore {
 
     /// The episode, or 404.
     pub fn get(&self, id: &str) -> Result<Slot, ApiError> {
-        self.map().get(id).cloned().ok_or_else(|| ApiError::episode_not_found(id))
+        self.map()
+            .get(id)
+            .cloned()
+            .ok_or_else(|| ApiError::episode_not_found(id))
     }
 
     /// The episode locked for a mutating request: 404 if unknown, 409 if another request holds it.
     pub fn lock(&self, id: &str) -> Result<OwnedMutexGuard<Episode>, ApiError> {
         let slot = self.get(id)?;
-        let mut guard = slot.try_lock_owned().map_err(|_| ApiError::episode_busy(id))?;
+        let mut guard = slot
+            .try_lock_owned()
+            .map_err(|_| ApiError::episode_busy(id))?;
         guard.touch();
         Ok(guard)
     }

@@ -18,7 +18,12 @@ pub fn decode_step_image(image: &str, limits: &ImageLimits) -> Result<RgbImage, 
     let payload = strip_data_url(image.trim());
     let bytes = base64::engine::general_purpose::STANDARD
         .decode(payload)
-        .map_err(|e| ApiError::new(ErrorCode::BadBase64, format!("`image` is not valid base64: {e}")))?;
+        .map_err(|e| {
+            ApiError::new(
+                ErrorCode::BadBase64,
+                format!("`image` is not valid base64: {e}"),
+            )
+        })?;
     check_header(&bytes, limits)?;
     navheads_model::decode_image(&bytes, limits)
         .map_err(|e| ApiError::new(ErrorCode::InvalidImage, format!("`image`: {e}")))
@@ -33,7 +38,8 @@ fn strip_data_url(image: &str) -> &str {
 
 /// Format and dimensions from the header alone: not PNG/JPEG is 422, over the limits is 413.
 fn check_header(bytes: &[u8], limits: &ImageLimits) -> Result<(), ApiError> {
-    let invalid = |message: String| ApiError::new(ErrorCode::InvalidImage, format!("`image`: {message}"));
+    let invalid =
+        |message: String| ApiError::new(ErrorCode::InvalidImage, format!("`image`: {message}"));
     let reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| invalid(format!("cannot read the header: {e}")))?;
@@ -42,9 +48,13 @@ fn check_header(bytes: &[u8], limits: &ImageLimits) -> Result<(), ApiError> {
         Some(other) => return Err(invalid(format!("{other:?} is not accepted (PNG or JPEG)"))),
         None => return Err(invalid("not a PNG or JPEG image".into())),
     }
-    let (width, height) = reader.into_dimensions().map_err(|e| invalid(format!("cannot read the header: {e}")))?;
+    let (width, height) = reader
+        .into_dimensions()
+        .map_err(|e| invalid(format!("cannot read the header: {e}")))?;
     if width == 0 || height == 0 {
-        return Err(invalid(format!("the header declares an empty {width}x{height} image")));
+        return Err(invalid(format!(
+            "the header declares an empty {width}x{height} image"
+        )));
     }
     if width > limits.max_width || height > limits.max_height {
         return Err(ApiError::new(
@@ -60,9 +70,17 @@ fn check_header(bytes: &[u8], limits: &ImageLimits) -> Result<(), ApiError> {
 
 /// Every coordinate finite.
 pub fn check_pose(pose: &Pose) -> Result<(), ApiError> {
-    for (name, v) in [("pose.x", pose.x), ("pose.y", pose.y), ("pose.z", pose.z), ("pose.yaw", pose.yaw)] {
+    for (name, v) in [
+        ("pose.x", pose.x),
+        ("pose.y", pose.y),
+        ("pose.z", pose.z),
+        ("pose.yaw", pose.yaw),
+    ] {
         if !v.is_finite() {
-            return Err(ApiError::invalid_field(name, format!("must be a finite number, got {v}")));
+            return Err(ApiError::invalid_field(
+                name,
+                format!("must be a finite number, got {v}"),
+            ));
         }
     }
     Ok(())
@@ -84,7 +102,11 @@ pub fn check_instruction(instruction: &str, max_bytes: usize) -> Result<(), ApiE
 
 /// A wire detector spec as a validated detector config whose heads exist in a model of
 /// `layers` × `heads`.
-pub fn detector_config(spec: &DetectorSpec, layers: usize, heads: usize) -> Result<DetectorConfig, ApiError> {
+pub fn detector_config(
+    spec: &DetectorSpec,
+    layers: usize,
+    heads: usize,
+) -> Result<DetectorConfig, ApiError> {
     let cfg = DetectorConfig {
         heads: spec.heads.iter().map(|[l, h]| (*l, *h)).collect(),
         window: spec.window,
@@ -102,15 +124,18 @@ pub fn detector_config(spec: &DetectorSpec, layers: usize, heads: usize) -> Resu
 /// Heads' own validation plus: every head inside the model.
 pub fn check_detector(cfg: &DetectorConfig, layers: usize, heads: usize) -> Result<(), ApiError> {
     cfg.validate().map_err(|e| match e {
-        HeadsError::Config { field, message } => {
-            ApiError::new(ErrorCode::InvalidDetector, format!("`detector.{field}`: {message}"))
-        }
+        HeadsError::Config { field, message } => ApiError::new(
+            ErrorCode::InvalidDetector,
+            format!("`detector.{field}`: {message}"),
+        ),
         other => ApiError::new(ErrorCode::InvalidDetector, format!("`detector`: {other}")),
     })?;
     if let Some((l, h)) = cfg.heads.iter().find(|(l, h)| *l >= layers || *h >= heads) {
         return Err(ApiError::new(
             ErrorCode::InvalidDetector,
-            format!("`detector.heads`: [{l}, {h}] is not a head of this model ({layers} layers x {heads} heads)"),
+            format!(
+                "`detector.heads`: [{l}, {h}] is not a head of this model ({layers} layers x {heads} heads)"
+            ),
         ));
     }
     Ok(())
@@ -140,7 +165,9 @@ pub(crate) mod tests {
     pub(crate) fn png_b64(width: u32, height: u32) -> String {
         let img = RgbImage::from_fn(width, height, |x, y| image::Rgb([x as u8, y as u8, 128]));
         let mut bytes = Vec::new();
-        PngEncoder::new(&mut bytes).write_image(img.as_raw(), width, height, image::ExtendedColorType::Rgb8).unwrap();
+        PngEncoder::new(&mut bytes)
+            .write_image(img.as_raw(), width, height, image::ExtendedColorType::Rgb8)
+            .unwrap();
         base64::engine::general_purpose::STANDARD.encode(bytes)
     }
 
@@ -152,7 +179,11 @@ pub(crate) mod tests {
         ihdr.extend_from_slice(&height.to_be_bytes());
         ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
         let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
-        for (kind, data) in [(&b"IHDR"[..], &ihdr[..]), (b"IDAT", &[0x78, 0x9c, 0x03, 0x00][..]), (b"IEND", &[][..])] {
+        for (kind, data) in [
+            (&b"IHDR"[..], &ihdr[..]),
+            (b"IDAT", &[0x78, 0x9c, 0x03, 0x00][..]),
+            (b"IEND", &[][..]),
+        ] {
             let mut chunk = kind.to_vec();
             chunk.extend_from_slice(data);
             out.extend_from_slice(&(data.len() as u32).to_be_bytes());
@@ -167,7 +198,11 @@ pub(crate) mod tests {
         for &b in data {
             crc ^= u32::from(b);
             for _ in 0..8 {
-                crc = if crc & 1 != 0 { (crc >> 1) ^ 0xedb8_8320 } else { crc >> 1 };
+                crc = if crc & 1 != 0 {
+                    (crc >> 1) ^ 0xedb8_8320
+                } else {
+                    crc >> 1
+                };
             }
         }
         !crc
@@ -190,11 +225,17 @@ pub(crate) mod tests {
         let cases = [
             ("%%% not base64".to_string(), ErrorCode::BadBase64),
             (b64(b"plain text, not an image"), ErrorCode::InvalidImage),
-            (b64(&png_header_only(100_000, 100_000)), ErrorCode::ImageTooLarge),
+            (
+                b64(&png_header_only(100_000, 100_000)),
+                ErrorCode::ImageTooLarge,
+            ),
             (b64(&png_header_only(4097, 16)), ErrorCode::ImageTooLarge),
             // A valid header over a missing body: passes the header check, fails the decode.
             (b64(&png_header_only(64, 64)), ErrorCode::InvalidImage),
-            (b64(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;"), ErrorCode::InvalidImage),
+            (
+                b64(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;"),
+                ErrorCode::InvalidImage,
+            ),
         ];
         for (image, code) in cases {
             let err = decode_step_image(&image, &limits).unwrap_err();
@@ -204,24 +245,51 @@ pub(crate) mod tests {
 
     #[test]
     fn pose_and_instruction_checks_name_the_field() {
-        let pose = Pose { x: 0.0, y: f64::NAN, z: 0.0, yaw: 0.0 };
+        let pose = Pose {
+            x: 0.0,
+            y: f64::NAN,
+            z: 0.0,
+            yaw: 0.0,
+        };
         assert!(check_pose(&pose).unwrap_err().message.contains("pose.y"));
         assert!(check_pose(&Pose { y: 1.0, ..pose }).is_ok());
-        assert_eq!(check_instruction("  ", 10).unwrap_err().code, ErrorCode::InvalidField);
-        assert!(check_instruction("go to the kitchen", 10).unwrap_err().message.contains("limit is 10"));
+        assert_eq!(
+            check_instruction("  ", 10).unwrap_err().code,
+            ErrorCode::InvalidField
+        );
+        assert!(
+            check_instruction("go to the kitchen", 10)
+                .unwrap_err()
+                .message
+                .contains("limit is 10")
+        );
         assert!(check_instruction("go", 10).is_ok());
     }
 
     #[test]
     fn detector_specs_are_checked_against_the_model() {
-        let spec = DetectorSpec { heads: vec![[1, 3]], window: 4, patience: 2, threshold: 1.0, direction: None };
+        let spec = DetectorSpec {
+            heads: vec![[1, 3]],
+            window: 4,
+            patience: 2,
+            threshold: 1.0,
+            direction: None,
+        };
         let cfg = detector_config(&spec, 2, 4).unwrap();
         assert_eq!(cfg.heads, vec![(1, 3)]);
         assert_eq!(detector_spec(&cfg).direction, Some(Direction::Above));
         let err = detector_config(&spec, 2, 3).unwrap_err();
         assert_eq!(err.code, ErrorCode::InvalidDetector);
         assert!(err.message.contains("[1, 3]"), "{}", err.message);
-        let err = detector_config(&DetectorSpec { window: 0, ..spec.clone() }, 2, 4).unwrap_err();
+        let err = detector_config(
+            &DetectorSpec {
+                window: 0,
+                ..spec.clone()
+            },
+            2,
+            4,
+        )
+        .unwrap_err();
         assert!(err.message.contains("detector.window"), "{}", err.message);
     }
 }

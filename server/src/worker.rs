@@ -57,7 +57,12 @@ pub enum Job {
     /// Encode a frame only (`infer: false`).
     Encode { image: RgbImage },
     /// Encode the current frame, then one VLA step over `history` + that frame.
-    Step { instruction: Arc<str>, history: Vec<FrameFeatures>, image: RgbImage, options: StepOptions },
+    Step {
+        instruction: Arc<str>,
+        history: Vec<FrameFeatures>,
+        image: RgbImage,
+        options: StepOptions,
+    },
 }
 
 /// What a job produced.
@@ -100,14 +105,25 @@ pub struct WorkerOptions {
 impl Worker {
     /// Starts the thread: it loads `model`, warms up, then serves the queue. `depth` tracks the
     /// number of waiting jobs.
-    pub fn spawn(model: ModelChoice, options: WorkerOptions, depth: Gauge) -> std::io::Result<(Arc<Worker>, JoinHandle<()>)> {
+    pub fn spawn(
+        model: ModelChoice,
+        options: WorkerOptions,
+        depth: Gauge,
+    ) -> std::io::Result<(Arc<Worker>, JoinHandle<()>)> {
         let (tx, rx) = mpsc::channel(options.queue);
         let (status_tx, status) = watch::channel(WorkerStatus::Starting);
         let thread_depth = depth.clone();
         let thread = std::thread::Builder::new()
             .name("navheads-inference".into())
             .spawn(move || run_thread(model, options.delay, rx, status_tx, thread_depth))?;
-        Ok((Arc::new(Worker { tx: Mutex::new(Some(tx)), depth, status }), thread))
+        Ok((
+            Arc::new(Worker {
+                tx: Mutex::new(Some(tx)),
+                depth,
+                status,
+            }),
+            thread,
+        ))
     }
 
     /// The current status.
@@ -124,21 +140,36 @@ impl Worker {
     pub fn ready(&self) -> Result<Arc<ModelInfo>, ApiError> {
         match &*self.status.borrow() {
             WorkerStatus::Ready(info) => Ok(Arc::clone(info)),
-            WorkerStatus::Starting => {
-                Err(ApiError::new(ErrorCode::NotReady, "the model is still loading or running its warm-up pass"))
-            }
-            WorkerStatus::Failed(why) => Err(ApiError::new(ErrorCode::NotReady, format!("the model failed to start: {why}"))),
+            WorkerStatus::Starting => Err(ApiError::new(
+                ErrorCode::NotReady,
+                "the model is still loading or running its warm-up pass",
+            )),
+            WorkerStatus::Failed(why) => Err(ApiError::new(
+                ErrorCode::NotReady,
+                format!("the model failed to start: {why}"),
+            )),
         }
     }
 
     /// Queues `job` and waits for it until `deadline`.
     pub async fn run(&self, job: Job, deadline: Instant) -> Result<JobOutput, ApiError> {
         let (reply, answer) = oneshot::channel();
-        let envelope = Envelope { job, enqueued: Instant::now(), deadline, reply };
+        let envelope = Envelope {
+            job,
+            enqueued: Instant::now(),
+            deadline,
+            reply,
+        };
         {
-            let guard = self.tx.lock().map_err(|_| ApiError::internal("worker handle poisoned"))?;
+            let guard = self
+                .tx
+                .lock()
+                .map_err(|_| ApiError::internal("worker handle poisoned"))?;
             let Some(tx) = guard.as_ref() else {
-                return Err(ApiError::new(ErrorCode::ShuttingDown, "the server is draining for shutdown"));
+                return Err(ApiError::new(
+                    ErrorCode::ShuttingDown,
+                    "the server is draining for shutdown",
+                ));
             };
             self.depth.inc();
             if let Err(e) = tx.try_send(envelope) {
@@ -156,7 +187,9 @@ impl Worker {
         }
         match tokio::time::timeout_at(deadline.into(), answer).await {
             Err(_) => Err(deadline_error()),
-            Ok(Err(_)) => Err(ApiError::internal("the inference worker stopped before answering")),
+            Ok(Err(_)) => Err(ApiError::internal(
+                "the inference worker stopped before answering",
+            )),
             Ok(Ok(result)) => result,
         }
     }
@@ -170,7 +203,10 @@ impl Worker {
 }
 
 fn deadline_error() -> ApiError {
-    ApiError::new(ErrorCode::DeadlineExceeded, "the request's deadline (`--deadline-ms`) passed before the worker answered")
+    ApiError::new(
+        ErrorCode::DeadlineExceeded,
+        "the request's deadline (`--deadline-ms`) passed before the worker answered",
+    )
 }
 
 fn run_thread(
@@ -223,10 +259,15 @@ fn run_thread(
 fn start_model(choice: &ModelChoice) -> Result<(Navila, ModelInfo), String> {
     let (model, source, embedded_tiny) = match choice {
         ModelChoice::EmbeddedTiny => (Navila::embedded_tiny(), "embedded".to_string(), true),
-        ModelChoice::Load(source) => (Navila::load(source, &Default::default()), source.clone(), false),
+        ModelChoice::Load(source) => (
+            Navila::load(source, &Default::default()),
+            source.clone(),
+            false,
+        ),
     };
     let model = model.map_err(|e| e.to_string())?;
-    let info = warm_up(&model, source, embedded_tiny).map_err(|e| format!("warm-up forward pass: {e}"))?;
+    let info =
+        warm_up(&model, source, embedded_tiny).map_err(|e| format!("warm-up forward pass: {e}"))?;
     Ok((model, info))
 }
 
@@ -235,8 +276,16 @@ fn warm_up(model: &Navila, source: String, embedded_tiny: bool) -> Result<ModelI
     let summary = model.summary();
     let size = summary.image_size as u32;
     let frame = model.encode_frame(&RgbImage::new(size, size))?;
-    let options = StepOptions { taps: vec![(0, 0)], decoding: Decoding::Constrained, ..Default::default() };
-    model.step("Walk forward and stop.", std::slice::from_ref(&frame), &options)?;
+    let options = StepOptions {
+        taps: vec![(0, 0)],
+        decoding: Decoding::Constrained,
+        ..Default::default()
+    };
+    model.step(
+        "Walk forward and stop.",
+        std::slice::from_ref(&frame),
+        &options,
+    )?;
     Ok(ModelInfo {
         name: summary.name.clone(),
         source,
@@ -261,13 +310,30 @@ fn run_job(model: &Navila, job: Job) -> Result<JobOutput, ApiError> {
     match job {
         Job::Encode { image } => {
             let (frame, vision_ms) = encode(&image)?;
-            Ok(JobOutput { frame, step: None, vision_ms, queue_ms: 0.0 })
+            Ok(JobOutput {
+                frame,
+                step: None,
+                vision_ms,
+                queue_ms: 0.0,
+            })
         }
-        Job::Step { instruction, mut history, image, options } => {
+        Job::Step {
+            instruction,
+            mut history,
+            image,
+            options,
+        } => {
             let (frame, vision_ms) = encode(&image)?;
             history.push(frame.clone());
-            let out = model.step(&instruction, &history, &options).map_err(model_error)?;
-            Ok(JobOutput { frame, step: Some(out), vision_ms, queue_ms: 0.0 })
+            let out = model
+                .step(&instruction, &history, &options)
+                .map_err(model_error)?;
+            Ok(JobOutput {
+                frame,
+                step: Some(out),
+                vision_ms,
+                queue_ms: 0.0,
+            })
         }
     }
 }
