@@ -23,7 +23,13 @@ pub enum ActionName {
 impl ActionName {
     /// Rotations in the sense of the labeler (§C.3: TURN_LEFT, TURN_RIGHT, LOOK_UP, LOOK_DOWN).
     pub fn is_rotation(self) -> bool {
-        matches!(self, ActionName::TurnLeft | ActionName::TurnRight | ActionName::LookUp | ActionName::LookDown)
+        matches!(
+            self,
+            ActionName::TurnLeft
+                | ActionName::TurnRight
+                | ActionName::LookUp
+                | ActionName::LookDown
+        )
     }
 
     /// The VLN-CE action id of a `_gt.json` file (0 STOP, 1 MOVE_FORWARD, 2 TURN_LEFT, 3 TURN_RIGHT,

@@ -13,7 +13,11 @@ pub const STAGNATION_RADIUS_M: f64 = 0.5;
 /// A forward action that moves less than this failed, metres.
 pub const ACTION_FAILURE_MIN_MOVE_M: f64 = 0.01;
 /// Alarm rule shared by the baselines: score > 0.5, P = 1 (so uncertainty fires when action_prob < 0.5).
-pub const BASELINE_RULE: AlarmRule = AlarmRule { threshold: 0.5, direction: Direction::Above, patience: 1 };
+pub const BASELINE_RULE: AlarmRule = AlarmRule {
+    threshold: 0.5,
+    direction: Direction::Above,
+    patience: 1,
+};
 
 /// Position stagnation (Marder-Eppstein et al.): 1 when every one of the last 5 positions lies within
 /// 0.5 m of the position 5 steps back; 0 until 6 positions are buffered.
@@ -24,9 +28,15 @@ pub fn stagnation_scores(positions: &[[f64; 3]]) -> Vec<f64> {
                 return 0.0;
             }
             let base = &positions[t - STAGNATION_WINDOW];
-            let max_disp =
-                positions[t + 1 - STAGNATION_WINDOW..=t].iter().map(|p| distance(p, base)).fold(0.0, f64::max);
-            if max_disp < STAGNATION_RADIUS_M { 1.0 } else { 0.0 }
+            let max_disp = positions[t + 1 - STAGNATION_WINDOW..=t]
+                .iter()
+                .map(|p| distance(p, base))
+                .fold(0.0, f64::max);
+            if max_disp < STAGNATION_RADIUS_M {
+                1.0
+            } else {
+                0.0
+            }
         })
         .collect()
 }
@@ -39,8 +49,9 @@ pub fn action_failure_scores(actions: &[ActionName], positions: &[[f64; 3]]) -> 
         .zip(positions)
         .enumerate()
         .map(|(t, (a, p))| {
-            let failed =
-                *a == ActionName::Forward && t > 0 && distance(p, &positions[t - 1]) < ACTION_FAILURE_MIN_MOVE_M;
+            let failed = *a == ActionName::Forward
+                && t > 0
+                && distance(p, &positions[t - 1]) < ACTION_FAILURE_MIN_MOVE_M;
             if failed { 1.0 } else { 0.0 }
         })
         .collect()
@@ -48,7 +59,10 @@ pub fn action_failure_scores(actions: &[ActionName], positions: &[[f64; 3]]) -> 
 
 /// Action-probability uncertainty: 1 − action_prob, 0 where the probability is unknown.
 pub fn uncertainty_scores(action_probs: &[Option<f64>]) -> Vec<f64> {
-    action_probs.iter().map(|p| p.map_or(0.0, |p| 1.0 - p)).collect()
+    action_probs
+        .iter()
+        .map(|p| p.map_or(0.0, |p| 1.0 - p))
+        .collect()
 }
 
 #[cfg(test)]
@@ -64,18 +78,34 @@ mod tests {
         assert_eq!(s, vec![0.0; 8]);
         let still: Vec<[f64; 3]> = (0..7).map(|i| [i as f64 * 0.05, 0.0, 0.0]).collect();
         // t = 5: max |p - p0| = 0.25 < 0.5 -> 1; t = 6: 0.30 - 0.05 = 0.25 -> 1.
-        assert_eq!(stagnation_scores(&still), vec![0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]);
+        assert_eq!(
+            stagnation_scores(&still),
+            vec![0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0]
+        );
     }
 
     #[test]
     fn action_failure_only_on_forward() {
-        let pos = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.005], [0.0, 0.0, 0.005], [0.0, 0.0, 0.3]];
-        let acts = [ActionName::Forward, ActionName::Forward, ActionName::TurnLeft, ActionName::Forward];
+        let pos = [
+            [0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.005],
+            [0.0, 0.0, 0.005],
+            [0.0, 0.0, 0.3],
+        ];
+        let acts = [
+            ActionName::Forward,
+            ActionName::Forward,
+            ActionName::TurnLeft,
+            ActionName::Forward,
+        ];
         assert_eq!(action_failure_scores(&acts, &pos), vec![0.0, 1.0, 0.0, 0.0]);
     }
 
     #[test]
     fn uncertainty_is_one_minus_prob() {
-        assert_eq!(uncertainty_scores(&[Some(0.25), None, Some(1.0)]), vec![0.75, 0.0, 0.0]);
+        assert_eq!(
+            uncertainty_scores(&[Some(0.25), None, Some(1.0)]),
+            vec![0.75, 0.0, 0.0]
+        );
     }
 }

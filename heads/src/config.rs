@@ -28,7 +28,10 @@ pub fn head_key(head: HeadId) -> String {
 pub fn parse_head_key(key: &str) -> Result<HeadId, HeadsError> {
     let bad = || HeadsError::Data(format!("head key {key:?} is not \"layer,head\""));
     let (l, h) = key.split_once(',').ok_or_else(bad)?;
-    Ok((l.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?))
+    Ok((
+        l.trim().parse().map_err(|_| bad())?,
+        h.trim().parse().map_err(|_| bad())?,
+    ))
 }
 
 /// Serde adapter that writes a [`HeadId`] as `"l,h"` (the form of `heads.json` and `htmp.json`).
@@ -69,7 +72,11 @@ impl Direction {
 
     /// §C.5: `Above` when the anomaly mean of R_t is larger than the normal mean, else `Below`.
     pub fn from_means(normal_mean: f64, anomaly_mean: f64) -> Self {
-        if anomaly_mean > normal_mean { Direction::Above } else { Direction::Below }
+        if anomaly_mean > normal_mean {
+            Direction::Above
+        } else {
+            Direction::Below
+        }
     }
 
     /// ">" or "<", for tables.
@@ -122,11 +129,17 @@ impl DetectorConfig {
     /// Checks every field; the error names the field (`heads`, `window`, `patience`, `threshold`).
     pub fn validate(&self) -> Result<(), HeadsError> {
         if self.heads.is_empty() {
-            return Err(HeadsError::config("heads", "needs at least one [layer, head]"));
+            return Err(HeadsError::config(
+                "heads",
+                "needs at least one [layer, head]",
+            ));
         }
         for (i, h) in self.heads.iter().enumerate() {
             if self.heads[..i].contains(h) {
-                return Err(HeadsError::config("heads", format!("head [{}, {}] is listed twice", h.0, h.1)));
+                return Err(HeadsError::config(
+                    "heads",
+                    format!("head [{}, {}] is listed twice", h.0, h.1),
+                ));
             }
         }
         if self.window == 0 {
@@ -151,14 +164,22 @@ impl DetectorConfig {
         let path = path.as_ref();
         let text = std::fs::read_to_string(path).map_err(|e| HeadsError::io(path, e))?;
         Self::from_json_str(&text).map_err(|e| match e {
-            HeadsError::Json { line, source, .. } => HeadsError::Json { path: path.into(), line, source },
+            HeadsError::Json { line, source, .. } => HeadsError::Json {
+                path: path.into(),
+                line,
+                source,
+            },
             other => other,
         })
     }
 
     /// [`DetectorConfig::from_json_file`] on a string (errors carry an empty path).
     pub fn from_json_str(text: &str) -> Result<Self, HeadsError> {
-        let json_err = |source| HeadsError::Json { path: Default::default(), line: 0, source };
+        let json_err = |source| HeadsError::Json {
+            path: Default::default(),
+            line: 0,
+            source,
+        };
         let value: serde_json::Value = serde_json::from_str(text).map_err(json_err)?;
         let cfg = if value.get("W").is_some() || value.get("tau").is_some() {
             let best: BestConfigFile = serde_json::from_value(value).map_err(json_err)?;
@@ -200,12 +221,17 @@ impl BestConfigFile {
         for h in self.heads {
             heads.push(match h {
                 HeadSpec::Pair(l, h) => (l, h),
-                HeadSpec::Key(k) => parse_head_key(&k).map_err(|e| HeadsError::config("heads", e.to_string()))?,
+                HeadSpec::Key(k) => {
+                    parse_head_key(&k).map_err(|e| HeadsError::config("heads", e.to_string()))?
+                }
             });
         }
         if let Some(k) = self.k {
             if k > heads.len() {
-                return Err(HeadsError::config("K", format!("K = {k} but only {} heads are listed", heads.len())));
+                return Err(HeadsError::config(
+                    "K",
+                    format!("K = {k} but only {} heads are listed", heads.len()),
+                ));
             }
             heads.truncate(k);
         }
@@ -225,9 +251,10 @@ mod tests {
 
     #[test]
     fn wire_form_round_trips_and_defaults_direction() {
-        let cfg: DetectorConfig =
-            serde_json::from_str(r#"{"heads": [[21,12],[16,1]], "window": 5, "patience": 2, "threshold": 1.02}"#)
-                .unwrap();
+        let cfg: DetectorConfig = serde_json::from_str(
+            r#"{"heads": [[21,12],[16,1]], "window": 5, "patience": 2, "threshold": 1.02}"#,
+        )
+        .unwrap();
         assert_eq!(cfg.direction, Direction::Above);
         assert_eq!(cfg.heads, vec![(21, 12), (16, 1)]);
         let json = serde_json::to_value(&cfg).unwrap();
@@ -240,11 +267,41 @@ mod tests {
         let base = DetectorConfig::default();
         assert!(base.validate().is_ok());
         let cases: [(DetectorConfig, &str); 5] = [
-            (DetectorConfig { heads: vec![], ..base.clone() }, "heads"),
-            (DetectorConfig { heads: vec![(1, 1), (1, 1)], ..base.clone() }, "heads"),
-            (DetectorConfig { window: 0, ..base.clone() }, "window"),
-            (DetectorConfig { patience: 0, ..base.clone() }, "patience"),
-            (DetectorConfig { threshold: f64::NAN, ..base.clone() }, "threshold"),
+            (
+                DetectorConfig {
+                    heads: vec![],
+                    ..base.clone()
+                },
+                "heads",
+            ),
+            (
+                DetectorConfig {
+                    heads: vec![(1, 1), (1, 1)],
+                    ..base.clone()
+                },
+                "heads",
+            ),
+            (
+                DetectorConfig {
+                    window: 0,
+                    ..base.clone()
+                },
+                "window",
+            ),
+            (
+                DetectorConfig {
+                    patience: 0,
+                    ..base.clone()
+                },
+                "patience",
+            ),
+            (
+                DetectorConfig {
+                    threshold: f64::NAN,
+                    ..base.clone()
+                },
+                "threshold",
+            ),
         ];
         for (cfg, field) in cases {
             match cfg.validate() {
@@ -260,12 +317,25 @@ mod tests {
                        "heads": [[3,4],[5,6],[7,8]], "EDR": 0.5, "FER": 0.07, "Gap": 0.43}"#;
         let cfg = DetectorConfig::from_json_str(ours).unwrap();
         assert_eq!(cfg.heads, vec![(3, 4), (5, 6)]);
-        assert_eq!((cfg.window, cfg.patience, cfg.threshold, cfg.direction), (7, 3, 0.97, Direction::Below));
+        assert_eq!(
+            (cfg.window, cfg.patience, cfg.threshold, cfg.direction),
+            (7, 3, 0.97, Direction::Below)
+        );
         let paper = r#"{"K": 1, "W": 10, "P": 9, "tau": 0.95, "heads": ["21,12"], "EDR": null}"#;
         let cfg = DetectorConfig::from_json_str(paper).unwrap();
         assert_eq!((cfg.heads[0], cfg.direction), ((21, 12), Direction::Above));
-        assert!(DetectorConfig::from_json_str(r#"{"K": 4, "W": 1, "P": 1, "tau": 1.0, "heads": [[1,1]]}"#).is_err());
-        assert!(DetectorConfig::from_json_str(r#"{"heads": [[1,1]], "window": 0, "patience": 1, "threshold": 1.0}"#).is_err());
+        assert!(
+            DetectorConfig::from_json_str(
+                r#"{"K": 4, "W": 1, "P": 1, "tau": 1.0, "heads": [[1,1]]}"#
+            )
+            .is_err()
+        );
+        assert!(
+            DetectorConfig::from_json_str(
+                r#"{"heads": [[1,1]], "window": 0, "patience": 1, "threshold": 1.0}"#
+            )
+            .is_err()
+        );
     }
 
     #[test]

@@ -4,7 +4,7 @@
 use std::collections::BTreeSet;
 
 use crate::detector::relative_entropy;
-use crate::evaluate::{AlarmRule, DetectionMetrics, Tally, score_episode};
+use crate::evaluate::{AlarmRule, DetectionMetrics, Scratch, Tally, score_episode_patiences};
 use crate::labels::{EpisodeCategory, GtLabel, Labels};
 use crate::log::LoggedEpisode;
 use crate::{ActionName, Direction, HeadId};
@@ -43,7 +43,10 @@ pub struct StudySet {
 impl StudySet {
     /// An empty set over these heads.
     pub fn new(heads: Vec<HeadId>) -> Self {
-        StudySet { heads, episodes: Vec::new() }
+        StudySet {
+            heads,
+            episodes: Vec::new(),
+        }
     }
 
     /// The reader options that load exactly the heads this set needs.
@@ -53,7 +56,9 @@ impl StudySet {
 
     /// Joins one logged episode with its labels; episodes without labelled steps are skipped.
     pub fn push(&mut self, ep: &LoggedEpisode, labels: &Labels) {
-        let Some(category) = labels.category(&ep.episode_id) else { return };
+        let Some(category) = labels.category(&ep.episode_id) else {
+            return;
+        };
         let mut out = StudyEpisode {
             episode_id: ep.episode_id.clone(),
             category,
@@ -65,13 +70,19 @@ impl StudySet {
             e_system: Vec::new(),
         };
         for s in &ep.steps {
-            let Some(label) = labels.get(&ep.episode_id, s.step) else { continue };
+            let Some(label) = labels.get(&ep.episode_id, s.step) else {
+                continue;
+            };
             out.steps.push(s.step);
             out.anomaly.push(label == GtLabel::Anomaly);
             out.positions.push(s.position);
             out.actions.push(s.action);
             out.action_probs.push(s.action_prob);
-            out.e_system.extend(self.heads.iter().map(|h| s.heads.get(h).map_or(f64::NAN, |o| o.metrics.e_system)));
+            out.e_system.extend(
+                self.heads
+                    .iter()
+                    .map(|h| s.heads.get(h).map_or(f64::NAN, |o| o.metrics.e_system)),
+            );
         }
         if !out.steps.is_empty() {
             self.episodes.push(out);
@@ -94,7 +105,10 @@ impl StudySet {
                 ep.e_system
                     .chunks_exact(h.max(1))
                     .map(|row| {
-                        let (sum, n) = row[..k].iter().filter(|v| !v.is_nan()).fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+                        let (sum, n) = row[..k]
+                            .iter()
+                            .filter(|v| !v.is_nan())
+                            .fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
                         if n == 0 { f64::NAN } else { sum / n as f64 }
                     })
                     .collect()
@@ -149,12 +163,47 @@ pub fn natural_threshold(set: &StudySet, scores: &[Vec<f64>]) -> (Option<f64>, D
 }
 
 /// Scores the rule over every episode (or one category's) of the set.
-pub fn detect(set: &StudySet, scores: &[Vec<f64>], rule: AlarmRule, only: Option<EpisodeCategory>) -> DetectionMetrics {
-    let mut tally = Tally::default();
+pub fn detect(
+    set: &StudySet,
+    scores: &[Vec<f64>],
+    rule: AlarmRule,
+    only: Option<EpisodeCategory>,
+) -> DetectionMetrics {
+    detect_patiences(
+        set,
+        scores,
+        rule.threshold,
+        rule.direction,
+        &[rule.patience],
+        only,
+    )
+    .pop()
+    .expect("one patience gives one result")
+}
+
+/// [`detect`] for several patience values in one pass over the set.
+pub fn detect_patiences(
+    set: &StudySet,
+    scores: &[Vec<f64>],
+    threshold: f64,
+    direction: Direction,
+    patiences: &[usize],
+    only: Option<EpisodeCategory>,
+) -> Vec<DetectionMetrics> {
+    let mut tallies = vec![Tally::default(); patiences.len()];
+    let mut scratch = Scratch::default();
     for (ep, sc) in set.episodes.iter().zip(scores) {
         if only.is_none_or(|c| c == ep.category) {
-            tally.add(&score_episode(&ep.anomaly, sc, rule));
+            score_episode_patiences(
+                &ep.anomaly,
+                sc,
+                threshold,
+                direction,
+                patiences,
+                &mut scratch,
+                |j, o| tallies[j].add(&o),
+            );
         }
     }
-    tally.metrics()
+    tallies.iter().map(Tally::metrics).collect()
 }

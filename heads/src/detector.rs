@@ -4,7 +4,9 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
-use crate::{DetectorConfig, FrameInstructionMatrix, HeadsError, config::head_key, entropy::e_system};
+use crate::{
+    DetectorConfig, FrameInstructionMatrix, HeadsError, config::head_key, entropy::e_system,
+};
 
 /// ε of Eq. 5, added to the rolling mean (§C.5).
 pub const R_T_EPS: f64 = 1e-6;
@@ -110,18 +112,30 @@ impl<A: Clone> Detector<A> {
         if matrices.len() != self.cfg.heads.len() {
             return Err(HeadsError::shape(
                 "detector input",
-                format!("{} matrices for {} configured heads", matrices.len(), self.cfg.heads.len()),
+                format!(
+                    "{} matrices for {} configured heads",
+                    matrices.len(),
+                    self.cfg.heads.len()
+                ),
             ));
         }
         for (m, head) in matrices.iter().zip(&self.cfg.heads) {
-            m.validate().map_err(|e| HeadsError::shape(format!("head {}", head_key(*head)), e.to_string()))?;
+            m.validate().map_err(|e| {
+                HeadsError::shape(format!("head {}", head_key(*head)), e.to_string())
+            })?;
         }
         let e_t = matrices.iter().map(e_system).sum::<f64>() / matrices.len() as f64;
         self.update_signal(step, pose, e_t, attach)
     }
 
     /// Like [`Detector::update`] when E_t is already known (replaying a log of metrics).
-    pub fn update_signal(&mut self, step: usize, pose: Pose, e_t: f64, attach: A) -> Result<Decision, HeadsError> {
+    pub fn update_signal(
+        &mut self,
+        step: usize,
+        pose: Pose,
+        e_t: f64,
+        attach: A,
+    ) -> Result<Decision, HeadsError> {
         if let Some(last) = self.last_step
             && step <= last
         {
@@ -135,8 +149,11 @@ impl<A: Clone> Detector<A> {
             relative_entropy(e_t, mean)
         });
         if let Some(r) = r_t {
-            self.consecutive =
-                if self.cfg.direction.holds(r, self.cfg.threshold) { self.consecutive + 1 } else { 0 };
+            self.consecutive = if self.cfg.direction.holds(r, self.cfg.threshold) {
+                self.consecutive + 1
+            } else {
+                0
+            };
         }
         self.buffer.push_back(e_t);
         while self.buffer.len() > self.cfg.window {
@@ -145,11 +162,19 @@ impl<A: Clone> Detector<A> {
         self.last_step = Some(step);
         let anomalous = self.consecutive >= self.cfg.patience;
         if self.consecutive == 0 {
-            self.checkpoint =
-                Some(SafeCheckpoint { step, pose, buffer: self.buffer.iter().copied().collect(), attachment: attach });
+            self.checkpoint = Some(SafeCheckpoint {
+                step,
+                pose,
+                buffer: self.buffer.iter().copied().collect(),
+                attachment: attach,
+            });
         }
         Ok(Decision {
-            state: if anomalous { State::Anomaly } else { State::Normal },
+            state: if anomalous {
+                State::Anomaly
+            } else {
+                State::Normal
+            },
             fired: self.consecutive == self.cfg.patience,
             r_t,
             e_t,
@@ -168,7 +193,11 @@ impl<A: Clone> Detector<A> {
         if checkpoint.buffer.len() > self.cfg.window {
             return Err(HeadsError::config(
                 "window",
-                format!("checkpoint buffer holds {} values, more than W = {}", checkpoint.buffer.len(), self.cfg.window),
+                format!(
+                    "checkpoint buffer holds {} values, more than W = {}",
+                    checkpoint.buffer.len(),
+                    self.cfg.window
+                ),
             ));
         }
         if let Some(v) = checkpoint.buffer.iter().find(|v| !v.is_finite()) {

@@ -23,7 +23,11 @@ impl HeadMetrics {
     /// Computes all three from a matrix.
     pub fn from_matrix(m: &FrameInstructionMatrix) -> Self {
         let entropy_list: Vec<f64> = m.rows().map(normalized_entropy).collect();
-        HeadMetrics { e_system: mean(&entropy_list), s_peak: s_peak_current(m), entropy_list }
+        HeadMetrics {
+            e_system: mean(&entropy_list),
+            s_peak: s_peak_current(m),
+            entropy_list,
+        }
     }
 }
 
@@ -33,7 +37,11 @@ impl HeadMetrics {
 /// Clamped to [0, 1]: the +1e-10 inside the log makes a one-hot row come out at about −1e-10, and a
 /// tiny negative entropy would only confuse callers.
 pub fn normalized_entropy(row: &[f32]) -> f64 {
-    let sum = row.iter().map(|v| f64::from(*v)).sum::<f64>().max(ENTROPY_EPS);
+    let sum = row
+        .iter()
+        .map(|v| f64::from(*v))
+        .sum::<f64>()
+        .max(ENTROPY_EPS);
     let h: f64 = row
         .iter()
         .map(|v| {
@@ -51,11 +59,21 @@ pub fn e_system(m: &FrameInstructionMatrix) -> f64 {
 
 /// Current-frame `s_peak` (§C.2): max of the last row divided by max(Σ last row, 1e-10).
 pub fn s_peak_current(m: &FrameInstructionMatrix) -> f64 {
-    let Some(row) = m.rows().last() else { return 0.0 };
-    let sum = row.iter().map(|v| f64::from(*v)).sum::<f64>().max(ENTROPY_EPS);
+    let Some(row) = m.rows().last() else {
+        return 0.0;
+    };
+    let sum = row
+        .iter()
+        .map(|v| f64::from(*v))
+        .sum::<f64>()
+        .max(ENTROPY_EPS);
     row.iter().map(|v| f64::from(*v) / sum).fold(0.0, f64::max)
 }
 
 fn mean(xs: &[f64]) -> f64 {
-    if xs.is_empty() { 0.0 } else { xs.iter().sum::<f64>() / xs.len() as f64 }
+    if xs.is_empty() {
+        0.0
+    } else {
+        xs.iter().sum::<f64>() / xs.len() as f64
+    }
 }

@@ -7,7 +7,10 @@ use std::path::PathBuf;
 pub enum HeadsError {
     /// A configuration field is out of range (`field` is its wire name).
     #[error("invalid config field `{field}`: {message}")]
-    Config { field: &'static str, message: String },
+    Config {
+        field: &'static str,
+        message: String,
+    },
     /// An attention matrix or a list of matrices has the wrong shape or values.
     #[error("invalid attention input ({what}): {message}")]
     Shape { what: String, message: String },
@@ -16,13 +19,24 @@ pub enum HeadsError {
     StepOrder { step: usize, last: usize },
     /// Reading or writing a file failed.
     #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     /// A JSON document or JSONL line did not parse (`line` is 1-based, 0 for a whole-file document).
     #[error("{}:{line}: {source}", path.display())]
-    Json { path: PathBuf, line: usize, source: serde_json::Error },
+    Json {
+        path: PathBuf,
+        line: usize,
+        source: serde_json::Error,
+    },
     /// A file parsed but its content breaks the documented format.
     #[error("{}:{line}: {message}", path.display())]
-    Format { path: PathBuf, line: usize, message: String },
+    Format {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
     /// Study inputs are inconsistent (e.g. an empty reference path, no labelled steps).
     #[error("{0}")]
     Data(String),
@@ -33,14 +47,23 @@ pub enum HeadsError {
 
 impl HeadsError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        HeadsError::Io { path: path.into(), source }
+        HeadsError::Io {
+            path: path.into(),
+            source,
+        }
     }
 
     pub(crate) fn config(field: &'static str, message: impl Into<String>) -> Self {
-        HeadsError::Config { field, message: message.into() }
+        HeadsError::Config {
+            field,
+            message: message.into(),
+        }
     }
 
     pub(crate) fn shape(what: impl Into<String>, message: impl Into<String>) -> Self {
-        HeadsError::Shape { what: what.into(), message: message.into() }
+        HeadsError::Shape {
+            what: what.into(),
+            message: message.into(),
+        }
     }
 }

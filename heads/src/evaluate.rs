@@ -36,15 +36,6 @@ pub struct Confusion {
 }
 
 impl Confusion {
-    fn count(&mut self, anomaly: bool, alarm: bool) {
-        match (anomaly, alarm) {
-            (true, true) => self.tt += 1,
-            (true, false) => self.tf += 1,
-            (false, true) => self.ft += 1,
-            (false, false) => self.ff += 1,
-        }
-    }
-
     fn add(&mut self, o: &Confusion) {
         self.tt += o.tt;
         self.tf += o.tf;
@@ -54,11 +45,26 @@ impl Confusion {
 
     /// Precision, recall and F1 (each 0 when undefined).
     pub fn metrics(&self) -> StepMetrics {
-        let ratio = |a: usize, b: usize| if a + b > 0 { a as f64 / (a + b) as f64 } else { 0.0 };
+        let ratio = |a: usize, b: usize| {
+            if a + b > 0 {
+                a as f64 / (a + b) as f64
+            } else {
+                0.0
+            }
+        };
         let precision = ratio(self.tt, self.ft);
         let recall = ratio(self.tt, self.tf);
-        let f1 = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
-        StepMetrics { precision, recall, f1, counts: *self }
+        let f1 = if precision + recall > 0.0 {
+            2.0 * precision * recall / (precision + recall)
+        } else {
+            0.0
+        };
+        StepMetrics {
+            precision,
+            recall,
+            f1,
+            counts: *self,
+        }
     }
 }
 
@@ -87,29 +93,110 @@ pub struct EpisodeOutcome {
 
 /// Runs the alarm rule over one episode. `anomaly[i]` is the label of labelled step i and
 /// `scores[i]` its detector score, NaN where there is none (warm-up); a NaN step leaves the
-/// suspicious count as it is.
+/// suspicious count as it is and is never alarmed. Patience 0 acts as 1.
 pub fn score_episode(anomaly: &[bool], scores: &[f64], rule: AlarmRule) -> EpisodeOutcome {
+    let mut out = None;
+    score_episode_patiences(
+        anomaly,
+        scores,
+        rule.threshold,
+        rule.direction,
+        &[rule.patience],
+        &mut Scratch::default(),
+        |_, o| out = Some(o),
+    );
+    out.expect("one patience gives one outcome")
+}
+
+/// Reusable buffers of [`score_episode_patiences`].
+#[derive(Debug, Default, Clone)]
+pub struct Scratch {
+    /// Steps per (label, suspicious count capped at the largest P).
+    hist: [Vec<usize>; 2],
+    /// First step at which the suspicious count reached each value.
+    first: Vec<Option<usize>>,
+    /// Anomaly steps before each index.
+    prefix: Vec<usize>,
+}
+
+/// [`score_episode`] for several patience values at once: the suspicious counts do not depend on
+/// P, so one pass serves them all (the sweep's inner loop). Calls `each(j, outcome)` for
+/// `patiences[j]`.
+pub fn score_episode_patiences(
+    anomaly: &[bool],
+    scores: &[f64],
+    threshold: f64,
+    direction: Direction,
+    patiences: &[usize],
+    scratch: &mut Scratch,
+    mut each: impl FnMut(usize, EpisodeOutcome),
+) {
+    let n = anomaly.len().min(scores.len());
+    let cap = patiences.iter().copied().max().unwrap_or(1).max(1);
+    let Scratch {
+        hist,
+        first,
+        prefix,
+    } = scratch;
+    for h in hist.iter_mut() {
+        h.clear();
+        h.resize(cap + 1, 0);
+    }
+    first.clear();
+    first.resize(cap + 1, None);
+    prefix.clear();
+    prefix.push(0);
     let mut consec = 0usize;
-    let mut fire = None;
-    let mut instant = Confusion::default();
-    for (i, (&a, &s)) in anomaly.iter().zip(scores).enumerate() {
-        let alarm = if s.is_nan() {
-            false
+    for i in 0..n {
+        let a = anomaly[i];
+        // Level 0 = not alarmed for any P ≥ 1 (NaN steps and counts of 0).
+        let level = if scores[i].is_nan() {
+            0
         } else {
-            consec = if rule.direction.holds(s, rule.threshold) { consec + 1 } else { 0 };
-            consec >= rule.patience
+            consec = if direction.holds(scores[i], threshold) {
+                consec + 1
+            } else {
+                0
+            };
+            if consec <= cap && first[consec].is_none() {
+                first[consec] = Some(i);
+            }
+            consec.min(cap)
         };
-        if alarm && fire.is_none() {
-            fire = Some(i);
-        }
-        instant.count(a, alarm);
+        hist[usize::from(a)][level] += 1;
+        prefix.push(prefix[i] + usize::from(a));
     }
-    let mut latched = Confusion::default();
-    let from = fire.map_or(usize::MAX, |f| (f + 1).saturating_sub(rule.patience));
-    for (i, &a) in anomaly.iter().enumerate().take(scores.len()) {
-        latched.count(a, i >= from);
+    let onset = anomaly[..n].iter().position(|a| *a);
+    let (n_anom, n_norm) = (prefix[n], n - prefix[n]);
+    for (j, &p) in patiences.iter().enumerate() {
+        let p = p.max(1);
+        let tt: usize = hist[1][p..].iter().sum();
+        let ft: usize = hist[0][p..].iter().sum();
+        let instant = Confusion {
+            tt,
+            tf: n_anom - tt,
+            ft,
+            ff: n_norm - ft,
+        };
+        let fire = first[p];
+        let from = fire.map_or(n, |f| (f + 1).saturating_sub(p));
+        let (la, ln) = (n_anom - prefix[from], (n - from) - (n_anom - prefix[from]));
+        let latched = Confusion {
+            tt: la,
+            tf: n_anom - la,
+            ft: ln,
+            ff: n_norm - ln,
+        };
+        each(
+            j,
+            EpisodeOutcome {
+                onset,
+                fire,
+                instant,
+                latched,
+            },
+        );
     }
-    EpisodeOutcome { onset: anomaly.iter().position(|a| *a), fire, instant, latched }
 }
 
 /// Sums episode outcomes.
@@ -195,17 +282,57 @@ mod tests {
         // labels N N A A A A, scores: warm-up, then 0.5 1.5 1.5 1.5 0.5; rule > 1.0 with P = 2.
         let anomaly = [false, false, true, true, true, true];
         let scores = [NAN, 0.5, 1.5, 1.5, 1.5, 0.5];
-        let o = score_episode(&anomaly, &scores, AlarmRule { threshold: 1.0, direction: Direction::Above, patience: 2 });
+        let o = score_episode(
+            &anomaly,
+            &scores,
+            AlarmRule {
+                threshold: 1.0,
+                direction: Direction::Above,
+                patience: 2,
+            },
+        );
         // consec: -,0,1,2,3,0 -> instant alarms at 3 and 4; fire at 3 (onset 2, latency 1).
         assert_eq!((o.onset, o.fire), (Some(2), Some(3)));
-        assert_eq!(o.instant, Confusion { tt: 2, tf: 2, ft: 0, ff: 2 });
+        assert_eq!(
+            o.instant,
+            Confusion {
+                tt: 2,
+                tf: 2,
+                ft: 0,
+                ff: 2
+            }
+        );
         // latched from 3 - 2 + 1 = 2 to the end: steps 2..=5 alarmed.
-        assert_eq!(o.latched, Confusion { tt: 4, tf: 0, ft: 0, ff: 2 });
+        assert_eq!(
+            o.latched,
+            Confusion {
+                tt: 4,
+                tf: 0,
+                ft: 0,
+                ff: 2
+            }
+        );
         let mut t = Tally::default();
         t.add(&o);
         // a normal episode that fires, and an anomalous one that fires before onset (neither).
-        t.add(&score_episode(&[false; 3], &[2.0; 3], AlarmRule { threshold: 1.0, direction: Direction::Above, patience: 1 }));
-        t.add(&score_episode(&[false, true], &[2.0, 0.0], AlarmRule { threshold: 1.0, direction: Direction::Above, patience: 1 }));
+        t.add(&score_episode(
+            &[false; 3],
+            &[2.0; 3],
+            AlarmRule {
+                threshold: 1.0,
+                direction: Direction::Above,
+                patience: 1,
+            },
+        ));
+        t.add(&score_episode(
+            &[false, true],
+            &[2.0, 0.0],
+            AlarmRule {
+                threshold: 1.0,
+                direction: Direction::Above,
+                patience: 1,
+            },
+        ));
         let m = t.metrics();
         assert_eq!((m.n_anom, m.n_det, m.n_norm, m.n_fp), (2, 1, 1, 1));
         assert_eq!((m.edr, m.fer, m.gap), (0.5, 1.0, -0.5));
@@ -214,17 +341,118 @@ mod tests {
 
     #[test]
     fn nan_scores_do_not_reset_the_count() {
-        let o = score_episode(&[true; 4], &[2.0, NAN, 2.0, 0.0], AlarmRule {
-            threshold: 1.0,
-            direction: Direction::Above,
-            patience: 2,
-        });
+        let o = score_episode(
+            &[true; 4],
+            &[2.0, NAN, 2.0, 0.0],
+            AlarmRule {
+                threshold: 1.0,
+                direction: Direction::Above,
+                patience: 2,
+            },
+        );
         assert_eq!(o.fire, Some(2));
+    }
+
+    /// The rule written out step by step, as `compare_from_gt.py` runs it.
+    fn naive(anomaly: &[bool], scores: &[f64], rule: AlarmRule) -> EpisodeOutcome {
+        let (mut consec, mut fire) = (0, None);
+        let mut alarms = vec![false; anomaly.len()];
+        for (i, s) in scores.iter().enumerate() {
+            if s.is_nan() {
+                continue;
+            }
+            consec = if rule.direction.holds(*s, rule.threshold) {
+                consec + 1
+            } else {
+                0
+            };
+            if consec >= rule.patience {
+                alarms[i] = true;
+                fire.get_or_insert(i);
+            }
+        }
+        let count = |alarmed: &dyn Fn(usize) -> bool| {
+            let mut c = Confusion::default();
+            for (i, a) in anomaly.iter().enumerate() {
+                match (*a, alarmed(i)) {
+                    (true, true) => c.tt += 1,
+                    (true, false) => c.tf += 1,
+                    (false, true) => c.ft += 1,
+                    (false, false) => c.ff += 1,
+                }
+            }
+            c
+        };
+        let from = fire.map_or(usize::MAX, |f: usize| (f + 1).saturating_sub(rule.patience));
+        EpisodeOutcome {
+            onset: anomaly.iter().position(|a| *a),
+            fire,
+            instant: count(&|i| alarms[i]),
+            latched: count(&|i| i >= from),
+        }
+    }
+
+    #[test]
+    fn one_pass_over_all_patiences_matches_the_step_by_step_rule() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let patiences: Vec<usize> = (1..=10).collect();
+        for _ in 0..500 {
+            let n = rng.random_range(0..40);
+            let anomaly: Vec<bool> = (0..n).map(|_| rng.random::<f64>() < 0.4).collect();
+            let scores: Vec<f64> = (0..n)
+                .map(|i| {
+                    if i < 3 || rng.random::<f64>() < 0.05 {
+                        NAN
+                    } else {
+                        rng.random_range(0.8..1.2)
+                    }
+                })
+                .collect();
+            let direction = if rng.random::<bool>() {
+                Direction::Above
+            } else {
+                Direction::Below
+            };
+            let threshold = rng.random_range(0.9..1.1);
+            let mut got = Vec::new();
+            score_episode_patiences(
+                &anomaly,
+                &scores,
+                threshold,
+                direction,
+                &patiences,
+                &mut Scratch::default(),
+                |_, o| got.push(o),
+            );
+            for (p, o) in patiences.iter().zip(got) {
+                assert_eq!(
+                    o,
+                    naive(
+                        &anomaly,
+                        &scores,
+                        AlarmRule {
+                            threshold,
+                            direction,
+                            patience: *p
+                        }
+                    )
+                );
+            }
+        }
     }
 
     #[test]
     fn below_direction() {
-        let o = score_episode(&[true; 2], &[0.5, 0.5], AlarmRule { threshold: 0.9, direction: Direction::Below, patience: 2 });
+        let o = score_episode(
+            &[true; 2],
+            &[0.5, 0.5],
+            AlarmRule {
+                threshold: 0.9,
+                direction: Direction::Below,
+                patience: 2,
+            },
+        );
         assert_eq!(o.fire, Some(1));
     }
 }

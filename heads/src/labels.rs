@@ -25,7 +25,10 @@ pub struct LabelerConfig {
 
 impl Default for LabelerConfig {
     fn default() -> Self {
-        LabelerConfig { patience: LABEL_PATIENCE, dist_delta_threshold: DIST_DELTA_THRESHOLD_M }
+        LabelerConfig {
+            patience: LABEL_PATIENCE,
+            dist_delta_threshold: DIST_DELTA_THRESHOLD_M,
+        }
     }
 }
 
@@ -74,7 +77,9 @@ impl<'de> Deserialize<'de> for GtLabel {
             0 => Ok(GtLabel::Normal),
             1 => Ok(GtLabel::Anomaly),
             -1 => Ok(GtLabel::Unlabelled),
-            other => Err(serde::de::Error::custom(format!("gt_label {other} is not 0, 1 or -1"))),
+            other => Err(serde::de::Error::custom(format!(
+                "gt_label {other} is not 0, 1 or -1"
+            ))),
         }
     }
 }
@@ -94,7 +99,10 @@ impl EpisodeCategory {
     /// the category from the set of labels instead (§0.14); EDR and FER only use "has an anomaly",
     /// which both agree on, so we keep this one everywhere.)
     pub fn from_labels(labels: impl IntoIterator<Item = GtLabel>) -> Self {
-        let first = labels.into_iter().filter(|l| *l != GtLabel::Unlabelled).position(|l| l == GtLabel::Anomaly);
+        let first = labels
+            .into_iter()
+            .filter(|l| *l != GtLabel::Unlabelled)
+            .position(|l| l == GtLabel::Anomaly);
         match first {
             None => EpisodeCategory::OnlyNormal,
             Some(i) if i <= 1 => EpisodeCategory::OnlyAnomaly,
@@ -191,14 +199,27 @@ pub fn label_episode(
             }
         }
     }
-    let leftover = if in_anomaly { GtLabel::Anomaly } else { GtLabel::Normal };
+    let leftover = if in_anomaly {
+        GtLabel::Anomaly
+    } else {
+        GtLabel::Normal
+    };
     pending.into_iter().for_each(|p| labels[p] = leftover);
     let category = EpisodeCategory::from_labels(labels.iter().copied());
-    Ok(EpisodeLabels { labels, progress, category, truncated_at })
+    Ok(EpisodeLabels {
+        labels,
+        progress,
+        category,
+        truncated_at,
+    })
 }
 
 /// Target tracking and Δd for every step (rotations included), §C.3 `compute_step_metrics`.
-fn track_progress(path: &[[f64; 3]], steps: &[(ActionName, [f64; 3])], threshold: f64) -> Vec<StepProgress> {
+fn track_progress(
+    path: &[[f64; 3]],
+    steps: &[(ActionName, [f64; 3])],
+    threshold: f64,
+) -> Vec<StepProgress> {
     let mut target = 1usize.min(path.len() - 1);
     let mut prev_dist: Option<f64> = None;
     steps
@@ -257,7 +278,11 @@ pub fn write_label_rows(path: impl AsRef<Path>, rows: &[LabelRow]) -> Result<(),
     let file = std::fs::File::create(path).map_err(|e| HeadsError::io(path, e))?;
     let mut w = std::io::BufWriter::new(file);
     for row in rows {
-        let line = serde_json::to_string(row).map_err(|source| HeadsError::Json { path: path.into(), line: 0, source })?;
+        let line = serde_json::to_string(row).map_err(|source| HeadsError::Json {
+            path: path.into(),
+            line: 0,
+            source,
+        })?;
         writeln!(w, "{line}").map_err(|e| HeadsError::io(path, e))?;
     }
     w.flush().map_err(|e| HeadsError::io(path, e))
@@ -281,8 +306,11 @@ impl Labels {
             if line.trim().is_empty() {
                 continue;
             }
-            let row: LabelRow = serde_json::from_str(&line)
-                .map_err(|source| HeadsError::Json { path: path.into(), line: i + 1, source })?;
+            let row: LabelRow = serde_json::from_str(&line).map_err(|source| HeadsError::Json {
+                path: path.into(),
+                line: i + 1,
+                source,
+            })?;
             labels.insert(&row);
         }
         Ok(labels)
@@ -298,7 +326,10 @@ impl Labels {
     fn insert(&mut self, row: &LabelRow) {
         self.categories.insert(row.episode_id.clone(), row.category);
         if row.gt_label != GtLabel::Unlabelled {
-            self.steps.entry(row.episode_id.clone()).or_default().insert(row.step, row.gt_label);
+            self.steps
+                .entry(row.episode_id.clone())
+                .or_default()
+                .insert(row.step, row.gt_label);
         }
     }
 

@@ -35,11 +35,11 @@ pub mod labels;
 pub mod log;
 pub mod matrix;
 pub mod r2r;
+mod report;
 pub mod scores;
 pub mod select;
 pub mod stats;
 pub mod study;
-mod report;
 pub mod sweep;
 pub mod synth;
 

@@ -23,7 +23,11 @@ pub struct FrameInstructionMatrix {
 impl FrameInstructionMatrix {
     /// Builds a matrix and checks it (see [`FrameInstructionMatrix::validate`]).
     pub fn new(frames: usize, tokens: usize, values: Vec<f32>) -> Result<Self, HeadsError> {
-        let m = FrameInstructionMatrix { frames, tokens, values };
+        let m = FrameInstructionMatrix {
+            frames,
+            tokens,
+            values,
+        };
         m.validate()?;
         Ok(m)
     }
@@ -35,7 +39,10 @@ impl FrameInstructionMatrix {
         if self.frames == 0 || self.tokens == 0 {
             return Err(HeadsError::shape(
                 what,
-                format!("needs at least one frame and one token, got {}x{}", self.frames, self.tokens),
+                format!(
+                    "needs at least one frame and one token, got {}x{}",
+                    self.frames, self.tokens
+                ),
             ));
         }
         let expected = self.frames.checked_mul(self.tokens).ok_or_else(|| {

@@ -47,7 +47,11 @@ impl GtPath {
                 at += 1;
             }
             let pos = self.locations.get(at).ok_or_else(|| {
-                HeadsError::Data(format!("{} locations for {} forward steps", self.locations.len(), at))
+                HeadsError::Data(format!(
+                    "{} locations for {} forward steps",
+                    self.locations.len(),
+                    at
+                ))
             })?;
             out.push((action, *pos));
         }
@@ -86,7 +90,10 @@ pub fn read_episodes(path: impl AsRef<Path>) -> Result<Vec<R2rEpisode>, HeadsErr
             let episode_id = id_string(&e.episode_id).ok_or_else(|| HeadsError::Format {
                 path: path.into(),
                 line: 0,
-                message: format!("episode_id {} is neither an integer nor a string", e.episode_id),
+                message: format!(
+                    "episode_id {} is neither an integer nor a string",
+                    e.episode_id
+                ),
             })?;
             Ok(R2rEpisode {
                 episode_id,
@@ -122,7 +129,8 @@ impl R2rIndex {
 
     /// Adds episodes.
     pub fn extend(&mut self, episodes: impl IntoIterator<Item = R2rEpisode>) {
-        self.episodes.extend(episodes.into_iter().map(|e| (e.episode_id.clone(), e)));
+        self.episodes
+            .extend(episodes.into_iter().map(|e| (e.episode_id.clone(), e)));
     }
 
     /// The episode with this id.
@@ -151,6 +159,12 @@ fn id_string(v: &serde_json::Value) -> Option<String> {
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, HeadsError> {
     let mut bytes = Vec::new();
-    crate::log::open_maybe_gz(path)?.read_to_end(&mut bytes).map_err(|e| HeadsError::io(path, e))?;
-    serde_json::from_slice(&bytes).map_err(|source| HeadsError::Json { path: path.into(), line: 0, source })
+    crate::log::open_maybe_gz(path)?
+        .read_to_end(&mut bytes)
+        .map_err(|e| HeadsError::io(path, e))?;
+    serde_json::from_slice(&bytes).map_err(|source| HeadsError::Json {
+        path: path.into(),
+        line: 0,
+        source,
+    })
 }

@@ -67,11 +67,25 @@ pub fn report(
     let path = out_dir.join("cohens_d.png");
     let labels: Vec<String> = ranking.ranking.iter().map(|h| head_key(h.head)).collect();
     let ds: Vec<f64> = ranking.ranking.iter().map(|h| h.d).collect();
-    bar_chart(&path, "Cohen's d of s_peak per head (selected K highlighted)", &labels, &ds, k)?;
+    bar_chart(
+        &path,
+        "Cohen's d of s_peak per head (selected K highlighted)",
+        &labels,
+        &ds,
+        k,
+    )?;
     figures.push(path);
     md += "## Head ranking\n\n| rank | head | d | n normal | n anomaly |\n|---|---|---|---|---|\n";
     for (i, h) in ranking.ranking.iter().enumerate() {
-        let _ = writeln!(md, "| {} | {} | {:.4} | {} | {} |", i + 1, head_key(h.head), h.d, h.n_normal, h.n_anomaly);
+        let _ = writeln!(
+            md,
+            "| {} | {} | {:.4} | {} | {} |",
+            i + 1,
+            head_key(h.head),
+            h.d,
+            h.n_normal,
+            h.n_anomaly
+        );
     }
     let _ = writeln!(md, "\nElbow K = {}; config K = {k}.\n", ranking.k);
 
@@ -84,7 +98,13 @@ pub fn report(
                 .rows
                 .iter()
                 .filter(|r| r.k == kk && r.w == w && r.p == p)
-                .filter(|r| if band { r.metrics.fer >= FER_BAND.0 && r.metrics.fer <= FER_BAND.1 } else { r.metrics.fer > 0.0 && r.metrics.fer <= FER_BAND.1 })
+                .filter(|r| {
+                    if band {
+                        r.metrics.fer >= FER_BAND.0 && r.metrics.fer <= FER_BAND.1
+                    } else {
+                        r.metrics.fer > 0.0 && r.metrics.fer <= FER_BAND.1
+                    }
+                })
                 .fold(None::<&SweepRow>, |best, r| match best {
                     Some(b) if b.metrics.gap >= r.metrics.gap => Some(b),
                     _ => Some(r),
@@ -95,19 +115,38 @@ pub fn report(
         }
     }
     let path = out_dir.join("ablation_k.png");
-    rates_chart(&path, &format!("Best τ per K (W = {w}, P = {p})"), "K (heads)", &k_rows)?;
+    rates_chart(
+        &path,
+        &format!("Best τ per K (W = {w}, P = {p})"),
+        "K (heads)",
+        &k_rows,
+    )?;
     figures.push(path);
     md += &ablation_table("K", &k_rows, |r| r.k.to_string());
 
     // Fig. 7: one parameter at a time around the config.
-    let w_rows: Vec<SweepRow> = (1..=10).map(|ww| evaluate_setting(set, k, ww, p, tau)).collect();
+    let w_rows: Vec<SweepRow> = (1..=10)
+        .map(|ww| evaluate_setting(set, k, ww, p, tau))
+        .collect();
     let path = out_dir.join("ablation_w.png");
-    rates_chart(&path, &format!("Effect of window W (K = {k}, P = {p}, τ = {tau})"), "W (steps)", &w_rows)?;
+    rates_chart(
+        &path,
+        &format!("Effect of window W (K = {k}, P = {p}, τ = {tau})"),
+        "W (steps)",
+        &w_rows,
+    )?;
     figures.push(path);
     md += &ablation_table("W", &w_rows, |r| r.w.to_string());
-    let p_rows: Vec<SweepRow> = (1..=10).map(|pp| evaluate_setting(set, k, w, pp, tau)).collect();
+    let p_rows: Vec<SweepRow> = (1..=10)
+        .map(|pp| evaluate_setting(set, k, w, pp, tau))
+        .collect();
     let path = out_dir.join("ablation_p.png");
-    rates_chart(&path, &format!("Effect of patience P (K = {k}, W = {w}, τ = {tau})"), "P (steps)", &p_rows)?;
+    rates_chart(
+        &path,
+        &format!("Effect of patience P (K = {k}, W = {w}, τ = {tau})"),
+        "P (steps)",
+        &p_rows,
+    )?;
     figures.push(path);
     md += &ablation_table("P", &p_rows, |r| r.p.to_string());
     let scores: Vec<Vec<f64>> = set.signal(k).iter().map(|s| r_t_series(s, w)).collect();
@@ -116,22 +155,47 @@ pub fn report(
     let tau_rows: Vec<SweepRow> = (0..=n_tau)
         .map(|i| {
             let t = ((t0 + i as f64 * dt) * 1e6).round() / 1e6;
-            let rule = AlarmRule { threshold: t, direction: config.direction, patience: p };
-            SweepRow { k, w, p, tau: t, natural: false, direction: config.direction, metrics: detect(set, &scores, rule, None) }
+            let rule = AlarmRule {
+                threshold: t,
+                direction: config.direction,
+                patience: p,
+            };
+            SweepRow {
+                k,
+                w,
+                p,
+                tau: t,
+                natural: false,
+                direction: config.direction,
+                metrics: detect(set, &scores, rule, None),
+            }
         })
         .collect();
     let path = out_dir.join("ablation_tau.png");
-    rates_chart(&path, &format!("Effect of threshold τ (K = {k}, W = {w}, P = {p})"), "τ", &tau_rows)?;
+    rates_chart(
+        &path,
+        &format!("Effect of threshold τ (K = {k}, W = {w}, P = {p})"),
+        "τ",
+        &tau_rows,
+    )?;
     figures.push(path);
 
     // R_t trace of one episode.
-    let rule = AlarmRule { threshold: tau, direction: config.direction, patience: p };
+    let rule = AlarmRule {
+        threshold: tau,
+        direction: config.direction,
+        patience: p,
+    };
     let pick = trace_episode
         .map(|id| {
             set.episodes
                 .iter()
                 .position(|e| e.episode_id == id)
-                .ok_or_else(|| HeadsError::Data(format!("episode {id} has no labelled steps in the study set")))
+                .ok_or_else(|| {
+                    HeadsError::Data(format!(
+                        "episode {id} has no labelled steps in the study set"
+                    ))
+                })
         })
         .transpose()?
         .or_else(|| {
@@ -142,12 +206,23 @@ pub fn report(
                 }
             })
         })
-        .or_else(|| set.episodes.iter().position(|e| e.category == EpisodeCategory::NormalToAnomaly))
+        .or_else(|| {
+            set.episodes
+                .iter()
+                .position(|e| e.category == EpisodeCategory::NormalToAnomaly)
+        })
         .unwrap_or(0);
     let ep = &set.episodes[pick];
     let outcome = score_episode(&ep.anomaly, &scores[pick], rule);
     let path = out_dir.join("trace.png");
-    trace_chart(&path, &ep.episode_id, &scores[pick], &ep.anomaly, tau, outcome.fire)?;
+    trace_chart(
+        &path,
+        &ep.episode_id,
+        &scores[pick],
+        &ep.anomaly,
+        tau,
+        outcome.fire,
+    )?;
     figures.push(path);
     let _ = writeln!(
         md,
@@ -213,24 +288,38 @@ fn ensure_font() -> Result<(), HeadsError> {
 }
 
 fn plot_err(path: &Path) -> impl Fn(String) -> HeadsError + '_ {
-    move |message| HeadsError::Plot { path: path.into(), message }
+    move |message| HeadsError::Plot {
+        path: path.into(),
+        message,
+    }
 }
 
 /// Draws into an RGB buffer and saves it as PNG with `image` (plotters' own encoder would pull in
 /// a second `image` version).
-fn render(path: &Path, draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<(), String>) -> Result<(), HeadsError> {
+fn render(
+    path: &Path,
+    draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<(), String>,
+) -> Result<(), HeadsError> {
     let (w, h) = SIZE;
     let mut buf = vec![0u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| plot_err(path)(e.to_string()))?;
+        root.fill(&WHITE)
+            .map_err(|e| plot_err(path)(e.to_string()))?;
         draw(&root).map_err(plot_err(path))?;
         root.present().map_err(|e| plot_err(path)(e.to_string()))?;
     }
-    image::save_buffer(path, &buf, w, h, image::ExtendedColorType::Rgb8).map_err(|e| plot_err(path)(e.to_string()))
+    image::save_buffer(path, &buf, w, h, image::ExtendedColorType::Rgb8)
+        .map_err(|e| plot_err(path)(e.to_string()))
 }
 
-fn bar_chart(path: &Path, title: &str, labels: &[String], values: &[f64], highlight: usize) -> Result<(), HeadsError> {
+fn bar_chart(
+    path: &Path,
+    title: &str,
+    labels: &[String],
+    values: &[f64],
+    highlight: usize,
+) -> Result<(), HeadsError> {
     let top = values.iter().copied().fold(0.0, f64::max).max(1e-6) * 1.1;
     render(path, |root| {
         let mut chart = ChartBuilder::on(root)
@@ -255,8 +344,18 @@ fn bar_chart(path: &Path, title: &str, labels: &[String], values: &[f64], highli
             .map_err(|e| e.to_string())?;
         chart
             .draw_series(values.iter().enumerate().map(|(i, d)| {
-                let color = if i < highlight { RED.mix(1.0) } else { BLUE.mix(0.6) };
-                let mut bar = Rectangle::new([(SegmentValue::Exact(i), 0.0), (SegmentValue::Exact(i + 1), *d)], color.filled());
+                let color = if i < highlight {
+                    RED.mix(1.0)
+                } else {
+                    BLUE.mix(0.6)
+                };
+                let mut bar = Rectangle::new(
+                    [
+                        (SegmentValue::Exact(i), 0.0),
+                        (SegmentValue::Exact(i + 1), *d),
+                    ],
+                    color.filled(),
+                );
                 bar.set_margin(0, 0, 6, 6);
                 bar
             }))
@@ -265,7 +364,15 @@ fn bar_chart(path: &Path, title: &str, labels: &[String], values: &[f64], highli
     })
 }
 
-fn rates_chart(path: &Path, title: &str, x_desc: &str, rows: &[SweepRow]) -> Result<(), HeadsError> {
+/// A plotted rate: its legend name, colour and value per row.
+type Series = (&'static str, RGBColor, fn(&SweepRow) -> f64);
+
+fn rates_chart(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    rows: &[SweepRow],
+) -> Result<(), HeadsError> {
     let xs: Vec<f64> = rows
         .iter()
         .map(|r| match x_desc.chars().next() {
@@ -275,9 +382,21 @@ fn rates_chart(path: &Path, title: &str, x_desc: &str, rows: &[SweepRow]) -> Res
             _ => r.tau,
         })
         .collect();
-    let (x0, x1) = xs.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(*x), b.max(*x)));
-    let (x0, x1) = if x0.is_finite() && x1 > x0 { (x0, x1) } else { (0.0, 1.0) };
-    let y0 = rows.iter().map(|r| r.metrics.gap).fold(0.0, f64::min).min(0.0);
+    let (x0, x1) = xs
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+            (a.min(*x), b.max(*x))
+        });
+    let (x0, x1) = if x0.is_finite() && x1 > x0 {
+        (x0, x1)
+    } else {
+        (0.0, 1.0)
+    };
+    let y0 = rows
+        .iter()
+        .map(|r| r.metrics.gap)
+        .fold(0.0, f64::min)
+        .min(0.0);
     render(path, |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(title, (FONT_FAMILY, 22))
@@ -293,7 +412,7 @@ fn rates_chart(path: &Path, title: &str, x_desc: &str, rows: &[SweepRow]) -> Res
             .label_style((FONT_FAMILY, 14))
             .draw()
             .map_err(|e| e.to_string())?;
-        let series: [(&str, RGBColor, fn(&SweepRow) -> f64); 3] = [
+        let series: [Series; 3] = [
             ("EDR", BLUE, |r| r.metrics.edr),
             ("FER", RED, |r| r.metrics.fer),
             ("Gap", GREEN, |r| r.metrics.gap),
@@ -304,8 +423,12 @@ fn rates_chart(path: &Path, title: &str, x_desc: &str, rows: &[SweepRow]) -> Res
                 .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
                 .map_err(|e| e.to_string())?
                 .label(name)
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
-            chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, color.filled()))).map_err(|e| e.to_string())?;
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
+            chart
+                .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, color.filled())))
+                .map_err(|e| e.to_string())?;
         }
         chart
             .configure_series_labels()
@@ -318,14 +441,24 @@ fn rates_chart(path: &Path, title: &str, x_desc: &str, rows: &[SweepRow]) -> Res
     })
 }
 
-fn trace_chart(path: &Path, id: &str, r_t: &[f64], anomaly: &[bool], tau: f64, fire: Option<usize>) -> Result<(), HeadsError> {
+fn trace_chart(
+    path: &Path,
+    id: &str,
+    r_t: &[f64],
+    anomaly: &[bool],
+    tau: f64,
+    fire: Option<usize>,
+) -> Result<(), HeadsError> {
     let finite: Vec<f64> = r_t.iter().copied().filter(|v| v.is_finite()).collect();
     let lo = finite.iter().copied().fold(tau, f64::min) - 0.05;
     let hi = finite.iter().copied().fold(tau, f64::max) + 0.05;
     let n = r_t.len().max(2) as f64;
     render(path, |root| {
         let mut chart = ChartBuilder::on(root)
-            .caption(format!("R_t of episode {id}: GT anomaly shaded, τ dashed, alarm red"), (FONT_FAMILY, 20))
+            .caption(
+                format!("R_t of episode {id}: GT anomaly shaded, τ dashed, alarm red"),
+                (FONT_FAMILY, 20),
+            )
             .margin(12)
             .x_label_area_size(45)
             .y_label_area_size(55)
@@ -339,19 +472,45 @@ fn trace_chart(path: &Path, id: &str, r_t: &[f64], anomaly: &[bool], tau: f64, f
             .draw()
             .map_err(|e| e.to_string())?;
         chart
-            .draw_series(anomaly.iter().enumerate().filter(|(_, a)| **a).map(|(i, _)| {
-                Rectangle::new([(i as f64 - 0.5, lo), (i as f64 + 0.5, hi)], RGBColor(255, 200, 120).mix(0.5).filled())
-            }))
+            .draw_series(
+                anomaly
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, a)| **a)
+                    .map(|(i, _)| {
+                        Rectangle::new(
+                            [(i as f64 - 0.5, lo), (i as f64 + 0.5, hi)],
+                            RGBColor(255, 200, 120).mix(0.5).filled(),
+                        )
+                    }),
+            )
             .map_err(|e| e.to_string())?;
-        let pts: Vec<(f64, f64)> = r_t.iter().enumerate().filter(|(_, v)| v.is_finite()).map(|(i, v)| (i as f64, *v)).collect();
-        chart.draw_series(LineSeries::new(pts.clone(), BLUE.stroke_width(2))).map_err(|e| e.to_string())?;
-        chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, BLUE.filled()))).map_err(|e| e.to_string())?;
+        let pts: Vec<(f64, f64)> = r_t
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.is_finite())
+            .map(|(i, v)| (i as f64, *v))
+            .collect();
         chart
-            .draw_series(DashedLineSeries::new(vec![(0.0, tau), (n - 1.0, tau)], 8, 6, BLACK.stroke_width(1)))
+            .draw_series(LineSeries::new(pts.clone(), BLUE.stroke_width(2)))
+            .map_err(|e| e.to_string())?;
+        chart
+            .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, BLUE.filled())))
+            .map_err(|e| e.to_string())?;
+        chart
+            .draw_series(DashedLineSeries::new(
+                vec![(0.0, tau), (n - 1.0, tau)],
+                8,
+                6,
+                BLACK.stroke_width(1),
+            ))
             .map_err(|e| e.to_string())?;
         if let Some(f) = fire {
             chart
-                .draw_series(LineSeries::new(vec![(f as f64, lo), (f as f64, hi)], RED.stroke_width(3)))
+                .draw_series(LineSeries::new(
+                    vec![(f as f64, lo), (f as f64, hi)],
+                    RED.stroke_width(3),
+                ))
                 .map_err(|e| e.to_string())?;
         }
         Ok(())

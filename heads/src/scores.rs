@@ -76,7 +76,10 @@ pub fn frame_focus(row: &[f32]) -> Option<FrameFocus> {
     let lo = (c - window).max(0) as usize;
     let hi = ((c + window + 1).max(0) as usize).min(n);
     let mass: f64 = (lo..hi).map(p).sum();
-    Some(FrameFocus { com, focus: 0.5 * s_narrow + 0.5 * mass })
+    Some(FrameFocus {
+        com,
+        focus: 0.5 * s_narrow + 0.5 * mass,
+    })
 }
 
 /// S_peak (Eq. 1): mean focus over all frames, empty frames contributing 0.
@@ -107,8 +110,9 @@ pub fn s_diag(foci: &[Option<FrameFocus>], tokens: usize) -> f64 {
 /// S_shift (Eq. 2, code form): ½·(share of forward moves) + ½·mean exp(−½(Δc/ideal_step − 1)²) over
 /// consecutive valid frames, ideal_step = max(mean |Δi*|, 1e-10); 0 with fewer than two valid frames.
 pub fn s_shift(foci: &[Option<FrameFocus>], tokens: usize) -> f64 {
-    let pts: Vec<(f64, f64)> =
-        valid(foci).map(|(k, f)| (f.com, ideal_peak(k, foci.len(), tokens))).collect();
+    let pts: Vec<(f64, f64)> = valid(foci)
+        .map(|(k, f)| (f.com, ideal_peak(k, foci.len(), tokens)))
+        .collect();
     if pts.len() < 2 {
         return 0.0;
     }
@@ -116,7 +120,10 @@ pub fn s_shift(foci: &[Option<FrameFocus>], tokens: usize) -> f64 {
     let n = (pts.len() - 1) as f64;
     let ideal_step = (pairs.clone().map(|(_, di)| di.abs()).sum::<f64>() / n).max(1e-10);
     let mono = pairs.clone().filter(|(dc, _)| *dc > 0.0).count() as f64 / n;
-    let smooth = pairs.map(|(dc, _)| (-0.5 * (dc / ideal_step - 1.0).powi(2)).exp()).sum::<f64>() / n;
+    let smooth = pairs
+        .map(|(dc, _)| (-0.5 * (dc / ideal_step - 1.0).powi(2)).exp())
+        .sum::<f64>()
+        / n;
     0.5 * mono + 0.5 * smooth
 }
 
@@ -139,7 +146,13 @@ pub fn alignment_scores(m: &FrameInstructionMatrix) -> Option<AlignmentScores> {
     let s_peak = s_peak(&foci);
     let s_diag = s_diag(&foci, m.tokens);
     let s_shift = s_shift(&foci, m.tokens);
-    Some(AlignmentScores { s_uniform, s_peak, s_diag, s_shift, i_diag: i_diag(s_uniform, s_peak, s_diag, s_shift) })
+    Some(AlignmentScores {
+        s_uniform,
+        s_peak,
+        s_diag,
+        s_shift,
+        i_diag: i_diag(s_uniform, s_peak, s_diag, s_shift),
+    })
 }
 
 fn row_sum(row: &[f32]) -> f64 {
@@ -147,5 +160,7 @@ fn row_sum(row: &[f32]) -> f64 {
 }
 
 fn valid(foci: &[Option<FrameFocus>]) -> impl Iterator<Item = (usize, FrameFocus)> + Clone + '_ {
-    foci.iter().enumerate().filter_map(|(k, f)| f.map(|f| (k, f)))
+    foci.iter()
+        .enumerate()
+        .filter_map(|(k, f)| f.map(|f| (k, f)))
 }

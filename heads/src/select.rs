@@ -49,7 +49,11 @@ pub struct HtmpRanking {
 impl HtmpRanking {
     /// The H_tmp candidates: the first `top_k` heads.
     pub fn candidates(&self) -> Vec<HeadId> {
-        self.ranking.iter().take(self.top_k).map(|e| e.head).collect()
+        self.ranking
+            .iter()
+            .take(self.top_k)
+            .map(|e| e.head)
+            .collect()
     }
 }
 
@@ -84,11 +88,21 @@ impl HtmpAccumulator {
         let mut ranking: Vec<HtmpEntry> = self
             .sums
             .into_iter()
-            .map(|(head, (sum, steps))| HtmpEntry { head, score: sum / steps as f64, steps })
+            .map(|(head, (sum, steps))| HtmpEntry {
+                head,
+                score: sum / steps as f64,
+                steps,
+            })
             .collect();
         ranking.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.head.cmp(&b.head)));
-        let top_k = ((top_ratio * ranking.len() as f64) as usize).max(1).min(ranking.len());
-        HtmpRanking { ranking, episodes: self.episodes, top_k }
+        let top_k = ((top_ratio * ranking.len() as f64) as usize)
+            .max(1)
+            .min(ranking.len());
+        HtmpRanking {
+            ranking,
+            episodes: self.episodes,
+            top_k,
+        }
     }
 }
 
@@ -202,7 +216,11 @@ mod tests {
     fn ranking_uses_cohens_d_and_keeps_the_top() {
         let mut acc = SelectionAccumulator::default();
         // head (1,1): normal 1,2,3 (mean 2, var 1); anomaly 3,4,5 (mean 4, var 1): pooled 1, d = 2.
-        for (v, l) in [(1.0, GtLabel::Normal), (2.0, GtLabel::Normal), (3.0, GtLabel::Normal)] {
+        for (v, l) in [
+            (1.0, GtLabel::Normal),
+            (2.0, GtLabel::Normal),
+            (3.0, GtLabel::Normal),
+        ] {
             acc.add((1, 1), v, l);
             acc.add((2, 2), v, l);
         }

@@ -32,7 +32,11 @@ impl RunningStats {
 
     /// Sample variance with ddof = 1 (0 with fewer than two samples).
     pub fn variance(&self) -> f64 {
-        if self.n < 2 { 0.0 } else { self.m2 / (self.n - 1) as f64 }
+        if self.n < 2 {
+            0.0
+        } else {
+            self.m2 / (self.n - 1) as f64
+        }
     }
 }
 

@@ -7,7 +7,9 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
 
-use crate::baselines::{BASELINE_RULE, action_failure_scores, stagnation_scores, uncertainty_scores};
+use crate::baselines::{
+    BASELINE_RULE, action_failure_scores, stagnation_scores, uncertainty_scores,
+};
 use crate::dataset::{StudySet, detect, r_t_series};
 use crate::evaluate::{AlarmRule, DetectionMetrics};
 use crate::labels::{EpisodeCategory, GtLabel, LabelRow, LabelerConfig, Labels, label_episode};
@@ -50,7 +52,10 @@ pub fn label(
     let mut out = LabelOutput::default();
     for ep in logs {
         let ep = ep?;
-        let Some(reference) = r2r.get(ep.reference_id()).filter(|r| !r.reference_path.is_empty()) else {
+        let Some(reference) = r2r
+            .get(ep.reference_id())
+            .filter(|r| !r.reference_path.is_empty())
+        else {
             out.missing.push(ep.episode_id);
             continue;
         };
@@ -62,7 +67,12 @@ pub fn label(
             EpisodeCategory::OnlyAnomaly => out.counts.only_anomaly += 1,
             EpisodeCategory::NormalToAnomaly => out.counts.normal_to_anomaly += 1,
         }
-        for ((s, l), p) in ep.steps.iter().zip(&labelled.labels).zip(&labelled.progress) {
+        for ((s, l), p) in ep
+            .steps
+            .iter()
+            .zip(&labelled.labels)
+            .zip(&labelled.progress)
+        {
             match l {
                 GtLabel::Normal => out.counts.normal_steps += 1,
                 GtLabel::Anomaly => out.counts.anomaly_steps += 1,
@@ -86,7 +96,10 @@ pub fn htmp(
     top_ratio: f64,
 ) -> Result<HtmpRanking, HeadsError> {
     if !(top_ratio > 0.0 && top_ratio <= 1.0) {
-        return Err(HeadsError::config("top_ratio", format!("must be in (0, 1], got {top_ratio}")));
+        return Err(HeadsError::config(
+            "top_ratio",
+            format!("must be in (0, 1], got {top_ratio}"),
+        ));
     }
     let mut acc = HtmpAccumulator::default();
     for ep in logs {
@@ -94,10 +107,14 @@ pub fn htmp(
     }
     let ranking = acc.finish(top_ratio);
     if ranking.episodes == 0 {
-        return Err(HeadsError::Data("no episode with SPL = 1 (needs summary records)".into()));
+        return Err(HeadsError::Data(
+            "no episode with SPL = 1 (needs summary records)".into(),
+        ));
     }
     if ranking.ranking.is_empty() {
-        return Err(HeadsError::Data("no head passed the I_diag gates: the logs hold no matrices".into()));
+        return Err(HeadsError::Data(
+            "no head passed the I_diag gates: the logs hold no matrices".into(),
+        ));
     }
     Ok(ranking)
 }
@@ -114,7 +131,9 @@ pub fn select(
     for ep in logs {
         let ep = ep?;
         for s in &ep.steps {
-            let Some(label) = labels.get(&ep.episode_id, s.step) else { continue };
+            let Some(label) = labels.get(&ep.episode_id, s.step) else {
+                continue;
+            };
             for (head, obs) in &s.heads {
                 if candidates.is_none_or(|c| c.contains(head)) {
                     acc.add(*head, obs.metrics.s_peak, label);
@@ -124,7 +143,9 @@ pub fn select(
     }
     let ranking = acc.finish(top);
     if ranking.ranking.is_empty() {
-        return Err(HeadsError::Data("no labelled step matched the logs (check episode ids and steps)".into()));
+        return Err(HeadsError::Data(
+            "no labelled step matched the logs (check episode ids and steps)".into(),
+        ));
     }
     Ok(ranking)
 }
@@ -141,7 +162,9 @@ pub fn study_set(
         set.push(&ep?, labels);
     }
     if set.episodes.is_empty() {
-        return Err(HeadsError::Data("no labelled step matched the logs (check episode ids and steps)".into()));
+        return Err(HeadsError::Data(
+            "no labelled step matched the logs (check episode ids and steps)".into(),
+        ));
     }
     Ok(set)
 }
@@ -176,7 +199,11 @@ impl Comparison {
             "| Method | EDR ↑ | FER ↓ | Gap ↑ | Prec. ↑ | Rec. ↑ | F1 ↑ |\n|---|---|---|---|---|---|---|\n",
         );
         for r in &self.rows {
-            let step = r.by_category.get("normal_to_anomaly").map(|m| m.latched).unwrap_or_default();
+            let step = r
+                .by_category
+                .get("normal_to_anomaly")
+                .map(|m| m.latched)
+                .unwrap_or_default();
             s += &format!(
                 "| {} | {} | {} | {} | {} | {} | {} |\n",
                 r.method,
@@ -207,14 +234,36 @@ impl Comparison {
 pub fn compare(set: &StudySet, config: &DetectorConfig) -> Result<Comparison, HeadsError> {
     config.validate()?;
     if set.heads != config.heads {
-        return Err(HeadsError::config("heads", "the study set must be built over the config's heads, in order"));
+        return Err(HeadsError::config(
+            "heads",
+            "the study set must be built over the config's heads, in order",
+        ));
     }
-    let ours: Vec<Vec<f64>> = set.signal(set.heads.len()).iter().map(|s| r_t_series(s, config.window)).collect();
-    let stagnation: Vec<Vec<f64>> = set.episodes.iter().map(|e| stagnation_scores(&e.positions)).collect();
-    let failure: Vec<Vec<f64>> =
-        set.episodes.iter().map(|e| action_failure_scores(&e.actions, &e.positions)).collect();
-    let uncertainty: Vec<Vec<f64>> = set.episodes.iter().map(|e| uncertainty_scores(&e.action_probs)).collect();
-    let ours_rule = AlarmRule { threshold: config.threshold, direction: config.direction, patience: config.patience };
+    let ours: Vec<Vec<f64>> = set
+        .signal(set.heads.len())
+        .iter()
+        .map(|s| r_t_series(s, config.window))
+        .collect();
+    let stagnation: Vec<Vec<f64>> = set
+        .episodes
+        .iter()
+        .map(|e| stagnation_scores(&e.positions))
+        .collect();
+    let failure: Vec<Vec<f64>> = set
+        .episodes
+        .iter()
+        .map(|e| action_failure_scores(&e.actions, &e.positions))
+        .collect();
+    let uncertainty: Vec<Vec<f64>> = set
+        .episodes
+        .iter()
+        .map(|e| uncertainty_scores(&e.action_probs))
+        .collect();
+    let ours_rule = AlarmRule {
+        threshold: config.threshold,
+        direction: config.direction,
+        patience: config.patience,
+    };
     let methods: [(&str, &[Vec<f64>], AlarmRule); 4] = [
         ("Stagnation", &stagnation, BASELINE_RULE),
         ("Act.Failure", &failure, BASELINE_RULE),
@@ -232,8 +281,18 @@ pub fn compare(set: &StudySet, config: &DetectorConfig) -> Result<Comparison, He
             .into_iter()
             .map(|(key, c)| (key.to_string(), detect(set, scores, rule, Some(c))))
             .collect();
-            ComparisonRow { method: name.into(), rule, all: detect(set, scores, rule, None), by_category }
+            ComparisonRow {
+                method: name.into(),
+                rule,
+                all: detect(set, scores, rule, None),
+                by_category,
+            }
         })
         .collect();
-    Ok(Comparison { config: config.clone(), episodes: set.episodes.len(), steps: set.steps(), rows })
+    Ok(Comparison {
+        config: config.clone(),
+        episodes: set.episodes.len(),
+        steps: set.steps(),
+        rows,
+    })
 }

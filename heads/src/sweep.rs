@@ -6,7 +6,7 @@ use std::path::Path;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::{StudySet, detect, natural_threshold, r_t_series};
+use crate::dataset::{StudySet, detect, detect_patiences, natural_threshold, r_t_series};
 use crate::evaluate::{AlarmRule, DetectionMetrics, StepMetrics};
 use crate::{DetectorConfig, Direction, HeadId, HeadsError};
 
@@ -47,13 +47,25 @@ impl Default for SweepGrid {
 impl SweepGrid {
     /// Every list non-empty, W/K/P ≥ 1, thresholds finite and > 0.
     pub fn validate(&self) -> Result<(), HeadsError> {
-        for (field, v) in [("windows", &self.windows), ("ks", &self.ks), ("patiences", &self.patiences)] {
+        for (field, v) in [
+            ("windows", &self.windows),
+            ("ks", &self.ks),
+            ("patiences", &self.patiences),
+        ] {
             if v.is_empty() || v.contains(&0) {
-                return Err(HeadsError::config(field, "needs at least one value, all >= 1"));
+                return Err(HeadsError::config(
+                    field,
+                    "needs at least one value, all >= 1",
+                ));
             }
         }
-        if self.thresholds.iter().any(|t| !t.is_finite() || *t <= 0.0) || (self.thresholds.is_empty() && !self.natural) {
-            return Err(HeadsError::config("thresholds", "need finite values > 0 (or the natural threshold)"));
+        if self.thresholds.iter().any(|t| !t.is_finite() || *t <= 0.0)
+            || (self.thresholds.is_empty() && !self.natural)
+        {
+            return Err(HeadsError::config(
+                "thresholds",
+                "need finite values > 0 (or the natural threshold)",
+            ));
         }
         Ok(())
     }
@@ -193,13 +205,18 @@ pub fn run_sweep(
 ) -> Result<SweepResult, HeadsError> {
     grid.validate()?;
     if set.heads.is_empty() || set.episodes.is_empty() {
-        return Err(HeadsError::Data("the sweep needs at least one head and one labelled episode".into()));
+        return Err(HeadsError::Data(
+            "the sweep needs at least one head and one labelled episode".into(),
+        ));
     }
     let mut ks: Vec<usize> = grid.ks.iter().map(|k| (*k).min(set.heads.len())).collect();
     ks.dedup();
     let signals: Vec<Vec<Vec<f64>>> = ks.par_iter().map(|k| set.signal(*k)).collect();
-    let pairs: Vec<(usize, usize)> =
-        grid.windows.iter().flat_map(|w| (0..ks.len()).map(move |ki| (*w, ki))).collect();
+    let pairs: Vec<(usize, usize)> = grid
+        .windows
+        .iter()
+        .flat_map(|w| (0..ks.len()).map(move |ki| (*w, ki)))
+        .collect();
     let done = std::sync::atomic::AtomicUsize::new(0);
     let rows: Vec<SweepRow> = pairs
         .par_iter()
@@ -222,18 +239,34 @@ pub fn run_sweep(
     Ok(SweepResult { rows, best })
 }
 
-fn sweep_pair(set: &StudySet, scores: &[Vec<f64>], k: usize, w: usize, grid: &SweepGrid) -> Vec<SweepRow> {
+fn sweep_pair(
+    set: &StudySet,
+    scores: &[Vec<f64>],
+    k: usize,
+    w: usize,
+    grid: &SweepGrid,
+) -> Vec<SweepRow> {
     let (nat, direction) = natural_threshold(set, scores);
-    let nat = nat.filter(|_| grid.natural).map(|t| (t * 1e6).round() / 1e6);
+    let nat = nat
+        .filter(|_| grid.natural)
+        .map(|t| (t * 1e6).round() / 1e6);
     let mut taus = grid.thresholds.clone();
     taus.extend(nat);
     taus.sort_by(f64::total_cmp);
     taus.dedup();
     let mut rows = Vec::with_capacity(taus.len() * grid.patiences.len());
     for &tau in &taus {
-        for &p in &grid.patiences {
-            let metrics = detect(set, scores, AlarmRule { threshold: tau, direction, patience: p }, None);
-            rows.push(SweepRow { k, w, p, tau, natural: nat == Some(tau), direction, metrics });
+        let per_p = detect_patiences(set, scores, tau, direction, &grid.patiences, None);
+        for (&p, metrics) in grid.patiences.iter().zip(per_p) {
+            rows.push(SweepRow {
+                k,
+                w,
+                p,
+                tau,
+                natural: nat == Some(tau),
+                direction,
+                metrics,
+            });
         }
     }
     rows
@@ -243,9 +276,26 @@ fn sweep_pair(set: &StudySet, scores: &[Vec<f64>], k: usize, w: usize, grid: &Sw
 pub fn evaluate_setting(set: &StudySet, k: usize, w: usize, p: usize, tau: f64) -> SweepRow {
     let scores: Vec<Vec<f64>> = set.signal(k).iter().map(|s| r_t_series(s, w)).collect();
     let (nat, direction) = natural_threshold(set, &scores);
-    let metrics = detect(set, &scores, AlarmRule { threshold: tau, direction, patience: p }, None);
+    let metrics = detect(
+        set,
+        &scores,
+        AlarmRule {
+            threshold: tau,
+            direction,
+            patience: p,
+        },
+        None,
+    );
     let natural = nat.is_some_and(|n| ((n * 1e6).round() / 1e6) == tau);
-    SweepRow { k, w, p, tau, natural, direction, metrics }
+    SweepRow {
+        k,
+        w,
+        p,
+        tau,
+        natural,
+        direction,
+        metrics,
+    }
 }
 
 /// §C.5 selection over rows in sweep order: max Gap within 0.05 ≤ FER ≤ 0.10, ties to the lower FER

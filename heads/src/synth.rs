@@ -18,7 +18,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::head_key;
-use crate::log::{EpisodeHeader, EpisodeLogWriter, EpisodeSummary, LogRecord, RecordHeads, StepRecord};
+use crate::log::{
+    EpisodeHeader, EpisodeLogWriter, EpisodeSummary, LogRecord, RecordHeads, StepRecord,
+};
 use crate::r2r::R2rEpisode;
 use crate::{ActionName, FrameInstructionMatrix, HeadId, HeadMetrics, HeadsError, Pose};
 
@@ -111,7 +113,10 @@ pub struct SynthFiles {
 /// Writes `episodes.json.gz` and `log.jsonl` into `dir`.
 pub fn write_study(cfg: &SynthConfig, dir: impl AsRef<Path>) -> Result<SynthFiles, HeadsError> {
     let dir = dir.as_ref();
-    let files = SynthFiles { episodes: dir.join("episodes.json.gz"), log: dir.join("log.jsonl") };
+    let files = SynthFiles {
+        episodes: dir.join("episodes.json.gz"),
+        log: dir.join("log.jsonl"),
+    };
     let mut log = EpisodeLogWriter::create(&files.log)?;
     let mut r2r = Vec::with_capacity(cfg.episodes);
     for ep in generate(cfg) {
@@ -126,23 +131,32 @@ pub fn write_study(cfg: &SynthConfig, dir: impl AsRef<Path>) -> Result<SynthFile
             "reference_path": ep.r2r.reference_path,
         }));
     }
-    let file = std::fs::File::create(&files.episodes).map_err(|e| HeadsError::io(&files.episodes, e))?;
+    let file =
+        std::fs::File::create(&files.episodes).map_err(|e| HeadsError::io(&files.episodes, e))?;
     let mut gz = flate2::write::GzEncoder::new(file, flate2::Compression::fast());
     serde_json::to_writer(&mut gz, &serde_json::json!({ "episodes": r2r }))
         .map_err(|e| HeadsError::io(&files.episodes, e.into()))?;
-    gz.finish().map_err(|e| HeadsError::io(&files.episodes, e))?;
+    gz.finish()
+        .map_err(|e| HeadsError::io(&files.episodes, e))?;
     Ok(files)
 }
 
 fn episode(cfg: &SynthConfig, index: usize) -> SynthEpisode {
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut rng =
+        ChaCha8Rng::seed_from_u64(cfg.seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
     let id = index.to_string();
     let n_wp = (cfg.steps as f64 * STEP_M / WAYPOINT_SPACING_M).ceil() as usize + 2;
-    let reference_path: Vec<[f64; 3]> = (0..n_wp).map(|i| [i as f64 * WAYPOINT_SPACING_M, 0.0, 0.0]).collect();
+    let reference_path: Vec<[f64; 3]> = (0..n_wp)
+        .map(|i| [i as f64 * WAYPOINT_SPACING_M, 0.0, 0.0])
+        .collect();
     let astray = rng.random::<f64>() < cfg.anomaly_share;
     let onset = astray.then(|| rng.random_range(0..=cfg.steps / 2));
-    let burst = (!astray && rng.random::<f64>() < cfg.burst_share)
-        .then(|| (rng.random_range(cfg.steps / 3..cfg.steps), rng.random_range(2..=6usize)));
+    let burst = (!astray && rng.random::<f64>() < cfg.burst_share).then(|| {
+        (
+            rng.random_range(cfg.steps / 3..cfg.steps),
+            rng.random_range(2..=6usize),
+        )
+    });
 
     // Poses before each action, then the final pose.
     let mut poses = Vec::with_capacity(cfg.steps + 1);
@@ -153,7 +167,11 @@ fn episode(cfg: &SynthConfig, index: usize) -> SynthEpisode {
         let off_path = onset.is_some_and(|o| t >= o);
         let turn = rng.random::<f64>() < 0.2 && !(off_path && onset == Some(t));
         let action = if turn {
-            if rng.random::<bool>() { ActionName::TurnLeft } else { ActionName::TurnRight }
+            if rng.random::<bool>() {
+                ActionName::TurnLeft
+            } else {
+                ActionName::TurnRight
+            }
         } else {
             ActionName::Forward
         };
@@ -192,7 +210,12 @@ fn episode(cfg: &SynthConfig, index: usize) -> SynthEpisode {
             let mut metrics = std::collections::BTreeMap::new();
             for head in &cfg.heads {
                 let nav = cfg.nav_heads.contains(head);
-                let m = head_matrix(cfg, &mut rng, cfg.aligned_heads.contains(head), if nav { widen } else { 1.0 });
+                let m = head_matrix(
+                    cfg,
+                    &mut rng,
+                    cfg.aligned_heads.contains(head),
+                    if nav { widen } else { 1.0 },
+                );
                 if cfg.matrices {
                     matrices.insert(head_key(*head), m);
                 } else {
@@ -204,7 +227,11 @@ fn episode(cfg: &SynthConfig, index: usize) -> SynthEpisode {
                 episode_id: id.clone(),
                 step: t,
                 action: actions[t],
-                action_prob: Some(if off_path { rng.random_range(0.3..0.9) } else { rng.random_range(0.45..1.0) }),
+                action_prob: Some(if off_path {
+                    rng.random_range(0.3..0.9)
+                } else {
+                    rng.random_range(0.45..1.0)
+                }),
                 pose: poses[t],
                 raw_text: None,
                 anomaly: None,
@@ -213,7 +240,13 @@ fn episode(cfg: &SynthConfig, index: usize) -> SynthEpisode {
             }
         })
         .collect();
-    let spl = if astray { 0.0 } else if rng.random::<bool>() { 1.0 } else { 0.8 };
+    let spl = if astray {
+        0.0
+    } else if rng.random::<bool>() {
+        1.0
+    } else {
+        0.8
+    };
     let summary = EpisodeSummary {
         episode_id: id.clone(),
         success: !astray,
@@ -229,18 +262,35 @@ fn episode(cfg: &SynthConfig, index: usize) -> SynthEpisode {
         start_position: [0.0; 3],
         scene_id: "synthetic".into(),
     };
-    SynthEpisode { r2r, header, steps, summary, onset }
+    SynthEpisode {
+        r2r,
+        header,
+        steps,
+        summary,
+        onset,
+    }
 }
 
-fn head_matrix(cfg: &SynthConfig, rng: &mut ChaCha8Rng, aligned: bool, widen: f64) -> FrameInstructionMatrix {
+fn head_matrix(
+    cfg: &SynthConfig,
+    rng: &mut ChaCha8Rng,
+    aligned: bool,
+    widen: f64,
+) -> FrameInstructionMatrix {
     let (t, n) = (cfg.frames, cfg.tokens);
     let mut values = Vec::with_capacity(t * n);
     for k in 0..t {
         let (centre, width) = if aligned {
             let ideal = k as f64 / (t.max(2) - 1) as f64 * (n.max(2) - 1) as f64;
-            (ideal + rng.random_range(-0.3..0.3), 0.8 * rng.random_range(0.9..1.1) * widen)
+            (
+                ideal + rng.random_range(-0.3..0.3),
+                0.8 * rng.random_range(0.9..1.1) * widen,
+            )
         } else {
-            (rng.random_range(0.0..n as f64), rng.random_range(1.5..4.0) * widen)
+            (
+                rng.random_range(0.0..n as f64),
+                rng.random_range(1.5..4.0) * widen,
+            )
         };
         let energy = rng.random_range(0.7..1.0) * 0.05;
         for j in 0..n {
@@ -248,5 +298,9 @@ fn head_matrix(cfg: &SynthConfig, rng: &mut ChaCha8Rng, aligned: bool, widen: f6
             values.push(((-0.5 * z * z).exp() + 0.01) as f32 * energy as f32);
         }
     }
-    FrameInstructionMatrix { frames: t, tokens: n, values }
+    FrameInstructionMatrix {
+        frames: t,
+        tokens: n,
+        values,
+    }
 }

@@ -5,7 +5,10 @@ use navheads_heads::ActionName::{self, Forward as F, Stop as S, TurnLeft as L, T
 use navheads_heads::labels::{EpisodeCategory, GtLabel, LabelerConfig, label_episode};
 use navheads_heads::r2r::{read_episodes, read_gt};
 
-const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data/R2R_VLNCE_v1-3_preprocessed");
+const DATA: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../shared/data/R2R_VLNCE_v1-3_preprocessed"
+);
 
 /// Waypoints every metre along x; the agent moves along x too.
 fn line_path() -> Vec<[f64; 3]> {
@@ -18,18 +21,32 @@ fn steps(xs: &[(ActionName, f64)]) -> Vec<(ActionName, [f64; 3])> {
 
 fn codes(xs: &[(ActionName, f64)]) -> (Vec<i8>, EpisodeCategory, Option<usize>) {
     let out = label_episode(&line_path(), &steps(xs), &LabelerConfig::default()).unwrap();
-    (out.labels.iter().map(|l| l.code()).collect(), out.category, out.truncated_at)
+    (
+        out.labels.iter().map(|l| l.code()).collect(),
+        out.category,
+        out.truncated_at,
+    )
 }
 
 #[test]
 fn on_track_and_waypoint_advance() {
     // Target starts at waypoint 1 (x = 1). 0.5: first step, Δd = 0. 1.0: d 0.5 → 0. 2.0 and 3.0 reach
     // new waypoints (advanced, Δd = 0).
-    let out = label_episode(&line_path(), &steps(&[(F, 0.5), (F, 1.0), (F, 2.0), (F, 3.0)]), &LabelerConfig::default())
-        .unwrap();
+    let out = label_episode(
+        &line_path(),
+        &steps(&[(F, 0.5), (F, 1.0), (F, 2.0), (F, 3.0)]),
+        &LabelerConfig::default(),
+    )
+    .unwrap();
     assert_eq!(out.labels, vec![GtLabel::Normal; 4]);
-    assert_eq!(out.progress.iter().map(|p| p.target_wp).collect::<Vec<_>>(), vec![1, 1, 2, 3]);
-    assert_eq!(out.progress.iter().map(|p| p.advanced).collect::<Vec<_>>(), vec![false, false, true, true]);
+    assert_eq!(
+        out.progress.iter().map(|p| p.target_wp).collect::<Vec<_>>(),
+        vec![1, 1, 2, 3]
+    );
+    assert_eq!(
+        out.progress.iter().map(|p| p.advanced).collect::<Vec<_>>(),
+        vec![false, false, true, true]
+    );
     assert!((out.progress[1].dist_delta + 0.5).abs() < 1e-12);
     assert_eq!(out.category, EpisodeCategory::OnlyNormal);
 }
@@ -46,19 +63,19 @@ fn short_deviation_is_flushed_as_normal_and_end_leftovers_stay_normal() {
 #[test]
 fn full_state_machine_with_rotation_truncation() {
     let xs = [
-        (F, 0.5),  // 0: first step → 0
-        (F, 0.8),  // 1: d 0.5 → 0.2 → 0
-        (F, 0.6),  // 2: deviated (pending 1)
-        (L, 0.6),  // 3: rotation in 𝒩: skipped, count unchanged
-        (F, 0.4),  // 4: deviated (pending 2)
-        (F, 0.2),  // 5: deviated (3 = P) → 𝒜, steps 2, 4, 5 labelled 1 retroactively
-        (R, 0.2),  // 6: rotation in 𝒜 → 1
-        (F, 0.4),  // 7: on track in 𝒜 → pending good
-        (F, 0.1),  // 8: deviated → pending 7 flushed as 1, this one 1
-        (F, 0.3),  // 9: on track (pending 1)
-        (S, 0.3),  // 10: STOP, Δd = 0, counts as on track (pending 2)
-        (F, 0.5),  // 11: on track (3 = P) → truncate at 9
-        (F, 0.0),  // 12: dropped
+        (F, 0.5), // 0: first step → 0
+        (F, 0.8), // 1: d 0.5 → 0.2 → 0
+        (F, 0.6), // 2: deviated (pending 1)
+        (L, 0.6), // 3: rotation in 𝒩: skipped, count unchanged
+        (F, 0.4), // 4: deviated (pending 2)
+        (F, 0.2), // 5: deviated (3 = P) → 𝒜, steps 2, 4, 5 labelled 1 retroactively
+        (R, 0.2), // 6: rotation in 𝒜 → 1
+        (F, 0.4), // 7: on track in 𝒜 → pending good
+        (F, 0.1), // 8: deviated → pending 7 flushed as 1, this one 1
+        (F, 0.3), // 9: on track (pending 1)
+        (S, 0.3), // 10: STOP, Δd = 0, counts as on track (pending 2)
+        (F, 0.5), // 11: on track (3 = P) → truncate at 9
+        (F, 0.0), // 12: dropped
     ];
     let (labels, cat, trunc) = codes(&xs);
     assert_eq!(labels, vec![0, 0, 1, -1, 1, 1, 1, 1, 1, -1, -1, -1, -1]);
@@ -77,17 +94,41 @@ fn anomaly_end_leftovers_and_only_anomaly() {
 
 #[test]
 fn patience_and_threshold_are_parameters() {
-    let cfg = LabelerConfig { patience: 1, dist_delta_threshold: 0.0 };
+    let cfg = LabelerConfig {
+        patience: 1,
+        dist_delta_threshold: 0.0,
+    };
     let out = label_episode(&line_path(), &steps(&[(F, 0.5), (F, 0.8), (F, 0.7)]), &cfg).unwrap();
-    assert_eq!(out.labels, vec![GtLabel::Normal, GtLabel::Normal, GtLabel::Anomaly]);
+    assert_eq!(
+        out.labels,
+        vec![GtLabel::Normal, GtLabel::Normal, GtLabel::Anomaly]
+    );
     // With a 0.2 m threshold the 0.1 m setback is not a deviation.
-    let cfg = LabelerConfig { patience: 1, dist_delta_threshold: 0.2 };
+    let cfg = LabelerConfig {
+        patience: 1,
+        dist_delta_threshold: 0.2,
+    };
     let out = label_episode(&line_path(), &steps(&[(F, 0.5), (F, 0.8), (F, 0.7)]), &cfg).unwrap();
     assert_eq!(out.category, EpisodeCategory::OnlyNormal);
     assert!(label_episode(&[], &steps(&[(F, 0.0)]), &LabelerConfig::default()).is_err());
-    assert!(label_episode(&line_path(), &[], &LabelerConfig { patience: 0, dist_delta_threshold: 0.0 }).is_err());
+    assert!(
+        label_episode(
+            &line_path(),
+            &[],
+            &LabelerConfig {
+                patience: 0,
+                dist_delta_threshold: 0.0
+            }
+        )
+        .is_err()
+    );
     // A one-waypoint path tracks waypoint 0.
-    let out = label_episode(&[[0.0; 3]], &steps(&[(F, 1.0), (F, 2.0)]), &LabelerConfig::default()).unwrap();
+    let out = label_episode(
+        &[[0.0; 3]],
+        &steps(&[(F, 1.0), (F, 2.0)]),
+        &LabelerConfig::default(),
+    )
+    .unwrap();
     assert_eq!(out.progress[1].target_wp, 0);
 }
 
@@ -114,15 +155,25 @@ fn vla_steps(dense: &[(ActionName, [f64; 3])]) -> Vec<(ActionName, [f64; 3])> {
 fn real_r2r_episodes_and_teacher_paths() {
     let episodes = read_episodes(format!("{DATA}/val_seen/val_seen.json.gz")).unwrap();
     assert_eq!(episodes.len(), 778);
-    assert!(episodes.iter().all(|e| e.reference_path.len() >= 2 && !e.instruction.is_empty()));
+    assert!(
+        episodes
+            .iter()
+            .all(|e| e.reference_path.len() >= 2 && !e.instruction.is_empty())
+    );
     let gt = read_gt(format!("{DATA}/val_seen/val_seen_gt.json.gz")).unwrap();
     assert_eq!(gt.len(), 778);
     let cfg = LabelerConfig::default();
-    let (mut normal, mut caught, mut total) = (0, 0, 0);
+    let (mut normal, mut caught) = (0, 0);
     for ep in &episodes {
         let path = &gt[&ep.episode_id];
         let dense = path.trajectory().unwrap();
-        assert_eq!(dense.iter().filter(|(a, _)| *a == ActionName::Forward).count(), path.forward_steps);
+        assert_eq!(
+            dense
+                .iter()
+                .filter(|(a, _)| *a == ActionName::Forward)
+                .count(),
+            path.forward_steps
+        );
         assert_eq!(dense.last().map(|(a, _)| *a), Some(ActionName::Stop));
         let traj = vla_steps(&dense);
         // The teacher following the reference path.
@@ -135,7 +186,13 @@ fn real_r2r_episodes_and_teacher_paths() {
         let half = traj.len() / 2;
         let mut astray: Vec<_> = traj[..half].to_vec();
         // Only the forward steps' positions: a turn's repeated position would read as "no setback".
-        astray.extend(traj[..half].iter().rev().filter(|(a, _)| *a == ActionName::Forward).map(|(_, p)| (ActionName::Forward, *p)));
+        astray.extend(
+            traj[..half]
+                .iter()
+                .rev()
+                .filter(|(a, _)| *a == ActionName::Forward)
+                .map(|(_, p)| (ActionName::Forward, *p)),
+        );
         let out = label_episode(&ep.reference_path, &astray, &cfg).unwrap();
         caught += usize::from(out.category == EpisodeCategory::NormalToAnomaly);
     }
@@ -143,6 +200,12 @@ fn real_r2r_episodes_and_teacher_paths() {
     eprintln!("teacher only_normal {normal}/{total}, retracing N→A {caught}/{normal}");
     // About 60 % of teacher paths come out only-normal (Table 1 reports 56–62 % for NaVILA): the rest
     // pause near a waypoint long enough for P growing distances to the old target.
-    assert!(normal * 100 >= total * 50, "teacher paths labelled normal: {normal}/{total}");
-    assert!(caught * 100 >= normal * 85, "retracing detected: {caught}/{normal}");
+    assert!(
+        normal * 100 >= total * 50,
+        "teacher paths labelled normal: {normal}/{total}"
+    );
+    assert!(
+        caught * 100 >= normal * 85,
+        "retracing detected: {caught}/{normal}"
+    );
 }

@@ -6,8 +6,8 @@ use std::io::Write;
 
 use navheads_heads::config::head_key;
 use navheads_heads::log::{
-    EpisodeHeader, EpisodeLogWriter, EpisodeSummary, LogFormat, LogRecord, ReadOptions, RecordHeads, RollbackRecord,
-    SidecarWriter, StepRecord, read_logs, read_sidecar,
+    EpisodeHeader, EpisodeLogWriter, EpisodeSummary, LogFormat, LogRecord, ReadOptions,
+    RecordHeads, RollbackRecord, SidecarWriter, StepRecord, read_logs, read_sidecar,
 };
 use navheads_heads::{ActionName, FrameInstructionMatrix, HeadMetrics, Pose};
 
@@ -18,7 +18,11 @@ fn header(id: &str, sidecar: Option<&str>) -> LogRecord {
         instruction: "go".into(),
         detector: None,
         heads: vec![(1, 2), (3, 4)],
-        record_heads: if sidecar.is_some() { RecordHeads::All } else { RecordHeads::Selected },
+        record_heads: if sidecar.is_some() {
+            RecordHeads::All
+        } else {
+            RecordHeads::Selected
+        },
         sidecar: sidecar.map(String::from),
         model: None,
     })
@@ -39,7 +43,12 @@ fn step(id: &str, t: usize, x: f64, inline: bool) -> LogRecord {
         step: t,
         action: ActionName::Forward,
         action_prob: Some(0.9),
-        pose: Pose { x, y: 0.0, z: 0.0, yaw: 0.0 },
+        pose: Pose {
+            x,
+            y: 0.0,
+            z: 0.0,
+            yaw: 0.0,
+        },
         raw_text: None,
         anomaly: None,
         matrices,
@@ -52,7 +61,12 @@ fn summary(id: &str, x: f64) -> LogRecord {
         episode_id: id.into(),
         success: true,
         spl: 1.0,
-        final_pose: Some(Pose { x, y: 0.0, z: 0.0, yaw: 0.0 }),
+        final_pose: Some(Pose {
+            x,
+            y: 0.0,
+            z: 0.0,
+            yaw: 0.0,
+        }),
         distance_to_goal: None,
         ndtw: None,
     })
@@ -70,7 +84,10 @@ fn interleaved_episodes_round_trip_with_positions_after_the_action() {
         step("b", 0, 10.0, true),
         step("a", 1, 0.5, true),
         step("a", 2, 1.0, true),
-        LogRecord::Rollback(RollbackRecord { episode_id: "a".into(), to_step: 1 }),
+        LogRecord::Rollback(RollbackRecord {
+            episode_id: "a".into(),
+            to_step: 1,
+        }),
         step("a", 2, 0.7, true),
         summary("a", 1.2),
         step("b", 1, 10.5, true),
@@ -78,11 +95,17 @@ fn interleaved_episodes_round_trip_with_positions_after_the_action() {
         w.write(&rec).unwrap();
     }
     drop(w);
-    let eps: Vec<_> = read_logs(&[path.clone()], None, ReadOptions::default()).unwrap().collect::<Result<_, _>>().unwrap();
+    let eps: Vec<_> = read_logs(std::slice::from_ref(&path), None, ReadOptions::default())
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
     assert_eq!(eps.len(), 2);
     // "a" finishes first (its summary), "b" at the end of the file without a summary.
     let a = &eps[0];
-    assert_eq!((a.episode_id.as_str(), a.reference_id(), a.spl), ("a", "r2r-a", Some(1.0)));
+    assert_eq!(
+        (a.episode_id.as_str(), a.reference_id(), a.spl),
+        ("a", "r2r-a", Some(1.0))
+    );
     // The rollback dropped the first step 2; positions are the next step's pose, then the final pose.
     let xs: Vec<f64> = a.steps.iter().map(|s| s.position[0]).collect();
     assert_eq!(xs, vec![0.5, 0.7, 1.2]);
@@ -92,12 +115,24 @@ fn interleaved_episodes_round_trip_with_positions_after_the_action() {
     assert!(obs.matrix.is_none());
     let b = &eps[1];
     assert_eq!((b.success, b.steps.len()), (None, 2));
-    assert_eq!(b.steps[1].position[0], 10.5, "without a summary the last pose stands in");
+    assert_eq!(
+        b.steps[1].position[0], 10.5,
+        "without a summary the last pose stands in"
+    );
 
     // Head filter and matrices on request.
-    let opts = ReadOptions { heads: Some(BTreeSet::from([(3, 4)])), matrices: true };
-    let eps: Vec<_> = read_logs(&[dir.path().to_path_buf()], Some(LogFormat::Navheads), opts).unwrap().collect::<Result<_, _>>().unwrap();
-    assert_eq!(eps[0].steps[0].heads.keys().copied().collect::<Vec<_>>(), vec![(3, 4)]);
+    let opts = ReadOptions {
+        heads: Some(BTreeSet::from([(3, 4)])),
+        matrices: true,
+    };
+    let eps: Vec<_> = read_logs(&[dir.path().to_path_buf()], Some(LogFormat::Navheads), opts)
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
+    assert_eq!(
+        eps[0].steps[0].heads.keys().copied().collect::<Vec<_>>(),
+        vec![(3, 4)]
+    );
     assert_eq!(eps[0].steps[0].heads[&(3, 4)].matrix, Some(matrix(2.0)));
 }
 
@@ -107,16 +142,43 @@ fn malformed_logs_are_errors_with_a_line_number() {
     let path = dir.path().join("bad.jsonl");
     let mut f = std::fs::File::create(&path).unwrap();
     writeln!(f, "{}", serde_json::to_string(&header("a", None)).unwrap()).unwrap();
-    writeln!(f, "{}", serde_json::to_string(&step("a", 3, 0.0, true)).unwrap()).unwrap();
-    writeln!(f, "{}", serde_json::to_string(&step("a", 2, 0.0, true)).unwrap()).unwrap();
+    writeln!(
+        f,
+        "{}",
+        serde_json::to_string(&step("a", 3, 0.0, true)).unwrap()
+    )
+    .unwrap();
+    writeln!(
+        f,
+        "{}",
+        serde_json::to_string(&step("a", 2, 0.0, true)).unwrap()
+    )
+    .unwrap();
     drop(f);
-    let err = read_logs(&[path.clone()], None, ReadOptions::default()).unwrap().next().unwrap().unwrap_err();
-    assert!(err.to_string().contains("bad.jsonl:3: step 2 after step 3"), "{err}");
+    let err = read_logs(std::slice::from_ref(&path), None, ReadOptions::default())
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("bad.jsonl:3: step 2 after step 3"),
+        "{err}"
+    );
     std::fs::write(&path, "{\"type\": \"step\", \"episode_id\": \"x\"}\n").unwrap();
-    let err = read_logs(&[path.clone()], None, ReadOptions::default()).unwrap().next().unwrap().unwrap_err();
+    let err = read_logs(std::slice::from_ref(&path), None, ReadOptions::default())
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap_err();
     assert!(err.to_string().contains("bad.jsonl:1"), "{err}");
     std::fs::write(&path, "{\"hello\": 1}\n").unwrap();
-    assert!(read_logs(&[path], None, ReadOptions::default()).unwrap().next().unwrap().is_err());
+    assert!(
+        read_logs(&[path], None, ReadOptions::default())
+            .unwrap()
+            .next()
+            .unwrap()
+            .is_err()
+    );
 }
 
 #[test]
@@ -130,8 +192,14 @@ fn reads_the_papers_jsonl() {
     };
     let lines = [row("7", 0, 0.4), row("7", 1, 0.6), row("9", 0, 0.7)];
     std::fs::write(&path, lines.join("\n") + "\n").unwrap();
-    let opts = ReadOptions { heads: Some(BTreeSet::from([(21, 12)])), matrices: false };
-    let eps: Vec<_> = read_logs(&[path.clone()], None, opts).unwrap().collect::<Result<_, _>>().unwrap();
+    let opts = ReadOptions {
+        heads: Some(BTreeSet::from([(21, 12)])),
+        matrices: false,
+    };
+    let eps: Vec<_> = read_logs(std::slice::from_ref(&path), None, opts)
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
     assert_eq!(eps.len(), 2);
     assert_eq!(eps[0].episode_id, "7");
     assert_eq!(eps[0].steps[1].position, [1.0, 0.1, 2.0]);
@@ -139,8 +207,14 @@ fn reads_the_papers_jsonl() {
     assert_eq!(eps[0].steps[0].heads.len(), 1);
     assert_eq!(eps[0].steps[0].action_prob, None);
     // An episode split into two runs of rows is refused.
-    std::fs::write(&path, [row("7", 0, 0.4), row("9", 0, 0.7), row("7", 1, 0.6)].join("\n")).unwrap();
-    let res: Result<Vec<_>, _> = read_logs(&[path], Some(LogFormat::Hivla), ReadOptions::default()).unwrap().collect();
+    std::fs::write(
+        &path,
+        [row("7", 0, 0.4), row("9", 0, 0.7), row("7", 1, 0.6)].join("\n"),
+    )
+    .unwrap();
+    let res: Result<Vec<_>, _> = read_logs(&[path], Some(LogFormat::Hivla), ReadOptions::default())
+        .unwrap()
+        .collect();
     assert!(res.unwrap_err().to_string().contains("two separate runs"));
 }
 
@@ -148,12 +222,22 @@ fn reads_the_papers_jsonl() {
 fn gzip_logs_are_read() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("log.jsonl.gz");
-    let mut gz = flate2::write::GzEncoder::new(std::fs::File::create(&path).unwrap(), flate2::Compression::fast());
-    for rec in [header("a", None), step("a", 0, 0.0, true), summary("a", 1.0)] {
+    let mut gz = flate2::write::GzEncoder::new(
+        std::fs::File::create(&path).unwrap(),
+        flate2::Compression::fast(),
+    );
+    for rec in [
+        header("a", None),
+        step("a", 0, 0.0, true),
+        summary("a", 1.0),
+    ] {
         writeln!(gz, "{}", serde_json::to_string(&rec).unwrap()).unwrap();
     }
     gz.finish().unwrap();
-    let eps: Vec<_> = read_logs(&[dir.path().to_path_buf()], None, ReadOptions::default()).unwrap().collect::<Result<_, _>>().unwrap();
+    let eps: Vec<_> = read_logs(&[dir.path().to_path_buf()], None, ReadOptions::default())
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
     assert_eq!(eps[0].steps.len(), 1);
 }
 
@@ -164,8 +248,14 @@ fn sidecar_round_trip_and_reader_lookup() {
     let mut sw = SidecarWriter::create(&side, "a", &[(1, 2), (3, 4)]).unwrap();
     sw.push_step(0, &[matrix(0.0), matrix(2.0)]).unwrap();
     sw.push_step(1, &[matrix(1.0), matrix(2.0)]).unwrap();
-    assert!(sw.push_step(1, &[matrix(1.0), matrix(2.0)]).is_err(), "steps must increase");
-    assert!(sw.push_step(2, &[matrix(1.0)]).is_err(), "one matrix per head");
+    assert!(
+        sw.push_step(1, &[matrix(1.0), matrix(2.0)]).is_err(),
+        "steps must increase"
+    );
+    assert!(
+        sw.push_step(2, &[matrix(1.0)]).is_err(),
+        "one matrix per head"
+    );
     sw.finish().unwrap();
     assert!(!dir.path().join("a.safetensors.partial").exists());
     // The safetensors crate itself reads what we wrote.
@@ -179,12 +269,23 @@ fn sidecar_round_trip_and_reader_lookup() {
     // A log with the sidecar and no inline data: the reader fills matrices and metrics from it.
     let log = dir.path().join("log.jsonl");
     let mut w = EpisodeLogWriter::create(&log).unwrap();
-    for rec in [header("a", Some("a.safetensors")), step("a", 0, 0.0, false), step("a", 1, 0.5, false), summary("a", 1.0)] {
+    for rec in [
+        header("a", Some("a.safetensors")),
+        step("a", 0, 0.0, false),
+        step("a", 1, 0.5, false),
+        summary("a", 1.0),
+    ] {
         w.write(&rec).unwrap();
     }
     drop(w);
-    let opts = ReadOptions { heads: None, matrices: true };
-    let eps: Vec<_> = read_logs(&[log], None, opts).unwrap().collect::<Result<_, _>>().unwrap();
+    let opts = ReadOptions {
+        heads: None,
+        matrices: true,
+    };
+    let eps: Vec<_> = read_logs(&[log], None, opts)
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
     let obs = &eps[0].steps[1].heads[&(1, 2)];
     assert_eq!(obs.matrix, Some(matrix(1.0)));
     assert_eq!(obs.metrics, HeadMetrics::from_matrix(&matrix(1.0)));

@@ -79,7 +79,10 @@ fn empty_frames_and_gates() {
     assert!(alignment_scores(&m(&[&[1.0], &[1.0]])).is_none());
     // A backward move: mono = 0 and the ratio −1 gives exp(−2), S_shift = ½·e^−2 = 0.067668.
     let back = m(&[&[0.0, 0.0, 1.0], &[1.0, 0.0, 0.0]]);
-    close(alignment_scores(&back).unwrap().s_shift, 0.5 * (-2.0f64).exp());
+    close(
+        alignment_scores(&back).unwrap().s_shift,
+        0.5 * (-2.0f64).exp(),
+    );
     // …and S_diag = 1 − mean(2/2, 2/2) = 0 (clamped at 0).
     close(alignment_scores(&back).unwrap().s_diag, 0.0);
 }
@@ -108,7 +111,10 @@ fn entropy_by_hand() {
 fn cohens_d_by_hand() {
     // a = [1,2,3] (mean 2, s² 1), b = [3,4,5,6] (mean 4.5, s² 5/3):
     // pooled = √((2·1 + 3·5/3)/5) = √(7/5) = 1.183216; d = 2.5/1.183216 = 2.112886.
-    close(cohens_d_samples(&[1.0, 2.0, 3.0], &[3.0, 4.0, 5.0, 6.0]), 2.112886);
+    close(
+        cohens_d_samples(&[1.0, 2.0, 3.0], &[3.0, 4.0, 5.0, 6.0]),
+        2.112886,
+    );
     // n < 2 in one group, or zero spread: 0.
     assert_eq!(cohens_d_samples(&[1.0], &[3.0, 4.0]), 0.0);
     assert_eq!(cohens_d_samples(&[1.0, 1.0], &[1.0, 1.0]), 0.0);
@@ -121,7 +127,13 @@ fn random_matrix(rng: &mut ChaCha8Rng) -> FrameInstructionMatrix {
     let n = rng.random_range(1..40);
     let sparse = rng.random::<f64>() < 0.3;
     let values = (0..t * n)
-        .map(|_| if sparse && rng.random::<f64>() < 0.8 { 0.0 } else { rng.random::<f32>() * 0.1 })
+        .map(|_| {
+            if sparse && rng.random::<f64>() < 0.8 {
+                0.0
+            } else {
+                rng.random::<f32>() * 0.1
+            }
+        })
         .collect();
     FrameInstructionMatrix::new(t, n, values).unwrap()
 }
@@ -147,13 +159,20 @@ fn entropy_and_scores_stay_in_unit_range() {
 fn cohens_d_is_symmetric_and_scale_invariant() {
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     for _ in 0..500 {
-        let a: Vec<f64> = (0..rng.random_range(2..30)).map(|_| rng.random::<f64>()).collect();
-        let b: Vec<f64> = (0..rng.random_range(2..30)).map(|_| rng.random::<f64>() + 0.3).collect();
+        let a: Vec<f64> = (0..rng.random_range(2..30))
+            .map(|_| rng.random::<f64>())
+            .collect();
+        let b: Vec<f64> = (0..rng.random_range(2..30))
+            .map(|_| rng.random::<f64>() + 0.3)
+            .collect();
         let d = cohens_d_samples(&a, &b);
         close(d, cohens_d_samples(&b, &a));
         let (scale, shift) = (rng.random_range(0.01..100.0), rng.random_range(-5.0..5.0));
         let f = |x: &f64| x * scale + shift;
-        let d2 = cohens_d_samples(&a.iter().map(f).collect::<Vec<_>>(), &b.iter().map(f).collect::<Vec<_>>());
+        let d2 = cohens_d_samples(
+            &a.iter().map(f).collect::<Vec<_>>(),
+            &b.iter().map(f).collect::<Vec<_>>(),
+        );
         assert!((d - d2).abs() < 1e-9 * d.max(1.0), "{d} vs {d2}");
         let sa: RunningStats = a.iter().copied().collect();
         let sb: RunningStats = b.iter().copied().collect();

@@ -12,9 +12,12 @@ use std::path::Path;
 
 pub use hivla::HivlaRow;
 pub use reader::{
-    HeadObservation, LogFormat, LogItem, LogIter, LoggedEpisode, LoggedStep, ReadOptions, log_files, read_logs,
+    HeadObservation, LogFormat, LogItem, LogIter, LoggedEpisode, LoggedStep, ReadOptions,
+    log_files, read_logs,
 };
-pub use records::{EpisodeHeader, EpisodeSummary, LogRecord, RecordHeads, RollbackRecord, StepRecord};
+pub use records::{
+    EpisodeHeader, EpisodeSummary, LogRecord, RecordHeads, RollbackRecord, StepRecord,
+};
 pub use sidecar::{Sidecar, SidecarWriter, read_sidecar};
 pub use writer::EpisodeLogWriter;
 
@@ -25,7 +28,9 @@ pub(crate) fn open_maybe_gz(path: &Path) -> Result<Box<dyn BufRead + Send>, Head
     let file = std::fs::File::open(path).map_err(|e| HeadsError::io(path, e))?;
     let gz = path.extension().is_some_and(|e| e == "gz");
     Ok(if gz {
-        Box::new(BufReader::new(flate2::read::MultiGzDecoder::new(BufReader::new(file))))
+        Box::new(BufReader::new(flate2::read::MultiGzDecoder::new(
+            BufReader::new(file),
+        )))
     } else {
         Box::new(BufReader::with_capacity(1 << 16, file))
     })

@@ -71,7 +71,9 @@ pub struct LoggedEpisode {
 impl LoggedEpisode {
     /// The id to look the reference path up by.
     pub fn reference_id(&self) -> &str {
-        self.source_episode_id.as_deref().unwrap_or(&self.episode_id)
+        self.source_episode_id
+            .as_deref()
+            .unwrap_or(&self.episode_id)
     }
 }
 
@@ -102,8 +104,17 @@ pub fn log_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>, HeadsError> {
 
 /// Streams the episodes of every log (files and folders, see [`log_files`]). `format: None` detects
 /// each file's format from its first record.
-pub fn read_logs(paths: &[PathBuf], format: Option<LogFormat>, opts: ReadOptions) -> Result<LogIter, HeadsError> {
-    Ok(LogIter { files: log_files(paths)?.into(), format, opts, current: None })
+pub fn read_logs(
+    paths: &[PathBuf],
+    format: Option<LogFormat>,
+    opts: ReadOptions,
+) -> Result<LogIter, HeadsError> {
+    Ok(LogIter {
+        files: log_files(paths)?.into(),
+        format,
+        opts,
+        current: None,
+    })
 }
 
 /// One item of [`LogIter`].
@@ -156,7 +167,10 @@ impl Lines {
         }
         loop {
             let mut buf = String::new();
-            let n = self.inner.read_line(&mut buf).map_err(|e| HeadsError::io(&self.path, e))?;
+            let n = self
+                .inner
+                .read_line(&mut buf)
+                .map_err(|e| HeadsError::io(&self.path, e))?;
             if n == 0 {
                 return Ok(None);
             }
@@ -167,12 +181,24 @@ impl Lines {
         }
     }
 
-    fn json<T: serde::de::DeserializeOwned>(&self, line: usize, text: &str) -> Result<T, HeadsError> {
-        serde_json::from_str(text).map_err(|source| HeadsError::Json { path: self.path.clone(), line, source })
+    fn json<T: serde::de::DeserializeOwned>(
+        &self,
+        line: usize,
+        text: &str,
+    ) -> Result<T, HeadsError> {
+        serde_json::from_str(text).map_err(|source| HeadsError::Json {
+            path: self.path.clone(),
+            line,
+            source,
+        })
     }
 
     fn format_err(&self, line: usize, message: impl Into<String>) -> HeadsError {
-        HeadsError::Format { path: self.path.clone(), line, message: message.into() }
+        HeadsError::Format {
+            path: self.path.clone(),
+            line,
+            message: message.into(),
+        }
     }
 }
 
@@ -184,7 +210,12 @@ enum FileState {
 impl FileState {
     fn open(path: PathBuf, format: Option<LogFormat>) -> Result<Self, HeadsError> {
         let inner = open_maybe_gz(&path)?;
-        let mut lines = Lines { path, inner, peeked: None, number: 0 };
+        let mut lines = Lines {
+            path,
+            inner,
+            peeked: None,
+            number: 0,
+        };
         let format = match format {
             Some(f) => f,
             None => match lines.next_line()? {
@@ -196,7 +227,10 @@ impl FileState {
                     } else if v.get("metrics_per_head").is_some() || v.get("agent_x").is_some() {
                         LogFormat::Hivla
                     } else {
-                        return Err(lines.format_err(n, "neither a navheads record (\"type\") nor a HiVLA row"));
+                        return Err(lines.format_err(
+                            n,
+                            "neither a navheads record (\"type\") nor a HiVLA row",
+                        ));
                     };
                     lines.peeked = Some(text);
                     f
@@ -204,10 +238,17 @@ impl FileState {
             },
         };
         Ok(match format {
-            LogFormat::Navheads => FileState::Navheads(NavheadsFile { lines, open: HashMap::new(), order: VecDeque::new() }),
-            LogFormat::Hivla => {
-                FileState::Hivla(HivlaFile { lines, current: None, seen: HashSet::new(), done: false })
-            }
+            LogFormat::Navheads => FileState::Navheads(NavheadsFile {
+                lines,
+                open: HashMap::new(),
+                order: VecDeque::new(),
+            }),
+            LogFormat::Hivla => FileState::Hivla(HivlaFile {
+                lines,
+                current: None,
+                seen: HashSet::new(),
+                done: false,
+            }),
         })
     }
 
@@ -248,25 +289,40 @@ impl NavheadsFile {
             match record {
                 LogRecord::Header(h) => {
                     if self.open.contains_key(&h.episode_id) {
-                        return Err(self.lines.format_err(n, format!("second header for episode {}", h.episode_id)));
+                        return Err(self
+                            .lines
+                            .format_err(n, format!("second header for episode {}", h.episode_id)));
                     }
                     self.order.push_back(h.episode_id.clone());
-                    self.open.insert(h.episode_id.clone(), OpenEpisode { header: h, steps: Vec::new() });
+                    self.open.insert(
+                        h.episode_id.clone(),
+                        OpenEpisode {
+                            header: h,
+                            steps: Vec::new(),
+                        },
+                    );
                 }
                 LogRecord::Step(s) => {
-                    let ep = self.open.get_mut(&s.episode_id).ok_or_else(|| {
-                        HeadsError::Format {
-                            path: self.lines.path.clone(),
-                            line: n,
-                            message: format!("step for episode {} before its header", s.episode_id),
-                        }
-                    })?;
+                    let ep =
+                        self.open
+                            .get_mut(&s.episode_id)
+                            .ok_or_else(|| HeadsError::Format {
+                                path: self.lines.path.clone(),
+                                line: n,
+                                message: format!(
+                                    "step for episode {} before its header",
+                                    s.episode_id
+                                ),
+                            })?;
                     if let Some(last) = ep.steps.last()
                         && s.step <= last.step
                     {
-                        return Err(self.lines.format_err(n, format!("step {} after step {}", s.step, last.step)));
+                        return Err(self
+                            .lines
+                            .format_err(n, format!("step {} after step {}", s.step, last.step)));
                     }
-                    let raw = filter_step(s, opts).map_err(|e| self.lines.format_err(n, e.to_string()))?;
+                    let raw = filter_step(s, opts)
+                        .map_err(|e| self.lines.format_err(n, e.to_string()))?;
                     ep.steps.push(raw);
                 }
                 LogRecord::Rollback(r) => {
@@ -275,11 +331,17 @@ impl NavheadsFile {
                     }
                 }
                 LogRecord::Summary(s) => {
-                    let ep = self.open.remove(&s.episode_id).ok_or_else(|| HeadsError::Format {
-                        path: self.lines.path.clone(),
-                        line: n,
-                        message: format!("summary for episode {} without an open header", s.episode_id),
-                    })?;
+                    let ep = self
+                        .open
+                        .remove(&s.episode_id)
+                        .ok_or_else(|| HeadsError::Format {
+                            path: self.lines.path.clone(),
+                            line: n,
+                            message: format!(
+                                "summary for episode {} without an open header",
+                                s.episode_id
+                            ),
+                        })?;
                     self.order.retain(|id| *id != s.episode_id);
                     return self.finish(ep, Some(&s), opts).map(Some);
                 }
@@ -302,10 +364,11 @@ impl NavheadsFile {
         let OpenEpisode { header, mut steps } = ep;
         if let Some(name) = &header.sidecar {
             // Only open the sidecar when a wanted head lacks data inline.
-            let lacking = |e: Option<&(Option<HeadMetrics>, Option<FrameInstructionMatrix>)>| match e {
-                None => true,
-                Some((m, x)) => (m.is_none() && x.is_none()) || (opts.matrices && x.is_none()),
-            };
+            let lacking =
+                |e: Option<&(Option<HeadMetrics>, Option<FrameInstructionMatrix>)>| match e {
+                    None => true,
+                    Some((m, x)) => (m.is_none() && x.is_none()) || (opts.matrices && x.is_none()),
+                };
             let needs_sidecar = steps.iter().any(|s| match &opts.heads {
                 Some(set) => set.iter().any(|h| lacking(s.heads.get(h))),
                 None => s.heads.is_empty() || s.heads.values().any(|e| lacking(Some(e))),
@@ -332,7 +395,9 @@ fn assemble(
 ) -> Result<LoggedEpisode, HeadsError> {
     // The pose is logged before each action; the position after step t's action is the pose of
     // step t+1, and the summary's final pose (else the last pose) after the last one.
-    let final_pos = summary.and_then(|s| s.final_pose).or(steps.last().map(|s| s.pose));
+    let final_pos = summary
+        .and_then(|s| s.final_pose)
+        .or(steps.last().map(|s| s.pose));
     let mut positions: Vec<[f64; 3]> = steps.iter().skip(1).map(|s| pose_xyz(&s.pose)).collect();
     if let Some(p) = final_pos {
         positions.push(pose_xyz(&p));
@@ -361,7 +426,10 @@ impl LoggedEpisode {
         summary: Option<&super::EpisodeSummary>,
         opts: &ReadOptions,
     ) -> Result<Self, HeadsError> {
-        let raw = steps.into_iter().map(|s| filter_step(s, opts)).collect::<Result<Vec<_>, _>>()?;
+        let raw = steps
+            .into_iter()
+            .map(|s| filter_step(s, opts))
+            .collect::<Result<Vec<_>, _>>()?;
         assemble(header, raw, summary, opts)
     }
 }
@@ -389,14 +457,26 @@ fn filter_step(s: StepRecord, opts: &ReadOptions) -> Result<RawStep, HeadsError>
             heads.entry(head).or_default().1 = Some(m);
         }
     }
-    Ok(RawStep { step: s.step, action: s.action, action_prob: s.action_prob, pose: s.pose, heads })
+    Ok(RawStep {
+        step: s.step,
+        action: s.action,
+        action_prob: s.action_prob,
+        pose: s.pose,
+        heads,
+    })
 }
 
-fn fill_from_sidecar(path: &Path, steps: &mut [RawStep], opts: &ReadOptions) -> Result<(), HeadsError> {
+fn fill_from_sidecar(
+    path: &Path,
+    steps: &mut [RawStep],
+    opts: &ReadOptions,
+) -> Result<(), HeadsError> {
     let sidecar = read_sidecar(path)?;
     let by_step: HashMap<usize, Vec<FrameInstructionMatrix>> = sidecar.steps.into_iter().collect();
     for s in steps.iter_mut() {
-        let Some(matrices) = by_step.get(&s.step) else { continue };
+        let Some(matrices) = by_step.get(&s.step) else {
+            continue;
+        };
         for (head, m) in sidecar.heads.iter().zip(matrices) {
             if wanted(opts, head) {
                 let entry = s.heads.entry(*head).or_default();
@@ -409,7 +489,11 @@ fn fill_from_sidecar(path: &Path, steps: &mut [RawStep], opts: &ReadOptions) -> 
     Ok(())
 }
 
-fn finish_step(s: RawStep, position: [f64; 3], opts: &ReadOptions) -> Result<LoggedStep, HeadsError> {
+fn finish_step(
+    s: RawStep,
+    position: [f64; 3],
+    opts: &ReadOptions,
+) -> Result<LoggedStep, HeadsError> {
     let mut heads = BTreeMap::new();
     for (head, (metrics, matrix)) in s.heads {
         let metrics = match (metrics, &matrix) {
@@ -420,7 +504,13 @@ fn finish_step(s: RawStep, position: [f64; 3], opts: &ReadOptions) -> Result<Log
         let matrix = if opts.matrices { matrix } else { None };
         heads.insert(head, HeadObservation { metrics, matrix });
     }
-    Ok(LoggedStep { step: s.step, action: s.action, action_prob: s.action_prob, position, heads })
+    Ok(LoggedStep {
+        step: s.step,
+        action: s.action,
+        action_prob: s.action_prob,
+        position,
+        heads,
+    })
 }
 
 struct HivlaFile {
@@ -437,20 +527,30 @@ impl HivlaFile {
         }
         while let Some((n, text)) = self.lines.next_line()? {
             let row: HivlaRow = self.lines.json(n, &text)?;
-            let id = row.episode_key().ok_or_else(|| self.lines.format_err(n, "episode_id is not a string or integer"))?;
-            let step = hivla_step(row, opts).map_err(|e| self.lines.format_err(n, e.to_string()))?;
+            let id = row.episode_key().ok_or_else(|| {
+                self.lines
+                    .format_err(n, "episode_id is not a string or integer")
+            })?;
+            let step =
+                hivla_step(row, opts).map_err(|e| self.lines.format_err(n, e.to_string()))?;
             match &mut self.current {
                 Some((cur, steps)) if *cur == id => {
                     if let Some(last) = steps.last()
                         && step.step <= last.step
                     {
-                        return Err(self.lines.format_err(n, format!("step {} after step {}", step.step, last.step)));
+                        return Err(self.lines.format_err(
+                            n,
+                            format!("step {} after step {}", step.step, last.step),
+                        ));
                     }
                     steps.push(step);
                 }
                 _ => {
                     if !self.seen.insert(id.clone()) {
-                        return Err(self.lines.format_err(n, format!("episode {id} appears in two separate runs of rows")));
+                        return Err(self.lines.format_err(
+                            n,
+                            format!("episode {id} appears in two separate runs of rows"),
+                        ));
                     }
                     let finished = self.current.replace((id, vec![step]));
                     if let Some((id, steps)) = finished {
@@ -460,7 +560,10 @@ impl HivlaFile {
             }
         }
         self.done = true;
-        Ok(self.current.take().map(|(id, steps)| hivla_episode(id, steps)))
+        Ok(self
+            .current
+            .take()
+            .map(|(id, steps)| hivla_episode(id, steps)))
     }
 }
 
@@ -469,7 +572,13 @@ fn hivla_step(row: HivlaRow, opts: &ReadOptions) -> Result<LoggedStep, HeadsErro
     for (key, metrics) in row.metrics_per_head {
         let head = parse_head_key(&key)?;
         if wanted(opts, &head) {
-            heads.insert(head, HeadObservation { metrics, matrix: None });
+            heads.insert(
+                head,
+                HeadObservation {
+                    metrics,
+                    matrix: None,
+                },
+            );
         }
     }
     Ok(LoggedStep {
@@ -482,5 +591,12 @@ fn hivla_step(row: HivlaRow, opts: &ReadOptions) -> Result<LoggedStep, HeadsErro
 }
 
 fn hivla_episode(episode_id: String, steps: Vec<LoggedStep>) -> LoggedEpisode {
-    LoggedEpisode { episode_id, source_episode_id: None, instruction: None, success: None, spl: None, steps }
+    LoggedEpisode {
+        episode_id,
+        source_episode_id: None,
+        instruction: None,
+        success: None,
+        spl: None,
+        steps,
+    }
 }

@@ -4,7 +4,9 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::{ActionName, Decision, DetectorConfig, FrameInstructionMatrix, HeadId, HeadMetrics, Pose};
+use crate::{
+    ActionName, Decision, DetectorConfig, FrameInstructionMatrix, HeadId, HeadMetrics, Pose,
+};
 
 /// One line of an episode log. Every record carries its `episode_id`, so several episodes may be
 /// interleaved in one file (concurrent sessions) or written to a file each.

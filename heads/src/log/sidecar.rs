@@ -33,10 +33,17 @@ pub struct SidecarWriter {
 
 impl SidecarWriter {
     /// Starts a sidecar for `heads` (the order of every step's matrices).
-    pub fn create(path: impl AsRef<Path>, episode_id: &str, heads: &[HeadId]) -> Result<Self, HeadsError> {
+    pub fn create(
+        path: impl AsRef<Path>,
+        episode_id: &str,
+        heads: &[HeadId],
+    ) -> Result<Self, HeadsError> {
         let path = path.as_ref().to_path_buf();
         if heads.is_empty() {
-            return Err(HeadsError::config("heads", "a sidecar needs at least one head"));
+            return Err(HeadsError::config(
+                "heads",
+                "a sidecar needs at least one head",
+            ));
         }
         let mut partial = path.clone().into_os_string();
         partial.push(".partial");
@@ -55,25 +62,40 @@ impl SidecarWriter {
 
     /// Appends one step: `matrices[i]` belongs to `heads[i]`; all must share one shape. Steps must
     /// be written in increasing order.
-    pub fn push_step(&mut self, step: usize, matrices: &[FrameInstructionMatrix]) -> Result<(), HeadsError> {
+    pub fn push_step(
+        &mut self,
+        step: usize,
+        matrices: &[FrameInstructionMatrix],
+    ) -> Result<(), HeadsError> {
         let what = format!("sidecar step {step}");
         if matrices.len() != self.heads.len() {
-            return Err(HeadsError::shape(what, format!("{} matrices for {} heads", matrices.len(), self.heads.len())));
+            return Err(HeadsError::shape(
+                what,
+                format!("{} matrices for {} heads", matrices.len(), self.heads.len()),
+            ));
         }
         let (frames, tokens) = (matrices[0].frames, matrices[0].tokens);
         for m in matrices {
             m.validate()?;
             if (m.frames, m.tokens) != (frames, tokens) {
-                return Err(HeadsError::shape(what, "matrices of one step differ in shape"));
+                return Err(HeadsError::shape(
+                    what,
+                    "matrices of one step differ in shape",
+                ));
             }
         }
         let name = format!("step.{step:06}");
         if self.tensors.last().is_some_and(|(last, _)| *last >= name) {
-            return Err(HeadsError::shape(what, "steps must be written in increasing order"));
+            return Err(HeadsError::shape(
+                what,
+                "steps must be written in increasing order",
+            ));
         }
         let bytes = matrices.len() * frames * tokens * 4;
         for v in matrices.iter().flat_map(|m| &m.values) {
-            self.data.write_all(&v.to_le_bytes()).map_err(|e| HeadsError::io(&self.partial, e))?;
+            self.data
+                .write_all(&v.to_le_bytes())
+                .map_err(|e| HeadsError::io(&self.partial, e))?;
         }
         self.tensors.push((
             name,
@@ -89,7 +111,9 @@ impl SidecarWriter {
 
     /// Writes the final file (header, then the streamed data) and removes the partial file.
     pub fn finish(mut self) -> Result<PathBuf, HeadsError> {
-        self.data.flush().map_err(|e| HeadsError::io(&self.partial, e))?;
+        self.data
+            .flush()
+            .map_err(|e| HeadsError::io(&self.partial, e))?;
         drop(self.data);
         let heads_json = serde_json::to_string(&self.heads).map_err(|source| HeadsError::Json {
             path: self.path.clone(),
@@ -101,9 +125,15 @@ impl SidecarWriter {
             ("episode_id".to_string(), self.episode_id.clone()),
             ("heads".to_string(), heads_json),
         ]);
-        let sidecar_err = |message: String| HeadsError::Format { path: self.path.clone(), line: 0, message };
-        let metadata = Metadata::new(Some(meta), self.tensors).map_err(|e| sidecar_err(e.to_string()))?;
-        let mut header = serde_json::to_string(&metadata).map_err(|e| sidecar_err(e.to_string()))?;
+        let sidecar_err = |message: String| HeadsError::Format {
+            path: self.path.clone(),
+            line: 0,
+            message,
+        };
+        let metadata =
+            Metadata::new(Some(meta), self.tensors).map_err(|e| sidecar_err(e.to_string()))?;
+        let mut header =
+            serde_json::to_string(&metadata).map_err(|e| sidecar_err(e.to_string()))?;
         // The format wants the data to start 8-byte aligned; pad the header with spaces.
         while header.len() % 8 != 0 {
             header.push(' ');
@@ -111,7 +141,8 @@ impl SidecarWriter {
         let out = File::create(&self.path).map_err(|e| HeadsError::io(&self.path, e))?;
         let mut out = BufWriter::new(out);
         let io = |e| HeadsError::io(&self.path, e);
-        out.write_all(&(header.len() as u64).to_le_bytes()).map_err(io)?;
+        out.write_all(&(header.len() as u64).to_le_bytes())
+            .map_err(io)?;
         out.write_all(header.as_bytes()).map_err(io)?;
         let mut data = File::open(&self.partial).map_err(|e| HeadsError::io(&self.partial, e))?;
         std::io::copy(&mut data, &mut out).map_err(io)?;
@@ -135,17 +166,26 @@ pub struct Sidecar {
 /// Reads a whole sidecar (one episode) into memory.
 pub fn read_sidecar(path: impl AsRef<Path>) -> Result<Sidecar, HeadsError> {
     let path = path.as_ref();
-    let bad = |message: String| HeadsError::Format { path: path.into(), line: 0, message };
+    let bad = |message: String| HeadsError::Format {
+        path: path.into(),
+        line: 0,
+        message,
+    };
     let mut bytes = Vec::new();
-    File::open(path).and_then(|mut f| f.read_to_end(&mut bytes)).map_err(|e| HeadsError::io(path, e))?;
+    File::open(path)
+        .and_then(|mut f| f.read_to_end(&mut bytes))
+        .map_err(|e| HeadsError::io(path, e))?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
     let (_, metadata) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
     let meta = metadata.metadata().clone().unwrap_or_default();
     if meta.get("format").map(String::as_str) != Some(FORMAT) {
         return Err(bad(format!("not a {FORMAT} file")));
     }
-    let heads: Vec<HeadId> = serde_json::from_str(meta.get("heads").ok_or_else(|| bad("no heads metadata".into()))?)
-        .map_err(|e| bad(format!("heads metadata: {e}")))?;
+    let heads: Vec<HeadId> = serde_json::from_str(
+        meta.get("heads")
+            .ok_or_else(|| bad("no heads metadata".into()))?,
+    )
+    .map_err(|e| bad(format!("heads metadata: {e}")))?;
     let mut names: Vec<&str> = st.names();
     names.sort_unstable();
     let mut steps = Vec::with_capacity(names.len());
@@ -157,11 +197,18 @@ pub fn read_sidecar(path: impl AsRef<Path>) -> Result<Sidecar, HeadsError> {
         let view = st.tensor(name).map_err(|e| bad(e.to_string()))?;
         let shape = view.shape();
         if view.dtype() != Dtype::F32 || shape.len() != 3 || shape[0] != heads.len() {
-            return Err(bad(format!("{name}: expected F32 [{}, T, N], got {:?} {shape:?}", heads.len(), view.dtype())));
+            return Err(bad(format!(
+                "{name}: expected F32 [{}, T, N], got {:?} {shape:?}",
+                heads.len(),
+                view.dtype()
+            )));
         }
         let (frames, tokens) = (shape[1], shape[2]);
-        let values: Vec<f32> =
-            view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let values: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
         let per = frames * tokens;
         let matrices = values
             .chunks_exact(per.max(1))
@@ -170,5 +217,9 @@ pub fn read_sidecar(path: impl AsRef<Path>) -> Result<Sidecar, HeadsError> {
             .map_err(|e| bad(format!("{name}: {e}")))?;
         steps.push((step, matrices));
     }
-    Ok(Sidecar { episode_id: meta.get("episode_id").cloned().unwrap_or_default(), heads, steps })
+    Ok(Sidecar {
+        episode_id: meta.get("episode_id").cloned().unwrap_or_default(),
+        heads,
+        steps,
+    })
 }

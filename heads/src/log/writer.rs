@@ -20,14 +20,24 @@ impl EpisodeLogWriter {
     pub fn create(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
         let path = path.as_ref();
         let file = File::create(path).map_err(|e| HeadsError::io(path, e))?;
-        Ok(EpisodeLogWriter { path: path.into(), out: BufWriter::new(file) })
+        Ok(EpisodeLogWriter {
+            path: path.into(),
+            out: BufWriter::new(file),
+        })
     }
 
     /// Opens the file for appending, creating it if needed.
     pub fn append(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
         let path = path.as_ref();
-        let file = OpenOptions::new().create(true).append(true).open(path).map_err(|e| HeadsError::io(path, e))?;
-        Ok(EpisodeLogWriter { path: path.into(), out: BufWriter::new(file) })
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| HeadsError::io(path, e))?;
+        Ok(EpisodeLogWriter {
+            path: path.into(),
+            out: BufWriter::new(file),
+        })
     }
 
     /// Appends one record and flushes.
