@@ -71,7 +71,10 @@ impl LogArgs {
         });
         let iter = read_logs(&self.logs, format, opts).context("opening the logs")?;
         let bar = ProgressBar::new_spinner();
-        bar.set_style(ProgressStyle::with_template("{spinner} {msg}: {pos} episodes ({elapsed})").expect("static template"));
+        bar.set_style(
+            ProgressStyle::with_template("{spinner} {msg}: {pos} episodes ({elapsed})")
+                .expect("static template"),
+        );
         bar.set_message(what.to_string());
         bar.enable_steady_tick(Duration::from_millis(120));
         Ok(iter.inspect(move |item: &LogItem| {
@@ -202,27 +205,66 @@ pub fn run(cmd: StudyCommand) -> Result<()> {
 
 fn label(a: LabelArgs) -> Result<()> {
     let r2r = R2rIndex::read(&a.episodes).context("reading the R2R episodes")?;
-    let cfg = LabelerConfig { patience: a.patience, dist_delta_threshold: a.dist_delta_threshold };
-    let out = study::label(&r2r, a.logs.read(ReadOptions { heads: Some(BTreeSet::new()), matrices: false }, "labelling")?, &cfg)?;
+    let cfg = LabelerConfig {
+        patience: a.patience,
+        dist_delta_threshold: a.dist_delta_threshold,
+    };
+    let out = study::label(
+        &r2r,
+        a.logs.read(
+            ReadOptions {
+                heads: Some(BTreeSet::new()),
+                matrices: false,
+            },
+            "labelling",
+        )?,
+        &cfg,
+    )?;
     write_label_rows(&a.out, &out.rows)?;
     let c = out.counts;
     println!(
         "episodes: {} only normal, {} only anomaly, {} normal→anomaly; steps: {} normal, {} anomaly, {} unlabelled",
-        c.only_normal, c.only_anomaly, c.normal_to_anomaly, c.normal_steps, c.anomaly_steps, c.unlabelled_steps
+        c.only_normal,
+        c.only_anomaly,
+        c.normal_to_anomaly,
+        c.normal_steps,
+        c.anomaly_steps,
+        c.unlabelled_steps
     );
     if !out.missing.is_empty() {
-        eprintln!("warning: {} logged episodes have no reference path and were skipped", out.missing.len());
+        eprintln!(
+            "warning: {} logged episodes have no reference path and were skipped",
+            out.missing.len()
+        );
     }
     println!("wrote {}", a.out.display());
     Ok(())
 }
 
 fn htmp(a: HtmpArgs) -> Result<()> {
-    let ranking = study::htmp(a.logs.read(ReadOptions { heads: None, matrices: true }, "scoring I_diag")?, a.top_ratio)?;
+    let ranking = study::htmp(
+        a.logs.read(
+            ReadOptions {
+                heads: None,
+                matrices: true,
+            },
+            "scoring I_diag",
+        )?,
+        a.top_ratio,
+    )?;
     write_json(&a.out, &ranking)?;
-    println!("{} heads ranked over {} SPL = 1 episodes; top {} are candidates", ranking.ranking.len(), ranking.episodes, ranking.top_k);
+    println!(
+        "{} heads ranked over {} SPL = 1 episodes; top {} are candidates",
+        ranking.ranking.len(),
+        ranking.episodes,
+        ranking.top_k
+    );
     for e in ranking.ranking.iter().take(10) {
-        println!("  {:>6}  I_diag {:.4}", navheads_heads::config::head_key(e.head), e.score);
+        println!(
+            "  {:>6}  I_diag {:.4}",
+            navheads_heads::config::head_key(e.head),
+            e.score
+        );
     }
     println!("wrote {}", a.out.display());
     Ok(())
@@ -231,22 +273,53 @@ fn htmp(a: HtmpArgs) -> Result<()> {
 fn select(a: SelectArgs) -> Result<()> {
     let labels = Labels::read(&a.labels)?;
     let candidates: Option<BTreeSet<_>> = match &a.candidates {
-        Some(p) => Some(read_json::<HtmpRanking>(p)?.candidates().into_iter().collect()),
+        Some(p) => Some(
+            read_json::<HtmpRanking>(p)?
+                .candidates()
+                .into_iter()
+                .collect(),
+        ),
         None => None,
     };
-    let opts = ReadOptions { heads: candidates.clone(), matrices: false };
-    let ranking = study::select(a.logs.read(opts, "collecting s_peak")?, &labels, candidates.as_ref(), a.top)?;
+    let opts = ReadOptions {
+        heads: candidates.clone(),
+        matrices: false,
+    };
+    let ranking = study::select(
+        a.logs.read(opts, "collecting s_peak")?,
+        &labels,
+        candidates.as_ref(),
+        a.top,
+    )?;
     write_json(&a.out, &ranking)?;
     for (i, h) in ranking.ranking.iter().enumerate() {
-        println!("  #{:<2} {:>6}  d = {:.4}  (normal {}, anomaly {})", i + 1, navheads_heads::config::head_key(h.head), h.d, h.n_normal, h.n_anomaly);
+        println!(
+            "  #{:<2} {:>6}  d = {:.4}  (normal {}, anomaly {})",
+            i + 1,
+            navheads_heads::config::head_key(h.head),
+            h.d,
+            h.n_normal,
+            h.n_anomaly
+        );
     }
     println!("elbow K = {}; wrote {}", ranking.k, a.out.display());
     Ok(())
 }
 
-fn study_set(logs: &LogArgs, labels: &Labels, heads: &[navheads_heads::HeadId]) -> Result<navheads_heads::dataset::StudySet> {
-    let opts = ReadOptions { heads: Some(heads.iter().copied().collect()), matrices: false };
-    Ok(study::study_set(logs.read(opts, "joining logs and labels")?, labels, heads)?)
+fn study_set(
+    logs: &LogArgs,
+    labels: &Labels,
+    heads: &[navheads_heads::HeadId],
+) -> Result<navheads_heads::dataset::StudySet> {
+    let opts = ReadOptions {
+        heads: Some(heads.iter().copied().collect()),
+        matrices: false,
+    };
+    Ok(study::study_set(
+        logs.read(opts, "joining logs and labels")?,
+        labels,
+        heads,
+    )?)
 }
 
 fn sweep(a: SweepArgs) -> Result<()> {
@@ -256,7 +329,10 @@ fn sweep(a: SweepArgs) -> Result<()> {
     let grid = SweepGrid::default();
     let pairs = (grid.windows.len() * grid.ks.len().min(set.heads.len())) as u64;
     let bar = ProgressBar::new(pairs);
-    bar.set_style(ProgressStyle::with_template("sweep {bar:40} {pos}/{len} (W, K) pairs ({elapsed})").expect("static template"));
+    bar.set_style(
+        ProgressStyle::with_template("sweep {bar:40} {pos}/{len} (W, K) pairs ({elapsed})")
+            .expect("static template"),
+    );
     let result = study::sweep(&set, &grid, &|_| bar.inc(1))?;
     bar.finish_and_clear();
     let b = &result.best;
@@ -266,8 +342,21 @@ fn sweep(a: SweepArgs) -> Result<()> {
     }
     println!(
         "{} settings over {} episodes ({} labelled steps); best ({:?}): K={} W={} P={} tau={} {} → EDR {:.3} FER {:.3} Gap {:.3}, step P/R/F1 {:.3}/{:.3}/{:.3}",
-        result.rows.len(), set.episodes.len(), set.steps(), b.selection, b.k, b.w, b.p, b.tau, b.direction.symbol(),
-        b.edr, b.fer, b.gap, b.precision, b.recall, b.f1
+        result.rows.len(),
+        set.episodes.len(),
+        set.steps(),
+        b.selection,
+        b.k,
+        b.w,
+        b.p,
+        b.tau,
+        b.direction.symbol(),
+        b.edr,
+        b.fer,
+        b.gap,
+        b.precision,
+        b.recall,
+        b.f1
     );
     println!("wrote {}", a.out.display());
     Ok(())
@@ -295,7 +384,11 @@ fn report(a: ReportArgs) -> Result<()> {
     let config = DetectorConfig::from_json_file(&a.config)?;
     let set = study_set(&a.logs, &labels, &ranking.head_order())?;
     if set.heads.get(..config.heads.len()) != Some(&config.heads[..]) {
-        bail!("{}: its heads are not the first K heads of {}", a.config.display(), a.heads.display());
+        bail!(
+            "{}: its heads are not the first K heads of {}",
+            a.config.display(),
+            a.heads.display()
+        );
     }
     let files = study::report(&set, &ranking, &config, a.episode.as_deref(), &a.out)?;
     for f in &files.figures {
@@ -306,7 +399,8 @@ fn report(a: ReportArgs) -> Result<()> {
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
