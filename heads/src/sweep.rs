@@ -321,3 +321,58 @@ pub fn select_best(rows: &[SweepRow]) -> Option<(usize, Selection)> {
         .map(|i| (i, Selection::FerBand))
         .or_else(|| pick(&|f| f > 0.0 && f <= FER_BAND.1).map(|i| (i, Selection::FerUpTo10)))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::evaluate::Tally;
+
+    fn row(p: usize, edr: f64, fer: f64) -> SweepRow {
+        let mut metrics = Tally::default().metrics();
+        (metrics.edr, metrics.fer, metrics.gap) = (edr, fer, edr - fer);
+        SweepRow {
+            k: 1,
+            w: 1,
+            p,
+            tau: 1.0,
+            natural: false,
+            direction: Direction::Above,
+            metrics,
+        }
+    }
+
+    #[test]
+    fn selection_rule_and_tie_breaks() {
+        // In the band: p=2 and p=3 tie on Gap 0.4; the lower FER (p=3) wins. p=1 has a larger Gap but
+        // FER 0.2 is outside; p=4 ties p=3 exactly and comes later.
+        let rows = [
+            row(1, 0.9, 0.2),
+            row(2, 0.5, 0.1),
+            row(3, 0.46, 0.06),
+            row(4, 0.46, 0.06),
+            row(5, 0.3, 0.0),
+        ];
+        assert_eq!(select_best(&rows), Some((2, Selection::FerBand)));
+        // Nothing in the band: 0 < FER ≤ 0.10 (FER 0 is never chosen).
+        let rows = [row(1, 0.9, 0.0), row(2, 0.3, 0.02), row(3, 0.2, 0.01)];
+        assert_eq!(select_best(&rows), Some((1, Selection::FerUpTo10)));
+        assert_eq!(select_best(&[row(1, 0.9, 0.0), row(2, 0.9, 0.5)]), None);
+    }
+
+    #[test]
+    fn grid_validation_names_the_list() {
+        let err = SweepGrid {
+            patiences: vec![0],
+            ..SweepGrid::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert!(matches!(
+            err,
+            HeadsError::Config {
+                field: "patiences",
+                ..
+            }
+        ));
+    }
+}
