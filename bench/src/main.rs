@@ -6,7 +6,9 @@ use clap::{Parser, Subcommand};
 
 mod frames;
 mod overhead;
+mod policy;
 mod stats;
+mod sweep;
 mod tap8b;
 
 #[derive(Parser)]
@@ -27,6 +29,10 @@ enum Command {
     /// The isolated cost of tapping three heads and running the detector at NaVILA-8B shapes.
     #[command(name = "tap-8b")]
     Tap8b(tap8b::Tap8bArgs),
+    /// Policy forward (batch 1 and 64), costmap update from a 57,632-point scan, smoother step.
+    Policy(policy::PolicyArgs),
+    /// The full 9,000-configuration (K, W, P, τ) sweep over generated episodes.
+    Sweep(sweep::SweepArgs),
 }
 
 /// `L:H,L:H` → (layer, head) pairs.
@@ -47,5 +53,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Overhead(args) => overhead::run(args),
         Command::Tap8b(args) => tap8b::run(args),
+        Command::Policy(args) => policy::run(args),
+        Command::Sweep(args) => sweep::run(args),
     }
 }
