@@ -232,6 +232,10 @@ pub struct CreateEpisodeRequest {
     /// After a rollback, ban the checkpoint step's answer once (default true).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ban_after_rollback: Option<bool>,
+    /// The dataset episode this run follows (an R2R `episode_id`), written to the log header so
+    /// `navheads study label` finds its reference path; the server's id is used when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_episode_id: Option<String>,
 }
 
 /// 201 answer to `POST /v1/episodes`: the id and the settings in force.

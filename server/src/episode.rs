@@ -38,6 +38,8 @@ pub struct Attachment {
 #[derive(Debug, Clone)]
 pub struct EpisodeSettings {
     pub instruction: String,
+    /// The dataset episode id for the log header.
+    pub source_episode_id: Option<String>,
     pub detector: DetectorConfig,
     pub record_heads: RecordHeads,
     pub ban_after_rollback: bool,
@@ -90,6 +92,7 @@ impl Episode {
     ) -> Result<Self, ApiError> {
         let EpisodeSettings {
             instruction,
+            source_episode_id,
             detector,
             record_heads,
             ban_after_rollback,
@@ -110,7 +113,7 @@ impl Episode {
                 };
                 let header = EpisodeHeader {
                     episode_id: id.clone(),
-                    source_episode_id: None,
+                    source_episode_id,
                     instruction: instruction.clone(),
                     detector: Some(detector.clone()),
                     heads,

@@ -26,7 +26,8 @@ use crate::extract::{ApiJson, EpisodeId};
 use crate::metrics::Stage;
 use crate::server::AppState;
 use crate::validate::{
-    check_instruction, check_pose, decode_step_image, detector_config, detector_spec,
+    check_instruction, check_pose, check_source_id, decode_step_image, detector_config,
+    detector_spec,
 };
 use crate::worker::Job;
 
@@ -231,8 +232,12 @@ async fn create_episode(
         Some(spec) => detector_config(spec, ready.model.layers, ready.model.heads)?,
         None => ready.detector.clone(),
     };
+    if let Some(source) = &req.source_episode_id {
+        check_source_id(source)?;
+    }
     let settings = EpisodeSettings {
         instruction: req.instruction,
+        source_episode_id: req.source_episode_id,
         detector,
         record_heads: req.record_heads.unwrap_or_default(),
         ban_after_rollback: req.ban_after_rollback.unwrap_or(true),

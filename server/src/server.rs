@@ -343,6 +343,13 @@ impl RunningServer {
         self.stop_and_join()
     }
 
+    /// Waits until the server stops by itself (a model that failed to start, a detector that does
+    /// not fit it); blocks for as long as it serves.
+    pub fn wait(mut self) -> Result<(), ServeError> {
+        let _keep_running = self.stop.take();
+        self.stop_and_join()
+    }
+
     fn stop_and_join(&mut self) -> Result<(), ServeError> {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());

@@ -100,6 +100,20 @@ pub fn check_instruction(instruction: &str, max_bytes: usize) -> Result<(), ApiE
     Ok(())
 }
 
+/// Longest `source_episode_id`, bytes (R2R ids are a few digits).
+pub const MAX_SOURCE_ID_BYTES: usize = 256;
+
+/// A dataset episode id: not blank, at most [`MAX_SOURCE_ID_BYTES`].
+pub fn check_source_id(id: &str) -> Result<(), ApiError> {
+    if id.trim().is_empty() || id.len() > MAX_SOURCE_ID_BYTES {
+        return Err(ApiError::invalid_field(
+            "source_episode_id",
+            format!("must be a non-blank id of at most {MAX_SOURCE_ID_BYTES} bytes"),
+        ));
+    }
+    Ok(())
+}
+
 /// A wire detector spec as a validated detector config whose heads exist in a model of
 /// `layers` × `heads`.
 pub fn detector_config(
@@ -264,6 +278,14 @@ pub(crate) mod tests {
                 .contains("limit is 10")
         );
         assert!(check_instruction("go", 10).is_ok());
+        assert!(check_source_id("1534").is_ok());
+        assert!(
+            check_source_id(" ")
+                .unwrap_err()
+                .message
+                .contains("source_episode_id")
+        );
+        assert!(check_source_id(&"9".repeat(MAX_SOURCE_ID_BYTES + 1)).is_err());
     }
 
     #[test]

@@ -1,15 +1,16 @@
-//! The action API over loopback HTTP with the real embedded tiny model: a full episode and its log
-//! read back as `navheads study` reads it, a detector that must fire and the rollback it triggers,
+//! The action API over loopback HTTP with the real embedded tiny model: a full episode along a real
+//! R2R reference path and its log read back by `navheads study`, a detector that must fire and the rollback it triggers,
 //! the one-time ban, `record_heads: all`, the OpenAPI document and the metrics.
 
 mod common;
 
 use std::collections::BTreeSet;
 use std::path::PathBuf;
+use std::process::Command;
 
 use common::{TestServer, code, test_config};
-use navheads_heads::ActionName;
 use navheads_heads::log::{ReadOptions, read_logs, read_sidecar};
+use navheads_heads::r2r::{R2rEpisode, read_episodes};
 use navheads_server::ServeConfig;
 use navheads_server::api::{
     CreateEpisodeResponse, EpisodeResponse, RollbackResponse, StepResponse, routes,
@@ -20,61 +21,101 @@ fn parse<T: serde::de::DeserializeOwned>(v: Value) -> T {
     serde_json::from_value(v.clone()).unwrap_or_else(|e| panic!("{e}: {v}"))
 }
 
+/// The first episode of R2R val_seen (real instruction and reference path).
+fn r2r_episode() -> R2rEpisode {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../shared/data/R2R_VLNCE_v1-3_preprocessed/val_seen/val_seen.json.gz"
+    );
+    read_episodes(path).unwrap().into_iter().next().unwrap()
+}
+
+fn study(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_navheads"))
+        .arg("study")
+        .args(args)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "navheads study {args:?}:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
 #[test]
 fn full_episode_and_its_log_read_back_by_the_study() {
     let logs = tempfile::tempdir().unwrap();
+    let out = tempfile::tempdir().unwrap();
     let t = TestServer::start(ServeConfig {
         log_dir: Some(logs.path().to_path_buf()),
         ..test_config()
     });
+    let r2r = r2r_episode();
 
     let (status, model) = t.get("/v1/model");
     assert_eq!(status, 200, "{model}");
     assert_eq!(model["embedded_tiny"], true);
-    assert!(model["frame_bytes"].as_u64().unwrap() > 0);
+    let frame_bytes = model["frame_bytes"].as_u64().unwrap() as usize;
+    assert!(frame_bytes > 0);
 
     let (status, created) = t.post(
         "/v1/episodes",
-        &json!({"instruction": "Walk past the sofa and stop at the door."}),
+        &json!({"instruction": r2r.instruction, "source_episode_id": r2r.episode_id}),
     );
     assert_eq!(status, 201, "{created}");
     let created: CreateEpisodeResponse = parse(created);
     let id = created.episode_id.clone();
     assert!(created.ban_after_rollback);
 
-    let mut poses = Vec::new();
-    for i in 0..4u8 {
-        let step: StepResponse = parse(t.step_ok(&id, i, f64::from(i), json!({})));
-        assert_eq!(step.step, u64::from(i));
-        assert_eq!(step.frames, usize::from(i) + 1);
+    // Walk the reference path: one inference step per waypoint, a queued primitive after the first.
+    let path = &r2r.reference_path;
+    let pose = |p: &[f64; 3]| json!({"x": p[0], "y": p[1], "z": p[2], "yaw": 0.0});
+    for (i, p) in path.iter().enumerate() {
+        let body = json!({"image": common::frame_b64(i as u8), "pose": pose(p)});
+        let (status, step) = t.post(&format!("/v1/episodes/{id}/steps"), &body);
+        assert_eq!(status, 200, "{step}");
+        let step: StepResponse = parse(step);
+        assert_eq!(step.step, i as u64);
         let action = step.action.expect("an inference step has an action");
         assert!(!action.raw_text.is_empty());
         assert!(!action.fallback, "constrained decoding always parses");
-        assert!(step.anomaly.is_some());
+        assert!(step.anomaly.is_some() && step.checkpoint.is_some());
         assert!(step.timing_ms.total >= step.timing_ms.llm);
-        poses.push(f64::from(i));
+        if i == 0 {
+            let body = json!({"image": common::frame_b64(200), "pose": pose(p), "infer": false});
+            let queued: StepResponse = parse(t.post(&format!("/v1/episodes/{id}/steps"), &body).1);
+            assert_eq!(
+                (queued.step, queued.frames),
+                (1, 2),
+                "no inference, step counter unchanged"
+            );
+            assert!(queued.action.is_none() && queued.anomaly.is_none());
+        }
     }
-    // A queued primitive: the frame joins the history, no inference, step counter unchanged.
-    let queued: StepResponse = parse(t.step_ok(&id, 9, 4.0, json!({"infer": false})));
-    assert_eq!((queued.step, queued.frames), (4, 5));
-    assert!(queued.action.is_none() && queued.anomaly.is_none());
-
+    let n = path.len();
     let (status, view) = t.get(&format!("/v1/episodes/{id}"));
     assert_eq!(status, 200);
     let view: EpisodeResponse = parse(view);
-    assert_eq!((view.next_step, view.frames, view.trace.len()), (4, 5, 5));
     assert_eq!(
-        view.cache_bytes,
-        5 * model["frame_bytes"].as_u64().unwrap() as usize
+        (view.next_step, view.frames, view.trace.len()),
+        (n as u64, n + 1, n + 1)
     );
+    assert_eq!(view.cache_bytes, (n + 1) * frame_bytes);
 
-    let (status, finished) = t.post(
-        &format!("/v1/episodes/{id}/finish"),
-        &json!({"success": true, "spl": 0.8, "ndtw": 0.7}),
-    );
+    let last = path[n - 1];
+    let finish = json!({"success": true, "spl": 1.0, "ndtw": 0.9, "final_pose": pose(&last)});
+    let (status, finished) = t.post(&format!("/v1/episodes/{id}/finish"), &finish);
     assert_eq!(status, 200, "{finished}");
-    assert_eq!(finished["steps"], 4);
-    assert_eq!(finished["frames_posted"], 5);
+    assert_eq!(
+        (
+            finished["steps"].as_u64(),
+            finished["frames_posted"].as_u64()
+        ),
+        (Some(n as u64), Some(n as u64 + 1))
+    );
     let log_path = PathBuf::from(finished["log_path"].as_str().unwrap());
     assert_eq!(log_path, logs.path().join(format!("{id}.jsonl")));
 
@@ -87,6 +128,7 @@ fn full_episode_and_its_log_read_back_by_the_study() {
     let (status, err) = t.step(&id, 0, 0.0, json!({}));
     assert_eq!((status, code(&err)), (409, "episode_finished"));
 
+    // The study's reader sees every step, its pose and the detector's matrices.
     let opts = ReadOptions {
         heads: None,
         matrices: true,
@@ -97,15 +139,15 @@ fn full_episode_and_its_log_read_back_by_the_study() {
         .collect();
     assert_eq!(episodes.len(), 1);
     let ep = &episodes[0];
-    assert_eq!(ep.episode_id, id);
     assert_eq!(
-        ep.instruction.as_deref(),
-        Some("Walk past the sofa and stop at the door.")
+        (ep.episode_id.as_str(), ep.reference_id()),
+        (id.as_str(), r2r.episode_id.as_str())
     );
-    assert_eq!((ep.success, ep.spl), (Some(true), Some(0.8)));
+    assert_eq!(ep.instruction.as_deref(), Some(r2r.instruction.as_str()));
+    assert_eq!((ep.success, ep.spl), (Some(true), Some(1.0)));
     assert_eq!(
         ep.steps.iter().map(|s| s.step).collect::<Vec<_>>(),
-        vec![0, 1, 2, 3]
+        (0..n).collect::<Vec<_>>()
     );
     let detector_heads: BTreeSet<_> = created
         .detector
@@ -123,16 +165,45 @@ fn full_episode_and_its_log_read_back_by_the_study() {
                 .values()
                 .all(|h| h.matrix.as_ref().is_some_and(|m| m.frames == 8))
         );
-        assert!(matches!(
-            s.action,
-            ActionName::Forward | ActionName::TurnLeft | ActionName::TurnRight | ActionName::Stop
-        ));
         assert!(s.action_prob.is_some_and(|p| p > 0.0 && p <= 1.0));
-        // The study takes the next step's pose as the position after a step's action.
-        if i + 1 < poses.len() {
-            assert_eq!(s.position[0], poses[i + 1]);
-        }
+        // Position after step i's action = the pose of step i + 1 (the final pose after the last).
+        assert_eq!(s.position, path[(i + 1).min(n - 1)]);
     }
+
+    // And `navheads study` itself: labels against the R2R reference path, then H_tmp on SPL = 1.
+    let labels = out.path().join("labels.jsonl");
+    let episodes_file = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../shared/data/R2R_VLNCE_v1-3_preprocessed/val_seen/val_seen.json.gz"
+    );
+    let (logs_arg, labels_arg) = (logs.path().to_str().unwrap(), labels.to_str().unwrap());
+    study(&[
+        "label",
+        "--episodes",
+        episodes_file,
+        "--logs",
+        logs_arg,
+        "--out",
+        labels_arg,
+    ]);
+    let rows: Vec<Value> = std::fs::read_to_string(&labels)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), n);
+    assert!(
+        rows.iter()
+            .all(|r| r["episode_id"] == id.as_str() && r.get("gt_label").is_some())
+    );
+    let htmp = out.path().join("htmp.json");
+    study(&["htmp", "--logs", logs_arg, "--out", htmp.to_str().unwrap()]);
+    let htmp: Value = serde_json::from_str(&std::fs::read_to_string(&htmp).unwrap()).unwrap();
+    assert_eq!(
+        htmp["ranking"].as_array().unwrap().len(),
+        detector_heads.len(),
+        "{htmp}"
+    );
 }
 
 #[test]

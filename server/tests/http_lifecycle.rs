@@ -8,8 +8,9 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::{TestServer, code, test_config};
+use navheads_heads::DetectorConfig;
 use navheads_heads::log::{ReadOptions, read_logs};
-use navheads_server::ServeConfig;
+use navheads_server::{RunningServer, ServeConfig, ServeError};
 use serde_json::json;
 
 #[test]
@@ -173,4 +174,27 @@ fn the_frame_cache_budget_refuses_then_recovers() {
     assert_eq!(status, 204);
     let other = t.create(json!({"instruction": "Look around again."}));
     t.step_ok(&other, 0, 0.0, json!({}));
+}
+
+#[test]
+fn a_model_that_cannot_load_or_a_detector_that_does_not_fit_stops_the_server() {
+    let missing = ServeConfig {
+        model: navheads_server::ModelChoice::Load("/no/such/checkpoint".into()),
+        ..test_config()
+    };
+    let err = RunningServer::start(missing).unwrap().wait().unwrap_err();
+    assert!(matches!(err, ServeError::Model(_)), "{err}");
+
+    let paper_heads = ServeConfig {
+        detector: Some(DetectorConfig::default()),
+        ..test_config()
+    };
+    let err = RunningServer::start(paper_heads)
+        .unwrap()
+        .wait()
+        .unwrap_err();
+    assert!(
+        matches!(&err, ServeError::Detector(m) if m.contains("[21, 12]")),
+        "{err}"
+    );
 }
