@@ -21,6 +21,7 @@ enum Command {
     CostmapReplay(cli::costmap_replay::Args),
     PolicyEval(cli::policy_eval::Args),
     Eval(cli::eval::Args),
+    Train(cli::train::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -28,5 +29,6 @@ fn main() -> anyhow::Result<()> {
         Command::CostmapReplay(args) => cli::costmap_replay::run(&args),
         Command::PolicyEval(args) => cli::policy_eval::run(&args),
         Command::Eval(args) => cli::eval::run(&args),
+        Command::Train(args) => cli::train::run(&args),
     }
 }

@@ -3,6 +3,7 @@
 pub mod costmap_replay;
 pub mod eval;
 pub mod policy_eval;
+pub mod train;
 
 use std::collections::HashMap;
 use std::path::Path;

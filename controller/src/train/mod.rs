@@ -3,5 +3,11 @@
 //! the learning-curve log.
 
 pub mod curriculum;
+pub mod dataset;
 pub mod expert;
+pub mod log;
+pub mod ppo;
 pub mod reward;
+pub mod trainer;
+
+pub use trainer::{TrainConfig, TrainError, TrainState, Trainer};
