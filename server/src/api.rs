@@ -361,7 +361,7 @@ pub struct TimingMs {
     pub total: f64,
 }
 
-/// Tapped frame × instruction attention: A[k][j] = mean attention of instruction token j over
+/// Tapped frame × instruction attention: `A[k][j]` = mean attention of instruction token j over
 /// frame k's 196 tokens, per head.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Attention {

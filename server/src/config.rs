@@ -50,7 +50,7 @@ pub struct ServeConfig {
     /// The model. Default: the embedded tiny model.
     pub model: ModelChoice,
     /// The server's detector, used by episodes that bring none. Default (`None`): the paper's
-    /// K = 3, W = 10, P = 9, τ = 0.95 heads [21,12], [16,1], [14,1]; on a model too small for those
+    /// K = 3, W = 10, P = 9, τ = 0.95 heads `[21,12], [16,1], [14,1]`; on a model too small for those
     /// heads, the same W, P, τ on the last layer's first heads.
     pub detector: Option<DetectorConfig>,
     /// Folder for episode logs (`<episode_id>.jsonl`, sidecars beside). Default: none (no logs).

@@ -209,8 +209,9 @@ impl Episode {
         self.frames.iter().map(CachedFrame::features).collect()
     }
 
-    /// The options of this episode's next inference step: its taps, the decoding asked for, and the
-    /// answer banned after a rollback (if any; it stays pending until a step succeeds).
+    /// The options of this episode's next inference step: its taps, the decoding asked for, and,
+    /// for constrained decoding, the answer banned after a rollback (only constrained decoding can
+    /// enforce a ban, so it stays pending through free-decoding steps and failed ones).
     pub fn step_options(&self, decoding: Decoding) -> StepOptions {
         let taps = match self.record_heads {
             RecordHeads::Selected => self.detector.config().heads.clone(),
@@ -222,7 +223,10 @@ impl Episode {
                 Decoding::Constrained => ModelDecoding::Constrained,
                 Decoding::Free => ModelDecoding::Free,
             },
-            banned_answers: self.pending_ban.iter().cloned().collect(),
+            banned_answers: match decoding {
+                Decoding::Constrained => self.pending_ban.iter().cloned().collect(),
+                Decoding::Free => Vec::new(),
+            },
             ..StepOptions::default()
         }
     }
@@ -249,12 +253,14 @@ impl Episode {
     }
 
     /// Applies one inference step's output: detector update, history, counters, trace, log.
+    /// `ban_enforced`: the step ran with [`Episode::step_options`]' ban, which is now spent.
     /// `timing_ms.detect` is filled in; the handler fills the other timings.
     pub fn apply_step(
         &mut self,
         frame: CachedFrame,
         pose: Pose,
         out: &StepOutput,
+        ban_enforced: bool,
         return_attention: bool,
     ) -> Result<AppliedStep, ApiError> {
         let step = self.next_step;
@@ -278,7 +284,11 @@ impl Episode {
             .map_err(|e| ApiError::internal(format!("detector: {e}")))?;
         let detect_ms = detect_started.elapsed().as_secs_f64() * 1e3;
 
-        let banned_answer = self.pending_ban.take();
+        let banned_answer = if ban_enforced {
+            self.pending_ban.take()
+        } else {
+            None
+        };
         self.frames.push(frame);
         self.frames_posted += 1;
         self.next_step += 1;

@@ -335,6 +335,7 @@ async fn post_step(
 
     let reservation = state.cache.reserve(ready.model.frame_bytes)?;
     let options = episode.step_options(req.decoding);
+    let ban_enforced = !options.banned_answers.is_empty();
     let job = if req.infer {
         Job::Step {
             instruction: episode.instruction(),
@@ -350,7 +351,8 @@ async fn post_step(
 
     let mut response = match &output.step {
         Some(step) => {
-            let applied = episode.apply_step(frame, req.pose, step, req.return_attention)?;
+            let applied =
+                episode.apply_step(frame, req.pose, step, ban_enforced, req.return_attention)?;
             state.metrics.inference_steps.inc();
             if applied.fired {
                 state.metrics.anomalies_fired.inc();

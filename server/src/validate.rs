@@ -135,24 +135,37 @@ pub fn detector_config(
     Ok(cfg)
 }
 
-/// Heads' own validation plus: every head inside the model.
+/// Largest W and P accepted, VLA steps: twice VLN-CE's 500-step episode limit (the paper sweeps
+/// 1..10). A bound keeps a hostile config from sizing the detector's buffer.
+pub const MAX_WINDOW_OR_PATIENCE: usize = 1000;
+
+/// Every head inside the model, W and P bounded, then the heads crate's own validation (run last:
+/// its duplicate check is quadratic in the number of heads, which the first check bounds).
 pub fn check_detector(cfg: &DetectorConfig, layers: usize, heads: usize) -> Result<(), ApiError> {
-    cfg.validate().map_err(|e| match e {
-        HeadsError::Config { field, message } => ApiError::new(
-            ErrorCode::InvalidDetector,
-            format!("`detector.{field}`: {message}"),
-        ),
-        other => ApiError::new(ErrorCode::InvalidDetector, format!("`detector`: {other}")),
-    })?;
+    let invalid = |message: String| ApiError::new(ErrorCode::InvalidDetector, message);
     if let Some((l, h)) = cfg.heads.iter().find(|(l, h)| *l >= layers || *h >= heads) {
-        return Err(ApiError::new(
-            ErrorCode::InvalidDetector,
-            format!(
-                "`detector.heads`: [{l}, {h}] is not a head of this model ({layers} layers x {heads} heads)"
-            ),
-        ));
+        return Err(invalid(format!(
+            "`detector.heads`: [{l}, {h}] is not a head of this model ({layers} layers x {heads} heads)"
+        )));
     }
-    Ok(())
+    if cfg.heads.len() > layers * heads {
+        return Err(invalid(format!(
+            "`detector.heads`: {} heads listed, the model has {}",
+            cfg.heads.len(),
+            layers * heads
+        )));
+    }
+    for (field, value) in [("window", cfg.window), ("patience", cfg.patience)] {
+        if value > MAX_WINDOW_OR_PATIENCE {
+            return Err(invalid(format!(
+                "`detector.{field}`: {value} steps, the limit is {MAX_WINDOW_OR_PATIENCE}"
+            )));
+        }
+    }
+    cfg.validate().map_err(|e| match e {
+        HeadsError::Config { field, message } => invalid(format!("`detector.{field}`: {message}")),
+        other => invalid(format!("`detector`: {other}")),
+    })
 }
 
 /// The wire form of a detector config (direction always filled in).
@@ -313,5 +326,25 @@ pub(crate) mod tests {
         )
         .unwrap_err();
         assert!(err.message.contains("detector.window"), "{}", err.message);
+        let huge = DetectorSpec {
+            window: usize::MAX,
+            ..spec.clone()
+        };
+        assert!(
+            detector_config(&huge, 2, 4)
+                .unwrap_err()
+                .message
+                .contains("limit is 1000")
+        );
+        let many = DetectorSpec {
+            heads: vec![[0, 0]; 9],
+            ..spec.clone()
+        };
+        assert!(
+            detector_config(&many, 2, 4)
+                .unwrap_err()
+                .message
+                .contains("9 heads listed")
+        );
     }
 }

@@ -294,6 +294,20 @@ fn the_checkpoint_answer_is_banned_once_after_rollback() {
     let free: StepResponse = parse(t.step_ok(&id, 1, 0.0, json!({})));
     assert_eq!(free.banned_answer, None);
 
+    // Free decoding cannot enforce a ban: it stays pending for the next constrained step.
+    let id =
+        t.create(json!({"instruction": "Turn around and leave the room.", "detector": detector}));
+    let first: StepResponse = parse(t.step_ok(&id, 1, 0.0, json!({})));
+    t.step_ok(&id, 2, 1.0, json!({}));
+    let (status, _) = t.post_empty(&format!("/v1/episodes/{id}/rollback"));
+    assert_eq!(status, 200);
+    let free: StepResponse = parse(t.step_ok(&id, 1, 0.0, json!({"decoding": "free"})));
+    assert_eq!(free.banned_answer, None);
+    let constrained: StepResponse = parse(t.step_ok(&id, 1, 0.0, json!({})));
+    let answer = first.action.unwrap().raw_text;
+    assert_eq!(constrained.banned_answer.as_deref(), Some(answer.as_str()));
+    assert_ne!(constrained.action.unwrap().raw_text, answer);
+
     // An episode that opts out gets no ban.
     let id = t.create(json!({"instruction": "Turn around and leave the room.", "detector": detector, "ban_after_rollback": false}));
     t.step_ok(&id, 1, 0.0, json!({}));
