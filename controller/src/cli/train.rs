@@ -39,6 +39,9 @@ pub struct Args {
     /// PPO rollout length per environment.
     #[arg(long)]
     rollouts: Option<usize>,
+    /// Horizontal LiDAR step in training (degrees).
+    #[arg(long)]
+    azimuth_step: Option<f64>,
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
@@ -76,6 +79,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     }
     if let Some(v) = args.rollouts {
         cfg.ppo.rollouts = v;
+    }
+    if let Some(v) = args.azimuth_step {
+        cfg.lidar_azimuth_step_deg = v;
     }
     let mut trainer = Trainer::open(
         cfg.clone(),

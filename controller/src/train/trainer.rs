@@ -65,7 +65,8 @@ pub struct TrainConfig {
     pub ppo_initial_level: f64,
     /// PPO settings.
     pub ppo: PpoConfig,
-    /// Horizontal LiDAR step in training (degrees). Default 0.5 (see `tests/lidar.rs`).
+    /// Horizontal LiDAR step in training (degrees). Default 0.2: with the range cut to 4.6 m
+    /// and no ground returns it gives the full scan's costmaps exactly (`tests/lidar.rs`).
     pub lidar_azimuth_step_deg: f64,
     /// The expert.
     pub expert: ExpertConfig,
@@ -88,7 +89,7 @@ impl Default for TrainConfig {
             ppo_initial_log_std: -1.0,
             ppo_initial_level: 0.0,
             ppo: PpoConfig::default(),
-            lidar_azimuth_step_deg: 0.5,
+            lidar_azimuth_step_deg: 0.2,
             expert: ExpertConfig::default(),
         }
     }

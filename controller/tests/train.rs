@@ -1,0 +1,103 @@
+//! A short training run on an easy (empty) map: behaviour cloning from the expert must beat the
+//! untrained policy's return, a resumed run continues with PPO, and the exported f16 actor loads
+//! as the shipped policy does.
+
+use std::sync::Arc;
+
+use candle_core::Device;
+use navheads_controller::Actor;
+use navheads_controller::eval::batch_actions;
+use navheads_controller::sim::{Terrain, TerrainConfig, VecEnv};
+use navheads_controller::train::curriculum::Curriculum;
+use navheads_controller::train::ppo::PpoConfig;
+use navheads_controller::train::{TrainConfig, Trainer};
+
+fn empty_map() -> TerrainConfig {
+    TerrainConfig {
+        cylinders: 0,
+        boxes: 0,
+        ..TerrainConfig::evaluation()
+    }
+}
+
+/// Total reward of `actor`'s mean actions over 4 environments × 90 steps, goals 5 m away.
+fn return_of(actor: &Actor, cfg: &TrainConfig) -> f64 {
+    let terrain = Arc::new(Terrain::generate(empty_map()).unwrap());
+    let mut envs = VecEnv::new(&cfg.env_config(), terrain, 4, 99, Curriculum::at(0.0)).unwrap();
+    let dev = Device::Cpu;
+    let mut total = 0.0;
+    for _ in 0..90 {
+        let actions = batch_actions(actor, &dev, envs.envs().iter()).unwrap();
+        total += envs.step(&actions).iter().map(|r| r.reward).sum::<f64>();
+    }
+    total
+}
+
+#[test]
+fn cloning_beats_the_untrained_policy_and_resumes_into_ppo() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        seed: 7,
+        envs: 4,
+        bc_rounds: 2,
+        bc_steps: 40,
+        bc_epochs: 3,
+        bc_batch: 32,
+        bc_learning_rate: 1e-3,
+        bc_goal_range: (5.0, 5.0),
+        ppo: PpoConfig {
+            rollouts: 4,
+            ..PpoConfig::default()
+        },
+        ..TrainConfig::default()
+    };
+    let untrained = return_of(&Actor::seeded(7, &Device::Cpu).unwrap(), &cfg);
+    let mut trainer = Trainer::open(cfg.clone(), dir.path(), false, empty_map()).unwrap();
+    trainer.run(|_| {}).unwrap();
+    assert_eq!(trainer.state().bc_rounds_done, 2);
+    let cloned = return_of(&trainer.models().actor, &cfg);
+    assert!(
+        cloned > untrained + 1.0,
+        "cloned return {cloned:.2} vs untrained {untrained:.2}"
+    );
+    drop(trainer);
+
+    // A second open without --resume refuses to overwrite; with it, the run goes on into PPO.
+    assert!(Trainer::open(cfg.clone(), dir.path(), false, empty_map()).is_err());
+    let more = TrainConfig {
+        ppo_iterations: 1,
+        ..cfg
+    };
+    let mut resumed = Trainer::open(more, dir.path(), true, empty_map()).unwrap();
+    assert_eq!(resumed.state().bc_rounds_done, 2);
+    resumed.run(|_| {}).unwrap();
+    assert_eq!(resumed.state().ppo_iterations_done, 1);
+    let csv = std::fs::read_to_string(dir.path().join("log.csv")).unwrap();
+    assert_eq!(
+        csv.lines().count(),
+        1 + 3,
+        "header + 2 BC rounds + 1 PPO update"
+    );
+    assert!(csv.lines().last().unwrap().contains(",ppo,"));
+    assert!(dir.path().join("curve.png").metadata().unwrap().len() > 1000);
+
+    // The exported actor (f16) loads like the shipped policy and agrees with the trained one.
+    let shipped = Actor::load(&dir.path().join("actor.safetensors"), "", &Device::Cpu).unwrap();
+    let terrain = Arc::new(Terrain::generate(empty_map()).unwrap());
+    let envs = VecEnv::new(
+        &TrainConfig::default().env_config(),
+        terrain,
+        2,
+        3,
+        Curriculum::at(0.0),
+    )
+    .unwrap();
+    let a = batch_actions(&shipped, &Device::Cpu, envs.envs().iter()).unwrap();
+    let b = batch_actions(&resumed.models().actor, &Device::Cpu, envs.envs().iter()).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert!(
+            (x[0] - y[0]).abs() < 0.02 && (x[1] - y[1]).abs() < 0.02,
+            "{x:?} vs {y:?}"
+        );
+    }
+}
