@@ -5,11 +5,13 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::Json;
+use axum::body::Body;
 use axum::extract::{MatchedPath, Request, State};
-use axum::http::{StatusCode, header};
+use axum::http::{HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::Router;
+use http_body_util::{BodyExt, LengthLimitError, Limited};
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 use utoipa_axum::router::OpenApiRouter;
@@ -90,6 +92,10 @@ pub fn router(state: Arc<AppState>) -> (Router, utoipa::openapi::OpenApi) {
         ))
         .layer(middleware::from_fn_with_state(
             Arc::clone(&state),
+            read_whole_body,
+        ))
+        .layer(middleware::from_fn_with_state(
+            Arc::clone(&state),
             track_request,
         ))
         .with_state(state);
@@ -108,6 +114,41 @@ async fn method_not_allowed(req: Request) -> ApiError {
         ErrorCode::MethodNotAllowed,
         format!("{} is not allowed on {}", req.method(), req.uri().path()),
     )
+}
+
+/// Reads every request body to its end (under the body limit) before any handler or check runs.
+/// A request refused early (401, 404, 409) with its body unread would otherwise make hyper drop
+/// the keep-alive connection without saying so, and the client's next request on it fails with
+/// EOF. A body over the limit is refused with 413 and `Connection: close`, as it is left unread.
+async fn read_whole_body(State(state): St, req: Request, next: Next) -> Response {
+    let (parts, body) = req.into_parts();
+    match Limited::new(body, state.config.body_limit).collect().await {
+        Ok(collected) => {
+            next.run(Request::from_parts(parts, Body::from(collected.to_bytes())))
+                .await
+        }
+        Err(e) => {
+            let error = if e.downcast_ref::<LengthLimitError>().is_some() {
+                ApiError::new(
+                    ErrorCode::PayloadTooLarge,
+                    format!(
+                        "request body is over the server's body limit of {} bytes (`--body-limit-mib`)",
+                        state.config.body_limit
+                    ),
+                )
+            } else {
+                ApiError::new(
+                    ErrorCode::MalformedJson,
+                    format!("cannot read the request body: {e}"),
+                )
+            };
+            let mut response = error.into_response();
+            response
+                .headers_mut()
+                .insert(header::CONNECTION, HeaderValue::from_static("close"));
+            response
+        }
+    }
 }
 
 async fn require_api_key(State(state): St, req: Request, next: Next) -> Response {

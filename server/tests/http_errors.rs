@@ -338,3 +338,19 @@ fn episode_limit_frees_finished_episodes_first() {
         "episode_not_found",
     );
 }
+
+#[test]
+fn early_refusals_keep_the_connection_usable() {
+    // 401 and 404 are decided before a handler would read the body; the server still reads it, so
+    // the client's pooled keep-alive connection stays in sync (a transport error would panic).
+    let t = guarded_server();
+    let body = json!({"image": frame_b64(0), "pose": pose()});
+    for i in 0..150 {
+        let (status, v) = if i % 2 == 0 {
+            answer(t.raw("POST", "/v1/episodes/ep-nope/steps").send_json(&body))
+        } else {
+            t.post("/v1/episodes/ep-nope/steps", &body)
+        };
+        assert_eq!(status, if i % 2 == 0 { 401 } else { 404 }, "{v}");
+    }
+}
