@@ -435,7 +435,6 @@ async fn post_step(
     (status = 409, body = ErrorBody, description = "`episode_busy`, `episode_finished`, `no_checkpoint`, `rollback_not_supported`"),
 ))]
 async fn rollback(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<Json<RollbackResponse>> {
-    state.accepting()?;
     let mut episode = state.episodes.lock(&id)?;
     let (response, log_error) = episode.rollback()?;
     state.metrics.rollbacks.inc();
