@@ -65,8 +65,8 @@ fn wrap(a: f64) -> f64 {
 /// A planner by its CLI name: `apf`, `dwa`, `mppi` or `teb` (`seed` feeds MPPI's sampler).
 pub fn by_name(name: &str, seed: u64) -> Option<Box<dyn Planner>> {
     Some(match name {
-        "apf" => Box::new(Apf::default()),
-        "dwa" => Box::new(Dwa::default()),
+        "apf" => Box::new(Apf),
+        "dwa" => Box::new(Dwa),
         "mppi" => Box::new(Mppi::new(seed)),
         "teb" => Box::new(Teb::default()),
         _ => return None,

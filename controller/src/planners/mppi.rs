@@ -96,9 +96,9 @@ impl Planner for Mppi {
         }
         let mut optimum = vec![[0.0f64; 2]; T];
         for (k, w) in weights.iter().enumerate() {
-            for t in 0..T {
-                optimum[t][0] += w * self.samples[k * T + t][0];
-                optimum[t][1] += w * self.samples[k * T + t][1];
+            for (o, s) in optimum.iter_mut().zip(&self.samples[k * T..(k + 1) * T]) {
+                o[0] += w * s[0];
+                o[1] += w * s[1];
             }
         }
         let first = optimum[0];

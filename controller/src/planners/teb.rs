@@ -45,7 +45,7 @@ impl Teb {
             .collect();
         let occ = |p: Vector2<f64>| occupancy(costmap, p.x, p.y).unwrap_or(1.0);
         let smooth_sign = if self.paper_sign { 1.0 } else { -1.0 };
-        let mut grad = vec![Vector2::zeros(); POSES];
+        let mut grad = [Vector2::zeros(); POSES];
         for _ in 0..ITERATIONS {
             grad.iter_mut().for_each(|g| *g = Vector2::zeros());
             for i in 1..POSES - 1 {

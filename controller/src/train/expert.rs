@@ -269,7 +269,10 @@ impl Expert {
         let d = target - p;
         let err = wrap_angle(d.y.atan2(d.x) - pose.rotation.angle());
         let a1 = (1.5 * err).clamp(-1.0, 1.0);
-        let a0 = (1.0 - err.abs() / 0.8).clamp(0.0, 1.0);
+        // Turning on the spot toward a goal behind takes up to π s, close to the 3 s stall
+        // limit: creep forward while turning wherever there is room.
+        let creep = if map.at(p) > 1.0 { 0.3 } else { 0.0 };
+        let a0 = (1.0 - err.abs() / 0.8).clamp(creep, 1.0);
         [a0 as f32, a1 as f32]
     }
 

@@ -86,15 +86,11 @@ pub fn gae(
     let t_len = rewards.len() / n.max(1);
     let mut adv = vec![0.0f32; rewards.len()];
     let (gamma, lambda) = (gamma as f32, lambda as f32);
-    for e in 0..n {
+    for (e, &last) in last_values.iter().enumerate() {
         let mut next_adv = 0.0f32;
         for t in (0..t_len).rev() {
             let i = t * n + e;
-            let next_value = if t + 1 < t_len {
-                values[i + n]
-            } else {
-                last_values[e]
-            };
+            let next_value = if t + 1 < t_len { values[i + n] } else { last };
             let not_done = if dones[i] { 0.0 } else { 1.0 };
             next_adv = rewards[i] - values[i] + gamma * not_done * (next_value + lambda * next_adv);
             adv[i] = next_adv;
