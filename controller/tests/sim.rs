@@ -286,3 +286,54 @@ fn camera_frames_show_obstacles_floor_and_sky() {
         centre
     );
 }
+
+#[test]
+fn parallel_environments_are_deterministic() {
+    use navheads_controller::sim::VecEnv;
+    use navheads_controller::train::curriculum::Curriculum;
+    let t = Arc::new(Terrain::generate(TerrainConfig::training()).unwrap());
+    let run = || {
+        let mut envs =
+            VecEnv::new(&EnvConfig::default(), t.clone(), 6, 42, Curriculum::at(0.5)).unwrap();
+        let mut log = Vec::new();
+        for k in 0..80 {
+            let actions: Vec<[f32; 2]> = (0..6)
+                .map(|e| [0.8, ((k + e) % 7) as f32 / 3.5 - 1.0])
+                .collect();
+            log.extend(envs.step(&actions).iter().map(|r| r.reward));
+        }
+        let poses: Vec<_> = envs.envs().iter().map(|e| (e.pose(), e.goal())).collect();
+        (log, poses)
+    };
+    assert_eq!(run(), run());
+}
+
+#[test]
+fn sim_robot_behind_the_robot_trait() {
+    use navheads_controller::kinematics::Twist;
+    use navheads_controller::robot::Robot;
+    use navheads_controller::sim::SimRobot;
+    let t = scene(vec![square_at(33.0, 30.0, 1.0)]);
+    let lidar = Lidar::new(LidarConfig::default()).unwrap();
+    let cam = Camera::new(CameraConfig {
+        width: 64,
+        height: 48,
+        ..CameraConfig::default()
+    })
+    .unwrap();
+    let mut robot = SimRobot::new(t, lidar, cam, pose2(30.0, 30.0, 0.0));
+    robot.apply(Twist::new(0.5, 0.0), 1.0).unwrap();
+    let odom = robot.odometry().unwrap();
+    assert!((odom.translation.x - 30.5).abs() < 1e-9);
+    let mut pts = Vec::new();
+    robot.lidar(&mut pts).unwrap();
+    assert!(
+        pts.iter().any(|p| (p.x - 2.0).abs() < 1e-3 && p.z > 0.1),
+        "the box face 2 m ahead"
+    );
+    let frame = robot.camera().unwrap();
+    assert_eq!(frame.rgb.len(), 64 * 48 * 3);
+    assert!(!robot.collided());
+    robot.apply(Twist::new(0.5, 0.0), 4.0).unwrap();
+    assert!(robot.collided());
+}
