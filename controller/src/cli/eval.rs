@@ -43,6 +43,9 @@ pub struct Args {
     /// Print the reports as JSON instead of the table.
     #[arg(long)]
     json: bool,
+    /// Also write the reports as JSON to this file.
+    #[arg(long)]
+    json_out: Option<PathBuf>,
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
@@ -114,8 +117,12 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         bar.finish_and_clear();
         reports.push(Report::new(name, &distances, &results));
     }
+    let json = serde_json::to_string_pretty(&reports)?;
+    if let Some(path) = &args.json_out {
+        std::fs::write(path, &json).with_context(|| format!("writing {}", path.display()))?;
+    }
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&reports)?);
+        println!("{json}");
     } else {
         print!("{}", table(&reports));
     }

@@ -649,6 +649,7 @@ impl Trainer {
         let mut states = Vec::with_capacity(t_len * n * 2);
         let mut actions = Vec::with_capacity(t_len * n * 2);
         let (mut rewards, mut dones, mut values) = (Vec::new(), Vec::new(), Vec::new());
+        let mut old_logp: Vec<f32> = Vec::with_capacity(t_len * n);
         for _ in 0..t_len {
             envs.observe(&mut obs);
             let mean = self.mean_actions(&obs)?;
@@ -660,6 +661,11 @@ impl Trainer {
             visual.extend_from_slice(&obs.visual);
             states.extend_from_slice(&obs.state);
             sampled.iter().for_each(|a| actions.extend_from_slice(a));
+            old_logp.extend(
+                mean.iter()
+                    .zip(&sampled)
+                    .map(|(m, a)| gaussian_log_prob(a, m, &log_std)),
+            );
             let results = envs.step(&sampled);
             for (k, r) in results.iter().enumerate() {
                 rewards.push(r.reward as f32);
@@ -682,32 +688,8 @@ impl Trainer {
         self.state.value_scaler.update(&returns);
         let scaler = self.state.value_scaler.clone();
         let returns_n: Vec<f32> = returns.iter().map(|&r| scaler.normalize(r)).collect();
-        // Old log-probabilities under the rollout policy, recomputed from the stored means.
         let dev = self.models.device.clone();
         let total = t_len * n;
-        let ls = self.models.log_std.as_tensor().detach();
-        let old_logp: Vec<f32> = {
-            let mut out = Vec::with_capacity(total);
-            for start in (0..total).step_by(256) {
-                let idx: Vec<usize> = (start..(start + 256).min(total)).collect();
-                let (v, s, a) = gather(&visual, &states, &actions, &idx, &dev)?;
-                let mean = self
-                    .models
-                    .actor
-                    .forward(&v, &s)
-                    .map_err(|e| TrainError::Candle {
-                        context: "old log-prob",
-                        source: candle_core::Error::Msg(e.to_string()),
-                    })?
-                    .detach();
-                out.extend(
-                    ppo::log_prob(&a, &mean, &ls)
-                        .and_then(|t| t.to_vec1::<f32>())
-                        .map_err(cx("old log-prob"))?,
-                );
-            }
-            out
-        };
         let mb = total.div_ceil(cfg.mini_batches);
         let (mut lp, mut lv, mut le, mut kl_last) = (0.0, 0.0, 0.0, 0.0);
         for _ in 0..cfg.learning_epochs {
@@ -831,9 +813,40 @@ fn gather(
     ))
 }
 
+/// log π(a) of the rollout policy, the same formula as [`ppo::log_prob`] on plain numbers.
+fn gaussian_log_prob(a: &[f32; 2], mean: &[f32; 2], log_std: &[f32]) -> f32 {
+    let half_log_tau = 0.5 * (2.0 * std::f32::consts::PI).ln();
+    (0..2)
+        .map(|i| {
+            let ls = log_std[i].clamp(-20.0, 2.0);
+            -(a[i] - mean[i]).powi(2) / (2.0 * (2.0 * ls).exp()) - ls - half_log_tau
+        })
+        .sum()
+}
+
 /// A standard normal sample (Box–Muller).
 fn normal(rng: &mut impl Rng) -> f64 {
     let u1: f64 = 1.0 - rng.random::<f64>();
     let u2: f64 = rng.random::<f64>();
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rollout_log_prob_equals_the_tensor_one() {
+        let dev = Device::Cpu;
+        let (a, m, ls) = ([0.3f32, -0.7], [0.1f32, 0.2], [-1.0f32, 0.5]);
+        let t = ppo::log_prob(
+            &Tensor::new(&[a], &dev).unwrap(),
+            &Tensor::new(&[m], &dev).unwrap(),
+            &Tensor::new(&ls, &dev).unwrap(),
+        )
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()[0];
+        assert!((gaussian_log_prob(&a, &m, &ls) - t).abs() < 1e-5);
+    }
 }
