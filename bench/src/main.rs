@@ -35,20 +35,6 @@ enum Command {
     Sweep(sweep::SweepArgs),
 }
 
-/// `L:H,L:H` → (layer, head) pairs.
-fn parse_heads(text: &str) -> Result<Vec<(usize, usize)>> {
-    text.split(',')
-        .filter(|s| !s.trim().is_empty())
-        .map(|pair| {
-            let (l, h) = pair
-                .trim()
-                .split_once(':')
-                .ok_or_else(|| anyhow::anyhow!("`{pair}` is not LAYER:HEAD"))?;
-            Ok((l.trim().parse()?, h.trim().parse()?))
-        })
-        .collect()
-}
-
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Overhead(args) => overhead::run(args),

@@ -90,7 +90,7 @@ pub fn run(args: OverheadArgs) -> Result<()> {
     }
     let model = load(&args)?;
     let heads = match &args.heads {
-        Some(text) => crate::parse_heads(text)?,
+        Some(text) => navheads_heads::config::parse_head_list(text)?,
         None => default_heads(&model),
     };
     let detector_cfg = DetectorConfig {

@@ -34,6 +34,23 @@ pub fn parse_head_key(key: &str) -> Result<HeadId, HeadsError> {
     ))
 }
 
+/// Parses the command-line list form `"21:12,16:1,14:1"` (LAYER:HEAD pairs, 0-based); empty
+/// entries are skipped, so `""` is the empty list.
+pub fn parse_head_list(text: &str) -> Result<Vec<HeadId>, HeadsError> {
+    text.split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|pair| {
+            let bad = || HeadsError::Data(format!("head {pair:?} is not LAYER:HEAD (e.g. 21:12)"));
+            let (l, h) = pair.split_once(':').ok_or_else(bad)?;
+            Ok((
+                l.trim().parse().map_err(|_| bad())?,
+                h.trim().parse().map_err(|_| bad())?,
+            ))
+        })
+        .collect()
+}
+
 /// Serde adapter that writes a [`HeadId`] as `"l,h"` (the form of `heads.json` and `htmp.json`).
 pub mod head_str {
     use super::{HeadId, head_key, parse_head_key};
@@ -103,7 +120,7 @@ pub struct DetectorConfig {
     pub window: usize,
     /// P: consecutive suspicious steps before the alarm, in VLA steps. Default 9.
     pub patience: usize,
-    /// τ: threshold on R_t (dimensionless ratio). Default 0.95.
+    /// τ: threshold on R_t (dimensionless ratio, ≥ 0). Default 0.95.
     pub threshold: f64,
     /// Which side of τ is suspicious. Default `above`: the paper's code derives the direction from
     /// data per (K, W) (§C.5) but never stores it; Eq. 5's text ("a high R_t indicates a sudden
@@ -148,10 +165,11 @@ impl DetectorConfig {
         if self.patience == 0 {
             return Err(HeadsError::config("patience", "must be at least 1 step"));
         }
-        if !self.threshold.is_finite() || self.threshold <= 0.0 {
+        // τ = 0 is allowed: with `above` every scored step is suspicious, the way to force an alarm.
+        if !self.threshold.is_finite() || self.threshold < 0.0 {
             return Err(HeadsError::config(
                 "threshold",
-                format!("must be a finite ratio > 0, got {}", self.threshold),
+                format!("must be a finite ratio ≥ 0, got {}", self.threshold),
             ));
         }
         Ok(())
@@ -343,5 +361,26 @@ mod tests {
         assert_eq!(head_key((21, 12)), "21,12");
         assert_eq!(parse_head_key(" 3, 4").unwrap(), (3, 4));
         assert!(parse_head_key("3;4").is_err());
+    }
+
+    #[test]
+    fn head_lists_parse_and_bad_pairs_are_named() {
+        assert_eq!(
+            parse_head_list("21:12,16:1, 14:1").unwrap(),
+            vec![(21, 12), (16, 1), (14, 1)]
+        );
+        assert!(parse_head_list("").unwrap().is_empty());
+        assert!(
+            parse_head_list("21-12")
+                .unwrap_err()
+                .to_string()
+                .contains("21-12")
+        );
+        assert!(
+            parse_head_list("a:1")
+                .unwrap_err()
+                .to_string()
+                .contains("a:1")
+        );
     }
 }

@@ -2,14 +2,17 @@
 
 use clap::{Parser, Subcommand};
 
-mod heads_arg;
 mod make_tiny;
 mod probe;
 mod serve_cmd;
 mod study;
 
 #[derive(Parser)]
-#[command(name = "navheads", version, about = "VLA navigation with attention-based anomaly detection")]
+#[command(
+    name = "navheads",
+    version,
+    about = "VLA navigation with attention-based anomaly detection"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

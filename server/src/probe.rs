@@ -5,8 +5,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
+use navheads_heads::config::parse_head_list;
 use navheads_model::{Decoding, ImageLimits, LoadOptions, Navila, StepOptions, decode_image};
-use crate::heads_arg::parse_heads;
 use serde_json::json;
 
 #[derive(Args)]
@@ -23,7 +23,7 @@ pub struct ProbeArgs {
     #[arg(long, num_args = 1.., required = true)]
     images: Vec<PathBuf>,
     /// Heads to tap, as LAYER:HEAD pairs (0-based), e.g. 21:12,16:1,14:1.
-    #[arg(long, value_parser = parse_heads, default_value = "")]
+    #[arg(long, value_parser = parse_head_list, default_value = "")]
     heads: std::vec::Vec<(usize, usize)>,
     /// Token budget for free decoding.
     #[arg(long, default_value_t = 32)]
@@ -48,7 +48,9 @@ pub fn run(args: ProbeArgs) -> Result<()> {
         Some(source) => Navila::load(source, &LoadOptions::default())
             .with_context(|| format!("loading {source}"))?,
         None => {
-            eprintln!("warning: no --model given: using the embedded tiny model, whose actions are meaningless");
+            eprintln!(
+                "warning: no --model given: using the embedded tiny model, whose actions are meaningless"
+            );
             Navila::embedded_tiny()?
         }
     };
@@ -58,7 +60,8 @@ pub fn run(args: ProbeArgs) -> Result<()> {
         .images
         .iter()
         .map(|path| {
-            let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+            let bytes =
+                std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
             let rgb = decode_image(&bytes, &ImageLimits::default())
                 .with_context(|| format!("decoding {}", path.display()))?;
             Ok(model.encode_frame(&rgb)?)
@@ -77,7 +80,12 @@ pub fn run(args: ProbeArgs) -> Result<()> {
     let out = model.step(&args.instruction, &frames, &opts)?;
     let a = &out.attention;
     let values: Vec<Vec<Vec<f32>>> = (0..a.heads.len())
-        .map(|h| a.head(h).chunks(a.tokens.max(1)).map(<[f32]>::to_vec).collect())
+        .map(|h| {
+            a.head(h)
+                .chunks(a.tokens.max(1))
+                .map(<[f32]>::to_vec)
+                .collect()
+        })
         .collect();
     let action = match &out.action {
         Ok(action) => serde_json::to_value(action)?,
@@ -122,7 +130,9 @@ pub fn run(args: ProbeArgs) -> Result<()> {
             out.timing.decode_ms
         );
         for (h, &(layer, head)) in a.heads.iter().enumerate() {
-            let current: f32 = values[h].last().map_or(0.0, |row| row.iter().copied().fold(0.0, f32::max));
+            let current: f32 = values[h]
+                .last()
+                .map_or(0.0, |row| row.iter().copied().fold(0.0, f32::max));
             println!("tap {layer}:{head}: current-frame peak attention {current:.4}");
         }
     }

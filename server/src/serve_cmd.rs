@@ -11,7 +11,7 @@ use navheads_heads::{DetectorConfig, Direction};
 use navheads_model::ImageLimits;
 use navheads_server::{ModelChoice, ServeConfig};
 
-use crate::heads_arg::parse_heads;
+use navheads_heads::config::parse_head_list;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum DirectionArg {
@@ -96,7 +96,7 @@ impl ServeArgs {
         }
         let paper = DetectorConfig::default();
         let heads = match &self.heads {
-            Some(text) => parse_heads(text).map_err(|e| anyhow::anyhow!("--heads: {e}"))?,
+            Some(text) => parse_head_list(text).map_err(|e| anyhow::anyhow!("--heads: {e}"))?,
             None => paper.heads.clone(),
         };
         let cfg = DetectorConfig {
