@@ -281,6 +281,43 @@ impl Actor {
         Self::new(VarBuilder::from_tensors(tensors, DType::F32, device)).map_err(ctx("seeded"))
     }
 
+    /// A hand-set actor in the trained network's shape: a = tanh(`gain` · s) on the encoded goal
+    /// s (a₀ from its x, a₁ from its y), the costmap ignored. It drives straight at the goal,
+    /// reversing when the goal is behind, and avoids nothing; end-to-end tests and the demo use it
+    /// where trained weights are not shipped, so the real pilot path runs with known behaviour.
+    pub fn pursuit(gain: f32, device: &Device) -> Result<Self, PolicyError> {
+        let mut tensors = HashMap::new();
+        for (name, shape) in parameter_shapes(ACTION_DIM) {
+            let len: usize = shape.iter().product();
+            let cols = shape.get(1).copied().unwrap_or(1);
+            let mut values = vec![0f32; len];
+            let mut set = |row: usize, col: usize, v: f32| values[row * cols + col] = v;
+            // ReLU layers carry ±x and ±y in units 0..4; the last layer recombines them.
+            match name.as_str() {
+                "net_state.0.weight" => {
+                    for (unit, (axis, sign)) in [(0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)]
+                        .into_iter()
+                        .enumerate()
+                    {
+                        set(unit, axis, sign);
+                    }
+                }
+                "net_state.2.weight" | "net_fusion.2.weight" => (0..4).for_each(|u| set(u, u, 1.0)),
+                "net_fusion.0.weight" => (0..4).for_each(|u| set(u, CNN_FEATURES + u, 1.0)),
+                "net_fusion.4.weight" => {
+                    for (row, unit, sign) in [(0, 0, 1.0), (0, 1, -1.0), (1, 2, 1.0), (1, 3, -1.0)]
+                    {
+                        set(row, unit, sign * gain);
+                    }
+                }
+                _ => {}
+            }
+            let t = Tensor::from_vec(values, shape.as_slice(), device).map_err(ctx("pursuit"))?;
+            tensors.insert(name, t);
+        }
+        Self::new(VarBuilder::from_tensors(tensors, DType::F32, device)).map_err(ctx("pursuit"))
+    }
+
     /// Mean actions `[B, 2]` in [−1, 1] for costmaps `[B, 1, 128, 128]` (policy orientation) and
     /// encoded goals `[B, 2]`.
     pub fn forward(&self, costmap: &Tensor, goal: &Tensor) -> Result<Tensor, PolicyError> {

@@ -1,0 +1,16 @@
+//! navheads-tests: end-to-end tests of the whole loop — the server with a real tiny model, the
+//! controller's navigator and the simulator's robot — over real HTTP on loopback.
+//!
+//! The helpers the tests share:
+//! - [`server`]: a server on a free loopback port, waited on until ready; the tiny model that
+//!   answers `stop`; episodes created with a detector.
+//! - [`world`]: the evaluation terrain and a start pose with a clear way ahead; the simulated robot.
+//! - [`drive`]: a navigator on the pursuit actor and a control loop on simulated time that records
+//!   every tick.
+
+pub mod drive;
+pub mod server;
+pub mod world;
+
+pub use drive::{Drive, Sample};
+pub use server::HarnessError;
