@@ -159,6 +159,11 @@ impl PlannerClient {
         self.call("POST", &path, Some(to_json(req)))
     }
 
+    /// `GET /v1/model`: the model and the server's default detector.
+    pub fn model(&self) -> Result<api::ModelResponse, ClientError> {
+        self.call("GET", routes::MODEL, None)
+    }
+
     /// `GET /v1/episodes/{id}`: state and per-step trace.
     pub fn episode(&self, episode: &str) -> Result<api::EpisodeResponse, ClientError> {
         self.call("GET", &routes::episode_path(routes::EPISODE, episode), None)

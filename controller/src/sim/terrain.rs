@@ -243,6 +243,34 @@ impl Terrain {
         best
     }
 
+    /// The heading (rad, one of `headings` evenly spaced) whose straight corridor of half-width
+    /// `half_width` from `from` stays clear the longest, probed every 0.1 m up to `max_m`: where a
+    /// demo or test can start a robot driving straight ahead.
+    pub fn clearest_heading(
+        &self,
+        from: Vector2<f64>,
+        half_width: f64,
+        max_m: f64,
+        headings: usize,
+    ) -> f64 {
+        const PROBE_M: f64 = 0.1;
+        let clear_length = |yaw: f64| {
+            let dir = Vector2::new(yaw.cos(), yaw.sin());
+            (0..=(max_m / PROBE_M) as usize)
+                .map(|k| k as f64 * PROBE_M)
+                .take_while(|&s| self.clearance(from + dir * s, half_width) >= half_width)
+                .last()
+                .unwrap_or(-1.0)
+        };
+        (0..headings.max(1))
+            .map(|k| k as f64 * TAU / headings.max(1) as f64)
+            .map(|yaw| (yaw, clear_length(yaw)))
+            .fold((0.0, f64::NEG_INFINITY), |best, c| {
+                if c.1 > best.1 { c } else { best }
+            })
+            .0
+    }
+
     /// The first obstacle the 2-D ray `origin + t·dir` (unit `dir`) enters with
     /// `0 ≤ t ≤ max_t`: `(t, obstacle index)`.
     pub fn cast(
