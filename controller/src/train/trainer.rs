@@ -771,12 +771,11 @@ impl Trainer {
         self.finish_iteration(row)
     }
 
-    /// Logs the row, saves checkpoint, state, the shipped actor and the curve.
+    /// Saves checkpoint, shipped actor and state, then logs the row and redraws the curve (a
+    /// row in the log means its files are complete).
     fn finish_iteration(&mut self, mut row: LogRow) -> Result<LogRow, TrainError> {
         self.state.wall_s = self.wall_before + self.started.elapsed().as_secs_f64();
         row.wall_s = self.state.wall_s;
-        let csv = self.dir.join("log.csv");
-        log::append(&csv, &row).map_err(|e| file_err(&csv)(e.to_string()))?;
         self.models.save(&self.dir.join("checkpoint.safetensors"))?;
         self.models
             .export_actor(&self.dir.join("actor.safetensors"))?;
@@ -784,6 +783,8 @@ impl Trainer {
         let text = serde_json::to_string_pretty(&self.state)
             .map_err(|e| file_err(&state_path)(e.to_string()))?;
         std::fs::write(&state_path, text).map_err(|e| file_err(&state_path)(e.to_string()))?;
+        let csv = self.dir.join("log.csv");
+        log::append(&csv, &row).map_err(|e| file_err(&csv)(e.to_string()))?;
         let rows = log::read(&csv).map_err(|e| file_err(&csv)(e.to_string()))?;
         let png = self.dir.join("curve.png");
         log::plot(&rows, &png).map_err(|e| file_err(&png)(e.to_string()))?;
