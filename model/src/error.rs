@@ -48,6 +48,13 @@ pub enum ModelError {
     Tokenizer { path: PathBuf, message: String },
     #[error("image: {0}")]
     Image(String),
+    #[error("image is {width}x{height}, the limit is {max_width}x{max_height}")]
+    ImageTooLarge {
+        width: u32,
+        height: u32,
+        max_width: u32,
+        max_height: u32,
+    },
     #[error("invalid request: {0}")]
     InvalidRequest(String),
     #[error("tensor computation: {0}")]

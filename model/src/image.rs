@@ -50,11 +50,18 @@ pub fn decode_image(bytes: &[u8], limits: &ImageLimits) -> Result<RgbImage> {
     let (width, height) = reader()?
         .into_dimensions()
         .map_err(|e| ModelError::Image(format!("cannot read image header: {e}")))?;
-    if width == 0 || height == 0 || width > limits.max_width || height > limits.max_height {
+    if width == 0 || height == 0 {
         return Err(ModelError::Image(format!(
-            "image is {width}x{height}, the limit is {}x{}",
-            limits.max_width, limits.max_height
+            "the header declares an empty {width}x{height} image"
         )));
+    }
+    if width > limits.max_width || height > limits.max_height {
+        return Err(ModelError::ImageTooLarge {
+            width,
+            height,
+            max_width: limits.max_width,
+            max_height: limits.max_height,
+        });
     }
     let mut decoder = reader()?;
     let mut image_limits = image::Limits::default();
@@ -235,8 +242,18 @@ mod tests {
             max_width: 63,
             max_height: 4096,
         };
-        let err = decode_image(&bytes, &limits).unwrap_err().to_string();
-        assert!(err.contains("64x32"), "{err}");
+        let err = decode_image(&bytes, &limits).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ModelError::ImageTooLarge {
+                    width: 64,
+                    height: 32,
+                    ..
+                }
+            ),
+            "{err}"
+        );
         assert_eq!(
             decode_image(&bytes, &ImageLimits::default())
                 .unwrap()

@@ -11,7 +11,7 @@ use axum::http::{HeaderValue, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::Router;
-use http_body_util::{BodyExt, LengthLimitError, Limited};
+use http_body_util::BodyExt;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 use utoipa_axum::router::OpenApiRouter;
@@ -119,37 +119,53 @@ async fn method_not_allowed(req: Request) -> ApiError {
 /// Reads every request body to its end (under the body limit) before any handler or check runs.
 /// A request refused early (401, 404, 409) with its body unread would otherwise make hyper drop
 /// the keep-alive connection without saying so, and the client's next request on it fails with
-/// EOF. A body over the limit is refused with 413 and `Connection: close`, as it is left unread.
+/// EOF. A body over the limit is still drained up to [`OVERSIZE_DRAIN_FACTOR`] × the limit, so a
+/// client that is still writing reads the 413 instead of a broken pipe; past that it is cut off.
 async fn read_whole_body(State(state): St, req: Request, next: Next) -> Response {
-    let (parts, body) = req.into_parts();
-    match Limited::new(body, state.config.body_limit).collect().await {
-        Ok(collected) => {
-            next.run(Request::from_parts(parts, Body::from(collected.to_bytes())))
-                .await
-        }
-        Err(e) => {
-            let error = if e.downcast_ref::<LengthLimitError>().is_some() {
-                ApiError::new(
-                    ErrorCode::PayloadTooLarge,
-                    format!(
-                        "request body is over the server's body limit of {} bytes (`--body-limit-mib`)",
-                        state.config.body_limit
-                    ),
-                )
-            } else {
-                ApiError::new(
+    let (parts, mut body) = req.into_parts();
+    let limit = state.config.body_limit;
+    let mut kept: Vec<u8> = Vec::new();
+    let mut seen = 0usize;
+    let refuse = |error: ApiError| {
+        let mut response = error.into_response();
+        response
+            .headers_mut()
+            .insert(header::CONNECTION, HeaderValue::from_static("close"));
+        response
+    };
+    while let Some(frame) = body.frame().await {
+        let frame = match frame {
+            Ok(frame) => frame,
+            Err(e) => {
+                return refuse(ApiError::new(
                     ErrorCode::MalformedJson,
                     format!("cannot read the request body: {e}"),
-                )
-            };
-            let mut response = error.into_response();
-            response
-                .headers_mut()
-                .insert(header::CONNECTION, HeaderValue::from_static("close"));
-            response
+                ));
+            }
+        };
+        let Ok(data) = frame.into_data() else {
+            continue;
+        };
+        seen = seen.saturating_add(data.len());
+        if seen <= limit {
+            kept.extend_from_slice(&data);
+        } else if seen > limit.saturating_mul(OVERSIZE_DRAIN_FACTOR) {
+            break;
         }
     }
+    if seen > limit {
+        return refuse(ApiError::new(
+            ErrorCode::PayloadTooLarge,
+            format!(
+                "request body is over the server's body limit of {limit} bytes (`--body-limit-mib`)"
+            ),
+        ));
+    }
+    next.run(Request::from_parts(parts, Body::from(kept))).await
 }
+
+/// How far past the body limit an oversized body is still read (and discarded) before the 413.
+const OVERSIZE_DRAIN_FACTOR: usize = 4;
 
 async fn require_api_key(State(state): St, req: Request, next: Next) -> Response {
     if let Some(key) = &state.api_key {

@@ -1,12 +1,10 @@
 //! Request validation, before anything reaches the inference worker (TGI's `validation.rs` layer):
 //! images (base64, header, size, decode), poses, instructions and detector configs.
 
-use std::io::Cursor;
-
 use base64::Engine;
-use image::{ImageFormat, ImageReader, RgbImage};
+use image::RgbImage;
 use navheads_heads::{DetectorConfig, Direction as HeadsDirection, HeadsError};
-use navheads_model::ImageLimits;
+use navheads_model::{ImageLimits, ModelError};
 
 use crate::api::{DetectorSpec, Direction, ErrorCode, Pose};
 use crate::error::ApiError;
@@ -24,9 +22,13 @@ pub fn decode_step_image(image: &str, limits: &ImageLimits) -> Result<RgbImage, 
                 format!("`image` is not valid base64: {e}"),
             )
         })?;
-    check_header(&bytes, limits)?;
-    navheads_model::decode_image(&bytes, limits)
-        .map_err(|e| ApiError::new(ErrorCode::InvalidImage, format!("`image`: {e}")))
+    navheads_model::decode_image(&bytes, limits).map_err(|e| {
+        let code = match e {
+            ModelError::ImageTooLarge { .. } => ErrorCode::ImageTooLarge,
+            _ => ErrorCode::InvalidImage,
+        };
+        ApiError::new(code, format!("`image`: {e}"))
+    })
 }
 
 fn strip_data_url(image: &str) -> &str {
@@ -34,38 +36,6 @@ fn strip_data_url(image: &str) -> &str {
         Some(rest) => rest.split_once(";base64,").map_or(rest, |(_, data)| data),
         None => image,
     }
-}
-
-/// Format and dimensions from the header alone: not PNG/JPEG is 422, over the limits is 413.
-fn check_header(bytes: &[u8], limits: &ImageLimits) -> Result<(), ApiError> {
-    let invalid =
-        |message: String| ApiError::new(ErrorCode::InvalidImage, format!("`image`: {message}"));
-    let reader = ImageReader::new(Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| invalid(format!("cannot read the header: {e}")))?;
-    match reader.format() {
-        Some(ImageFormat::Png | ImageFormat::Jpeg) => {}
-        Some(other) => return Err(invalid(format!("{other:?} is not accepted (PNG or JPEG)"))),
-        None => return Err(invalid("not a PNG or JPEG image".into())),
-    }
-    let (width, height) = reader
-        .into_dimensions()
-        .map_err(|e| invalid(format!("cannot read the header: {e}")))?;
-    if width == 0 || height == 0 {
-        return Err(invalid(format!(
-            "the header declares an empty {width}x{height} image"
-        )));
-    }
-    if width > limits.max_width || height > limits.max_height {
-        return Err(ApiError::new(
-            ErrorCode::ImageTooLarge,
-            format!(
-                "`image` header declares {width}x{height} pixels, the limit is {}x{}",
-                limits.max_width, limits.max_height
-            ),
-        ));
-    }
-    Ok(())
 }
 
 /// Every coordinate finite.
