@@ -22,6 +22,7 @@ enum Command {
     PolicyEval(cli::policy_eval::Args),
     Eval(cli::eval::Args),
     Train(cli::train::Args),
+    Demo(cli::demo::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -30,5 +31,6 @@ fn main() -> anyhow::Result<()> {
         Command::PolicyEval(args) => cli::policy_eval::run(&args),
         Command::Eval(args) => cli::eval::run(&args),
         Command::Train(args) => cli::train::run(&args),
+        Command::Demo(args) => cli::demo::run(&args),
     }
 }
