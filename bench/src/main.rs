@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 mod frames;
 mod overhead;
 mod policy;
+mod server;
 mod stats;
 mod sweep;
 mod tap8b;
@@ -33,6 +34,8 @@ enum Command {
     Policy(policy::PolicyArgs),
     /// The full 9,000-configuration (K, W, P, τ) sweep over generated episodes.
     Sweep(sweep::SweepArgs),
+    /// N concurrent simulated robots against the HTTP API: throughput, p50/p99 latency, errors.
+    Server(server::ServerArgs),
 }
 
 fn main() -> Result<()> {
@@ -41,5 +44,6 @@ fn main() -> Result<()> {
         Command::Tap8b(args) => tap8b::run(args),
         Command::Policy(args) => policy::run(args),
         Command::Sweep(args) => sweep::run(args),
+        Command::Server(args) => server::run(args),
     }
 }

@@ -14,7 +14,7 @@ pub struct Summary {
 }
 
 /// Nearest-rank percentile of sorted values (p in [0, 100]).
-fn percentile(sorted: &[f64], p: f64) -> f64 {
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
     sorted[rank.clamp(1, sorted.len()) - 1]
 }
