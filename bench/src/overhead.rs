@@ -35,8 +35,19 @@ pub struct OverheadArgs {
     /// Measured A/B pairs (after 2 warm-up pairs).
     #[arg(long, default_value_t = 20)]
     runs: usize,
+    /// `both` times A and B interleaved. `with` / `without` run only one side, `runs` times, for
+    /// counting instructions (`valgrind --tool=callgrind`), which wall-clock noise does not touch.
+    #[arg(long, value_enum, default_value_t = Variant::Both)]
+    variant: Variant,
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Variant {
+    Both,
+    With,
+    Without,
 }
 
 #[derive(Serialize)]
@@ -129,6 +140,15 @@ pub fn run(args: OverheadArgs) -> Result<()> {
             + out.frame_spans.len() * (model.summary().tokens_per_frame - 1);
         Ok((started.elapsed().as_secs_f64() * 1e3, tokens))
     };
+    if args.variant != Variant::Both {
+        let with_taps = args.variant == Variant::With;
+        for i in 0..args.runs + 2 {
+            one_step(with_taps)?;
+            eprint!("\r{}/{} steps", i + 1, args.runs + 2);
+        }
+        eprintln!();
+        return Ok(());
+    }
     for _ in 0..2 {
         one_step(true)?;
         one_step(false)?;
