@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use candle_core::Device;
+use navheads_controller::client::ClientError;
 use navheads_controller::geometry::{Pose2, pose2, wrap_angle, yaw};
 use navheads_controller::motion::MotionConfig;
 use navheads_controller::sim::{
@@ -21,7 +22,7 @@ use navheads_controller::{
     TrajectoryRecorder, Twist, WatchdogConfig,
 };
 use navheads_server::api::{
-    Action, ActionKind, AnomalyState, CreateEpisodeRequest, FinishRequest, TraceEvent,
+    Action, ActionKind, AnomalyState, CreateEpisodeRequest, ErrorCode, FinishRequest, TraceEvent,
 };
 use navheads_server::{ModelChoice, RunningServer, ServeConfig};
 use plotters::prelude::*;
@@ -314,12 +315,22 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         .into_iter()
         .collect(),
     };
-    let finished = client
-        .finish(&id, &finish)
-        .with_context(|| format!("finishing episode {id}"))?;
+    // The navigator may have a step in flight; the server refuses to finish until it is done.
+    drop(nav);
+    let finish_started = Instant::now();
+    let finished = loop {
+        match client.finish(&id, &finish) {
+            Err(ClientError::Api {
+                code: ErrorCode::EpisodeBusy,
+                ..
+            }) if finish_started.elapsed() < READY_TIMEOUT => {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            other => break other.with_context(|| format!("finishing episode {id}"))?,
+        }
+    };
     let view = client.episode(&id)?;
     reporter.catch_up(&view.trace, clock_s, &ticks);
-    drop(nav);
     if let Some(server) = server {
         server
             .shutdown()
