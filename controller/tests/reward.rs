@@ -4,8 +4,9 @@
 use nalgebra::Point3;
 use navheads_controller::train::reward::{LidarFeatures, RewardTerms, StepState};
 
+/// The reward runs on f32 LiDAR features, so terms built from them carry f32 rounding (~1e-7).
 fn close(a: f64, b: f64) {
-    assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+    assert!((a - b).abs() < 1e-6, "{a} vs {b}");
 }
 
 fn open_features() -> LidarFeatures {

@@ -178,7 +178,8 @@ mod tests {
     #[test]
     fn overlap_distance_and_containment() {
         let a = Polygon::rectangle(Vector2::zeros(), 0.3, 1.06, 0.90);
-        let b = Polygon::regular(Vector2::new(0.8, 0.0), 0.1, 0.25, 5);
+        // The pentagon's vertex at 204.5° in the box frame reaches 0.44 m < 0.53 m (the half length).
+        let b = Polygon::regular(Vector2::new(0.7, 0.0), 0.1, 0.25, 5);
         assert!(a.overlaps(&b) && b.overlaps(&a));
         let c = Polygon::regular(Vector2::new(2.0, 0.0), 0.1, 0.25, 4);
         assert!(!a.overlaps(&c));
