@@ -16,6 +16,7 @@
 //! | [`dataset`] | labelled steps joined with logs ([`dataset::StudySet`]); E_t and R_t series |
 //! | [`labels`] | phase labeler (§3.2), `labels.jsonl` |
 //! | [`log`] | episode logs: our JSONL, the paper's JSONL, safetensors sidecar |
+//! | [`font`] | the run-time TrueType font of every figure |
 //! | [`evaluate`] | alarm rule and EDR/FER/Gap/latency, step precision/recall/F1 (both scorings) |
 //! | [`baselines`] | stagnation, action failure, action-probability uncertainty (§C.6) |
 //! | [`select`] | I_diag ranking (H_tmp), Cohen's d ranking and the elbow rule (H_nav) |
@@ -31,6 +32,7 @@ pub mod detector;
 pub mod entropy;
 mod error;
 pub mod evaluate;
+pub mod font;
 pub mod labels;
 pub mod log;
 pub mod matrix;

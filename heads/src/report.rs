@@ -5,7 +5,6 @@
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
 
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -13,17 +12,12 @@ use serde::{Deserialize, Serialize};
 use crate::config::head_key;
 use crate::dataset::{StudySet, detect, r_t_series};
 use crate::evaluate::{AlarmRule, score_episode};
+use crate::font::FONT_FAMILY;
 use crate::labels::EpisodeCategory;
 use crate::select::HeadRanking;
 use crate::sweep::{FER_BAND, SweepGrid, SweepRow, evaluate_setting, run_sweep};
 use crate::{DetectorConfig, HeadsError};
 
-const FONT_FAMILY: &str = "sans-serif";
-const FONT_CANDIDATES: [&str; 3] = [
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-];
 /// τ values of the threshold ablation: 0.85 to 1.05 in steps of 0.005 (§C.5 "ablations").
 const TAU_ABLATION: (f64, f64, f64) = (0.85, 1.05, 0.005);
 const SIZE: (u32, u32) = (900, 540);
@@ -264,27 +258,11 @@ fn ablation_table(name: &str, rows: &[SweepRow], x: impl Fn(&SweepRow) -> String
     s
 }
 
-/// Registers the TTF once per process. The bytes are leaked on purpose: plotters keeps `&'static`
-/// font data in a global registry.
 fn ensure_font() -> Result<(), HeadsError> {
-    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
-    FONT.get_or_init(|| {
-        let env = std::env::var("NAVHEADS_FONT").ok();
-        let candidates: Vec<String> =
-            env.into_iter().chain(FONT_CANDIDATES.iter().map(|s| s.to_string())).collect();
-        let path = candidates.iter().find(|p| Path::new(p).is_file()).ok_or_else(|| {
-            format!(
-                "no TrueType font found (tried {}); install Debian's fonts-dejavu-core or set NAVHEADS_FONT",
-                candidates.join(", ")
-            )
-        })?;
-        let bytes = std::fs::read(path).map_err(|e| format!("{path}: {e}"))?;
-        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-        plotters::style::register_font(FONT_FAMILY, FontStyle::Normal, bytes)
-            .map_err(|_| format!("{path}: not a usable TrueType font"))
+    crate::font::register_font().map_err(|message| HeadsError::Plot {
+        path: PathBuf::new(),
+        message,
     })
-    .clone()
-    .map_err(|message| HeadsError::Plot { path: PathBuf::new(), message })
 }
 
 fn plot_err(path: &Path) -> impl Fn(String) -> HeadsError + '_ {

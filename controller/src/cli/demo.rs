@@ -5,7 +5,7 @@
 
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -560,29 +560,10 @@ fn fmt_action(a: &Action) -> String {
     }
 }
 
-const FONT_FAMILY: &str = "sans-serif";
-
-/// Registers a TrueType font for the figures once (`$NAVHEADS_FONT`, else DejaVu Sans); false when
-/// none is found, and the figures are drawn without text.
+/// Registers the figures' TrueType font once; false when none is found, and the figures are drawn
+/// without text.
 fn font() -> bool {
-    static FOUND: OnceLock<bool> = OnceLock::new();
-    *FOUND.get_or_init(|| {
-        let candidates = std::env::var("NAVHEADS_FONT").into_iter().chain(
-            [
-                "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-                "/usr/share/fonts/TTF/DejaVuSans.ttf",
-                "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-            ]
-            .map(String::from),
-        );
-        candidates
-            .filter_map(|p| std::fs::read(p).ok())
-            .any(|bytes| {
-                // plotters keeps `&'static` font data in a global registry.
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                plotters::style::register_font(FONT_FAMILY, FontStyle::Normal, bytes).is_ok()
-            })
-    })
+    navheads_heads::font::register_font().is_ok()
 }
 
 type Draw = anyhow::Result<()>;
@@ -626,7 +607,7 @@ fn draw_map(
         let area = if text {
             root.titled(
                 "demo episode: driven path, checkpoint and rollback path (m)",
-                (FONT_FAMILY, 20),
+                (navheads_heads::font::FONT_FAMILY, 20),
             )?
         } else {
             root.clone()
@@ -651,7 +632,7 @@ fn draw_map(
         let mut mesh = chart.configure_mesh();
         mesh.light_line_style(RGBColor(235, 235, 235));
         if text {
-            mesh.label_style((FONT_FAMILY, 13));
+            mesh.label_style((navheads_heads::font::FONT_FAMILY, 13));
         } else {
             mesh.x_labels(0).y_labels(0);
         }
@@ -733,7 +714,7 @@ fn draw_map(
                 .legend(|(x, y)| Circle::new((x + 9, y), 5, START_GREEN.filled()));
             chart
                 .configure_series_labels()
-                .label_font((FONT_FAMILY, 14))
+                .label_font((navheads_heads::font::FONT_FAMILY, 14))
                 .background_style(WHITE.mix(0.85))
                 .border_style(BLACK)
                 .position(SeriesLabelPosition::UpperLeft)
@@ -784,7 +765,10 @@ fn draw_r_t(path: &Path, trace: &[TraceEvent], tau: f64, text: bool) -> Draw {
             .x_label_area_size(40)
             .y_label_area_size(70);
         if text {
-            builder.caption("R_t (Eq. 5) per VLA call", (FONT_FAMILY, 20));
+            builder.caption(
+                "R_t (Eq. 5) per VLA call",
+                (navheads_heads::font::FONT_FAMILY, 20),
+            );
         }
         let mut chart = builder.build_cartesian_2d(-0.5..x1, y0..y1)?;
         let mut mesh = chart.configure_mesh();
@@ -792,7 +776,7 @@ fn draw_r_t(path: &Path, trace: &[TraceEvent], tau: f64, text: bool) -> Draw {
             mesh.x_desc("VLA call (a rolled-back step is asked again)")
                 .y_desc("R_t")
                 .x_label_formatter(&|x| format!("{x:.0}"))
-                .label_style((FONT_FAMILY, 13));
+                .label_style((navheads_heads::font::FONT_FAMILY, 13));
         } else {
             mesh.x_labels(0).y_labels(0);
         }
@@ -838,7 +822,7 @@ fn draw_r_t(path: &Path, trace: &[TraceEvent], tau: f64, text: bool) -> Draw {
                 .legend(|(x, y)| Circle::new((x + 9, y), 5, ROLLBACK_RED.filled()));
             chart
                 .configure_series_labels()
-                .label_font((FONT_FAMILY, 14))
+                .label_font((navheads_heads::font::FONT_FAMILY, 14))
                 .background_style(WHITE.mix(0.85))
                 .border_style(BLACK)
                 .position(SeriesLabelPosition::LowerRight)

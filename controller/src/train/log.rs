@@ -3,7 +3,6 @@
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
 
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -110,42 +109,6 @@ pub fn read(path: &Path) -> std::io::Result<Vec<LogRow>> {
         .collect())
 }
 
-const FONT_FAMILY: &str = "sans-serif";
-const FONT_CANDIDATES: [&str; 3] = [
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
-];
-
-/// Registers a TTF once (`$NAVHEADS_FONT` or DejaVu Sans); plotters keeps `&'static` bytes.
-fn ensure_font() -> Result<(), String> {
-    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
-    FONT.get_or_init(|| {
-        let env = std::env::var("NAVHEADS_FONT").ok();
-        let candidates: Vec<String> = env
-            .into_iter()
-            .chain(FONT_CANDIDATES.iter().map(|s| s.to_string()))
-            .collect();
-        let path = candidates
-            .iter()
-            .find(|p| Path::new(p).is_file())
-            .ok_or_else(|| {
-                format!(
-                    "no TrueType font found (tried {}); set NAVHEADS_FONT",
-                    candidates.join(", ")
-                )
-            })?;
-        let bytes: &'static [u8] = Box::leak(
-            std::fs::read(path)
-                .map_err(|e| format!("{path}: {e}"))?
-                .into_boxed_slice(),
-        );
-        plotters::style::register_font(FONT_FAMILY, FontStyle::Normal, bytes)
-            .map_err(|_| format!("{path}: not a usable font"))
-    })
-    .clone()
-}
-
 /// Errors of drawing the curve.
 #[derive(Debug, thiserror::Error)]
 #[error("learning curve {path}: {message}")]
@@ -162,7 +125,7 @@ pub fn plot(rows: &[LogRow], path: &Path) -> Result<(), PlotError> {
         path: path.to_path_buf(),
         message,
     };
-    ensure_font().map_err(err)?;
+    navheads_heads::font::register_font().map_err(err)?;
     let (w, h) = (900u32, 520u32);
     let mut buf = vec![0u8; (w * h * 3) as usize];
     let pts: Vec<&LogRow> = rows.iter().filter(|r| r.mean_return.is_finite()).collect();
@@ -179,7 +142,7 @@ pub fn plot(rows: &[LogRow], path: &Path) -> Result<(), PlotError> {
         let mut chart = ChartBuilder::on(&root)
             .caption(
                 "navheads policy: return and success rate",
-                (FONT_FAMILY, 22),
+                (navheads_heads::font::FONT_FAMILY, 22),
             )
             .margin(12)
             .x_label_area_size(45)
@@ -190,7 +153,7 @@ pub fn plot(rows: &[LogRow], path: &Path) -> Result<(), PlotError> {
             .configure_mesh()
             .x_desc("environment steps")
             .y_desc("mean episode return / success %")
-            .label_style((FONT_FAMILY, 13))
+            .label_style((navheads_heads::font::FONT_FAMILY, 13))
             .draw()
             .map_err(|e| err(e.to_string()))?;
         chart
@@ -212,7 +175,7 @@ pub fn plot(rows: &[LogRow], path: &Path) -> Result<(), PlotError> {
             .legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], RED));
         chart
             .configure_series_labels()
-            .label_font((FONT_FAMILY, 14))
+            .label_font((navheads_heads::font::FONT_FAMILY, 14))
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
             .draw()
