@@ -178,36 +178,33 @@ mod tests {
     #[test]
     fn constrained_follows_the_best_live_branch() {
         // Step 0 prefers 9 (not allowed) then 1; step 1 prefers 2; step 2 prefers 4 over 3.
-        let script = vec![
-            vec![0., 5., 0., 0., 0., 1., 0., 0., 0., 9.],
-            vec![0., 0., 3., 0., 0., 0., 0., 0., 0., 0.],
-            vec![0., 0., 0., 1., 2., 0., 0., 0., 0., 0.],
-        ];
+        let script = || {
+            vec![
+                vec![0., 5., 0., 0., 0., 1., 0., 0., 0., 9.],
+                vec![0., 0., 3., 0., 0., 0., 0., 0., 0., 0.],
+                vec![0., 0., 0., 1., 2., 0., 0., 0., 0., 0.],
+            ]
+        };
         let g = generate(
-            script[0].clone(),
+            script()[0].clone(),
             Decoding::Constrained,
             &trie(),
             &[false; 3],
             &[],
             32,
-            scripted(script),
+            scripted(script()),
         )
         .unwrap();
         assert_eq!(g.ids, vec![1, 2, 4]);
         // With answer 1 banned, the same logits give answer 0.
-        let script = vec![
-            vec![0., 5., 0., 0., 0., 1., 0., 0., 0., 9.],
-            vec![0., 0., 3., 0., 0., 0., 0., 0., 0., 0.],
-            vec![0., 0., 0., 1., 2., 0., 0., 0., 0., 0.],
-        ];
         let g = generate(
-            script[0].clone(),
+            script()[0].clone(),
             Decoding::Constrained,
             &trie(),
             &[false, true, false],
             &[],
             32,
-            scripted(script),
+            scripted(script()),
         )
         .unwrap();
         assert_eq!(g.ids, vec![1, 2, 3]);

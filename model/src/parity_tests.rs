@@ -66,6 +66,24 @@ fn fixture() -> Fixture {
     }
 }
 
+/// The fixture's prompt layout, its 8 encoded frames and the spliced input embeddings.
+fn spliced(
+    f: &Fixture,
+) -> (
+    crate::prompt::PromptLayout,
+    Vec<crate::navila::FrameFeatures>,
+    Tensor,
+) {
+    let layout = f.model.layout(&f.expected.instruction).unwrap();
+    let frames: Vec<_> = f
+        .frames
+        .iter()
+        .map(|img| f.model.encode_frame(img).unwrap())
+        .collect();
+    let embeddings = f.model.splice_for_test(&layout, &frames).unwrap();
+    (layout, frames, embeddings)
+}
+
 /// Largest |a − b| − rtol·|b| over all elements (≤ atol passes).
 fn assert_close(name: &str, actual: &Tensor, expected: &Tensor, atol: f32, rtol: f32) {
     assert_eq!(actual.dims(), expected.dims(), "{name}: shape");
@@ -160,12 +178,7 @@ fn prompt_ids_and_spans_match_navila_rule() {
 #[test]
 fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
     let f = fixture();
-    let layout = f.model.layout(&f.expected.instruction).unwrap();
-    let frames: Vec<_> = f
-        .frames
-        .iter()
-        .map(|img| f.model.encode_frame(img).unwrap())
-        .collect();
+    let (layout, frames, embeddings) = spliced(&f);
     let out = f
         .model
         .run(
@@ -192,7 +205,6 @@ fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
 
     // Prefill logits at the last 8 positions, then decode logits step by step through the KV cache.
     let llm = f.model.llm();
-    let embeddings = f.model.splice_for_test(&layout, &frames).unwrap();
     let mut state = llm.new_state(layout.expanded_len + 40).unwrap();
     let (hidden, _) = llm.forward(&embeddings, &mut state, None).unwrap();
     let l = hidden.dim(1).unwrap();
