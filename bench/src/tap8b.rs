@@ -75,8 +75,8 @@ pub fn run(args: Tap8bArgs) -> Result<()> {
     let dev = Device::Cpu;
     let (spans, query, keys) = layout(args.instruction_tokens);
     let taps = [(0usize, 3usize), (0, 12), (0, 21)];
-    // The instruction rows of one layer's probabilities, as the chunked eager attention leaves them
-    // (values do not matter for the cost).
+    // The instruction rows of one layer's probabilities, as the eager attention leaves them (values
+    // do not matter for the cost).
     let probs = Tensor::full(
         1.0 / query.end as f32,
         (1, HEADS, query.len(), query.end),
@@ -90,7 +90,7 @@ pub fn run(args: Tap8bArgs) -> Result<()> {
     let mut reduced = Vec::new();
     let reduce = time_us(args.runs, || {
         reduced = plan
-            .reduce_layer(0, &probs)?
+            .reduce_layer(0, &probs, 0..query.len())?
             .into_iter()
             .map(|(_, t)| t)
             .collect();

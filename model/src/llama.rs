@@ -100,10 +100,14 @@ impl Attention {
                 None => scores,
             };
             let probs = candle_nn::ops::softmax_last_dim(&scores)?;
-            if let Some((plan, layer)) = taps
-                && plan.query() == &(pos + start..pos + chunk.rows.end)
-            {
-                tapped = plan.reduce_layer(layer, &probs)?;
+            if let Some((plan, layer)) = taps {
+                // The tapped rows this chunk holds (the span may straddle chunks).
+                let q = plan.query();
+                let (lo, hi) = (q.start.max(pos + start), q.end.min(pos + chunk.rows.end));
+                if lo < hi {
+                    let rows = probs.narrow(2, lo - pos - start, hi - lo)?;
+                    tapped.extend(plan.reduce_layer(layer, &rows, lo - q.start..hi - q.start)?);
+                }
             }
             outputs.push(
                 probs
@@ -126,28 +130,13 @@ struct QueryChunk {
     mask: Option<Tensor>,
 }
 
-/// Query rows per attention chunk: bounds the score buffer to `CHUNK × keys` instead of `L × L`,
-/// lets early chunks skip the keys they cannot see (about half the work of a causal prefill), and
-/// keeps the tapped query span in one chunk of its own.
+/// Query rows per attention chunk: bounds the score buffer to `CHUNK × keys` instead of `L × L` and
+/// lets early chunks skip the keys they cannot see (about half the work of a causal prefill). The
+/// schedule does not depend on taps, so a tapped pass computes exactly what an untapped one does.
 const CHUNK: usize = 512;
 
-fn query_chunks(
-    l: usize,
-    pos: usize,
-    tapped: Option<&Range<usize>>,
-    device: &Device,
-) -> Result<Vec<QueryChunk>> {
-    let mut bounds: Vec<usize> = (0..l).step_by(CHUNK).chain([l]).collect();
-    if let Some(q) = tapped {
-        let (s, e) = (
-            q.start.saturating_sub(pos).min(l),
-            q.end.saturating_sub(pos).min(l),
-        );
-        bounds.retain(|&b| b <= s || b >= e);
-        bounds.extend([s, e]);
-        bounds.sort_unstable();
-        bounds.dedup();
-    }
+fn query_chunks(l: usize, pos: usize, device: &Device) -> Result<Vec<QueryChunk>> {
+    let bounds: Vec<usize> = (0..l).step_by(CHUNK).chain([l]).collect();
     bounds
         .windows(2)
         .map(|w| {
@@ -318,7 +307,7 @@ impl Llama {
         }
         let cos = state.cos.narrow(0, state.pos, l)?;
         let sin = state.sin.narrow(0, state.pos, l)?;
-        let chunks = query_chunks(l, state.pos, taps.map(TapPlan::query), self.device())?;
+        let chunks = query_chunks(l, state.pos, self.device())?;
         let mut tapped: Vec<(usize, Tensor)> = Vec::new();
         let mut x = x.to_dtype(self.dtype)?;
         for (i, block) in self.layers.iter().enumerate() {
@@ -339,11 +328,16 @@ impl Llama {
             x = (x1 + h)?;
         }
         state.pos += l;
+        // Pieces of one head arrive chunk by chunk, in row order; a stable sort keeps that order.
         tapped.sort_by_key(|(order, _)| *order);
-        Ok((
-            self.norm.forward(&x)?,
-            tapped.into_iter().map(|(_, t)| t).collect(),
-        ))
+        let matrices = tapped
+            .chunk_by(|a, b| a.0 == b.0)
+            .map(|pieces| {
+                let parts: Vec<&Tensor> = pieces.iter().map(|(_, t)| t).collect();
+                Tensor::cat(&parts, 1)
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok((self.norm.forward(&x)?, matrices))
     }
 
     /// f32 logits `[n, vocab]` of `[n, hidden]` final hidden states.
@@ -474,18 +468,14 @@ mod tests {
     }
 
     #[test]
-    fn chunks_cover_all_rows_and_isolate_the_tapped_span() {
+    fn chunks_cover_all_rows_with_a_fixed_schedule() {
         let dev = Device::Cpu;
         let rows = |c: &[QueryChunk]| c.iter().map(|c| c.rows.clone()).collect::<Vec<_>>();
         assert_eq!(
-            rows(&query_chunks(1200, 0, None, &dev).unwrap()),
+            rows(&query_chunks(1200, 0, &dev).unwrap()),
             vec![0..512, 512..1024, 1024..1200]
         );
-        assert_eq!(
-            rows(&query_chunks(1200, 0, Some(&(500..530)), &dev).unwrap()),
-            vec![0..500, 500..530, 530..1024, 1024..1200]
-        );
-        let one = query_chunks(1, 7, None, &dev).unwrap();
+        let one = query_chunks(1, 7, &dev).unwrap();
         assert_eq!(rows(&one), vec![0..1]);
         assert!(one[0].mask.is_none());
     }

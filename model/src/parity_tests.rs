@@ -201,6 +201,8 @@ fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
         &Device::Cpu,
     )
     .unwrap();
+    // The instruction span [1947, 2080) straddles the attention chunk boundary at 2048, so this also
+    // checks that a head's pieces from two chunks are joined in order.
     assert_close("taps", &taps, &f.tensors["taps"], 1e-6, 1e-4);
 
     // Prefill logits at the last 8 positions, then decode logits step by step through the KV cache.

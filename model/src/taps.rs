@@ -106,17 +106,23 @@ impl TapPlan {
         &self.query
     }
 
-    /// `probs`: `[1, heads, N, keys]` f32 softmax probabilities of `layer` for exactly the query
-    /// span's rows, over the keys they can see (frames lie before the instruction, so every frame
-    /// key is among them). Returns (request order, `[frames, tokens]`) for this layer's tapped heads.
-    pub fn reduce_layer(&self, layer: usize, probs: &Tensor) -> Result<Vec<(usize, Tensor)>> {
+    /// `probs`: `[1, heads, n, keys]` f32 softmax probabilities of `layer` for the query span's rows
+    /// `rows` (relative to the span, so `0..N` is all of it), over the keys they can see (frames lie
+    /// before the instruction, so every frame key is among them). Returns (request order,
+    /// `[frames, n]`) for this layer's tapped heads; the caller joins a head's pieces along tokens.
+    pub fn reduce_layer(
+        &self,
+        layer: usize,
+        probs: &Tensor,
+        rows: Range<usize>,
+    ) -> Result<Vec<(usize, Tensor)>> {
         let Some(wanted) = self.per_layer.get(layer).filter(|w| !w.is_empty()) else {
             return Ok(Vec::new());
         };
         let (_, _, n, keys) = probs.dims4()?;
-        if n != self.query.len() || keys > self.pool.dim(0)? {
+        if n != rows.len() || rows.end > self.query.len() || keys > self.pool.dim(0)? {
             return Err(ModelError::InvalidRequest(format!(
-                "tap rows {n}×{keys} do not match the planned span {:?}",
+                "tap rows {rows:?} ({n}×{keys}) do not fit the planned span {:?}",
                 self.query
             )));
         }
@@ -129,7 +135,7 @@ impl TapPlan {
                     .squeeze(0)?
                     .squeeze(0)?
                     .contiguous()?;
-                // [N, keys] · [keys, T] → [N, T] → [T, N]
+                // [n, keys] · [keys, T] → [n, T] → [T, n]
                 let matrix = rows.matmul(&pool)?.t()?.contiguous()?;
                 Ok((order, matrix))
             })
@@ -169,7 +175,7 @@ mod tests {
         // head 1, query row 4: probabilities 0.1 0.5 0.2 0.05 0.15
         p[5..10].copy_from_slice(&[0.1, 0.5, 0.2, 0.05, 0.15]);
         let probs = Tensor::from_vec(p, (1, 2, 1, 5), &dev).unwrap();
-        let out = plan.reduce_layer(0, &probs).unwrap();
+        let out = plan.reduce_layer(0, &probs, 0..1).unwrap();
         let tapped = plan
             .collect(out.into_iter().map(|(_, t)| t).collect())
             .unwrap();

@@ -523,6 +523,10 @@ impl Navila {
                 &dev,
             ),
         };
-        Self::from_parts(config, parts, tokenizer, "navheads-tiny".into(), DType::F32)
+        let name = match spec.preset {
+            TinyPreset::Tiny => "navheads-tiny",
+            TinyPreset::Small => "navheads-small",
+        };
+        Self::from_parts(config, parts, tokenizer, name.into(), DType::F32)
     }
 }
