@@ -42,6 +42,10 @@ pub struct Args {
     /// Horizontal LiDAR step in training (degrees).
     #[arg(long)]
     azimuth_step: Option<f64>,
+    /// Start a fresh run from this actor (e.g. `controller/policy/actor.safetensors`), e.g. to
+    /// fine-tune it with PPO (`--bc-rounds 0 --ppo-iterations N`).
+    #[arg(long)]
+    init_actor: Option<PathBuf>,
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {

@@ -246,6 +246,25 @@ impl Models {
             .map_err(|e| file_err(path)(e.to_string()))
     }
 
+    /// Sets the actor's weights from an actor file with the paper's tensor names (f16 or f32),
+    /// e.g. the shipped policy, so PPO can fine-tune it.
+    pub fn load_actor(&mut self, path: &Path) -> Result<(), TrainError> {
+        let tensors = candle_core::safetensors::load(path, &self.device)
+            .map_err(|e| file_err(path)(e.to_string()))?;
+        let data = self.varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+        for (name, var) in data.iter() {
+            if let Some(bare) = name.strip_prefix("policy.") {
+                let t = tensors
+                    .get(bare)
+                    .ok_or_else(|| file_err(path)(format!("no tensor named `{bare}`")))?;
+                let t = t.to_dtype(DType::F32).map_err(cx("actor dtype"))?;
+                var.set(&t)
+                    .map_err(|e| file_err(path)(format!("tensor `{bare}`: {e}")))?;
+            }
+        }
+        Ok(())
+    }
+
     /// Writes the actor alone with the paper's tensor names, in f16.
     pub fn export_actor(&self, path: &Path) -> Result<(), TrainError> {
         let data = self.varmap.data().lock().unwrap_or_else(|e| e.into_inner());
@@ -390,6 +409,17 @@ impl Trainer {
             started: Instant::now(),
             wall_before,
         })
+    }
+
+    /// Starts a fresh run from a given actor (its critic stays seeded); a run that has already
+    /// trained keeps its own weights.
+    pub fn init_actor(&mut self, path: &Path) -> Result<(), TrainError> {
+        if self.state.bc_rounds_done + self.state.ppo_iterations_done > 0 {
+            return Err(file_err(path)(
+                "the run has already trained; --init-actor only starts a fresh run".into(),
+            ));
+        }
+        self.models.load_actor(path)
     }
 
     /// The models being trained.
