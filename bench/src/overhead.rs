@@ -59,6 +59,9 @@ struct Report {
     with_taps_and_detector: Summary,
     diff_median_ms: f64,
     ratio_percent: f64,
+    /// Median over pairs of (A − B) of the same pair: less sensitive to drift than the difference
+    /// of the two medians.
+    paired_diff_median_ms: f64,
     tap_output_bytes: usize,
     transient_pool_bytes: usize,
 }
@@ -181,6 +184,11 @@ pub fn run(args: OverheadArgs) -> Result<()> {
         heads,
         sequence_tokens: tokens,
         diff_median_ms: with.median - without.median,
+        paired_diff_median_ms: Summary::of(
+            &a.iter().zip(&b).map(|(x, y)| x - y).collect::<Vec<_>>(),
+            "ms",
+        )
+        .median,
         ratio_percent: 100.0 * (with.median - without.median) / without.median,
         without_taps: without,
         with_taps_and_detector: with,
@@ -216,8 +224,11 @@ pub fn run(args: OverheadArgs) -> Result<()> {
         )
     );
     println!(
-        "\ndifference of medians: {:+.3} ms ({:+.3} %); paper: +19.8 ms on 583.5 ms (+3.4 %)",
-        report.diff_median_ms, report.ratio_percent
+        "\ndifference of medians: {:+.3} ms ({:+.3} %); median paired difference: {:+.3} ms ({:+.3} %)\npaper: +19.8 ms on 583.5 ms (+3.4 %)",
+        report.diff_median_ms,
+        report.ratio_percent,
+        report.paired_diff_median_ms,
+        100.0 * report.paired_diff_median_ms / report.without_taps.median
     );
     println!(
         "memory: {} B of tapped matrices returned, {} B pooling matrix alive during the prefill only",
