@@ -139,8 +139,7 @@ pub fn run(args: OverheadArgs) -> Result<()> {
             step_index += 1;
             detector.update(step_index, Pose::default(), &matrices, ())?;
         }
-        let tokens = out.prompt_token_ids.len()
-            + out.frame_spans.len() * (model.summary().tokens_per_frame - 1);
+        let tokens = out.sequence_len;
         Ok((started.elapsed().as_secs_f64() * 1e3, tokens))
     };
     if args.variant != Variant::Both {

@@ -105,6 +105,8 @@ pub struct StepOutput {
     pub frame_indices: Vec<Option<usize>>,
     pub frame_spans: Vec<(usize, usize)>,
     pub instruction_span: (usize, usize),
+    /// Length of the expanded sequence the LLM ran on (placeholders replaced by frame tokens).
+    pub sequence_len: usize,
     pub generated_token_ids: Vec<u32>,
     pub text: String,
     pub action: std::result::Result<Action, ParseError>,
@@ -439,6 +441,7 @@ impl Navila {
                 .map(|s| (s.start, s.end))
                 .collect(),
             instruction_span: (layout.instruction_span.start, layout.instruction_span.end),
+            sequence_len: layout.expanded_len,
             generated_token_ids: generated.ids,
             action: parse_action(&text),
             text,

@@ -115,10 +115,9 @@ pub fn run(args: ProbeArgs) -> Result<()> {
     } else {
         println!("answer:      {}", out.text);
         println!("action:      {action}");
-        let tokens_per_frame = model.summary().tokens_per_frame;
         println!(
             "sequence:    {} tokens ({} frames, instruction tokens {}..{})",
-            out.prompt_token_ids.len() + out.frame_spans.len() * (tokens_per_frame - 1),
+            out.sequence_len,
             out.frame_spans.len(),
             out.instruction_span.0,
             out.instruction_span.1
