@@ -290,3 +290,18 @@ fn sidecar_round_trip_and_reader_lookup() {
     assert_eq!(obs.matrix, Some(matrix(1.0)));
     assert_eq!(obs.metrics, HeadMetrics::from_matrix(&matrix(1.0)));
 }
+
+#[test]
+fn create_new_never_replaces_an_existing_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ep.jsonl");
+    let mut w = EpisodeLogWriter::create_new(&path).unwrap();
+    w.write(&header("a", None)).unwrap();
+    let err = EpisodeLogWriter::create_new(&path).unwrap_err();
+    assert!(err.to_string().contains("ep.jsonl"), "{err}");
+    let kept: Vec<_> = read_logs(&[path.clone()], None, ReadOptions::default())
+        .unwrap()
+        .map(|e| e.unwrap().episode_id)
+        .collect();
+    assert_eq!(kept, ["a"]);
+}

@@ -40,7 +40,7 @@ impl EpisodeLog {
             }
             None => None,
         };
-        let mut jsonl = EpisodeLogWriter::create(dir.join(format!("{id}.jsonl")))?;
+        let mut jsonl = EpisodeLogWriter::create_new(dir.join(format!("{id}.jsonl")))?;
         jsonl.write(&LogRecord::Header(header))?;
         Ok(EpisodeLog {
             episode_id: id,

@@ -5,6 +5,7 @@
 //! instead of racing or queueing behind the first. Reads (`GET`) wait for it.
 
 use std::collections::HashMap;
+use std::hash::{BuildHasher, RandomState};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -25,25 +26,47 @@ pub struct EpisodeStore {
     episodes: Mutex<HashMap<String, Slot>>,
     max: usize,
     ttl: Duration,
-    /// Ids are `ep-<start time, hex seconds>-<counter>`: unique across restarts of one log folder,
-    /// sortable, and safe as file names.
-    prefix: String,
-    counter: AtomicU64,
+    ids: EpisodeIds,
     active: Gauge,
     evicted: Counter,
 }
 
+/// Ids are `ep-<start time, hex seconds>-<salt>-<counter>`: sortable by start, safe as file names,
+/// and unique across restarts of one log folder. The random salt is what keeps a server restarted
+/// within the same second from reusing its predecessor's ids, and so its log files.
+#[derive(Debug)]
+struct EpisodeIds {
+    prefix: String,
+    counter: AtomicU64,
+}
+
+impl EpisodeIds {
+    fn new() -> Self {
+        let since_epoch = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .unwrap_or_default();
+        // RandomState is keyed from the OS's entropy, so the salt differs between instances even
+        // within one process and one clock tick.
+        let salt = RandomState::new().hash_one((since_epoch, std::process::id())) as u32;
+        EpisodeIds {
+            prefix: format!("ep-{:x}-{salt:08x}", since_epoch.as_secs()),
+            counter: AtomicU64::new(0),
+        }
+    }
+
+    fn next(&self) -> String {
+        let n = self.counter.fetch_add(1, Ordering::Relaxed);
+        format!("{}-{n:06}", self.prefix)
+    }
+}
+
 impl EpisodeStore {
     pub fn new(max: usize, ttl: Duration, active: Gauge, evicted: Counter) -> Self {
-        let started = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map_or(0, |d| d.as_secs());
         EpisodeStore {
             episodes: Mutex::new(HashMap::new()),
             max,
             ttl,
-            prefix: format!("ep-{started:x}"),
-            counter: AtomicU64::new(0),
+            ids: EpisodeIds::new(),
             active,
             evicted,
         }
@@ -89,11 +112,7 @@ impl EpisodeStore {
                 ),
             ));
         }
-        let id = format!(
-            "{}-{:06}",
-            self.prefix,
-            self.counter.fetch_add(1, Ordering::Relaxed)
-        );
+        let id = self.ids.next();
         let slot = Arc::new(AsyncMutex::new(build(id.clone())?));
         map.insert(id, Arc::clone(&slot));
         self.active.set(map.len() as i64);
@@ -173,5 +192,31 @@ impl EpisodeStore {
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_restarted_server_does_not_reuse_ids() {
+        // Back to back, as a restart within one second: the first ids must differ.
+        let firsts: std::collections::HashSet<String> =
+            (0..64).map(|_| EpisodeIds::new().next()).collect();
+        assert_eq!(firsts.len(), 64);
+    }
+
+    #[test]
+    fn ids_of_one_server_count_up_and_are_file_names() {
+        let ids = EpisodeIds::new();
+        let a = ids.next();
+        let b = ids.next();
+        assert!(a < b, "{a} !< {b}");
+        assert!(a.ends_with("-000000") && b.ends_with("-000001"));
+        assert!(
+            a.chars().all(|c| c.is_ascii_alphanumeric() || c == '-'),
+            "{a}"
+        );
     }
 }

@@ -114,6 +114,10 @@ fn the_server_stops_mid_episode_and_the_robot_holds_then_resumes() {
     let held_at = drive.robot.pose();
     let api = client(&second.url()).unwrap();
     let resumed = create_episode(&api, INSTRUCTION, None).unwrap().episode_id;
+    assert_ne!(
+        resumed, interrupted,
+        "the restarted server reissued an old id"
+    );
     drive.replace_navigator(navigator(&second.url(), &resumed).unwrap());
     let last = drive
         .run_until("the resumed episode's stop", |s| {

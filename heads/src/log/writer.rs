@@ -26,6 +26,20 @@ impl EpisodeLogWriter {
         })
     }
 
+    /// Creates the file, failing if it exists: for logs that must never replace another's.
+    pub fn create_new(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
+        let path = path.as_ref();
+        let file = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)
+            .map_err(|e| HeadsError::io(path, e))?;
+        Ok(EpisodeLogWriter {
+            path: path.into(),
+            out: BufWriter::new(file),
+        })
+    }
+
     /// Opens the file for appending, creating it if needed.
     pub fn append(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
         let path = path.as_ref();
