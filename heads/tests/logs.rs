@@ -299,7 +299,7 @@ fn create_new_never_replaces_an_existing_log() {
     w.write(&header("a", None)).unwrap();
     let err = EpisodeLogWriter::create_new(&path).unwrap_err();
     assert!(err.to_string().contains("ep.jsonl"), "{err}");
-    let kept: Vec<_> = read_logs(&[path.clone()], None, ReadOptions::default())
+    let kept: Vec<_> = read_logs(std::slice::from_ref(&path), None, ReadOptions::default())
         .unwrap()
         .map(|e| e.unwrap().episode_id)
         .collect();
