@@ -1,5 +1,6 @@
-//! `policy`: the robot-side hot path: policy forward at batch 1 (the robot) and 64 (training), a
-//! costmap update from a full 57,632-point LiDAR scan, and one smoother step.
+//! `policy`: the robot-side hot path: policy forward at batch 1 (the robot's CPU path with the
+//! shipped f16 actor and with f32 weights, and candle's forward for comparison) and at batch 64
+//! (training), a costmap update from a full 57,632-point LiDAR scan, and one smoother step.
 
 use std::time::Instant;
 
@@ -9,12 +10,16 @@ use clap::Args;
 use nalgebra::Point3;
 use navheads_controller::costmap::GRID;
 use navheads_controller::geometry::pose2;
+use navheads_controller::policy::{CpuActor, FusionPrecision};
 use navheads_controller::{Actor, Costmap, CostmapConfig, Smoother, SmootherConfig, Twist};
 
 use crate::stats::{Summary, table};
 
 #[derive(Args)]
 pub struct PolicyArgs {
+    /// The f16 actor for the robot-path row (default: the shipped one).
+    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../controller/policy/actor.safetensors"))]
+    weights: std::path::PathBuf,
     /// Repetitions of each measurement.
     #[arg(long, default_value_t = 200)]
     runs: usize,
@@ -81,6 +86,23 @@ pub fn run(args: PolicyArgs) -> Result<()> {
         actor.forward(&input, &goal)?.to_vec2::<f32>()?;
         Ok(())
     })?;
+    let mut cpu_f32 = CpuActor::new(&actor)?;
+    let shipped = Actor::load(&args.weights, "", &dev)?;
+    let mut cpu_f16 = CpuActor::new(&shipped)?;
+    anyhow::ensure!(
+        cpu_f16.fusion_precision() == FusionPrecision::F16,
+        "{} is not an f16 actor",
+        args.weights.display()
+    );
+    let isa = cpu_f16.instruction_set();
+    let robot_f16 = time_ms(args.runs, |_| {
+        cpu_f16.forward(map.policy_input(), [0.3, -0.1])?;
+        Ok(())
+    })?;
+    let robot_f32 = time_ms(args.runs, |_| {
+        cpu_f32.forward(map.policy_input(), [0.3, -0.1])?;
+        Ok(())
+    })?;
     let batch = 64;
     let inputs = Tensor::from_vec(
         map.policy_input().repeat(batch),
@@ -100,7 +122,12 @@ pub fn run(args: PolicyArgs) -> Result<()> {
     })?;
     let rows = [
         ("costmap update, 57,632 points", costmap),
-        ("policy forward, batch 1", batch1),
+        ("policy forward, batch 1, robot path, f16 actor", robot_f16),
+        (
+            "policy forward, batch 1, robot path, f32 weights",
+            robot_f32,
+        ),
+        ("policy forward, batch 1, candle", batch1),
         ("policy forward, batch 64", batch64),
         ("smoother step", smooth),
     ];
@@ -117,11 +144,11 @@ pub fn run(args: PolicyArgs) -> Result<()> {
             .collect();
         println!(
             "{}",
-            serde_json::json!({"threads": threads, "timings": doc})
+            serde_json::json!({"threads": threads, "instruction_set": isa, "timings": doc})
         );
         return Ok(());
     }
-    println!("threads: {threads} (set RAYON_NUM_THREADS=1 for one core)\n");
+    println!("threads: {threads} (set RAYON_NUM_THREADS=1 for one core); robot path: {isa}\n");
     let rows: Vec<Vec<String>> = rows
         .iter()
         .map(|(name, s)| {

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use crate::costmap::{CELLS, GRID};
 use crate::geometry::{Pose2, pose2};
 use crate::planners::Planner;
-use crate::policy::{Actor, PolicyError};
+use crate::policy::{Actor, CpuActor, PolicyError};
 use crate::sim::env::probe_free;
 use crate::sim::{EnvConfig, NavEnv, Outcome, Terrain};
 use crate::train::expert::{ClearanceMap, Expert};
@@ -131,19 +131,53 @@ pub trait Driver {
     fn actions(&mut self, envs: &[NavEnv], active: &[usize]) -> Result<Vec<[f32; 2]>, PolicyError>;
 }
 
-/// The policy's deterministic mean action, batched.
+/// The policy's deterministic mean action. On the CPU each rayon thread runs its own copy of the
+/// robot's batch-1 path ([`CpuActor`]), so the table measures the code the robot runs; on
+/// another device the batch goes through candle.
 pub struct PolicyDriver<'a> {
-    /// The actor.
-    pub actor: &'a Actor,
-    /// The device it runs on.
-    pub device: Device,
+    actor: &'a Actor,
+    device: Device,
+    cpu: Vec<CpuActor>,
+}
+
+impl<'a> PolicyDriver<'a> {
+    /// Packs one [`CpuActor`] per rayon thread when `device` is the CPU.
+    pub fn new(actor: &'a Actor, device: Device) -> Result<Self, PolicyError> {
+        let cpu = if device.is_cpu() {
+            (0..rayon::current_num_threads())
+                .map(|_| CpuActor::new(actor))
+                .collect::<Result<_, _>>()?
+        } else {
+            Vec::new()
+        };
+        Ok(Self { actor, device, cpu })
+    }
 }
 
 impl Driver for PolicyDriver<'_> {
     fn begin(&mut self, _slot: usize) {}
 
     fn actions(&mut self, envs: &[NavEnv], active: &[usize]) -> Result<Vec<[f32; 2]>, PolicyError> {
-        batch_actions(self.actor, &self.device, active.iter().map(|&k| &envs[k]))
+        if self.cpu.is_empty() {
+            return batch_actions(self.actor, &self.device, active.iter().map(|&k| &envs[k]));
+        }
+        let per_actor = active.len().div_ceil(self.cpu.len()).max(1);
+        let chunks: Vec<Vec<[f32; 2]>> = active
+            .par_chunks(per_actor)
+            .zip(self.cpu.par_iter_mut())
+            .map(|(slots, actor)| {
+                let mut visual = vec![0.0f32; CELLS];
+                let mut state = [0.0f32; 2];
+                slots
+                    .iter()
+                    .map(|&k| {
+                        envs[k].observe(&mut visual, &mut state);
+                        actor.forward(&visual, state)
+                    })
+                    .collect::<Result<Vec<_>, _>>()
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(chunks.into_iter().flatten().collect())
     }
 }
 

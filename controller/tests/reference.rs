@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor};
 use nalgebra::Point3;
 use navheads_controller::costmap::{CELLS, Costmap, CostmapConfig};
 use navheads_controller::geometry::pose2;
-use navheads_controller::policy::{Actor, Critic};
+use navheads_controller::policy::{Actor, CpuActor, Critic, FusionPrecision};
 
 const FIXTURE: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
@@ -51,6 +51,66 @@ fn actor_and_critic_forward_match_pytorch() {
         .forward(costmap, goal)
         .unwrap();
     assert!(max_abs_diff(&other, &t["policy.action"]) > 1e-3);
+}
+
+#[test]
+fn the_robots_cpu_path_matches_pytorch() {
+    let t = fixture();
+    let costmap = t["policy.costmap"]
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let goal = t["policy.goal"].to_vec2::<f32>().unwrap();
+    let expect = t["policy.action"].to_vec2::<f32>().unwrap();
+    let mut cpu = CpuActor::new(&Actor::seeded(2026, &Device::Cpu).unwrap()).unwrap();
+    assert_eq!(cpu.fusion_precision(), FusionPrecision::F32);
+    for (k, want) in expect.iter().enumerate() {
+        let got = cpu
+            .forward(
+                &costmap[k * CELLS..(k + 1) * CELLS],
+                [goal[k][0], goal[k][1]],
+            )
+            .unwrap();
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                (g - w).abs() < 2e-5,
+                "sample {k}: {got:?} vs torch {want:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_shipped_actor_runs_its_fusion_layer_in_f16_and_agrees_with_candle() {
+    let dev = Device::Cpu;
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/policy/actor.safetensors");
+    let actor = Actor::load(std::path::Path::new(path), "", &dev).unwrap();
+    let mut cpu = CpuActor::new(&actor).unwrap();
+    assert_eq!(cpu.fusion_precision(), FusionPrecision::F16);
+    let t = fixture();
+    let (costmap, goal) = (&t["policy.costmap"], &t["policy.goal"]);
+    let expect = actor
+        .forward(costmap, goal)
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    let maps = costmap.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let goals = goal.to_vec2::<f32>().unwrap();
+    for (k, want) in expect.iter().enumerate() {
+        let got = cpu
+            .forward(
+                &maps[k * CELLS..(k + 1) * CELLS],
+                [goals[k][0], goals[k][1]],
+            )
+            .unwrap();
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                (g - w).abs() < 2e-6,
+                "sample {k}: {got:?} vs candle {want:?}"
+            );
+        }
+    }
 }
 
 #[test]

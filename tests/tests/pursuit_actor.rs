@@ -27,9 +27,9 @@ fn pursuit_actor_is_tanh_of_the_scaled_goal_and_ignores_the_costmap() {
 
     // In the policy: forward toward a goal ahead, reversing toward one behind, turning left
     // toward one on the left.
-    let policy = Policy::new(actor, PolicyConfig::simulation(), dev).unwrap();
+    let mut policy = Policy::new(actor, PolicyConfig::simulation(), dev).unwrap();
     let empty = vec![0f32; GRID * GRID];
-    let act = |x: f64, y: f64| policy.act(&empty, nalgebra::Vector2::new(x, y)).unwrap();
+    let mut act = |x: f64, y: f64| policy.act(&empty, nalgebra::Vector2::new(x, y)).unwrap();
     assert!(act(1.0, 0.0).v > 0.4 && act(1.0, 0.0).omega.abs() < 1e-6);
     assert!(act(-0.75, 0.0).v < -0.3);
     assert!(act(0.0, 0.5).omega > 0.3 && act(0.0, 0.5).v.abs() < 1e-6);

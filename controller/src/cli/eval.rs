@@ -84,10 +84,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         let mut driver: Box<dyn Driver> = match name {
             "rl" => {
                 actor = Actor::load(&args.weights, "", &device)?;
-                Box::new(PolicyDriver {
-                    actor: &actor,
-                    device: device.clone(),
-                })
+                Box::new(PolicyDriver::new(&actor, device.clone())?)
             }
             "expert" => Box::new(ExpertDriver {
                 map: Arc::new(ClearanceMap::new(&terrain, ExpertConfig::default())?),

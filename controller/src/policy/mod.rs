@@ -4,7 +4,13 @@
 //! Tensor names follow the paper code's `state_dict` (`net_cnn.{0,2,4}`, `net_state.{0,2}`,
 //! `net_fusion.{0,2,4}`), so the authors' checkpoint, converted to safetensors, loads as it is.
 //! Everything is built from differentiable candle ops (conv2d, matmul, relu, tanh, cat), so the
-//! same modules built on a `VarMap` train.
+//! same modules built on a `VarMap` train. The robot's batch-1 forward on the CPU runs the same
+//! weights through [`CpuActor`] instead, packed for that one case.
+
+mod cpu;
+mod kernels;
+
+pub use cpu::{CpuActor, FusionPrecision};
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -54,6 +60,9 @@ pub enum PolicyError {
         expected: String,
         got: Vec<usize>,
     },
+    /// A configuration that does not validate.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
     /// A tensor operation failed.
     #[error("policy {context}: {source}")]
     Candle {
@@ -198,6 +207,30 @@ impl Trunk {
         run().map_err(ctx("forward"))
     }
 
+    /// Weights and biases under their checkpoint names.
+    fn named_tensors(&self) -> Vec<(String, Tensor)> {
+        let convs = ["net_cnn.0", "net_cnn.2", "net_cnn.4"]
+            .into_iter()
+            .zip(&self.cnn)
+            .map(|(name, c)| (name, c.weight(), c.bias()));
+        let linears = ["net_state.0", "net_state.2"]
+            .into_iter()
+            .zip(&self.state)
+            .chain(
+                ["net_fusion.0", "net_fusion.2", "net_fusion.4"]
+                    .into_iter()
+                    .zip(&self.fusion),
+            )
+            .map(|(name, l)| (name, l.weight(), l.bias()));
+        convs
+            .chain(linears)
+            .flat_map(|(name, weight, bias)| {
+                std::iter::once((format!("{name}.weight"), weight.clone()))
+                    .chain(bias.map(|b| (format!("{name}.bias"), b.clone())))
+            })
+            .collect()
+    }
+
     fn num_parameters(&self) -> usize {
         let convs = self
             .cnn
@@ -331,6 +364,11 @@ impl Actor {
     pub fn num_parameters(&self) -> usize {
         self.trunk.num_parameters()
     }
+
+    /// Weights and biases under their checkpoint names (`net_cnn.0.weight`, …).
+    pub fn named_tensors(&self) -> Vec<(String, Tensor)> {
+        self.trunk.named_tensors()
+    }
 }
 
 /// The critic `NavigationValue`: the state value, no output activation.
@@ -461,16 +499,31 @@ impl PolicyConfig {
 
 /// The actor with its encoding, for one robot (batch 1).
 pub struct Policy {
-    actor: Actor,
+    backend: Backend,
     cfg: PolicyConfig,
-    device: Device,
+}
+
+enum Backend {
+    /// The batch-1 CPU path.
+    Cpu(Box<CpuActor>),
+    /// candle on another device (CUDA, Metal).
+    Device { actor: Box<Actor>, device: Device },
 }
 
 impl Policy {
-    /// Fails if `cfg` does not validate.
-    pub fn new(actor: Actor, cfg: PolicyConfig, device: Device) -> Result<Self, ConfigError> {
+    /// On the CPU the actor's weights are packed into a [`CpuActor`]. Fails if `cfg` does not
+    /// validate.
+    pub fn new(actor: Actor, cfg: PolicyConfig, device: Device) -> Result<Self, PolicyError> {
         cfg.validate()?;
-        Ok(Self { actor, cfg, device })
+        let backend = if device.is_cpu() {
+            Backend::Cpu(Box::new(CpuActor::new(&actor)?))
+        } else {
+            Backend::Device {
+                actor: Box::new(actor),
+                device,
+            }
+        };
+        Ok(Self { backend, cfg })
     }
 
     /// The configuration in use.
@@ -480,28 +533,33 @@ impl Policy {
 
     /// The command toward `goal_in_robot` (m, robot frame) on a policy-orientation costmap.
     pub fn act(
-        &self,
+        &mut self,
         policy_input: &[f32],
         goal_in_robot: Vector2<f64>,
     ) -> Result<Twist, PolicyError> {
-        if policy_input.len() != CELLS {
-            return Err(PolicyError::InputShape {
-                name: "costmap",
-                expected: format!("{CELLS} cells"),
-                got: vec![policy_input.len()],
-            });
-        }
-        let costmap = Tensor::from_slice(policy_input, (1, 1, GRID, GRID), &self.device)
-            .map_err(ctx("costmap tensor"))?;
-        let goal = Tensor::from_slice(&self.cfg.encode_goal(goal_in_robot), (1, 2), &self.device)
-            .map_err(ctx("goal tensor"))?;
-        let a = self
-            .actor
-            .forward(&costmap, &goal)?
-            .flatten_all()
-            .and_then(|t| t.to_vec1::<f32>())
-            .map_err(ctx("action readback"))?;
-        Ok(self.cfg.scale_action([a[0], a[1]]))
+        let goal = self.cfg.encode_goal(goal_in_robot);
+        let a = match &mut self.backend {
+            Backend::Cpu(actor) => actor.forward(policy_input, goal)?,
+            Backend::Device { actor, device } => {
+                if policy_input.len() != CELLS {
+                    return Err(PolicyError::InputShape {
+                        name: "costmap",
+                        expected: format!("{CELLS} cells"),
+                        got: vec![policy_input.len()],
+                    });
+                }
+                let costmap = Tensor::from_slice(policy_input, (1, 1, GRID, GRID), device)
+                    .map_err(ctx("costmap tensor"))?;
+                let goal = Tensor::from_slice(&goal, (1, 2), device).map_err(ctx("goal tensor"))?;
+                let a = actor
+                    .forward(&costmap, &goal)?
+                    .flatten_all()
+                    .and_then(|t| t.to_vec1::<f32>())
+                    .map_err(ctx("action readback"))?;
+                [a[0], a[1]]
+            }
+        };
+        Ok(self.cfg.scale_action(a))
     }
 }
 
