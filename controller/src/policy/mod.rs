@@ -152,8 +152,70 @@ pub fn seed_varmap(
 /// The part shared in shape (never in weights) by actor and critic.
 struct Trunk {
     cnn: [Conv2d; 3],
+    /// Patch gathers of the three convolutions (see [`Patches`]).
+    patches: [Patches; 3],
     state: [Linear; 2],
     fusion: [Linear; 3],
+}
+
+/// One convolution as a gather and a matmul. candle's conv2d backward computes the input
+/// gradient with a naive transposed convolution (even for the costmap, which needs none) and made
+/// a behaviour-cloning step 12× slower than its forward; a gather (`index_select`, whose backward
+/// is an `index_add`) and a matmul (gemm both ways) give the same values with fast gradients.
+///
+/// Activations between convolutions are channels-last, `[B, side·side·channels]`; `index[p·cols
+/// + (ci·K + ky)·K + kx]` is the input element under kernel tap (ci, ky, kx) of output pixel p, so
+/// the gathered patches multiply the weights in torch's `[co, ci, ky, kx]` layout as they are.
+struct Patches {
+    index: Tensor,
+    pixels: usize,
+    cols: usize,
+}
+
+impl Patches {
+    fn new(
+        side: usize,
+        channels: usize,
+        kernel: usize,
+        stride: usize,
+        device: &Device,
+    ) -> candle_core::Result<Self> {
+        let side_out = (side - kernel) / stride + 1;
+        let cols = channels * kernel * kernel;
+        let mut index = Vec::with_capacity(side_out * side_out * cols);
+        for oy in 0..side_out {
+            for ox in 0..side_out {
+                for ci in 0..channels {
+                    for ky in 0..kernel {
+                        for kx in 0..kernel {
+                            let (y, x) = (oy * stride + ky, ox * stride + kx);
+                            index.push(((y * side + x) * channels + ci) as u32);
+                        }
+                    }
+                }
+            }
+        }
+        Ok(Self {
+            index: Tensor::from_vec(index, side_out * side_out * cols, device)?,
+            pixels: side_out * side_out,
+            cols,
+        })
+    }
+
+    /// `relu(conv(x) + b)`, channels-last in and out.
+    fn conv_relu(&self, x: &Tensor, conv: &Conv2d) -> candle_core::Result<Tensor> {
+        let b = x.dim(0)?;
+        let out_channels = conv.weight().dim(0)?;
+        let patches = x
+            .index_select(&self.index, 1)?
+            .reshape((b * self.pixels, self.cols))?;
+        let weight = conv.weight().reshape((out_channels, self.cols))?;
+        let mut y = patches.matmul(&weight.t()?)?;
+        if let Some(bias) = conv.bias() {
+            y = y.broadcast_add(bias)?;
+        }
+        y.relu()?.reshape((b, self.pixels * out_channels))
+    }
 }
 
 impl Trunk {
@@ -166,11 +228,17 @@ impl Trunk {
             candle_nn::conv2d(i, o, k, cfg, vb.pp(name))
         };
         let linear = |name: &str, i, o| candle_nn::linear(i, o, vb.pp(name));
+        let dev = vb.device();
         Ok(Self {
             cnn: [
                 conv("net_cnn.0", 1, 32, 8, 4)?,
                 conv("net_cnn.2", 32, 64, 4, 2)?,
                 conv("net_cnn.4", 64, 64, 3, 1)?,
+            ],
+            patches: [
+                Patches::new(GRID, 1, 8, 4, dev)?,
+                Patches::new(31, 32, 4, 2, dev)?,
+                Patches::new(14, 64, 3, 1, dev)?,
             ],
             state: [
                 linear("net_state.0", STATE_DIM, 64)?,
@@ -188,12 +256,18 @@ impl Trunk {
     fn forward(&self, costmap: &Tensor, goal: &Tensor) -> Result<Tensor, PolicyError> {
         check_inputs(costmap, goal)?;
         let run = || -> candle_core::Result<Tensor> {
-            let mut x = costmap.clone();
-            for conv in &self.cnn {
-                x = conv.forward(&x)?.relu()?;
+            let b = costmap.dim(0)?;
+            // One input channel: the costmap is already channels-last.
+            let mut x = costmap.reshape((b, GRID * GRID))?;
+            for (patches, conv) in self.patches.iter().zip(&self.cnn) {
+                x = patches.conv_relu(&x, conv)?;
             }
-            // NCHW flatten: feature index c·144 + h·12 + w, as torch's nn.Flatten.
-            let x = x.flatten_from(1)?;
+            // Channels-last to torch's NCHW flatten: feature index c·144 + h·12 + w.
+            let x = x
+                .reshape((b, CNN_SIDE * CNN_SIDE, 64))?
+                .transpose(1, 2)?
+                .contiguous()?
+                .reshape((b, CNN_FEATURES))?;
             let mut s = goal.clone();
             for layer in &self.state {
                 s = layer.forward(&s)?.relu()?;
