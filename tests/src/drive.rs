@@ -1,6 +1,7 @@
-//! The robot side of a test: a navigator whose pilot runs the pursuit actor, ticked on simulated
-//! time (each tick advances the clock by the control period, however long it took), with every
-//! tick recorded.
+//! The robot side of a test: a navigator whose pilot runs the pursuit actor (or the actor file
+//! named by `NAVHEADS_TEST_ACTOR`, to drive the same scenarios with a trained policy), ticked on
+//! simulated time (each tick advances the clock by the control period, however long it took), with
+//! every tick recorded.
 
 use std::convert::Infallible;
 use std::time::{Duration, Instant};
@@ -43,10 +44,16 @@ pub struct Sample {
     pub outcome: TickOutcome,
 }
 
-/// A navigator on the pursuit actor for episode `episode` at `url`, every other config at its
-/// default.
+/// Names an actor safetensors file to drive with instead of the pursuit actor.
+pub const ACTOR_VAR: &str = "NAVHEADS_TEST_ACTOR";
+
+/// A navigator on the pursuit actor (or `$NAVHEADS_TEST_ACTOR`) for episode `episode` at `url`,
+/// every other config at its default.
 pub fn navigator(url: &str, episode: &str) -> Result<Navigator, HarnessError> {
-    let actor = Actor::pursuit(PURSUIT_GAIN, &Device::Cpu)?;
+    let actor = match std::env::var_os(ACTOR_VAR) {
+        Some(path) => Actor::load(std::path::Path::new(&path), "", &Device::Cpu)?,
+        None => Actor::pursuit(PURSUIT_GAIN, &Device::Cpu)?,
+    };
     let policy = Policy::new(actor, PolicyConfig::simulation(), Device::Cpu)?;
     Ok(Navigator::new(
         Pilot::new(PilotConfig::default(), policy)?,
