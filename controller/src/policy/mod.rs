@@ -688,6 +688,77 @@ mod tests {
         assert!((one[0][0] - a[2][0]).abs() < 1e-5 && (one[0][1] - a[2][1]).abs() < 1e-5);
     }
 
+    /// The trunk through candle's own conv2d, as it was before the gather form.
+    fn conv2d_forward(t: &Trunk, costmap: &Tensor, goal: &Tensor) -> Tensor {
+        let mut x = costmap.clone();
+        for conv in &t.cnn {
+            x = conv.forward(&x).unwrap().relu().unwrap();
+        }
+        let mut s = goal.clone();
+        for layer in &t.state {
+            s = layer.forward(&s).unwrap().relu().unwrap();
+        }
+        let mut h = Tensor::cat(&[&x.flatten_from(1).unwrap(), &s], 1).unwrap();
+        for layer in &t.fusion[..2] {
+            h = layer.forward(&h).unwrap().relu().unwrap();
+        }
+        t.fusion[2].forward(&h).unwrap()
+    }
+
+    #[test]
+    fn gather_convolutions_match_candle_conv2d_in_values_and_gradients() {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        seed_varmap(&varmap, "", ACTION_DIM, 5, &dev).unwrap();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let trunk = Trunk::new(&vb, ACTION_DIM).unwrap();
+        let costmap = Tensor::from_vec(
+            (0..2 * CELLS)
+                .map(|k| ((k * 7919) % 17) as f32 / 17.0)
+                .collect(),
+            (2, 1, GRID, GRID),
+            &dev,
+        )
+        .unwrap();
+        let goal = Tensor::from_vec(vec![0.4f32, -0.2, -0.7, 0.9], (2, 2), &dev).unwrap();
+        let ours = trunk.forward(&costmap, &goal).unwrap();
+        let reference = conv2d_forward(&trunk, &costmap, &goal);
+        let diff = (&ours - &reference)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        assert!(diff.to_scalar::<f32>().unwrap() < 1e-5);
+        let loss = |y: &Tensor| y.sqr().unwrap().sum_all().unwrap();
+        let g_ours = loss(&ours).backward().unwrap();
+        let g_ref = loss(&reference).backward().unwrap();
+        let data = varmap.data().lock().unwrap();
+        for (name, var) in data.iter() {
+            let a = g_ours.get(var.as_tensor()).unwrap();
+            let b = g_ref.get(var.as_tensor()).unwrap();
+            let scale = b
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let err = (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                err <= 1e-4 * scale.max(1e-6),
+                "{name}: |Δgrad| {err} vs max |grad| {scale}"
+            );
+        }
+    }
+
     #[test]
     fn bad_input_shapes_are_errors() {
         let dev = Device::Cpu;
