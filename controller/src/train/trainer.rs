@@ -44,9 +44,13 @@ pub struct TrainConfig {
     pub bc_rounds: usize,
     /// Control steps per environment per DAgger round. Default 128.
     pub bc_steps: usize,
-    /// Probability of executing the expert's action in round k is `bc_beta^k` (round 0 is pure
-    /// expert). Default 0.5.
+    /// Probability of executing the expert's action in round k is `bc_beta^(k + bc_beta_offset)`
+    /// (with offset 0, round 0 is pure expert). Default 0.5.
     pub bc_beta: f64,
+    /// Rounds added to k in that exponent. Default 0. Set it ≥ 1 when cloning starts from a trained
+    /// actor (`--init-actor`): a pure-expert first round fits the actor to states it never visits,
+    /// which collapsed the shipped actor to 0 % success in one round.
+    pub bc_beta_offset: u32,
     /// Passes over the aggregated data per round. Default 2.
     pub bc_epochs: usize,
     /// Behaviour-cloning mini-batch. Default 64.
@@ -80,6 +84,7 @@ impl Default for TrainConfig {
             bc_rounds: 6,
             bc_steps: 128,
             bc_beta: 0.5,
+            bc_beta_offset: 0,
             bc_epochs: 2,
             bc_batch: 64,
             bc_learning_rate: 5e-4,
@@ -114,6 +119,13 @@ impl TrainConfig {
         c.positive("lidar_azimuth_step_deg", self.lidar_azimuth_step_deg)?;
         self.ppo.validate()?;
         self.expert.validate()
+    }
+
+    /// β of DAgger round `round`: the probability that the expert's action is executed.
+    pub fn expert_probability(&self, round: usize) -> f64 {
+        let exponent = (round as u64).saturating_add(u64::from(self.bc_beta_offset));
+        self.bc_beta
+            .powi(i32::try_from(exponent).unwrap_or(i32::MAX))
     }
 
     /// The environment used for training: the reduced LiDAR, everything else as specified.
@@ -528,7 +540,7 @@ impl Trainer {
         opt: &mut AdamW,
     ) -> Result<LogRow, TrainError> {
         let round = self.state.bc_rounds_done;
-        let beta = self.cfg.bc_beta.powi(round as i32);
+        let beta = self.cfg.expert_probability(round);
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
         rng.set_stream(10_000 + round as u64);
         let n = envs.len();
@@ -879,5 +891,16 @@ mod tests {
         .to_vec1::<f32>()
         .unwrap()[0];
         assert!((gaussian_log_prob(&a, &m, &ls) - t).abs() < 1e-5);
+    }
+
+    #[test]
+    fn expert_probability_decays_from_the_offset_round() {
+        let cfg = TrainConfig::default();
+        assert_eq!(cfg.expert_probability(0), 1.0);
+        assert_eq!(cfg.expert_probability(2), 0.25);
+        let from_trained: TrainConfig =
+            serde_json::from_str(r#"{"bc_beta": 0.3, "bc_beta_offset": 1}"#).unwrap();
+        assert!((from_trained.expert_probability(0) - 0.3).abs() < 1e-12);
+        assert!((from_trained.expert_probability(1) - 0.09).abs() < 1e-12);
     }
 }
