@@ -197,3 +197,40 @@ fn help_lists_both_commands() {
         "{text}"
     );
 }
+
+#[test]
+fn train_init_actor_starts_from_the_given_actor() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/policy/actor.safetensors");
+    let cfg = dir.path().join("train.json");
+    // A learning rate too small to move an f16 weight: the exported actor must be the given one.
+    std::fs::write(
+        &cfg,
+        r#"{"envs": 2, "bc_rounds": 1, "bc_steps": 2, "bc_epochs": 1, "bc_learning_rate": 1e-9}"#,
+    )
+    .unwrap();
+    let out = dir.path().join("run");
+    let (out_s, cfg_s) = (out.to_str().unwrap(), cfg.to_str().unwrap());
+    let (ok, err) = run(&[
+        "train",
+        "--out",
+        out_s,
+        "--config",
+        cfg_s,
+        "--init-actor",
+        shipped,
+    ]);
+    assert!(ok, "{err}");
+    let given = candle_core::safetensors::load(shipped, &Device::Cpu).unwrap();
+    let exported =
+        candle_core::safetensors::load(out.join("actor.safetensors"), &Device::Cpu).unwrap();
+    for (name, t) in &given {
+        let e = exported[name].to_dtype(candle_core::DType::F32).unwrap();
+        let t = t.to_dtype(candle_core::DType::F32).unwrap();
+        let diff = (e - t).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(diff.to_scalar::<f32>().unwrap() < 1e-3, "{name} moved");
+    }
+    // Resuming a run cannot also start it from an actor.
+    let (ok, err) = run(&["train", "--out", out_s, "--resume", "--init-actor", shipped]);
+    assert!(!ok && err.contains("--init-actor"), "{err}");
+}

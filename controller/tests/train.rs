@@ -101,3 +101,32 @@ fn cloning_beats_the_untrained_policy_and_resumes_into_ppo() {
         );
     }
 }
+
+#[test]
+fn init_actor_starts_the_run_from_that_actor() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped_path = concat!(env!("CARGO_MANIFEST_DIR"), "/policy/actor.safetensors");
+    let shipped = Actor::load(std::path::Path::new(shipped_path), "", &Device::Cpu).unwrap();
+    let mut trainer =
+        Trainer::open(TrainConfig::default(), dir.path(), false, empty_map()).unwrap();
+    trainer
+        .init_actor(std::path::Path::new(shipped_path))
+        .unwrap();
+    let terrain = Arc::new(Terrain::generate(TerrainConfig::evaluation()).unwrap());
+    let envs = VecEnv::new(
+        &TrainConfig::default().env_config(),
+        terrain,
+        4,
+        5,
+        Curriculum::at(1.0),
+    )
+    .unwrap();
+    let a = batch_actions(&shipped, &Device::Cpu, envs.envs().iter()).unwrap();
+    let b = batch_actions(&trainer.models().actor, &Device::Cpu, envs.envs().iter()).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert!(
+            (x[0] - y[0]).abs() < 1e-5 && (x[1] - y[1]).abs() < 1e-5,
+            "{x:?} vs {y:?}"
+        );
+    }
+}

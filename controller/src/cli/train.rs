@@ -93,6 +93,16 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         args.resume,
         TerrainConfig::training(),
     )?;
+    if let Some(path) = &args.init_actor {
+        anyhow::ensure!(
+            !args.resume,
+            "--init-actor starts a fresh run; it cannot be combined with --resume"
+        );
+        trainer
+            .init_actor(path)
+            .with_context(|| format!("--init-actor {}", path.display()))?;
+        println!("starting from the actor {}", path.display());
+    }
     let total = (cfg.bc_rounds + cfg.ppo_iterations) as u64;
     let bar = ProgressBar::new(total);
     bar.set_style(
