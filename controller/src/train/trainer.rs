@@ -48,8 +48,8 @@ pub struct TrainConfig {
     /// (with offset 0, round 0 is pure expert). Default 0.5.
     pub bc_beta: f64,
     /// Rounds added to k in that exponent. Default 0. Set it ≥ 1 when cloning starts from a trained
-    /// actor (`--init-actor`): a pure-expert first round fits the actor to states it never visits,
-    /// which collapsed the shipped actor to 0 % success in one round.
+    /// actor (`--init-actor`): its first round should already gather the states that actor visits,
+    /// which is what DAgger adds over plain cloning, not the expert's own.
     pub bc_beta_offset: u32,
     /// Passes over the aggregated data per round. Default 2.
     pub bc_epochs: usize,
