@@ -53,51 +53,16 @@ fn actor_and_critic_forward_match_pytorch() {
     assert!(max_abs_diff(&other, &t["policy.action"]) > 1e-3);
 }
 
-#[test]
-fn the_robots_cpu_path_matches_pytorch() {
+/// `cpu`'s actions on the fixture's policy inputs are within `tolerance` of `expect` (`[B, 2]`).
+fn assert_cpu_actions(cpu: &mut CpuActor, expect: &Tensor, tolerance: f32, what: &str) {
     let t = fixture();
-    let costmap = t["policy.costmap"]
+    let maps = t["policy.costmap"]
         .flatten_all()
         .unwrap()
         .to_vec1::<f32>()
         .unwrap();
-    let goal = t["policy.goal"].to_vec2::<f32>().unwrap();
-    let expect = t["policy.action"].to_vec2::<f32>().unwrap();
-    let mut cpu = CpuActor::new(&Actor::seeded(2026, &Device::Cpu).unwrap()).unwrap();
-    assert_eq!(cpu.fusion_precision(), FusionPrecision::F32);
-    for (k, want) in expect.iter().enumerate() {
-        let got = cpu
-            .forward(
-                &costmap[k * CELLS..(k + 1) * CELLS],
-                [goal[k][0], goal[k][1]],
-            )
-            .unwrap();
-        for (g, w) in got.iter().zip(want) {
-            assert!(
-                (g - w).abs() < 2e-5,
-                "sample {k}: {got:?} vs torch {want:?}"
-            );
-        }
-    }
-}
-
-#[test]
-fn the_shipped_actor_runs_its_fusion_layer_in_f16_and_agrees_with_candle() {
-    let dev = Device::Cpu;
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/policy/actor.safetensors");
-    let actor = Actor::load(std::path::Path::new(path), "", &dev).unwrap();
-    let mut cpu = CpuActor::new(&actor).unwrap();
-    assert_eq!(cpu.fusion_precision(), FusionPrecision::F16);
-    let t = fixture();
-    let (costmap, goal) = (&t["policy.costmap"], &t["policy.goal"]);
-    let expect = actor
-        .forward(costmap, goal)
-        .unwrap()
-        .to_vec2::<f32>()
-        .unwrap();
-    let maps = costmap.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let goals = goal.to_vec2::<f32>().unwrap();
-    for (k, want) in expect.iter().enumerate() {
+    let goals = t["policy.goal"].to_vec2::<f32>().unwrap();
+    for (k, want) in expect.to_vec2::<f32>().unwrap().iter().enumerate() {
         let got = cpu
             .forward(
                 &maps[k * CELLS..(k + 1) * CELLS],
@@ -106,11 +71,31 @@ fn the_shipped_actor_runs_its_fusion_layer_in_f16_and_agrees_with_candle() {
             .unwrap();
         for (g, w) in got.iter().zip(want) {
             assert!(
-                (g - w).abs() < 2e-6,
-                "sample {k}: {got:?} vs candle {want:?}"
+                (g - w).abs() < tolerance,
+                "sample {k}: {got:?} vs {what} {want:?}"
             );
         }
     }
+}
+
+#[test]
+fn the_robots_cpu_path_matches_pytorch() {
+    let mut cpu = CpuActor::new(&Actor::seeded(2026, &Device::Cpu).unwrap()).unwrap();
+    assert_eq!(cpu.fusion_precision(), FusionPrecision::F32);
+    assert_cpu_actions(&mut cpu, &fixture()["policy.action"], 2e-5, "torch");
+}
+
+#[test]
+fn the_shipped_actor_runs_its_fusion_layer_in_f16_and_agrees_with_candle() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/policy/actor.safetensors");
+    let actor = Actor::load(std::path::Path::new(path), "", &Device::Cpu).unwrap();
+    let mut cpu = CpuActor::new(&actor).unwrap();
+    assert_eq!(cpu.fusion_precision(), FusionPrecision::F16);
+    let t = fixture();
+    let expect = actor
+        .forward(&t["policy.costmap"], &t["policy.goal"])
+        .unwrap();
+    assert_cpu_actions(&mut cpu, &expect, 2e-6, "candle");
 }
 
 #[test]
