@@ -18,36 +18,25 @@ pub struct EpisodeLogWriter {
 impl EpisodeLogWriter {
     /// Creates (or truncates) the file.
     pub fn create(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
-        let path = path.as_ref();
-        let file = File::create(path).map_err(|e| HeadsError::io(path, e))?;
-        Ok(EpisodeLogWriter {
-            path: path.into(),
-            out: BufWriter::new(file),
-        })
+        Self::open(
+            path,
+            OpenOptions::new().write(true).create(true).truncate(true),
+        )
     }
 
     /// Creates the file, failing if it exists: for logs that must never replace another's.
     pub fn create_new(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
-        let path = path.as_ref();
-        let file = OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(path)
-            .map_err(|e| HeadsError::io(path, e))?;
-        Ok(EpisodeLogWriter {
-            path: path.into(),
-            out: BufWriter::new(file),
-        })
+        Self::open(path, OpenOptions::new().write(true).create_new(true))
     }
 
     /// Opens the file for appending, creating it if needed.
     pub fn append(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
+        Self::open(path, OpenOptions::new().create(true).append(true))
+    }
+
+    fn open(path: impl AsRef<Path>, options: &OpenOptions) -> Result<Self, HeadsError> {
         let path = path.as_ref();
-        let file = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(|e| HeadsError::io(path, e))?;
+        let file = options.open(path).map_err(|e| HeadsError::io(path, e))?;
         Ok(EpisodeLogWriter {
             path: path.into(),
             out: BufWriter::new(file),
