@@ -281,6 +281,30 @@ impl Trunk {
         run().map_err(ctx("forward"))
     }
 
+    /// From a safetensors file (`prefix` as for [`Actor::load`]).
+    fn load(
+        path: &Path,
+        prefix: &str,
+        device: &Device,
+        out_dim: usize,
+    ) -> Result<Self, PolicyError> {
+        let vb = read_weights(path, prefix, device)?;
+        Self::new(&vb, out_dim).map_err(|source| PolicyError::Load {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+
+    /// With seeded untrained weights.
+    fn seeded(seed: u64, device: &Device, out_dim: usize) -> Result<Self, PolicyError> {
+        let tensors = seeded_parameters(out_dim, seed, device)?;
+        Self::new(
+            &VarBuilder::from_tensors(tensors, DType::F32, device),
+            out_dim,
+        )
+        .map_err(ctx("seeded"))
+    }
+
     /// Weights and biases under their checkpoint names.
     fn named_tensors(&self) -> Vec<(String, Tensor)> {
         let convs = ["net_cnn.0", "net_cnn.2", "net_cnn.4"]
@@ -375,17 +399,16 @@ impl Actor {
     /// for a converted skrl checkpoint; `""` for a bare one). Extra tensors are ignored, as the
     /// paper's `load_state_dict(strict=False)` ignores `log_std_parameter`.
     pub fn load(path: &Path, prefix: &str, device: &Device) -> Result<Self, PolicyError> {
-        let vb = read_weights(path, prefix, device)?;
-        Self::new(vb).map_err(|source| PolicyError::Load {
-            path: path.to_path_buf(),
-            source,
+        Ok(Self {
+            trunk: Trunk::load(path, prefix, device, ACTION_DIM)?,
         })
     }
 
     /// The seeded untrained actor.
     pub fn seeded(seed: u64, device: &Device) -> Result<Self, PolicyError> {
-        let tensors = seeded_parameters(ACTION_DIM, seed, device)?;
-        Self::new(VarBuilder::from_tensors(tensors, DType::F32, device)).map_err(ctx("seeded"))
+        Ok(Self {
+            trunk: Trunk::seeded(seed, device, ACTION_DIM)?,
+        })
     }
 
     /// A hand-set actor in the trained network's shape: a = tanh(`gain` · s) on the encoded goal
@@ -460,17 +483,16 @@ impl Critic {
 
     /// Loads the critic from a safetensors file (`prefix` as for [`Actor::load`], e.g. `"value"`).
     pub fn load(path: &Path, prefix: &str, device: &Device) -> Result<Self, PolicyError> {
-        let vb = read_weights(path, prefix, device)?;
-        Self::new(vb).map_err(|source| PolicyError::Load {
-            path: path.to_path_buf(),
-            source,
+        Ok(Self {
+            trunk: Trunk::load(path, prefix, device, 1)?,
         })
     }
 
     /// The seeded untrained critic.
     pub fn seeded(seed: u64, device: &Device) -> Result<Self, PolicyError> {
-        let tensors = seeded_parameters(1, seed, device)?;
-        Self::new(VarBuilder::from_tensors(tensors, DType::F32, device)).map_err(ctx("seeded"))
+        Ok(Self {
+            trunk: Trunk::seeded(seed, device, 1)?,
+        })
     }
 
     /// Values `[B, 1]`.
