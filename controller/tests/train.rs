@@ -83,20 +83,24 @@ fn cloning_beats_the_untrained_policy_and_resumes_into_ppo() {
 
     // The exported actor (f16) loads like the shipped policy and agrees with the trained one.
     let shipped = Actor::load(&dir.path().join("actor.safetensors"), "", &Device::Cpu).unwrap();
-    let terrain = Arc::new(Terrain::generate(empty_map()).unwrap());
-    let envs = VecEnv::new(
-        &TrainConfig::default().env_config(),
-        terrain,
-        2,
-        3,
-        Curriculum::at(0.0),
-    )
-    .unwrap();
-    let a = batch_actions(&shipped, &Device::Cpu, envs.envs().iter()).unwrap();
-    let b = batch_actions(&resumed.models().actor, &Device::Cpu, envs.envs().iter()).unwrap();
+    let envs = envs(empty_map(), 2, 3, 0.0);
+    assert_same_actions(&shipped, &resumed.models().actor, &envs, 0.02);
+}
+
+/// Environments of the default training config on `terrain`.
+fn envs(terrain: TerrainConfig, n: usize, seed: u64, level: f64) -> VecEnv {
+    let terrain = Arc::new(Terrain::generate(terrain).unwrap());
+    let cfg = TrainConfig::default().env_config();
+    VecEnv::new(&cfg, terrain, n, seed, Curriculum::at(level)).unwrap()
+}
+
+/// The two actors' mean actions on `envs` agree within `tolerance`.
+fn assert_same_actions(a: &Actor, b: &Actor, envs: &VecEnv, tolerance: f32) {
+    let a = batch_actions(a, &Device::Cpu, envs.envs().iter()).unwrap();
+    let b = batch_actions(b, &Device::Cpu, envs.envs().iter()).unwrap();
     for (x, y) in a.iter().zip(&b) {
         assert!(
-            (x[0] - y[0]).abs() < 0.02 && (x[1] - y[1]).abs() < 0.02,
+            (x[0] - y[0]).abs() < tolerance && (x[1] - y[1]).abs() < tolerance,
             "{x:?} vs {y:?}"
         );
     }
@@ -112,21 +116,6 @@ fn init_actor_starts_the_run_from_that_actor() {
     trainer
         .init_actor(std::path::Path::new(shipped_path))
         .unwrap();
-    let terrain = Arc::new(Terrain::generate(TerrainConfig::evaluation()).unwrap());
-    let envs = VecEnv::new(
-        &TrainConfig::default().env_config(),
-        terrain,
-        4,
-        5,
-        Curriculum::at(1.0),
-    )
-    .unwrap();
-    let a = batch_actions(&shipped, &Device::Cpu, envs.envs().iter()).unwrap();
-    let b = batch_actions(&trainer.models().actor, &Device::Cpu, envs.envs().iter()).unwrap();
-    for (x, y) in a.iter().zip(&b) {
-        assert!(
-            (x[0] - y[0]).abs() < 1e-5 && (x[1] - y[1]).abs() < 1e-5,
-            "{x:?} vs {y:?}"
-        );
-    }
+    let envs = envs(TerrainConfig::evaluation(), 4, 5, 1.0);
+    assert_same_actions(&shipped, &trainer.models().actor, &envs, 1e-5);
 }
