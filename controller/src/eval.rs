@@ -121,6 +121,8 @@ pub struct TrialResult {
     pub final_distance: f64,
     /// Control steps driven.
     pub steps: usize,
+    /// Where the robot was when the trial ended (world, m).
+    pub end: [f64; 2],
 }
 
 /// What decides the actions of the robots in a batch.
@@ -335,6 +337,7 @@ pub fn run_trials(
             if let Some(outcome) = r.outcome {
                 let trial = slot_trial[slot].unwrap_or_default();
                 let (d0, path_length, steps) = stats[slot];
+                let end = envs[slot].pose().translation.vector;
                 let final_distance = if outcome == Outcome::Success {
                     0.0
                 } else {
@@ -347,6 +350,7 @@ pub fn run_trials(
                     path_length,
                     final_distance,
                     steps,
+                    end: [end.x, end.y],
                 });
                 done += 1;
                 progress(done);

@@ -234,3 +234,49 @@ fn train_init_actor_starts_from_the_given_actor() {
     let (ok, err) = run(&["train", "--out", out_s, "--resume", "--init-actor", shipped]);
     assert!(!ok && err.contains("--init-actor"), "{err}");
 }
+
+#[test]
+fn eval_writes_every_trial_and_checks_the_goal_floor() {
+    let dir = tempfile::tempdir().unwrap();
+    let lines = dir.path().join("trials.jsonl");
+    let common = [
+        "eval",
+        "--planner",
+        "expert",
+        "--trials",
+        "2",
+        "--distances",
+        "5",
+        "--azimuth-step",
+        "2",
+    ];
+    let out = Command::new(BIN)
+        .args(common)
+        .args(["--json", "--trials-out", lines.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&lines).unwrap();
+    let trials: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(trials.len(), 2);
+    for (k, t) in trials.iter().enumerate() {
+        assert_eq!(t["controller"], "expert");
+        assert_eq!(t["trial"], k);
+        assert_eq!(t["outcome"], "Success", "{t}");
+        let (goal, end) = (&t["goal"], &t["end"]);
+        let gap = (0..2)
+            .map(|i| (goal[i].as_f64().unwrap() - end[i].as_f64().unwrap()).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(gap < 0.6, "ended {gap} m from the goal: {t}");
+    }
+    let (ok, err) = run(&[&common[..], &["--min-goal-norm", "1.5"]].concat());
+    assert!(!ok && err.contains("min_goal_norm"), "{err}");
+}

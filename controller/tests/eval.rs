@@ -38,6 +38,7 @@ fn metrics_by_hand() {
         path_length,
         final_distance: 0.0,
         steps: 10,
+        end: [0.0, 0.0],
     };
     let results = [
         r(Outcome::Success, 5.0, 6.25),

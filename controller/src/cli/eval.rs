@@ -1,19 +1,20 @@
 //! `eval`: Table 9 on the evaluation tile for the policy and the classical planners.
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use navheads_controller::Actor;
 use navheads_controller::eval::{
-    Driver, EvalConfig, ExpertDriver, PlannerDriver, PolicyDriver, Report, make_trials, run_trials,
-    table,
+    Driver, EvalConfig, ExpertDriver, PlannerDriver, PolicyDriver, Report, TrialResult,
+    make_trials, run_trials, table,
 };
 use navheads_controller::planners;
 use navheads_controller::sim::{EnvConfig, LidarConfig, ScanMode, Terrain, TerrainConfig};
 use navheads_controller::train::expert::{ClearanceMap, Expert, ExpertConfig};
+use navheads_controller::{Actor, PolicyConfig};
 
 /// Evaluate controllers on the evaluation tile (seed 10, clearance 2.0): SR, CR, TR per goal
 /// distance and on average, plus SPL. Every controller runs the same trials.
@@ -40,12 +41,32 @@ pub struct Args {
     /// Azimuth step of the LiDAR (degrees); 0.2 is the paper's full 57,632-ray scan.
     #[arg(long, default_value_t = 0.2)]
     azimuth_step: f64,
+    /// Floor of the norm of `rl`'s encoded goal (the goal in metres / 20). The default 0.25 is
+    /// the robot's encoding (hivla.md §A.2), which the shipped policy runs with; 0 gives the
+    /// paper's IsaacLab encoding, under which a goal 1 m away reaches the network as a 0.05 vector.
+    #[arg(long, default_value_t = 0.25)]
+    min_goal_norm: f64,
     /// Print the reports as JSON instead of the table.
     #[arg(long)]
     json: bool,
     /// Also write the reports as JSON to this file.
     #[arg(long)]
     json_out: Option<PathBuf>,
+    /// Also write every trial (controller, spawn, goal, outcome, end position) to this file as
+    /// JSON Lines, to look into the failures.
+    #[arg(long)]
+    trials_out: Option<PathBuf>,
+}
+
+/// One line of `--trials-out`.
+#[derive(serde::Serialize)]
+struct TrialLine<'a> {
+    controller: &'a str,
+    trial: usize,
+    spawn: [f64; 3],
+    goal: [f64; 2],
+    #[serde(flatten)]
+    result: &'a TrialResult,
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
@@ -72,11 +93,21 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             mode: ScanMode::Columns,
             ..LidarConfig::default()
         },
+        policy: PolicyConfig {
+            min_goal_norm: (args.min_goal_norm != 0.0).then_some(args.min_goal_norm),
+            ..PolicyConfig::simulation()
+        },
         ..EnvConfig::default()
     };
     env_cfg.validate()?;
     let trials = make_trials(&cfg, &terrain);
     let device = Device::Cpu;
+    let mut trials_out = match &args.trials_out {
+        Some(path) => Some(std::io::BufWriter::new(
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+        )),
+        None => None,
+    };
     let mut reports = Vec::new();
     for name in args.planner.split(',').map(str::trim) {
         let batch = cfg.batch.min(trials.len()).max(1);
@@ -112,6 +143,24 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             bar.set_position(n as u64)
         })?;
         bar.finish_and_clear();
+        if let Some(out) = &mut trials_out {
+            for (k, (t, result)) in trials.iter().zip(&results).enumerate() {
+                let line = TrialLine {
+                    controller: name,
+                    trial: k,
+                    spawn: [
+                        t.spawn.translation.x,
+                        t.spawn.translation.y,
+                        t.spawn.rotation.angle(),
+                    ],
+                    goal: [t.goal.x, t.goal.y],
+                    result,
+                };
+                serde_json::to_writer(&mut *out, &line)?;
+                out.write_all(b"\n")?;
+            }
+            out.flush()?;
+        }
         reports.push(Report::new(name, &distances, &results));
     }
     let json = serde_json::to_string_pretty(&reports)?;

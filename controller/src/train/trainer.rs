@@ -29,7 +29,7 @@ use super::log::{self, LogRow};
 use super::ppo::{self, PpoConfig, RunningScaler};
 use crate::config::{Check, ConfigError};
 use crate::costmap::{CELLS, GRID};
-use crate::policy::{ACTION_DIM, Actor, Critic, seed_varmap};
+use crate::policy::{ACTION_DIM, Actor, Critic, PolicyConfig, seed_varmap};
 use crate::sim::{EnvConfig, LidarConfig, Observations, Outcome, Terrain, TerrainConfig, VecEnv};
 
 /// Training parameters.
@@ -72,6 +72,10 @@ pub struct TrainConfig {
     /// Horizontal LiDAR step in training (degrees). Default 0.2: with the range cut to 4.6 m
     /// and no ground returns it gives the full scan's costmaps exactly (`tests/lidar.rs`).
     pub lidar_azimuth_step_deg: f64,
+    /// Floor of the encoded goal's norm while training ([`PolicyConfig::min_goal_norm`]).
+    /// Default None: the paper's training encoding. 0.25 trains on the encoding the robot runs
+    /// (hivla.md §A.2), under which goals nearer than 5 m keep the magnitude of a 5 m goal.
+    pub min_goal_norm: Option<f64>,
     /// The expert.
     pub expert: ExpertConfig,
 }
@@ -95,6 +99,7 @@ impl Default for TrainConfig {
             ppo_initial_level: 0.0,
             ppo: PpoConfig::default(),
             lidar_azimuth_step_deg: 0.2,
+            min_goal_norm: None,
             expert: ExpertConfig::default(),
         }
     }
@@ -117,6 +122,9 @@ impl TrainConfig {
             self.bc_goal_range.1 + 1e-9,
         )?;
         c.positive("lidar_azimuth_step_deg", self.lidar_azimuth_step_deg)?;
+        if let Some(n) = self.min_goal_norm {
+            c.fraction("min_goal_norm", n)?;
+        }
         self.ppo.validate()?;
         self.expert.validate()
     }
@@ -128,10 +136,15 @@ impl TrainConfig {
             .powi(i32::try_from(exponent).unwrap_or(i32::MAX))
     }
 
-    /// The environment used for training: the reduced LiDAR, everything else as specified.
+    /// The environment used for training: the reduced LiDAR and the configured goal encoding,
+    /// everything else as specified.
     pub fn env_config(&self) -> EnvConfig {
         EnvConfig {
             lidar: LidarConfig::reduced(self.lidar_azimuth_step_deg),
+            policy: PolicyConfig {
+                min_goal_norm: self.min_goal_norm,
+                ..PolicyConfig::simulation()
+            },
             ..EnvConfig::default()
         }
     }
@@ -876,6 +889,8 @@ fn normal(rng: &mut impl Rng) -> f64 {
 
 #[cfg(test)]
 mod tests {
+    use nalgebra::Vector2;
+
     use super::*;
 
     #[test]
@@ -902,5 +917,25 @@ mod tests {
             serde_json::from_str(r#"{"bc_beta": 0.3, "bc_beta_offset": 1}"#).unwrap();
         assert!((from_trained.expert_probability(0) - 0.3).abs() < 1e-12);
         assert!((from_trained.expert_probability(1) - 0.09).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_goal_floor_reaches_the_training_environment() {
+        let paper = TrainConfig::default().env_config();
+        let floored: TrainConfig = serde_json::from_str(r#"{"min_goal_norm": 0.25}"#).unwrap();
+        let robot = floored.env_config();
+        // A goal 1 m ahead: 0.05 in the paper's encoding, a 5 m goal's 0.25 under the floor.
+        let ahead = Vector2::new(1.0, 0.0);
+        assert_eq!(paper.policy.encode_goal(ahead), [0.05, 0.0]);
+        assert_eq!(robot.policy.encode_goal(ahead), [0.25, 0.0]);
+        assert_eq!(robot.policy.max_angular_velocity, 1.0);
+        floored.validate().unwrap();
+        for bad in [0.0, 1.5, f64::NAN] {
+            let cfg = TrainConfig {
+                min_goal_norm: Some(bad),
+                ..TrainConfig::default()
+            };
+            assert_eq!(cfg.validate().unwrap_err().parameter, "min_goal_norm");
+        }
     }
 }
