@@ -122,9 +122,7 @@ impl TrainConfig {
             self.bc_goal_range.1 + 1e-9,
         )?;
         c.positive("lidar_azimuth_step_deg", self.lidar_azimuth_step_deg)?;
-        if let Some(n) = self.min_goal_norm {
-            c.fraction("min_goal_norm", n)?;
-        }
+        self.env_config().policy.validate()?;
         self.ppo.validate()?;
         self.expert.validate()
     }
