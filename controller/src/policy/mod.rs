@@ -727,6 +727,23 @@ mod tests {
         t.fusion[2].forward(&h).unwrap()
     }
 
+    /// Two deterministic costmaps with `levels` grey levels.
+    fn pattern_costmap(levels: usize, dev: &Device) -> Tensor {
+        let values = (0..2 * CELLS)
+            .map(|k| ((k * 7919) % levels) as f32 / levels as f32)
+            .collect();
+        Tensor::from_vec(values, (2, 1, GRID, GRID), dev).unwrap()
+    }
+
+    fn max_abs(t: &Tensor) -> f32 {
+        t.abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     #[test]
     fn gather_convolutions_match_candle_conv2d_in_values_and_gradients() {
         let dev = Device::Cpu;
@@ -734,24 +751,11 @@ mod tests {
         seed_varmap(&varmap, "", ACTION_DIM, 5, &dev).unwrap();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
         let trunk = Trunk::new(&vb, ACTION_DIM).unwrap();
-        let costmap = Tensor::from_vec(
-            (0..2 * CELLS)
-                .map(|k| ((k * 7919) % 17) as f32 / 17.0)
-                .collect(),
-            (2, 1, GRID, GRID),
-            &dev,
-        )
-        .unwrap();
+        let costmap = pattern_costmap(17, &dev);
         let goal = Tensor::from_vec(vec![0.4f32, -0.2, -0.7, 0.9], (2, 2), &dev).unwrap();
         let ours = trunk.forward(&costmap, &goal).unwrap();
         let reference = conv2d_forward(&trunk, &costmap, &goal);
-        let diff = (&ours - &reference)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap();
-        assert!(diff.to_scalar::<f32>().unwrap() < 1e-5);
+        assert!(max_abs(&(&ours - &reference).unwrap()) < 1e-5);
         let loss = |y: &Tensor| y.sqr().unwrap().sum_all().unwrap();
         let g_ours = loss(&ours).backward().unwrap();
         let g_ref = loss(&reference).backward().unwrap();
@@ -759,21 +763,8 @@ mod tests {
         for (name, var) in data.iter() {
             let a = g_ours.get(var.as_tensor()).unwrap();
             let b = g_ref.get(var.as_tensor()).unwrap();
-            let scale = b
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            let err = (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let scale = max_abs(b);
+            let err = max_abs(&(a - b).unwrap());
             assert!(
                 err <= 1e-4 * scale.max(1e-6),
                 "{name}: |Δgrad| {err} vs max |grad| {scale}"
@@ -816,14 +807,7 @@ mod tests {
             32,
             "no vars were created beyond the seeded ones"
         );
-        let costmap = Tensor::from_vec(
-            (0..2 * CELLS)
-                .map(|k| ((k * 7919) % 13) as f32 / 13.0)
-                .collect(),
-            (2, 1, GRID, GRID),
-            &dev,
-        )
-        .unwrap();
+        let costmap = pattern_costmap(13, &dev);
         let goal = Tensor::from_vec(vec![0.4f32, -0.2, 0.1, 0.9], (2, 2), &dev).unwrap();
         let a = actor.forward(&costmap, &goal).unwrap();
         let v = critic.forward(&costmap, &goal).unwrap();
