@@ -102,12 +102,16 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     env_cfg.validate()?;
     let trials = make_trials(&cfg, &terrain);
     let device = Device::Cpu;
-    let mut trials_out = match &args.trials_out {
-        Some(path) => Some(std::io::BufWriter::new(
-            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
-        )),
-        None => None,
-    };
+    // Created before the runs, so a bad path fails before an hour of evaluation.
+    let mut trials_out = args
+        .trials_out
+        .as_ref()
+        .map(|path| {
+            std::fs::File::create(path)
+                .map(std::io::BufWriter::new)
+                .with_context(|| format!("creating {}", path.display()))
+        })
+        .transpose()?;
     let mut reports = Vec::new();
     for name in args.planner.split(',').map(str::trim) {
         let batch = cfg.batch.min(trials.len()).max(1);
