@@ -13,10 +13,10 @@ use clap::Args;
 use nalgebra::{Isometry3, Vector3};
 use navheads_controller::client::{ClientError, step_request};
 use navheads_controller::geometry::{Pose2, pose2, yaw};
-use navheads_controller::sim::{Camera, CameraConfig, Terrain, TerrainConfig};
 use navheads_controller::{ClientConfig, PlannerClient};
 use navheads_server::api::{ActionKind, CreateEpisodeRequest, FinishRequest, StepResponse};
 use navheads_server::{RunningServer, ServeConfig};
+use navheads_sim::{Camera, CameraConfig, Terrain, TerrainConfig};
 use serde::Serialize;
 
 use crate::stats::{percentile, table};

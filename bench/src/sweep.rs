@@ -5,10 +5,10 @@ use std::time::Instant;
 
 use anyhow::Result;
 use clap::Args;
-use navheads_heads::ActionName;
-use navheads_heads::dataset::{StudyEpisode, StudySet};
-use navheads_heads::labels::EpisodeCategory;
-use navheads_heads::sweep::{SweepGrid, run_sweep};
+use navheads_heads::ActionKind;
+use navheads_study::dataset::{StudyEpisode, StudySet};
+use navheads_study::labels::EpisodeCategory;
+use navheads_study::sweep::{SweepGrid, run_sweep};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -52,7 +52,7 @@ fn study_set(args: &SweepArgs) -> StudySet {
             steps: (0..steps).collect(),
             anomaly,
             positions: vec![[0.0; 3]; steps],
-            actions: vec![ActionName::Forward; steps],
+            actions: vec![ActionKind::Forward; steps],
             action_probs: vec![None; steps],
             e_system,
         });

@@ -1,5 +1,5 @@
 //! A blocking HTTP client for the navheads server (DESIGN.md "HTTP contract (v1)"), on the wire
-//! types of `navheads_server::api`. It runs on the planner link's worker thread, never in the
+//! types of `navheads_api`. It runs on the planner link's worker thread, never in the
 //! control loop.
 
 use std::f64::consts::PI;
@@ -8,8 +8,8 @@ use std::time::Duration;
 
 use base64::Engine;
 use nalgebra::Isometry3;
-use navheads_server::api::{
-    self, ActionKind, CreateEpisodeRequest, CreateEpisodeResponse, ErrorBody, ErrorCode,
+use navheads_api::{
+    self as api, ActionKind, CreateEpisodeRequest, CreateEpisodeResponse, ErrorBody, ErrorCode,
     FinishRequest, FinishResponse, RollbackResponse, StepRequest, StepResponse, routes,
 };
 use serde::{Deserialize, Serialize, de::DeserializeOwned};

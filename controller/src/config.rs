@@ -17,7 +17,7 @@ pub struct ConfigError {
 }
 
 impl ConfigError {
-    pub(crate) fn new(
+    pub fn new(
         config: &'static str,
         parameter: &'static str,
         value: impl Display,
@@ -33,7 +33,7 @@ impl ConfigError {
 }
 
 /// Checks one struct's fields; each method returns the first failure.
-pub(crate) struct Check(pub &'static str);
+pub struct Check(pub &'static str);
 
 impl Check {
     pub fn positive(&self, parameter: &'static str, value: f64) -> Result<(), ConfigError> {

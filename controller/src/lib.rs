@@ -1,4 +1,6 @@
-//! navheads-controller: everything that runs on the robot between two VLA answers.
+//! navheads-controller: the robot runtime, everything that runs on the robot between two VLA answers.
+//! Its dependency tree holds no model, server or plotting code (`docs/architecture.md`); the
+//! simulator is `navheads-sim`, training, planners and evaluation are `navheads-lab`.
 //!
 //! Perception and control, one concept per module:
 //! - [`costmap`]: the ego-centric 128×128 LiDAR map with ego-motion warp, decay and inflation.
@@ -10,13 +12,9 @@
 //! - [`rollback`]: the Navigating → Recovering → Aligning → Restoring state machine.
 //! - [`robot`]: the `Robot` trait a simulator or a real driver implements.
 //! - [`pilot`]: one control tick: sense, decide, smooth, apply.
-//! - [`eval`]: the Table 9 protocol for the policy and every planner.
-//! - [`planners`]: APF, DWA, MPPI and TEB on the same costmap and goal.
-//! - [`sim`]: the 2-D simulator (terrain, LiDAR, camera, parallel environments).
-//! - [`train`]: reward, curriculum, PPO and behaviour cloning for the policy.
 //!
 //! Talking to the planner:
-//! - [`client`]: the blocking HTTP client on `navheads_server::api` types.
+//! - [`client`]: the blocking HTTP client on `navheads_api` types.
 //! - [`watchdog`]: the worker-thread link with timeouts, backoff and stale-answer rejection.
 //! - [`navigator`]: the episode loop tying planner answers, motion and rollback together.
 //!
@@ -25,21 +23,17 @@
 pub mod client;
 pub mod config;
 pub mod costmap;
-pub mod eval;
 pub mod geometry;
 pub mod init;
 pub mod kinematics;
 pub mod motion;
 pub mod navigator;
 pub mod pilot;
-pub mod planners;
 pub mod policy;
 pub mod recorder;
 pub mod robot;
 pub mod rollback;
-pub mod sim;
 pub mod smoother;
-pub mod train;
 pub mod watchdog;
 
 pub use client::{ClientConfig, PlannerClient};

@@ -20,17 +20,11 @@ struct Cli {
 enum Command {
     CostmapReplay(cli::costmap_replay::Args),
     PolicyEval(cli::policy_eval::Args),
-    Eval(cli::eval::Args),
-    Train(cli::train::Args),
-    Demo(cli::demo::Args),
 }
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::CostmapReplay(args) => cli::costmap_replay::run(&args),
         Command::PolicyEval(args) => cli::policy_eval::run(&args),
-        Command::Eval(args) => cli::eval::run(&args),
-        Command::Train(args) => cli::train::run(&args),
-        Command::Demo(args) => cli::demo::run(&args),
     }
 }

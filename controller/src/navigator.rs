@@ -3,7 +3,7 @@
 //! back to the checkpoint and have the server restore its history. Any tick without an action to
 //! execute holds zero through the smoother.
 
-use navheads_server::api::StepResponse;
+use navheads_api::StepResponse;
 
 use crate::client::{ClientError, motion_command, planar_pose};
 use crate::config::ConfigError;

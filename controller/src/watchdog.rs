@@ -8,7 +8,7 @@ use std::thread;
 use std::time::{Duration, Instant};
 
 use nalgebra::Isometry3;
-use navheads_server::api::{RollbackResponse, StepResponse};
+use navheads_api::{RollbackResponse, StepResponse};
 use serde::{Deserialize, Serialize};
 
 use crate::client::{ClientError, PlannerClient, step_request};
@@ -119,7 +119,7 @@ pub struct LinkStats {
 }
 
 enum Job {
-    Step(String, Box<navheads_server::api::StepRequest>),
+    Step(String, Box<navheads_api::StepRequest>),
     Rollback(String),
 }
 

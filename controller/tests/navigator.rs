@@ -9,12 +9,12 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use common::{KinematicRobot, ORIGIN, ScriptedServer, pilot, rollback_answer, step_answer};
+use navheads_api::ActionKind;
 use navheads_controller::motion::MotionConfig;
 use navheads_controller::{
     ClientConfig, Navigator, PlannerClient, PlannerLink, RecorderConfig, Rollback, RollbackConfig,
     RollbackPhase, TickOutcome, TrajectoryRecorder, WatchdogConfig,
 };
-use navheads_server::api::ActionKind;
 
 fn navigator(url: &str) -> Navigator {
     let client = PlannerClient::new(&ClientConfig {

@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 use common::{
     KinematicRobot, ORIGIN, ScriptedServer, SilentServer, pilot, pilot_with, step_answer,
 };
+use navheads_api::ActionKind;
 use navheads_controller::geometry::pose2;
 use navheads_controller::kinematics::Twist;
 use navheads_controller::motion::MotionConfig;
@@ -16,7 +17,6 @@ use navheads_controller::{
     ClientConfig, Navigator, PilotConfig, PlannerClient, PlannerLink, RecorderConfig, Rollback,
     RollbackConfig, SmootherConfig, TrajectoryRecorder, WatchdogConfig,
 };
-use navheads_server::api::ActionKind;
 
 fn link(url: &str, answer_timeout_s: f64) -> PlannerLink {
     let client = PlannerClient::new(&ClientConfig {

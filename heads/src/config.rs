@@ -1,23 +1,11 @@
-//! Detector configuration in the HTTP wire form, head identifiers, and the config-file loader.
+//! Head identifiers and keys, and the detector config-file loader (the type is `navheads-api`'s
+//! [`DetectorConfig`]).
 
 use std::path::Path;
 
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
-use crate::HeadsError;
-
-/// A head as (layer, head), both 0-based, as in the paper's "[L, H]".
-pub type HeadId = (usize, usize);
-
-/// The heads the paper deploys (supplementary table "Deviation Detection Selected Heads ([L, H])").
-/// Its public code ships no head list (§0.2), so these are the paper's numbers, not a code default.
-pub const PAPER_HEADS: [HeadId; 3] = [(21, 12), (16, 1), (14, 1)];
-/// W of the paper's ablation centre (Fig. 7 caption, supplementary table; CLI default `ab_w` in §0.2).
-pub const PAPER_WINDOW: usize = 10;
-/// P of the paper's ablation centre (same sources).
-pub const PAPER_PATIENCE: usize = 9;
-/// τ of the paper's ablation centre (same sources).
-pub const PAPER_THRESHOLD: f64 = 0.95;
+use crate::{DetectorConfig, Direction, HeadId, HeadsError};
 
 /// `"l,h"`: the head key of the paper's `metrics_per_head` and of our logs.
 pub fn head_key(head: HeadId) -> String {
@@ -66,119 +54,21 @@ pub mod head_str {
     }
 }
 
-/// Which side of τ counts as suspicious.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Direction {
-    /// R_t > τ: attention disperses relative to recent history (the reading of Eq. 5 in §3.4).
-    #[default]
-    Above,
-    /// R_t < τ: attention sharpens relative to recent history.
-    Below,
-}
-
-impl Direction {
-    /// Whether R_t is on the suspicious side of τ (strict, as `grid_search.py`).
-    #[inline]
-    pub fn holds(self, r_t: f64, tau: f64) -> bool {
-        match self {
-            Direction::Above => r_t > tau,
-            Direction::Below => r_t < tau,
-        }
-    }
-
-    /// §C.5: `Above` when the anomaly mean of R_t is larger than the normal mean, else `Below`.
-    pub fn from_means(normal_mean: f64, anomaly_mean: f64) -> Self {
-        if anomaly_mean > normal_mean {
-            Direction::Above
-        } else {
-            Direction::Below
-        }
-    }
-
-    /// ">" or "<", for tables.
-    pub fn symbol(self) -> &'static str {
-        match self {
-            Direction::Above => ">",
-            Direction::Below => "<",
-        }
-    }
-}
-
-/// The detector's settings, in exactly the wire form of the HTTP contract:
-/// `{"heads": [[l,h],…], "window": W, "patience": P, "threshold": τ, "direction"?: "above"|"below"}`.
-///
-/// Deserializing does not validate; [`DetectorConfig::validate`] does, and [`crate::Detector::new`]
-/// and [`DetectorConfig::from_json_file`] call it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DetectorConfig {
-    /// H_nav: the heads whose entropy is averaged into E_t, as (layer, head). Default: the paper's
-    /// [21,12], [16,1], [14,1] for NaVILA-8B (supplementary table).
-    pub heads: Vec<HeadId>,
-    /// W: number of past E values in the rolling mean of Eq. 5, in VLA steps. Default 10.
-    pub window: usize,
-    /// P: consecutive suspicious steps before the alarm, in VLA steps. Default 9.
-    pub patience: usize,
-    /// τ: threshold on R_t (dimensionless ratio, ≥ 0). Default 0.95.
-    pub threshold: f64,
-    /// Which side of τ is suspicious. Default `above`: the paper's code derives the direction from
-    /// data per (K, W) (§C.5) but never stores it; Eq. 5's text ("a high R_t indicates a sudden
-    /// dispersion") and Fig. 7c (EDR and FER fall as τ rises past 1.0) both mean `above`.
-    #[serde(default)]
-    pub direction: Direction,
-}
-
-impl Default for DetectorConfig {
-    /// The paper's ablation centre: K = 3 heads [21,12], [16,1], [14,1], W = 10, P = 9, τ = 0.95, above.
-    fn default() -> Self {
-        DetectorConfig {
-            heads: PAPER_HEADS.to_vec(),
-            window: PAPER_WINDOW,
-            patience: PAPER_PATIENCE,
-            threshold: PAPER_THRESHOLD,
-            direction: Direction::Above,
-        }
-    }
-}
-
-impl DetectorConfig {
-    /// Checks every field; the error names the field (`heads`, `window`, `patience`, `threshold`).
-    pub fn validate(&self) -> Result<(), HeadsError> {
-        if self.heads.is_empty() {
-            return Err(HeadsError::config(
-                "heads",
-                "needs at least one [layer, head]",
-            ));
-        }
-        for (i, h) in self.heads.iter().enumerate() {
-            if self.heads[..i].contains(h) {
-                return Err(HeadsError::config(
-                    "heads",
-                    format!("head [{}, {}] is listed twice", h.0, h.1),
-                ));
-            }
-        }
-        if self.window == 0 {
-            return Err(HeadsError::config("window", "must be at least 1 step"));
-        }
-        if self.patience == 0 {
-            return Err(HeadsError::config("patience", "must be at least 1 step"));
-        }
-        // τ = 0 is allowed: with `above` every scored step is suspicious, the way to force an alarm.
-        if !self.threshold.is_finite() || self.threshold < 0.0 {
-            return Err(HeadsError::config(
-                "threshold",
-                format!("must be a finite ratio ≥ 0, got {}", self.threshold),
-            ));
-        }
-        Ok(())
-    }
-
-    /// Loads and validates a config from JSON: either the wire form above, or the `best_config.json`
+/// The detector config files this crate reads (`navheads serve --detector`, `--detector` of the
+/// study and benches).
+pub trait DetectorConfigFile: Sized {
+    /// Loads and validates a config from JSON: either the wire form, or the `best_config.json`
     /// that `navheads study sweep` writes (and the paper's own, `{K, W, P, tau, heads, …}`, whose
     /// missing `direction` defaults to `above`). From a best config the first `K` heads are used.
-    pub fn from_json_file(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
+    /// Unknown keys in the wire form are refused (a typo in a file is an error, not a default).
+    fn from_json_file(path: impl AsRef<Path>) -> Result<Self, HeadsError>;
+
+    /// [`DetectorConfigFile::from_json_file`] on a string (errors carry an empty path).
+    fn from_json_str(text: &str) -> Result<Self, HeadsError>;
+}
+
+impl DetectorConfigFile for DetectorConfig {
+    fn from_json_file(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
         let path = path.as_ref();
         let text = std::fs::read_to_string(path).map_err(|e| HeadsError::io(path, e))?;
         Self::from_json_str(&text).map_err(|e| match e {
@@ -191,8 +81,7 @@ impl DetectorConfig {
         })
     }
 
-    /// [`DetectorConfig::from_json_file`] on a string (errors carry an empty path).
-    pub fn from_json_str(text: &str) -> Result<Self, HeadsError> {
+    fn from_json_str(text: &str) -> Result<Self, HeadsError> {
         let json_err = |source| HeadsError::Json {
             path: Default::default(),
             line: 0,
@@ -203,6 +92,18 @@ impl DetectorConfig {
             let best: BestConfigFile = serde_json::from_value(value).map_err(json_err)?;
             best.into_config()?
         } else {
+            if let Some(key) = value.as_object().and_then(|o| {
+                o.keys()
+                    .find(|k| !DetectorConfig::FIELDS.contains(&k.as_str()))
+            }) {
+                return Err(HeadsError::config(
+                    "detector",
+                    format!(
+                        "unknown field `{key}`, expected one of {}",
+                        DetectorConfig::FIELDS.join(", ")
+                    ),
+                ));
+            }
             serde_json::from_value(value).map_err(json_err)?
         };
         cfg.validate()?;
@@ -266,68 +167,6 @@ impl BestConfigFile {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn wire_form_round_trips_and_defaults_direction() {
-        let cfg: DetectorConfig = serde_json::from_str(
-            r#"{"heads": [[21,12],[16,1]], "window": 5, "patience": 2, "threshold": 1.02}"#,
-        )
-        .unwrap();
-        assert_eq!(cfg.direction, Direction::Above);
-        assert_eq!(cfg.heads, vec![(21, 12), (16, 1)]);
-        let json = serde_json::to_value(&cfg).unwrap();
-        assert_eq!(json["heads"], serde_json::json!([[21, 12], [16, 1]]));
-        assert_eq!(json["direction"], "above");
-    }
-
-    #[test]
-    fn validation_names_the_field() {
-        let base = DetectorConfig::default();
-        assert!(base.validate().is_ok());
-        let cases: [(DetectorConfig, &str); 5] = [
-            (
-                DetectorConfig {
-                    heads: vec![],
-                    ..base.clone()
-                },
-                "heads",
-            ),
-            (
-                DetectorConfig {
-                    heads: vec![(1, 1), (1, 1)],
-                    ..base.clone()
-                },
-                "heads",
-            ),
-            (
-                DetectorConfig {
-                    window: 0,
-                    ..base.clone()
-                },
-                "window",
-            ),
-            (
-                DetectorConfig {
-                    patience: 0,
-                    ..base.clone()
-                },
-                "patience",
-            ),
-            (
-                DetectorConfig {
-                    threshold: f64::NAN,
-                    ..base.clone()
-                },
-                "threshold",
-            ),
-        ];
-        for (cfg, field) in cases {
-            match cfg.validate() {
-                Err(HeadsError::Config { field: f, .. }) => assert_eq!(f, field),
-                other => panic!("expected error on {field}, got {other:?}"),
-            }
-        }
-    }
 
     #[test]
     fn loads_best_config_forms() {

@@ -5,7 +5,8 @@ use std::collections::VecDeque;
 use serde::{Deserialize, Serialize};
 
 use crate::{
-    DetectorConfig, FrameInstructionMatrix, HeadsError, config::head_key, entropy::e_system,
+    Anomaly, AnomalyState, DetectorConfig, FrameInstructionMatrix, HeadsError, Pose,
+    config::head_key, entropy::e_system,
 };
 
 /// ε of Eq. 5, added to the rolling mean (§C.5).
@@ -15,42 +16,6 @@ pub const R_T_EPS: f64 = 1e-6;
 #[inline]
 pub fn relative_entropy(e_t: f64, window_mean: f64) -> f64 {
     e_t / (window_mean + R_T_EPS)
-}
-
-/// Robot pose: metres and radians, yaw counter-clockwise (DESIGN "Units and frames").
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-pub struct Pose {
-    /// Position x, metres.
-    pub x: f64,
-    /// Position y, metres.
-    pub y: f64,
-    /// Position z, metres.
-    pub z: f64,
-    /// Heading, radians.
-    pub yaw: f64,
-}
-
-/// Normal (𝒩) or anomaly (𝒜).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum State {
-    Normal,
-    Anomaly,
-}
-
-/// What the detector concluded on one step: the step response's `anomaly` block.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Decision {
-    /// `anomaly` while `consecutive >= patience`, else `normal`.
-    pub state: State,
-    /// True only on the step where `consecutive` first reaches `patience`: the moment to roll back.
-    pub fired: bool,
-    /// R_t (Eq. 5); `null` during the warm-up, i.e. until W earlier values of E are buffered.
-    pub r_t: Option<f64>,
-    /// E_t (Eq. 5): mean `e_system` over the configured heads, in [0, 1].
-    pub e_t: f64,
-    /// Consecutive scored steps on the suspicious side of τ, this one included.
-    pub consecutive: usize,
 }
 
 /// C_safe (§3.4): where a rollback returns to. `A` is whatever the caller attaches on each step
@@ -108,7 +73,7 @@ impl<A: Clone> Detector<A> {
         pose: Pose,
         matrices: &[FrameInstructionMatrix],
         attach: A,
-    ) -> Result<Decision, HeadsError> {
+    ) -> Result<Anomaly, HeadsError> {
         if matrices.len() != self.cfg.heads.len() {
             return Err(HeadsError::shape(
                 "detector input",
@@ -135,7 +100,7 @@ impl<A: Clone> Detector<A> {
         pose: Pose,
         e_t: f64,
         attach: A,
-    ) -> Result<Decision, HeadsError> {
+    ) -> Result<Anomaly, HeadsError> {
         if let Some(last) = self.last_step
             && step <= last
         {
@@ -169,11 +134,11 @@ impl<A: Clone> Detector<A> {
                 attachment: attach,
             });
         }
-        Ok(Decision {
+        Ok(Anomaly {
             state: if anomalous {
-                State::Anomaly
+                AnomalyState::Anomaly
             } else {
-                State::Normal
+                AnomalyState::Normal
             },
             fired: self.consecutive == self.cfg.patience,
             r_t,

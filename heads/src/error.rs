@@ -2,15 +2,14 @@
 
 use std::path::PathBuf;
 
+use navheads_api::FieldError;
+
 /// Everything that can go wrong in `navheads-heads`. No function in this crate panics on bad input.
 #[derive(Debug, thiserror::Error)]
 pub enum HeadsError {
-    /// A configuration field is out of range (`field` is its wire name).
-    #[error("invalid config field `{field}`: {message}")]
-    Config {
-        field: &'static str,
-        message: String,
-    },
+    /// A configuration field is out of range (its `field` is the wire name).
+    #[error(transparent)]
+    Config(#[from] FieldError),
     /// An attention matrix or a list of matrices has the wrong shape or values.
     #[error("invalid attention input ({what}): {message}")]
     Shape { what: String, message: String },
@@ -46,21 +45,18 @@ pub enum HeadsError {
 }
 
 impl HeadsError {
-    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         HeadsError::Io {
             path: path.into(),
             source,
         }
     }
 
-    pub(crate) fn config(field: &'static str, message: impl Into<String>) -> Self {
-        HeadsError::Config {
-            field,
-            message: message.into(),
-        }
+    pub fn config(field: &'static str, message: impl Into<String>) -> Self {
+        HeadsError::Config(FieldError::new(field, message))
     }
 
-    pub(crate) fn shape(what: impl Into<String>, message: impl Into<String>) -> Self {
+    pub fn shape(what: impl Into<String>, message: impl Into<String>) -> Self {
         HeadsError::Shape {
             what: what.into(),
             message: message.into(),

@@ -9,7 +9,7 @@ use navheads_heads::log::{
     EpisodeHeader, EpisodeLogWriter, EpisodeSummary, LogFormat, LogRecord, ReadOptions,
     RecordHeads, RollbackRecord, SidecarWriter, StepRecord, read_logs, read_sidecar,
 };
-use navheads_heads::{ActionName, FrameInstructionMatrix, HeadMetrics, Pose};
+use navheads_heads::{ActionKind, FrameInstructionMatrix, HeadMetrics, Pose};
 
 fn header(id: &str, sidecar: Option<&str>) -> LogRecord {
     LogRecord::Header(EpisodeHeader {
@@ -41,7 +41,7 @@ fn step(id: &str, t: usize, x: f64, inline: bool) -> LogRecord {
     LogRecord::Step(StepRecord {
         episode_id: id.into(),
         step: t,
-        action: ActionName::Forward,
+        action: ActionKind::Forward,
         action_prob: Some(0.9),
         pose: Pose {
             x,

@@ -5,17 +5,9 @@
 
 use std::sync::LazyLock;
 
+use navheads_api::{ActionKind, FORWARD_STEP_CM, FORWARD_STEP_M, TURN_STEP_DEG};
 use regex::Regex;
 use serde::{Deserialize, Serialize};
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ActionKind {
-    Forward,
-    TurnLeft,
-    TurnRight,
-    Stop,
-}
 
 /// A mid-level action: metres for `forward`, degrees for turns (as NaVILA's text has them).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -40,10 +32,6 @@ pub const ANSWERS: [&str; 10] = [
     "The next action is turn right 45 degree.",
     "I think I should stop because I have finished the instruction.",
 ];
-
-/// VLN-CE primitive sizes: one `MOVE_FORWARD` is 25 cm, one turn 15°.
-pub const FORWARD_STEP_CM: u32 = 25;
-pub const TURN_STEP_DEG: u32 = 15;
 
 /// Free text that names no action.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -123,21 +111,31 @@ pub fn parse_action(text: &str) -> Result<Action, ParseError> {
 }
 
 impl Action {
+    /// The forward distance in metres, one primitive when absent.
+    fn distance_or_primitive(&self) -> f32 {
+        self.distance_m.unwrap_or(FORWARD_STEP_M as f32)
+    }
+
+    /// The turn angle in degrees, one primitive when absent.
+    fn angle_or_primitive(&self) -> f32 {
+        self.angle_deg.unwrap_or(TURN_STEP_DEG as f32)
+    }
+
     /// NaVILA's answer sentence for this action (the form constrained decoding produces).
     pub fn sentence(&self) -> String {
         match self.kind {
             ActionKind::Stop => ANSWERS[9].to_string(),
             ActionKind::Forward => format!(
                 "The next action is move forward {} cm.",
-                (self.distance_m.unwrap_or(0.25) * 100.0).round() as i64
+                (self.distance_or_primitive() * 100.0).round() as i64
             ),
             ActionKind::TurnLeft => format!(
                 "The next action is turn left {} degree.",
-                self.angle_deg.unwrap_or(15.0).round() as i64
+                self.angle_or_primitive().round() as i64
             ),
             ActionKind::TurnRight => format!(
                 "The next action is turn right {} degree.",
-                self.angle_deg.unwrap_or(15.0).round() as i64
+                self.angle_or_primitive().round() as i64
             ),
         }
     }
@@ -147,10 +145,10 @@ impl Action {
         match self.kind {
             ActionKind::Stop => 1,
             ActionKind::Forward => {
-                ((self.distance_m.unwrap_or(0.25) * 100.0).round() as u32 / FORWARD_STEP_CM).max(1)
+                ((self.distance_or_primitive() * 100.0).round() as u32 / FORWARD_STEP_CM).max(1)
             }
             ActionKind::TurnLeft | ActionKind::TurnRight => {
-                (self.angle_deg.unwrap_or(15.0).round() as u32 / TURN_STEP_DEG).max(1)
+                (self.angle_or_primitive().round() as u32 / TURN_STEP_DEG).max(1)
             }
         }
     }

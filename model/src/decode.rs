@@ -4,20 +4,9 @@
 //! the current node are candidates, the highest logit among them wins, and the answer is complete at
 //! a leaf. It reuses the prefill's KV cache, so it costs one single-token forward per answer token.
 
-use serde::{Deserialize, Serialize};
+pub use navheads_api::Decoding;
 
 use crate::error::{ModelError, Result};
-
-/// How the answer is decoded.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Decoding {
-    /// Only NaVILA's ten answer sentences can come out (always parseable). The default.
-    #[default]
-    Constrained,
-    /// Plain greedy decoding up to a stop token or `max_new_tokens`, as NaVILA's evaluation runs.
-    Free,
-}
 
 #[derive(Debug, Default)]
 struct Node {

@@ -23,7 +23,7 @@ mod tiny;
 #[cfg(test)]
 mod parity_tests;
 
-pub use action::{ANSWERS, Action, ActionKind, ParseError, parse_action};
+pub use action::{ANSWERS, Action, ParseError, parse_action};
 pub use checkpoint::{ModelSource, component_files};
 pub use config::{LlamaConfig, NavilaConfig, Rope, SiglipVisionConfig, TopConfig};
 pub use decode::Decoding;
@@ -31,6 +31,7 @@ pub use error::{ModelError, Result};
 pub use hub::{HubSettings, resolve as resolve_hub};
 pub use image::{ImageLimits, decode_image, resize_bicubic};
 pub use llama::LlamaDims;
+pub use navheads_api::ActionKind;
 pub use navila::{
     FrameFeatures, LoadOptions, ModelSummary, Navila, StepOptions, StepOutput, StepTiming,
 };

@@ -7,24 +7,22 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use navheads_heads::log::{EpisodeHeader, RecordHeads as LogRecordHeads, StepRecord};
-use navheads_heads::{
-    ActionName, Decision, Detector, DetectorConfig, FrameInstructionMatrix, HeadId, State,
-};
+use navheads_heads::{Detector, DetectorConfig, FrameInstructionMatrix, HeadId};
 use navheads_model::{ANSWERS, Decoding as ModelDecoding, FrameFeatures, StepOptions, StepOutput};
 
 use crate::api::{
-    self, Action, ActionKind, Anomaly, AnomalyState, Attention, Checkpoint, Decoding,
-    EpisodeResponse, EpisodeStatus, ErrorCode, FinishRequest, FinishResponse, Pose, RecordHeads,
-    RollbackResponse, TraceEvent,
+    self, Action, ActionKind, Anomaly, Attention, Checkpoint, Decoding, EpisodeResponse,
+    EpisodeStatus, ErrorCode, FinishRequest, FinishResponse, Pose, RecordHeads, RollbackResponse,
+    TraceEvent,
 };
 use crate::cache::CachedFrame;
 use crate::config::TRACE_CAP;
 use crate::error::ApiError;
 use crate::logs::{self, EpisodeLog};
-use crate::validate::detector_spec;
 
-/// HiVLA maps an answer that names no action to one forward primitive (reference/navila.md §3.6).
-const FALLBACK_FORWARD_M: f64 = 0.25;
+/// HiVLA maps an answer that names no action to one forward primitive
+/// (`docs/conventions.md#parsing-an-answer`).
+const FALLBACK_FORWARD_M: f64 = api::FORWARD_STEP_M;
 
 /// What the server attaches to each safe checkpoint: the history length and the answer given at
 /// that step, so a rollback can truncate the frames and ban that answer once.
@@ -278,9 +276,9 @@ impl Episode {
             frames: self.frames.len() + 1,
             answer,
         };
-        let decision = self
+        let anomaly = self
             .detector
-            .update(step, heads_pose(&pose), &detector_matrices, attachment)
+            .update(step, pose, &detector_matrices, attachment)
             .map_err(|e| ApiError::internal(format!("detector: {e}")))?;
         let detect_ms = detect_started.elapsed().as_secs_f64() * 1e3;
 
@@ -293,21 +291,20 @@ impl Episode {
         self.frames_posted += 1;
         self.next_step += 1;
         self.steps_run += 1;
-        if decision.fired {
+        if anomaly.fired {
             self.anomalies_fired += 1;
         }
-        let anomaly = wire_anomaly(&decision);
-        self.last_anomaly = Some(anomaly.clone());
+        self.last_anomaly = Some(anomaly);
         self.push_trace(TraceEvent::Step {
             step: step as u64,
             frames: self.frames.len(),
             pose,
             action: action.clone(),
-            anomaly: anomaly.clone(),
+            anomaly,
         });
 
         let log_error = self
-            .log_step(step, &pose, out, &action, decision, &tapped)
+            .log_step(step, &pose, out, &action, anomaly, &tapped)
             .err();
         let attention = return_attention
             .then(|| wire_attention(&self.detector.config().heads, &detector_matrices));
@@ -325,7 +322,7 @@ impl Episode {
                 },
                 attention,
             },
-            fired: decision.fired,
+            fired: anomaly.fired,
             log_error,
         })
     }
@@ -361,7 +358,7 @@ impl Episode {
         pose: &Pose,
         out: &StepOutput,
         action: &Action,
-        decision: Decision,
+        decision: Anomaly,
         tapped: &[FrameInstructionMatrix],
     ) -> Result<(), String> {
         let Some(log) = &mut self.log else {
@@ -370,9 +367,9 @@ impl Episode {
         let record = StepRecord {
             episode_id: self.id.clone(),
             step,
-            action: action_name(action.kind),
+            action: action.kind,
             action_prob: Some(f64::from(out.action_prob)),
-            pose: heads_pose(pose),
+            pose: *pose,
             raw_text: Some(out.text.clone()),
             anomaly: Some(decision),
             matrices: Default::default(),
@@ -514,9 +511,9 @@ impl Episode {
             next_step: self.next_step as u64,
             frames: self.frames.len(),
             cache_bytes: self.frames.iter().map(CachedFrame::bytes).sum(),
-            detector: detector_spec(self.detector.config()),
+            detector: self.detector.config().clone(),
             checkpoint: self.checkpoint(),
-            anomaly: self.last_anomaly.clone(),
+            anomaly: self.last_anomaly,
             trace: self.trace.iter().cloned().collect(),
         }
     }
@@ -526,7 +523,7 @@ impl Episode {
         api::CreateEpisodeResponse {
             episode_id: self.id.clone(),
             instruction: self.instruction.to_string(),
-            detector: detector_spec(self.detector.config()),
+            detector: self.detector.config().clone(),
             record_heads: self.record_heads,
             ban_after_rollback: self.ban_after_rollback,
             max_frames: self.max_frames,
@@ -565,12 +562,7 @@ fn tapped_matrices(out: &StepOutput) -> Result<Vec<FrameInstructionMatrix>, ApiE
 fn wire_action(out: &StepOutput) -> Action {
     match &out.action {
         Ok(a) => Action {
-            kind: match a.kind {
-                navheads_model::ActionKind::Forward => ActionKind::Forward,
-                navheads_model::ActionKind::TurnLeft => ActionKind::TurnLeft,
-                navheads_model::ActionKind::TurnRight => ActionKind::TurnRight,
-                navheads_model::ActionKind::Stop => ActionKind::Stop,
-            },
+            kind: a.kind,
             distance_m: a.distance_m.map(f64::from),
             angle_deg: a.angle_deg.map(f64::from),
             raw_text: out.text.clone(),
@@ -586,19 +578,6 @@ fn wire_action(out: &StepOutput) -> Action {
     }
 }
 
-fn wire_anomaly(d: &Decision) -> Anomaly {
-    Anomaly {
-        state: match d.state {
-            State::Normal => AnomalyState::Normal,
-            State::Anomaly => AnomalyState::Anomaly,
-        },
-        fired: d.fired,
-        r_t: d.r_t,
-        e_t: d.e_t,
-        consecutive: d.consecutive,
-    }
-}
-
 fn wire_attention(heads: &[HeadId], matrices: &[FrameInstructionMatrix]) -> Attention {
     let (frames, tokens) = matrices.first().map_or((0, 0), |m| (m.frames, m.tokens));
     Attention {
@@ -609,23 +588,5 @@ fn wire_attention(heads: &[HeadId], matrices: &[FrameInstructionMatrix]) -> Atte
             .iter()
             .map(|m| m.rows().map(<[f32]>::to_vec).collect())
             .collect(),
-    }
-}
-
-fn action_name(kind: ActionKind) -> ActionName {
-    match kind {
-        ActionKind::Forward => ActionName::Forward,
-        ActionKind::TurnLeft => ActionName::TurnLeft,
-        ActionKind::TurnRight => ActionName::TurnRight,
-        ActionKind::Stop => ActionName::Stop,
-    }
-}
-
-fn heads_pose(p: &Pose) -> navheads_heads::Pose {
-    navheads_heads::Pose {
-        x: p.x,
-        y: p.y,
-        z: p.z,
-        yaw: p.yaw,
     }
 }

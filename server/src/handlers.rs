@@ -28,8 +28,7 @@ use crate::extract::{ApiJson, EpisodeId};
 use crate::metrics::Stage;
 use crate::server::AppState;
 use crate::validate::{
-    check_instruction, check_pose, check_source_id, decode_step_image, detector_config,
-    detector_spec,
+    check_detector, check_instruction, check_pose, check_source_id, decode_step_image,
 };
 use crate::worker::Job;
 
@@ -258,7 +257,7 @@ async fn get_model(State(state): St) -> AppResult<Json<ModelResponse>> {
         dtype: m.dtype.clone(),
         device: m.device.clone(),
         config: m.summary.clone(),
-        detector: detector_spec(&ready.detector),
+        detector: ready.detector.clone(),
         frame_bytes: m.frame_bytes,
         max_frames: state.config.max_frames,
     }))
@@ -286,7 +285,10 @@ async fn create_episode(
     let ready = state.ready()?;
     check_instruction(&req.instruction, state.config.max_instruction_bytes)?;
     let detector = match &req.detector {
-        Some(spec) => detector_config(spec, ready.model.layers, ready.model.heads)?,
+        Some(cfg) => {
+            check_detector(cfg, ready.model.layers, ready.model.heads)?;
+            cfg.clone()
+        }
         None => ready.detector.clone(),
     };
     if let Some(source) = &req.source_episode_id {

@@ -1,9 +1,9 @@
 //! navheads-server: the HTTP action API a robot talks to (`navheads serve`), per the contract in
-//! `shared/DESIGN.md`.
+//! `docs/http-contract.md`.
 //!
 //! | module | what |
 //! |---|---|
-//! | [`api`] | the wire types of the contract (what clients depend on) |
+//! | [`api`] | the wire types of the contract: `navheads-api`, re-exported |
 //! | [`config`] | [`ServeConfig`]: every knob, defaults, validation |
 //! | [`server`] | [`serve`], [`RunningServer`]: life cycle, readiness, drain on shutdown |
 //! | [`handlers`] | the routes and the OpenAPI document generated from them |
@@ -18,7 +18,6 @@
 //! | [`auth`] | `--api-key` bearer check in constant time |
 //! | [`metrics`] | Prometheus metrics |
 
-pub mod api;
 pub mod auth;
 pub mod cache;
 pub mod config;
@@ -32,6 +31,8 @@ pub mod server;
 pub mod store;
 pub mod validate;
 pub mod worker;
+
+pub use navheads_api as api;
 
 pub use config::{ModelChoice, ServeConfig};
 pub use error::ApiError;

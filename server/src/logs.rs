@@ -129,7 +129,7 @@ pub fn summary(
 mod tests {
     use super::*;
     use navheads_heads::log::{ReadOptions, RecordHeads, read_logs, read_sidecar};
-    use navheads_heads::{ActionName, Pose};
+    use navheads_heads::{ActionKind, Pose};
 
     fn header(id: &str, heads: Vec<HeadId>, record_heads: RecordHeads) -> EpisodeHeader {
         EpisodeHeader {
@@ -148,7 +148,7 @@ mod tests {
         StepRecord {
             episode_id: id.into(),
             step,
-            action: ActionName::Forward,
+            action: ActionKind::Forward,
             action_prob: Some(0.5),
             pose: Pose {
                 x,

@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 mod make_tiny;
 mod probe;
 mod serve_cmd;
+#[cfg(feature = "study")]
 mod study;
 
 #[derive(Parser)]
@@ -29,6 +30,7 @@ enum Command {
     /// Offline study on episode logs: label phases, rank heads (I_diag, Cohen's d), sweep
     /// (K, W, P, τ), compare with baselines and draw a report; the sweep's best_config.json is a
     /// detector config for `serve`.
+    #[cfg(feature = "study")]
     Study {
         #[command(subcommand)]
         command: study::StudyCommand,
@@ -41,6 +43,7 @@ fn main() -> anyhow::Result<()> {
         Command::Serve(args) => serve_cmd::run(args),
         Command::Probe(args) => probe::run(args),
         Command::MakeTiny(args) => make_tiny::run(args),
+        #[cfg(feature = "study")]
         Command::Study { command } => study::run(command),
     }
 }

@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
+use navheads_heads::config::DetectorConfigFile;
 use navheads_heads::{DetectorConfig, Direction};
 use navheads_model::ImageLimits;
 use navheads_server::{ModelChoice, ServeConfig};

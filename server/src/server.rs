@@ -9,7 +9,6 @@ use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use navheads_heads::DetectorConfig;
-use navheads_heads::config::{PAPER_PATIENCE, PAPER_THRESHOLD, PAPER_WINDOW};
 use tokio::sync::oneshot;
 
 use crate::api::ErrorCode;
@@ -125,13 +124,7 @@ pub fn resolve_detector(
     }
     let last = model.layers.saturating_sub(1);
     let heads: Vec<_> = (0..model.heads.min(3)).map(|h| (last, h)).collect();
-    let cfg = DetectorConfig {
-        heads,
-        window: PAPER_WINDOW,
-        patience: PAPER_PATIENCE,
-        threshold: PAPER_THRESHOLD,
-        ..paper
-    };
+    let cfg = DetectorConfig { heads, ..paper };
     check_detector(&cfg, model.layers, model.heads).map_err(|e| e.message)?;
     tracing::warn!(
         "the paper's heads [21,12], [16,1], [14,1] do not exist in this {}x{} model; the default detector uses {:?}",

@@ -1,5 +1,5 @@
 //! `navheads study …`: the offline study that finds a model's navigation heads and detector
-//! settings from episode logs. A thin layer over `navheads_heads::study`; every stage reads logs in
+//! settings from episode logs. A thin layer over `navheads_study::study`; every stage reads logs in
 //! our JSONL or the paper's (`--format`, detected per file when omitted) and writes one file.
 
 use std::collections::BTreeSet;
@@ -10,12 +10,13 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use navheads_heads::DetectorConfig;
-use navheads_heads::labels::{LabelerConfig, Labels, write_label_rows};
+use navheads_heads::config::DetectorConfigFile;
 use navheads_heads::log::{LogFormat, LogItem, ReadOptions, read_logs};
-use navheads_heads::r2r::R2rIndex;
-use navheads_heads::select::{HeadRanking, HtmpRanking};
-use navheads_heads::study;
-use navheads_heads::sweep::SweepGrid;
+use navheads_study::labels::{LabelerConfig, Labels, write_label_rows};
+use navheads_study::r2r::R2rIndex;
+use navheads_study::select::{HeadRanking, HtmpRanking};
+use navheads_study::study;
+use navheads_study::sweep::SweepGrid;
 
 /// The study stages, in pipeline order: label → htmp (optional) → select → sweep → compare → report.
 #[derive(Subcommand)]
@@ -94,10 +95,10 @@ pub struct LabelArgs {
     #[command(flatten)]
     logs: LogArgs,
     /// P_gt: consecutive deviated (or, in an anomaly, on-track) steps that switch phase.
-    #[arg(long, default_value_t = navheads_heads::labels::LABEL_PATIENCE)]
+    #[arg(long, default_value_t = navheads_study::labels::LABEL_PATIENCE)]
     patience: usize,
     /// Δd above this (metres) counts as a deviation.
-    #[arg(long, default_value_t = navheads_heads::labels::DIST_DELTA_THRESHOLD_M)]
+    #[arg(long, default_value_t = navheads_study::labels::DIST_DELTA_THRESHOLD_M)]
     dist_delta_threshold: f64,
     /// Output JSONL.
     #[arg(long)]
@@ -109,7 +110,7 @@ pub struct HtmpArgs {
     #[command(flatten)]
     logs: LogArgs,
     /// Share of ranked heads kept as candidates.
-    #[arg(long, default_value_t = navheads_heads::select::HTMP_TOP_RATIO)]
+    #[arg(long, default_value_t = navheads_study::select::HTMP_TOP_RATIO)]
     top_ratio: f64,
     /// Output JSON {ranking: [{head, score, steps}], episodes, top_k}.
     #[arg(long)]
@@ -127,7 +128,7 @@ pub struct SelectArgs {
     #[arg(long)]
     candidates: Option<PathBuf>,
     /// How many heads the ranking keeps.
-    #[arg(long, default_value_t = navheads_heads::select::TOP_HEADS)]
+    #[arg(long, default_value_t = navheads_study::select::TOP_HEADS)]
     top: usize,
     /// Output JSON.
     #[arg(long)]
@@ -310,7 +311,7 @@ fn study_set(
     logs: &LogArgs,
     labels: &Labels,
     heads: &[navheads_heads::HeadId],
-) -> Result<navheads_heads::dataset::StudySet> {
+) -> Result<navheads_study::dataset::StudySet> {
     let opts = ReadOptions {
         heads: Some(heads.iter().copied().collect()),
         matrices: false,

@@ -3,10 +3,9 @@
 
 use base64::Engine;
 use image::RgbImage;
-use navheads_heads::{DetectorConfig, Direction as HeadsDirection, HeadsError};
 use navheads_model::{ImageLimits, ModelError};
 
-use crate::api::{DetectorSpec, Direction, ErrorCode, Pose};
+use crate::api::{DetectorConfig, ErrorCode, Pose};
 use crate::error::ApiError;
 
 /// Decodes a step's `image`: base64 (an optional `data:image/…;base64,` prefix), then the header
@@ -84,27 +83,6 @@ pub fn check_source_id(id: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
-/// A wire detector spec as a validated detector config whose heads exist in a model of
-/// `layers` × `heads`.
-pub fn detector_config(
-    spec: &DetectorSpec,
-    layers: usize,
-    heads: usize,
-) -> Result<DetectorConfig, ApiError> {
-    let cfg = DetectorConfig {
-        heads: spec.heads.iter().map(|[l, h]| (*l, *h)).collect(),
-        window: spec.window,
-        patience: spec.patience,
-        threshold: spec.threshold,
-        direction: match spec.direction {
-            Some(Direction::Below) => HeadsDirection::Below,
-            Some(Direction::Above) | None => HeadsDirection::Above,
-        },
-    };
-    check_detector(&cfg, layers, heads)?;
-    Ok(cfg)
-}
-
 /// Largest W and P accepted, VLA steps: twice VLN-CE's 500-step episode limit (the paper sweeps
 /// 1..10). A bound keeps a hostile config from sizing the detector's buffer.
 pub const MAX_WINDOW_OR_PATIENCE: usize = 1000;
@@ -132,24 +110,8 @@ pub fn check_detector(cfg: &DetectorConfig, layers: usize, heads: usize) -> Resu
             )));
         }
     }
-    cfg.validate().map_err(|e| match e {
-        HeadsError::Config { field, message } => invalid(format!("`detector.{field}`: {message}")),
-        other => invalid(format!("`detector`: {other}")),
-    })
-}
-
-/// The wire form of a detector config (direction always filled in).
-pub fn detector_spec(cfg: &DetectorConfig) -> DetectorSpec {
-    DetectorSpec {
-        heads: cfg.heads.iter().map(|(l, h)| [*l, *h]).collect(),
-        window: cfg.window,
-        patience: cfg.patience,
-        threshold: cfg.threshold,
-        direction: Some(match cfg.direction {
-            HeadsDirection::Above => Direction::Above,
-            HeadsDirection::Below => Direction::Below,
-        }),
-    }
+    cfg.validate()
+        .map_err(|e| invalid(format!("`detector.{}`: {}", e.field, e.message)))
 }
 
 #[cfg(test)]
@@ -272,46 +234,41 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn detector_specs_are_checked_against_the_model() {
-        let spec = DetectorSpec {
-            heads: vec![[1, 3]],
-            window: 4,
-            patience: 2,
-            threshold: 1.0,
-            direction: None,
-        };
-        let cfg = detector_config(&spec, 2, 4).unwrap();
-        assert_eq!(cfg.heads, vec![(1, 3)]);
-        assert_eq!(detector_spec(&cfg).direction, Some(Direction::Above));
-        let err = detector_config(&spec, 2, 3).unwrap_err();
+    fn detector_configs_are_checked_against_the_model() {
+        let cfg: DetectorConfig = serde_json::from_str(
+            r#"{"heads": [[1, 3]], "window": 4, "patience": 2, "threshold": 1.0}"#,
+        )
+        .unwrap();
+        assert!(check_detector(&cfg, 2, 4).is_ok());
+        let err = check_detector(&cfg, 2, 3).unwrap_err();
         assert_eq!(err.code, ErrorCode::InvalidDetector);
         assert!(err.message.contains("[1, 3]"), "{}", err.message);
-        let err = detector_config(
-            &DetectorSpec {
+        let err = check_detector(
+            &DetectorConfig {
                 window: 0,
-                ..spec.clone()
+                ..cfg.clone()
             },
             2,
             4,
         )
         .unwrap_err();
         assert!(err.message.contains("detector.window"), "{}", err.message);
-        let huge = DetectorSpec {
+        let huge = DetectorConfig {
             window: usize::MAX,
-            ..spec.clone()
+            ..cfg.clone()
         };
         assert!(
-            detector_config(&huge, 2, 4)
+            check_detector(&huge, 2, 4)
                 .unwrap_err()
                 .message
                 .contains("limit is 1000")
         );
-        let many = DetectorSpec {
-            heads: vec![[0, 0]; 9],
-            ..spec.clone()
+        let many = DetectorConfig {
+            heads: vec![(0, 0); 9],
+            ..cfg.clone()
         };
         assert!(
-            detector_config(&many, 2, 4)
+            check_detector(&many, 2, 4)
                 .unwrap_err()
                 .message
                 .contains("9 heads listed")

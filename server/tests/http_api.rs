@@ -10,11 +10,11 @@ use std::process::Command;
 
 use common::{TestServer, code, test_config};
 use navheads_heads::log::{ReadOptions, read_logs, read_sidecar};
-use navheads_heads::r2r::{R2rEpisode, read_episodes};
 use navheads_server::ServeConfig;
 use navheads_server::api::{
     CreateEpisodeResponse, EpisodeResponse, RollbackResponse, StepResponse, routes,
 };
+use navheads_study::r2r::{R2rEpisode, read_episodes};
 use serde_json::{Value, json};
 
 fn parse<T: serde::de::DeserializeOwned>(v: Value) -> T {
@@ -149,12 +149,7 @@ fn full_episode_and_its_log_read_back_by_the_study() {
         ep.steps.iter().map(|s| s.step).collect::<Vec<_>>(),
         (0..n).collect::<Vec<_>>()
     );
-    let detector_heads: BTreeSet<_> = created
-        .detector
-        .heads
-        .iter()
-        .map(|[l, h]| (*l, *h))
-        .collect();
+    let detector_heads: BTreeSet<_> = created.detector.heads.iter().copied().collect();
     for (i, s) in ep.steps.iter().enumerate() {
         assert_eq!(
             s.heads.keys().copied().collect::<BTreeSet<_>>(),
@@ -219,7 +214,7 @@ fn detector_fires_at_the_predicted_step_and_rollback_restores_the_checkpoint() {
     for i in 0..3u8 {
         steps.push(parse(t.step_ok(&id, i * 40, f64::from(i), json!({}))));
     }
-    let anomaly = |s: &StepResponse| s.anomaly.clone().unwrap();
+    let anomaly = |s: &StepResponse| s.anomaly.unwrap();
     assert_eq!(anomaly(&steps[0]).r_t, None);
     assert_eq!(
         (anomaly(&steps[1]).consecutive, anomaly(&steps[1]).fired),

@@ -5,7 +5,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use navheads_heads::DetectorConfig;
-use navheads_heads::synth::{SynthConfig, write_study};
+use navheads_heads::config::DetectorConfigFile;
+use navheads_study::synth::{SynthConfig, write_study};
 
 fn navheads(args: &[&str]) -> String {
     let out = Command::new(env!("CARGO_BIN_EXE_navheads"))

@@ -10,13 +10,13 @@ use candle_core::Device;
 use navheads_controller::geometry::Pose2;
 use navheads_controller::motion::MotionConfig;
 use navheads_controller::navigator::{NavigatorError, NavigatorStats};
-use navheads_controller::sim::SimRobot;
 use navheads_controller::watchdog::LinkStats;
 use navheads_controller::{
     Actor, Navigator, Pilot, PilotConfig, PlannerLink, Policy, PolicyConfig, RecorderConfig,
     Rollback, RollbackConfig, RollbackPhase, TickOutcome, TrajectoryRecorder, Twist,
     WatchdogConfig,
 };
+use navheads_sim::SimRobot;
 
 use crate::HarnessError;
 use crate::server::{WALL_LIMIT, client};

@@ -100,7 +100,7 @@ pub fn client(url: &str) -> Result<PlannerClient, HarnessError> {
 
 /// A detector that must fire: every R_t is above τ = 0, so the alarm fires on the first scored
 /// step after the warm-up of `window` steps (patience 1), on the server's own heads.
-pub fn firing_detector(heads: &[[usize; 2]], window: usize) -> Value {
+pub fn firing_detector(heads: &[navheads_api::HeadId], window: usize) -> Value {
     json!({"heads": heads, "window": window, "patience": 1, "threshold": 0.0, "direction": "above"})
 }
 

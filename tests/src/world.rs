@@ -4,9 +4,7 @@
 use std::sync::Arc;
 
 use navheads_controller::geometry::{Pose2, pose2};
-use navheads_controller::sim::{
-    Camera, CameraConfig, Lidar, LidarConfig, SimRobot, Terrain, TerrainConfig,
-};
+use navheads_sim::{Camera, CameraConfig, Lidar, LidarConfig, SimRobot, Terrain, TerrainConfig};
 
 use crate::HarnessError;
 

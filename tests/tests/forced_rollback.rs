@@ -130,7 +130,7 @@ fn a_forced_anomaly_rolls_back_to_the_checkpoint() {
                 anomaly,
                 action,
                 ..
-            } => Some((*step, *frames, anomaly.clone(), action.clone())),
+            } => Some((*step, *frames, *anomaly, action.clone())),
             _ => None,
         })
         .expect("a step after the rollback");

@@ -19,12 +19,12 @@ use navheads_controller::client::ClientError;
 use navheads_controller::geometry::{Pose2, yaw};
 use navheads_controller::navigator::NavigatorError;
 use navheads_controller::{TickOutcome, Twist};
-use navheads_heads::labels::{LabelerConfig, Labels};
 use navheads_heads::log::{ReadOptions, read_logs};
-use navheads_heads::r2r::{R2rEpisode, R2rIndex};
-use navheads_heads::study;
-use navheads_heads::sweep::SweepGrid;
 use navheads_server::api::{ErrorCode, FinishRequest};
+use navheads_study::labels::{LabelerConfig, Labels};
+use navheads_study::r2r::{R2rEpisode, R2rIndex};
+use navheads_study::study;
+use navheads_study::sweep::SweepGrid;
 use navheads_tests::drive::navigator;
 use navheads_tests::server::{
     WALL_LIMIT, any_port, client, create_episode, loopback_config, serve, stopping_model,

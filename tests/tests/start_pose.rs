@@ -1,7 +1,7 @@
 //! The start pose the end-to-end tests and the demo use: the heading with the clearest corridor.
 
 use nalgebra::Vector2;
-use navheads_controller::sim::{Obstacle, ObstacleKind, Polygon, Terrain, TerrainConfig};
+use navheads_sim::{Obstacle, ObstacleKind, Polygon, Terrain, TerrainConfig};
 
 #[test]
 fn the_clearest_heading_leaves_through_the_gap() {

@@ -1,10 +1,7 @@
 //! The subcommands of `navheads-robot`.
 
 pub mod costmap_replay;
-pub mod demo;
-pub mod eval;
 pub mod policy_eval;
-pub mod train;
 
 use std::collections::HashMap;
 use std::path::Path;

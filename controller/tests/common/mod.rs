@@ -182,7 +182,7 @@ fn read_request(stream: &TcpStream) -> Option<Seen> {
     })
 }
 
-use navheads_server::api;
+use navheads_api as api;
 
 /// A step answer with `action`, the alarm `fired` or not, and a checkpoint at `checkpoint`.
 pub fn step_answer(

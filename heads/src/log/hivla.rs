@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 
 use serde::Deserialize;
 
-use crate::{ActionName, HeadMetrics};
+use crate::{ActionKind, HeadMetrics};
 
 /// `{episode_id, step, action_name, action_prob, agent_x, agent_y, agent_z, metrics_per_head}`.
 /// Positions are Habitat coordinates (y up) taken after the first primitive of the step's action.
@@ -15,7 +15,7 @@ pub struct HivlaRow {
     /// 0-based VLA step.
     pub step: usize,
     /// STOP, MOVE_FORWARD, TURN_LEFT or TURN_RIGHT.
-    pub action_name: ActionName,
+    pub action_name: ActionKind,
     /// Probability of the action token, or null.
     #[serde(default)]
     pub action_prob: Option<f64>,

@@ -24,7 +24,7 @@ pub use writer::EpisodeLogWriter;
 use crate::HeadsError;
 
 /// Opens a file for reading, decompressing when its name ends in `.gz`.
-pub(crate) fn open_maybe_gz(path: &Path) -> Result<Box<dyn BufRead + Send>, HeadsError> {
+pub fn open_maybe_gz(path: &Path) -> Result<Box<dyn BufRead + Send>, HeadsError> {
     let file = std::fs::File::open(path).map_err(|e| HeadsError::io(path, e))?;
     let gz = path.extension().is_some_and(|e| e == "gz");
     Ok(if gz {

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use super::{HivlaRow, LogRecord, StepRecord, open_maybe_gz, read_sidecar};
 use crate::config::parse_head_key;
-use crate::{ActionName, FrameInstructionMatrix, HeadId, HeadMetrics, HeadsError, Pose};
+use crate::{ActionKind, FrameInstructionMatrix, HeadId, HeadMetrics, HeadsError, Pose};
 
 /// Which on-disk format a log file has.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -42,7 +42,7 @@ pub struct LoggedStep {
     /// VLA step index.
     pub step: usize,
     /// The chosen action.
-    pub action: ActionName,
+    pub action: ActionKind,
     /// Its probability, if logged.
     pub action_prob: Option<f64>,
     /// Position *after* the action, metres (see [`super::StepRecord::pose`]).
@@ -265,7 +265,7 @@ type RawHeads = BTreeMap<HeadId, (Option<HeadMetrics>, Option<FrameInstructionMa
 
 struct RawStep {
     step: usize,
-    action: ActionName,
+    action: ActionKind,
     action_prob: Option<f64>,
     pose: Pose,
     heads: RawHeads,

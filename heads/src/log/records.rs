@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use crate::{
-    ActionName, Decision, DetectorConfig, FrameInstructionMatrix, HeadId, HeadMetrics, Pose,
+    ActionKind, Anomaly, DetectorConfig, FrameInstructionMatrix, HeadId, HeadMetrics, Pose,
 };
 
 /// One line of an episode log. Every record carries its `episode_id`, so several episodes may be
@@ -69,7 +69,7 @@ pub struct StepRecord {
     /// VLA step index, 0-based.
     pub step: usize,
     /// The action the VLA chose.
-    pub action: ActionName,
+    pub action: ActionKind,
     /// Probability of the action's first decisive token (§C.0 `action_prob`); `null` if unknown.
     #[serde(default)]
     pub action_prob: Option<f64>,
@@ -81,7 +81,7 @@ pub struct StepRecord {
     pub raw_text: Option<String>,
     /// The detector's decision on this step.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub anomaly: Option<Decision>,
+    pub anomaly: Option<Anomaly>,
     /// Per-head matrices, keyed `"l,h"`.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub matrices: BTreeMap<String, FrameInstructionMatrix>,

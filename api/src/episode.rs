@@ -1,0 +1,155 @@
+//! Episode creation, finish, state and trace.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Action, Anomaly, Checkpoint, DetectorConfig, Pose};
+
+/// Which tapped attention matrices the episode log keeps per step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum RecordHeads {
+    /// Only the detector's heads (their entropies go into the JSONL log).
+    #[default]
+    Selected,
+    /// Every head of every layer, in a safetensors sidecar (what head selection needs; slow).
+    All,
+}
+
+/// `POST /v1/episodes`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct CreateEpisodeRequest {
+    /// The navigation instruction, verbatim.
+    pub instruction: String,
+    /// Per-episode detector; the server's when omitted.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detector: Option<DetectorConfig>,
+    /// `selected` (default) or `all`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record_heads: Option<RecordHeads>,
+    /// After a rollback, ban the checkpoint step's answer once (default true).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ban_after_rollback: Option<bool>,
+    /// The dataset episode this run follows (an R2R `episode_id`), written to the log header so
+    /// `navheads study label` finds its reference path; the server's id is used when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub source_episode_id: Option<String>,
+}
+
+/// 201 answer to `POST /v1/episodes`: the id and the settings in force.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct CreateEpisodeResponse {
+    pub episode_id: String,
+    pub instruction: String,
+    /// The detector this episode runs (the server's or its own), direction filled in.
+    pub detector: DetectorConfig,
+    pub record_heads: RecordHeads,
+    pub ban_after_rollback: bool,
+    /// Frames this episode may hold before steps are refused with `frame_limit_exceeded`.
+    pub max_frames: usize,
+}
+
+/// `POST /v1/episodes/{id}/finish`: the outcome, written to the episode summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct FinishRequest {
+    /// Whether the episode reached its goal.
+    pub success: bool,
+    /// Success weighted by path length, in [0, 1].
+    pub spl: f64,
+    /// Any further metrics (e.g. `ndtw`, `distance_to_goal`), kept verbatim in the summary.
+    #[serde(flatten)]
+    #[cfg_attr(feature = "openapi", schema(value_type = Object))]
+    pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+/// 200 answer to finish.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct FinishResponse {
+    pub episode_id: String,
+    /// Inference steps run, rolled-back ones included.
+    pub steps: u64,
+    /// Frames posted (including `infer: false` ones and frames later rolled back).
+    pub frames_posted: u64,
+    /// Times the alarm fired.
+    pub anomalies_fired: u64,
+    pub rollbacks: u64,
+    /// The JSONL log of the episode, when the server logs (`--log-dir`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_path: Option<String>,
+}
+
+/// Whether an episode still accepts steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeStatus {
+    Active,
+    Finished,
+}
+
+/// One request in an episode's trace.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum TraceEvent {
+    /// An inference step.
+    Step {
+        step: u64,
+        frames: usize,
+        pose: Pose,
+        action: Action,
+        anomaly: Anomaly,
+    },
+    /// A frame appended with `infer: false`.
+    Frame {
+        step: u64,
+        frames: usize,
+        pose: Pose,
+    },
+    /// A rollback to `checkpoint`.
+    Rollback { checkpoint: Checkpoint },
+    /// The finish outcome.
+    Finish { success: bool, spl: f64 },
+}
+
+/// 200 answer to `GET /v1/episodes/{id}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EpisodeResponse {
+    pub episode_id: String,
+    pub instruction: String,
+    pub status: EpisodeStatus,
+    /// The index the next inference step will get (= inference steps in the current history).
+    pub next_step: u64,
+    pub frames: usize,
+    /// Memory held by this episode's cached frame features, bytes.
+    pub cache_bytes: usize,
+    pub detector: DetectorConfig,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint: Option<Checkpoint>,
+    /// The last inference step's verdict.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anomaly: Option<Anomaly>,
+    /// The most recent events, oldest first (at most the server's trace cap, 1,000).
+    pub trace: Vec<TraceEvent>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn finish_keeps_extra_metrics() {
+        let req: FinishRequest =
+            serde_json::from_str(r#"{"success": true, "spl": 0.8, "ndtw": 0.7}"#).unwrap();
+        assert_eq!(req.extra["ndtw"], serde_json::json!(0.7));
+        let back = serde_json::to_value(&req).unwrap();
+        assert_eq!(back["ndtw"], serde_json::json!(0.7));
+    }
+}

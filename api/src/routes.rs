@@ -1,0 +1,17 @@
+//! Route paths of the contract, shared by the server's router and clients.
+
+pub const HEALTHZ: &str = "/healthz";
+pub const READYZ: &str = "/readyz";
+pub const METRICS: &str = "/metrics";
+pub const OPENAPI: &str = "/openapi.json";
+pub const MODEL: &str = "/v1/model";
+pub const EPISODES: &str = "/v1/episodes";
+pub const EPISODE: &str = "/v1/episodes/{id}";
+pub const STEPS: &str = "/v1/episodes/{id}/steps";
+pub const ROLLBACK: &str = "/v1/episodes/{id}/rollback";
+pub const FINISH: &str = "/v1/episodes/{id}/finish";
+
+/// A templated route with its `{id}` filled in.
+pub fn episode_path(template: &str, id: &str) -> String {
+    template.replace("{id}", id)
+}

@@ -1,0 +1,44 @@
+//! Liveness, readiness and the model description.
+
+use serde::{Deserialize, Serialize};
+
+use crate::DetectorConfig;
+
+/// `GET /healthz`: the process is up (liveness only).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct HealthResponse {
+    /// Always `"ok"`.
+    pub status: String,
+}
+
+/// `GET /readyz` when ready: the model has completed a real forward pass.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ReadyResponse {
+    /// Always `"ready"` (not ready is a 503 error body with code `not_ready`).
+    pub status: String,
+}
+
+/// 200 answer to `GET /v1/model`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ModelResponse {
+    /// Model name, e.g. `navila-llama3-8b-8f`, or `embedded-tiny`.
+    pub name: String,
+    /// Where it was loaded from (directory, hub id, or `embedded`).
+    pub source: String,
+    /// true for the built-in tiny model, whose actions are meaningless.
+    pub embedded_tiny: bool,
+    pub dtype: String,
+    pub device: String,
+    /// The model's config summary (layers, heads, hidden size, …) as the model crate reports it.
+    #[cfg_attr(feature = "openapi", schema(value_type = Object))]
+    pub config: serde_json::Value,
+    /// The server's default detector.
+    pub detector: DetectorConfig,
+    /// Memory one cached frame holds, bytes (0 until the first frame is encoded).
+    pub frame_bytes: usize,
+    /// Frames an episode may hold.
+    pub max_frames: usize,
+}

@@ -1,0 +1,194 @@
+//! A step (a frame and a pose in, an action and the detector's verdict out) and a rollback.
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Action, Pose};
+
+/// How the answer is decoded.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Decoding {
+    /// Only NaVILA's action sentences can be produced (default).
+    #[default]
+    Constrained,
+    /// Unconstrained greedy decoding, as NaVILA's own evaluation does.
+    Free,
+}
+
+/// `POST /v1/episodes/{id}/steps`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct StepRequest {
+    /// The current RGB frame, base64 PNG or JPEG (a `data:image/…;base64,` prefix is accepted).
+    pub image: String,
+    /// The robot's pose when the frame was taken.
+    pub pose: Pose,
+    /// false: only append the frame to the history (a queued primitive, as NaVILA does); default true.
+    #[serde(default = "default_true")]
+    pub infer: bool,
+    /// Default `constrained`.
+    #[serde(default)]
+    pub decoding: Decoding,
+    /// Add the tapped frame × instruction matrices to the answer; default false.
+    #[serde(default)]
+    pub return_attention: bool,
+}
+
+fn default_true() -> bool {
+    true
+}
+
+/// Detector state after a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum AnomalyState {
+    Normal,
+    Anomaly,
+}
+
+/// The anomaly block of a step answer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Anomaly {
+    pub state: AnomalyState,
+    /// true only at the step where the alarm fires (patience reached).
+    pub fired: bool,
+    /// R_t (Eq. 5): E_t over the mean of the previous W values of E; `null` during the warm-up
+    /// (until W earlier values are buffered).
+    pub r_t: Option<f64>,
+    /// E_t: the mean normalized entropy of the K heads at this step.
+    pub e_t: f64,
+    /// Consecutive steps R_t has been on the anomalous side of τ.
+    pub consecutive: usize,
+}
+
+/// The last safe state: where a rollback returns to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Checkpoint {
+    /// The inference step the checkpoint was taken at (0 = before any step).
+    pub step: u64,
+    /// The pose posted with that step's frame.
+    pub pose: Pose,
+    /// Frames in the history at the checkpoint (what a rollback truncates to).
+    pub frames: usize,
+}
+
+/// Time spent per stage, milliseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct TimingMs {
+    /// Image decode, preprocessing, SigLIP and projector for the new frame.
+    pub vision: f64,
+    /// LLM prefill and decoding.
+    pub llm: f64,
+    /// Detector update.
+    pub detect: f64,
+    /// Waiting in the inference queue.
+    pub queue: f64,
+    /// Whole request, as seen by the server.
+    pub total: f64,
+}
+
+/// Tapped frame × instruction attention: `A[k][j]` = mean attention of instruction token j over
+/// frame k's 196 tokens, per head.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Attention {
+    /// `[layer, head]` of each matrix, in `values` order.
+    pub heads: Vec<[usize; 2]>,
+    /// T: frames per step (8).
+    pub frames: usize,
+    /// N: instruction tokens.
+    pub tokens: usize,
+    /// `[head][frame][token]`.
+    pub values: Vec<Vec<Vec<f32>>>,
+}
+
+/// 200 answer to a step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct StepResponse {
+    /// 0-based index of this inference step, as in the episode log; for `infer: false`, the index
+    /// the next inference step will get.
+    pub step: u64,
+    /// Frames in the history after this request.
+    pub frames: usize,
+    /// The action; absent for `infer: false`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action: Option<Action>,
+    /// The detector's verdict; absent for `infer: false`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anomaly: Option<Anomaly>,
+    /// The safe checkpoint after this step; absent until the detector has recorded one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint: Option<Checkpoint>,
+    /// The answer sentence that was banned for this step (the first step after a rollback).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub banned_answer: Option<String>,
+    pub timing_ms: TimingMs,
+    /// Only with `return_attention: true` on an inference step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub attention: Option<Attention>,
+}
+
+/// 200 answer to `POST /v1/episodes/{id}/rollback`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct RollbackResponse {
+    /// The checkpoint restored (drive back to its pose).
+    pub checkpoint: Checkpoint,
+    /// The index the next inference step will get (`checkpoint.step + 1`).
+    pub next_step: u64,
+    /// History length after the rollback (= `checkpoint.frames`).
+    pub frames: usize,
+    /// The answer the next inference step may not give, if the episode bans after rollback.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub banned_answer: Option<String>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn step_request_defaults() {
+        let req: StepRequest =
+            serde_json::from_str(r#"{"image": "AAAA", "pose": {"x": 1.0, "y": 2.0, "yaw": 0.5}}"#)
+                .unwrap();
+        assert!(req.infer);
+        assert_eq!(req.decoding, Decoding::Constrained);
+        assert!(!req.return_attention);
+        assert_eq!(req.pose.z, 0.0);
+    }
+
+    #[test]
+    fn step_response_omits_absent_blocks() {
+        let resp = StepResponse {
+            step: 0,
+            frames: 1,
+            action: None,
+            anomaly: None,
+            checkpoint: Some(Checkpoint {
+                step: 0,
+                pose: Pose {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    yaw: 0.0,
+                },
+                frames: 0,
+            }),
+            banned_answer: None,
+            timing_ms: TimingMs::default(),
+            attention: None,
+        };
+        let v = serde_json::to_value(&resp).unwrap();
+        assert!(v.get("action").is_none());
+        assert!(v.get("attention").is_none());
+        let back: StepResponse = serde_json::from_value(v).unwrap();
+        assert_eq!(back, resp);
+    }
+}

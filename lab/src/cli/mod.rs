@@ -1,0 +1,5 @@
+//! The subcommands of `navheads-lab`.
+
+pub mod demo;
+pub mod eval;
+pub mod train;

@@ -1,0 +1,32 @@
+//! `navheads-lab`: train the policy, evaluate it against the classical planners (Table 9), and run
+//! the whole system end to end in the simulator.
+
+mod cli;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "navheads-lab",
+    version,
+    about = "The navheads lab: policy training, the Table 9 evaluation and the end-to-end demo"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    Eval(cli::eval::Args),
+    Train(cli::train::Args),
+    Demo(cli::demo::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::Eval(args) => cli::eval::run(&args),
+        Command::Train(args) => cli::train::run(&args),
+        Command::Demo(args) => cli::demo::run(&args),
+    }
+}

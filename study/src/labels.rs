@@ -1,0 +1,350 @@
+//! Ground-truth phase labels (§3.2, §C.3): waypoint tracking, Δd, the one-way state machine with
+//! patience, truncation, episode categories, and the `labels.jsonl` file.
+
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader, Write};
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use navheads_heads::{ActionKind, HeadsError};
+
+/// P_gt of the labeler: consecutive deviated (or, in 𝒜, on-track) steps that switch state (§C.3).
+pub const LABEL_PATIENCE: usize = 3;
+/// Δd above this (metres) marks a step deviated (§C.3: 0.0).
+pub const DIST_DELTA_THRESHOLD_M: f64 = 0.0;
+
+/// The labeler's parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LabelerConfig {
+    /// P_gt: consecutive steps that switch the state machine, steps. Default 3.
+    pub patience: usize,
+    /// Δd threshold for "deviated", metres. Default 0.0.
+    pub dist_delta_threshold: f64,
+}
+
+impl Default for LabelerConfig {
+    fn default() -> Self {
+        LabelerConfig {
+            patience: LABEL_PATIENCE,
+            dist_delta_threshold: DIST_DELTA_THRESHOLD_M,
+        }
+    }
+}
+
+impl LabelerConfig {
+    /// `patience` ≥ 1, `dist_delta_threshold` finite.
+    pub fn validate(&self) -> Result<(), HeadsError> {
+        if self.patience == 0 {
+            return Err(HeadsError::config("patience", "must be at least 1 step"));
+        }
+        if !self.dist_delta_threshold.is_finite() {
+            return Err(HeadsError::config("dist_delta_threshold", "must be finite"));
+        }
+        Ok(())
+    }
+}
+
+/// A step's ground truth. Serialized as 0 (normal), 1 (anomaly) or −1 (unlabelled: a rotation in
+/// the normal phase, or a step at or after the truncation point).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum GtLabel {
+    Normal,
+    Anomaly,
+    Unlabelled,
+}
+
+impl GtLabel {
+    /// 0, 1 or −1.
+    pub fn code(self) -> i8 {
+        match self {
+            GtLabel::Normal => 0,
+            GtLabel::Anomaly => 1,
+            GtLabel::Unlabelled => -1,
+        }
+    }
+}
+
+impl Serialize for GtLabel {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_i8(self.code())
+    }
+}
+
+impl<'de> Deserialize<'de> for GtLabel {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        match i8::deserialize(d)? {
+            0 => Ok(GtLabel::Normal),
+            1 => Ok(GtLabel::Anomaly),
+            -1 => Ok(GtLabel::Unlabelled),
+            other => Err(serde::de::Error::custom(format!(
+                "gt_label {other} is not 0, 1 or -1"
+            ))),
+        }
+    }
+}
+
+/// The three episode categories of §3.2.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeCategory {
+    OnlyNormal,
+    OnlyAnomaly,
+    NormalToAnomaly,
+}
+
+impl EpisodeCategory {
+    /// The labeler's rule (§C.3): no anomaly → only_normal; the first anomaly among the labelled
+    /// steps at index ≤ 1 → only_anomaly; otherwise normal_to_anomaly. (`grid_search.py` re-derives
+    /// the category from the set of labels instead (§0.14); EDR and FER only use "has an anomaly",
+    /// which both agree on, so we keep this one everywhere.)
+    pub fn from_labels(labels: impl IntoIterator<Item = GtLabel>) -> Self {
+        let first = labels
+            .into_iter()
+            .filter(|l| *l != GtLabel::Unlabelled)
+            .position(|l| l == GtLabel::Anomaly);
+        match first {
+            None => EpisodeCategory::OnlyNormal,
+            Some(i) if i <= 1 => EpisodeCategory::OnlyAnomaly,
+            Some(_) => EpisodeCategory::NormalToAnomaly,
+        }
+    }
+
+    /// "N", "A" or "N→A".
+    pub fn short(self) -> &'static str {
+        match self {
+            EpisodeCategory::OnlyNormal => "N",
+            EpisodeCategory::OnlyAnomaly => "A",
+            EpisodeCategory::NormalToAnomaly => "N→A",
+        }
+    }
+}
+
+/// Waypoint-tracking numbers of one step (§3.2 (i)–(ii)).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepProgress {
+    /// Index of the target waypoint w*_t in the reference path (non-decreasing, starts at 1).
+    pub target_wp: usize,
+    /// d_t: Euclidean distance to the target, metres.
+    pub dist_to_target: f64,
+    /// Δd_t, metres: 0 when the target advanced or on the first step, else d_t − d_{t−1}.
+    pub dist_delta: f64,
+    /// The target index moved forward on this step.
+    pub advanced: bool,
+    /// Δd_t > threshold.
+    pub is_deviated: bool,
+}
+
+/// The labeler's output for one episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeLabels {
+    /// One label per input step.
+    pub labels: Vec<GtLabel>,
+    /// One progress record per input step.
+    pub progress: Vec<StepProgress>,
+    /// The category from the labelled steps.
+    pub category: EpisodeCategory,
+    /// Index of the first dropped step when P on-track steps in 𝒜 truncated the episode.
+    pub truncated_at: Option<usize>,
+}
+
+/// Labels one trajectory: `steps[t]` = (action of step t, agent position after it), in the frame
+/// of `reference_path` (any frame works as long as both agree; distances are 3-D).
+///
+/// §C.3, in order: the target starts at waypoint 1 (or the last one for 1-point paths) and moves to
+/// the nearest waypoint at or after it (strictly closer wins); in 𝒩 rotations are skipped, an
+/// on-track step flushes the pending deviated steps as 0, and the P-th consecutive deviated step
+/// switches to 𝒜 labelling all pending ones 1; in 𝒜 rotations and deviated steps are 1 (flushing
+/// pending on-track steps as 1), and P consecutive on-track steps (STOP included) truncate the
+/// episode there. Leftovers at the end: pending deviated steps in 𝒩 are 0, pending on-track in 𝒜 are 1.
+pub fn label_episode(
+    reference_path: &[[f64; 3]],
+    steps: &[(ActionKind, [f64; 3])],
+    cfg: &LabelerConfig,
+) -> Result<EpisodeLabels, HeadsError> {
+    cfg.validate()?;
+    if reference_path.is_empty() {
+        return Err(HeadsError::Data("reference path is empty".into()));
+    }
+    let progress = track_progress(reference_path, steps, cfg.dist_delta_threshold);
+    let mut labels = vec![GtLabel::Unlabelled; steps.len()];
+    let mut in_anomaly = false;
+    let mut pending: Vec<usize> = Vec::new();
+    let mut truncated_at = None;
+    for (i, ((action, _), prog)) in steps.iter().zip(&progress).enumerate() {
+        let rotation = action.is_rotation();
+        let deviated = prog.is_deviated;
+        if in_anomaly {
+            if rotation || deviated {
+                pending.drain(..).for_each(|p| labels[p] = GtLabel::Anomaly);
+                labels[i] = GtLabel::Anomaly;
+            } else {
+                pending.push(i);
+                if pending.len() == cfg.patience {
+                    truncated_at = Some(pending[0]);
+                    pending.clear();
+                    break;
+                }
+            }
+        } else if rotation {
+            continue;
+        } else if !deviated {
+            pending.drain(..).for_each(|p| labels[p] = GtLabel::Normal);
+            labels[i] = GtLabel::Normal;
+        } else {
+            pending.push(i);
+            if pending.len() == cfg.patience {
+                in_anomaly = true;
+                pending.drain(..).for_each(|p| labels[p] = GtLabel::Anomaly);
+            }
+        }
+    }
+    let leftover = if in_anomaly {
+        GtLabel::Anomaly
+    } else {
+        GtLabel::Normal
+    };
+    pending.into_iter().for_each(|p| labels[p] = leftover);
+    let category = EpisodeCategory::from_labels(labels.iter().copied());
+    Ok(EpisodeLabels {
+        labels,
+        progress,
+        category,
+        truncated_at,
+    })
+}
+
+/// Target tracking and Δd for every step (rotations included), §C.3 `compute_step_metrics`.
+fn track_progress(
+    path: &[[f64; 3]],
+    steps: &[(ActionKind, [f64; 3])],
+    threshold: f64,
+) -> Vec<StepProgress> {
+    let mut target = 1usize.min(path.len() - 1);
+    let mut prev_dist: Option<f64> = None;
+    steps
+        .iter()
+        .map(|(_, pos)| {
+            let old = target;
+            let mut best = (target, distance(pos, &path[target]));
+            for (j, wp) in path.iter().enumerate().skip(target + 1) {
+                let d = distance(pos, wp);
+                if d < best.1 {
+                    best = (j, d);
+                }
+            }
+            target = best.0;
+            let advanced = target > old;
+            let dist_delta = match prev_dist {
+                Some(prev) if !advanced => best.1 - prev,
+                _ => 0.0,
+            };
+            prev_dist = Some(best.1);
+            StepProgress {
+                target_wp: target,
+                dist_to_target: best.1,
+                dist_delta,
+                advanced,
+                is_deviated: dist_delta > threshold,
+            }
+        })
+        .collect()
+}
+
+/// Euclidean distance in 3-D, metres.
+pub fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// One row of `labels.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelRow {
+    /// The log's episode id.
+    pub episode_id: String,
+    /// The logged step index.
+    pub step: usize,
+    /// 0, 1 or −1.
+    pub gt_label: GtLabel,
+    /// The episode's category.
+    pub category: EpisodeCategory,
+    /// Waypoint tracking for this step.
+    #[serde(flatten)]
+    pub progress: StepProgress,
+}
+
+/// Writes label rows as JSONL.
+pub fn write_label_rows(path: impl AsRef<Path>, rows: &[LabelRow]) -> Result<(), HeadsError> {
+    let path = path.as_ref();
+    let file = std::fs::File::create(path).map_err(|e| HeadsError::io(path, e))?;
+    let mut w = std::io::BufWriter::new(file);
+    for row in rows {
+        let line = serde_json::to_string(row).map_err(|source| HeadsError::Json {
+            path: path.into(),
+            line: 0,
+            source,
+        })?;
+        writeln!(w, "{line}").map_err(|e| HeadsError::io(path, e))?;
+    }
+    w.flush().map_err(|e| HeadsError::io(path, e))
+}
+
+/// The labelled steps of a `labels.jsonl`: what head selection, the sweep and the comparison join on.
+#[derive(Debug, Clone, Default)]
+pub struct Labels {
+    steps: HashMap<String, HashMap<usize, GtLabel>>,
+    categories: HashMap<String, EpisodeCategory>,
+}
+
+impl Labels {
+    /// Reads `labels.jsonl` (rows with `gt_label` −1 are kept out).
+    pub fn read(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
+        let path = path.as_ref();
+        let file = std::fs::File::open(path).map_err(|e| HeadsError::io(path, e))?;
+        let mut labels = Labels::default();
+        for (i, line) in BufReader::new(file).lines().enumerate() {
+            let line = line.map_err(|e| HeadsError::io(path, e))?;
+            if line.trim().is_empty() {
+                continue;
+            }
+            let row: LabelRow = serde_json::from_str(&line).map_err(|source| HeadsError::Json {
+                path: path.into(),
+                line: i + 1,
+                source,
+            })?;
+            labels.insert(&row);
+        }
+        Ok(labels)
+    }
+
+    /// Builds the index from rows in memory.
+    pub fn from_rows<'a>(rows: impl IntoIterator<Item = &'a LabelRow>) -> Self {
+        let mut labels = Labels::default();
+        rows.into_iter().for_each(|r| labels.insert(r));
+        labels
+    }
+
+    fn insert(&mut self, row: &LabelRow) {
+        self.categories.insert(row.episode_id.clone(), row.category);
+        if row.gt_label != GtLabel::Unlabelled {
+            self.steps
+                .entry(row.episode_id.clone())
+                .or_default()
+                .insert(row.step, row.gt_label);
+        }
+    }
+
+    /// The label of a logged step, `None` when unlabelled or unknown.
+    pub fn get(&self, episode_id: &str, step: usize) -> Option<GtLabel> {
+        self.steps.get(episode_id)?.get(&step).copied()
+    }
+
+    /// The category of an episode.
+    pub fn category(&self, episode_id: &str) -> Option<EpisodeCategory> {
+        self.categories.get(episode_id).copied()
+    }
+
+    /// Number of labelled steps.
+    pub fn labelled_steps(&self) -> usize {
+        self.steps.values().map(HashMap::len).sum()
+    }
+}
