@@ -1,8 +1,12 @@
 //! Greedy decoding after the prefill, free or constrained to NaVILA's trained answers.
 //!
-//! Constrained decoding walks a trie over the answers' token ids: at each step only the children of
-//! the current node are candidates, the highest logit among them wins, and the answer is complete at
-//! a leaf. It reuses the prefill's KV cache, so it costs one single-token forward per answer token.
+//! Constrained decoding walks a trie over the answers' token ids: at each node only the live children
+//! are candidates, the highest logit among them wins, and the answer is complete at a leaf. NaVILA's
+//! trie branches at only a few nodes ("The" / "I", move / turn / stop, left / right, the number), so
+//! the walk jumps forward: a node with one live child needs no logits, the forced prefix "The next
+//! action is" rides in the prefill, and the tokens decided since the last pass go through the model
+//! together, so a forward pass runs only where the trie branches. The KV cache makes that pass the
+//! same causal computation as feeding the tokens one by one.
 
 pub use navheads_api::Decoding;
 
@@ -57,11 +61,12 @@ impl AnswerTrie {
     }
 }
 
-/// Tokens chosen after the prefill, with each one's probability under the full softmax.
+/// Tokens chosen after the prefill, with each one's probability under the full softmax where the
+/// walk computed the logits before it (see [`generate`]).
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Generated {
     pub ids: Vec<u32>,
-    pub probs: Vec<f32>,
+    pub probs: Vec<Option<f32>>,
 }
 
 fn softmax_prob(logits: &[f32], id: u32) -> f32 {
@@ -81,32 +86,66 @@ fn argmax_of(logits: &[f32], candidates: impl Iterator<Item = u32>) -> Option<u3
         })
 }
 
-/// Greedy loop. `next` runs one token through the model and returns the following logits.
+/// How [`generate`] walks the answer trie.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Walk {
+    pub decoding: Decoding,
+    /// Constrained decoding only: forced tokens (a trie node with one live child) are taken without
+    /// a forward pass of their own, and the tokens decided since the last pass go through the model
+    /// together, so a pass runs only where the trie branches. `false` runs one single-token pass per
+    /// answer token, the reference the jump-forward walk is tested against.
+    pub jump_forward: bool,
+    /// Free decoding's budget.
+    pub max_new_tokens: usize,
+}
+
+/// Greedy decoding after the prompt. `forward(tokens)` runs tokens through the model after those it
+/// was given before and returns one row of logits per new position; its first call is the prefill,
+/// which also returns the row of the prompt's last position (so `tokens.len() + 1` rows): with
+/// jump-forward decoding the forced prefix of the answers ("The next action is") rides in it.
+///
+/// Logits stay the model's own: the row that predicts token i always comes from the position of
+/// token i − 1 in the same causal sequence, so the answer is the token-by-token one. A token's
+/// probability is known when its row was computed; `wanted` marks the tokens whose probability the
+/// caller needs (the first wanted one, else the first token, always gets one, at the cost of one
+/// more pass when it sits in a forced tail that the walk never had to run).
 pub(crate) fn generate(
-    first_logits: Vec<f32>,
-    decoding: Decoding,
+    walk: Walk,
     trie: &AnswerTrie,
     banned: &[bool],
     stop_ids: &[u32],
-    max_new_tokens: usize,
-    mut next: impl FnMut(u32) -> Result<Vec<f32>>,
+    wanted: impl Fn(u32) -> bool,
+    mut forward: impl FnMut(&[u32]) -> Result<Vec<Vec<f32>>>,
 ) -> Result<Generated> {
-    let mut out = Generated {
-        ids: Vec::new(),
-        probs: Vec::new(),
+    let mut ids: Vec<u32> = Vec::new();
+    // rows[i] predicts ids[i]; invariant once the prefill ran: rows.len() == fed + 1.
+    let mut rows: Vec<Vec<f32>> = Vec::new();
+    let mut fed = 0;
+    // Runs ids[fed..upto] through the model (the prefill on the first call), so rows[upto] exists.
+    let mut feed = |ids: &[u32], rows: &mut Vec<Vec<f32>>, upto: usize| -> Result<()> {
+        let new = forward(&ids[fed..upto])?;
+        let expected = upto - fed + usize::from(rows.is_empty());
+        if new.len() != expected {
+            return Err(ModelError::InvalidRequest(format!(
+                "the model returned {} logit rows for {expected} positions",
+                new.len()
+            )));
+        }
+        rows.extend(new);
+        fed = upto;
+        Ok(())
     };
-    let mut logits = first_logits;
-    match decoding {
+    match walk.decoding {
         Decoding::Free => {
-            while out.ids.len() < max_new_tokens {
-                let id = argmax_of(&logits, 0..logits.len() as u32)
+            while ids.len() < walk.max_new_tokens {
+                let i = ids.len();
+                feed(&ids, &mut rows, i)?;
+                let id = argmax_of(&rows[i], 0..rows[i].len() as u32)
                     .ok_or_else(|| ModelError::InvalidRequest("empty logits".into()))?;
-                out.probs.push(softmax_prob(&logits, id));
-                out.ids.push(id);
-                if stop_ids.contains(&id) || out.ids.len() == max_new_tokens {
+                ids.push(id);
+                if stop_ids.contains(&id) {
                     break;
                 }
-                logits = next(id)?;
             }
         }
         Decoding::Constrained => {
@@ -124,27 +163,44 @@ pub(crate) fn generate(
             }
             let mut at = 0;
             loop {
-                let node = &trie.nodes[at];
-                let live = node.children.iter().filter(|&&(_, c)| alive[c]);
-                let Some(id) = argmax_of(&logits, live.clone().map(|&(t, _)| t)) else {
-                    break;
+                let live: Vec<(u32, usize)> = trie.nodes[at]
+                    .children
+                    .iter()
+                    .copied()
+                    .filter(|&(_, c)| alive[c])
+                    .collect();
+                let chosen = match live.as_slice() {
+                    [] => break,
+                    [only] if walk.jump_forward => *only,
+                    _ => {
+                        let i = ids.len();
+                        if rows.len() <= i {
+                            feed(&ids, &mut rows, i)?;
+                        }
+                        let id = argmax_of(&rows[i], live.iter().map(|&(t, _)| t))
+                            .ok_or_else(|| ModelError::InvalidRequest("empty logits".into()))?;
+                        *live
+                            .iter()
+                            .find(|&&(t, _)| t == id)
+                            .expect("chosen among these")
+                    }
                 };
-                out.probs.push(softmax_prob(&logits, id));
-                out.ids.push(id);
-                at = live
-                    .map(|&(t, c)| (t, c))
-                    .find(|&(t, _)| t == id)
-                    .map(|(_, c)| c)
-                    .expect("chosen among these children");
-                let more = trie.nodes[at].children.iter().any(|&(_, c)| alive[c]);
-                if !more {
-                    break;
-                }
-                logits = next(id)?;
+                ids.push(chosen.0);
+                at = chosen.1;
             }
         }
     }
-    Ok(out)
+    // The prefill always runs (it carries the taps), and the wanted probability is always known.
+    let target = ids.iter().position(|&id| wanted(id)).unwrap_or(0);
+    if rows.len() <= target {
+        feed(&ids, &mut rows, target)?;
+    }
+    let probs = ids
+        .iter()
+        .enumerate()
+        .map(|(i, &id)| rows.get(i).map(|row| softmax_prob(row, id)))
+        .collect();
+    Ok(Generated { ids, probs })
 }
 
 #[cfg(test)]
@@ -155,18 +211,74 @@ mod tests {
         AnswerTrie::new(&[vec![1, 2, 3], vec![1, 2, 4], vec![5]])
     }
 
-    /// A fake model whose logits favour token `t` at step `i` per the script.
-    fn scripted(script: Vec<Vec<f32>>) -> impl FnMut(u32) -> Result<Vec<f32>> {
-        let mut i = 0;
-        move |_| {
-            i += 1;
-            Ok(script[i].clone())
+    /// A fake causal model: the row at a position is a pseudo-random function of the whole sequence
+    /// up to it, so any walk that feeds the same tokens sees the same logits. Records each call's
+    /// tokens.
+    struct FakeModel {
+        seq: Vec<u32>,
+        vocab: usize,
+        calls: Vec<Vec<u32>>,
+    }
+
+    impl FakeModel {
+        fn new(prompt: &[u32], vocab: usize) -> Self {
+            Self {
+                seq: prompt.to_vec(),
+                vocab,
+                calls: Vec::new(),
+            }
+        }
+
+        fn row(&self, upto: usize) -> Vec<f32> {
+            let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+            for &t in &self.seq[..upto] {
+                h = (h ^ u64::from(t)).wrapping_mul(0x0100_0000_01b3);
+            }
+            (0..self.vocab)
+                .map(|v| {
+                    let mut z = h ^ (v as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+                    z = (z ^ (z >> 31)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+                    (z >> 40) as f32 / (1u64 << 24) as f32 * 8.0
+                })
+                .collect()
+        }
+
+        fn forward(&mut self, tokens: &[u32]) -> Result<Vec<Vec<f32>>> {
+            let first = self.calls.is_empty();
+            self.calls.push(tokens.to_vec());
+            let start = self.seq.len();
+            self.seq.extend_from_slice(tokens);
+            let from = if first { start } else { start + 1 };
+            Ok((from..=self.seq.len()).map(|n| self.row(n)).collect())
+        }
+    }
+
+    fn walk(jump_forward: bool) -> Walk {
+        Walk {
+            decoding: Decoding::Constrained,
+            jump_forward,
+            max_new_tokens: 32,
+        }
+    }
+
+    /// Logits scripted per call: row r of call c.
+    fn scripted(script: Vec<Vec<f32>>) -> impl FnMut(&[u32]) -> Result<Vec<Vec<f32>>> {
+        let mut at = 0;
+        move |tokens: &[u32]| {
+            let n = if at == 0 {
+                tokens.len() + 1
+            } else {
+                tokens.len()
+            };
+            let rows = script[at..at + n].to_vec();
+            at += n;
+            Ok(rows)
         }
     }
 
     #[test]
     fn constrained_follows_the_best_live_branch() {
-        // Step 0 prefers 9 (not allowed) then 1; step 1 prefers 2; step 2 prefers 4 over 3.
+        // Row 0 prefers 9 (not allowed) then 1; row 1 prefers 2; row 2 prefers 4 over 3.
         let script = || {
             vec![
                 vec![0., 5., 0., 0., 0., 1., 0., 0., 0., 9.],
@@ -174,67 +286,187 @@ mod tests {
                 vec![0., 0., 0., 1., 2., 0., 0., 0., 0., 0.],
             ]
         };
+        for jump in [false, true] {
+            let g = generate(
+                walk(jump),
+                &trie(),
+                &[false; 3],
+                &[],
+                |_| false,
+                scripted(script()),
+            )
+            .unwrap();
+            assert_eq!(g.ids, vec![1, 2, 4]);
+            // With answer 1 banned, the same logits give answer 0.
+            let g = generate(
+                walk(jump),
+                &trie(),
+                &[false, true, false],
+                &[],
+                |_| false,
+                scripted(script()),
+            )
+            .unwrap();
+            assert_eq!(g.ids, vec![1, 2, 3]);
+            assert!(
+                generate(
+                    walk(jump),
+                    &trie(),
+                    &[true; 3],
+                    &[],
+                    |_| false,
+                    |_| Ok(vec![])
+                )
+                .is_err()
+            );
+        }
+    }
+
+    #[test]
+    fn jump_forward_runs_the_model_only_where_the_trie_branches() {
+        // Token by token: the prefill, then one pass per answer token but the last.
+        let mut m = FakeModel::new(&[7, 8], 10);
         let g = generate(
-            script()[0].clone(),
-            Decoding::Constrained,
+            walk(false),
             &trie(),
             &[false; 3],
             &[],
-            32,
-            scripted(script()),
+            |_| false,
+            |t| m.forward(t),
         )
         .unwrap();
-        assert_eq!(g.ids, vec![1, 2, 4]);
-        // With answer 1 banned, the same logits give answer 0.
+        assert_eq!(m.calls.len(), g.ids.len());
+        // Jump-forward, answer 2 banned: the root is forced to 1, then 2, then 3: the prefill alone
+        // carries none of them (no branch needs logits) and only the first token's probability is
+        // wanted.
+        let mut m = FakeModel::new(&[7, 8], 10);
         let g = generate(
-            script()[0].clone(),
-            Decoding::Constrained,
+            walk(true),
             &trie(),
-            &[false, true, false],
+            &[false, true, true],
             &[],
-            32,
-            scripted(script()),
+            |_| false,
+            |t| m.forward(t),
         )
         .unwrap();
         assert_eq!(g.ids, vec![1, 2, 3]);
+        assert_eq!(m.calls, vec![Vec::<u32>::new()]);
+        assert!(g.probs[0].is_some() && g.probs[1..].iter().all(Option::is_none));
+        // Wanting token 3's probability feeds the forced tail up to it in one pass, in the prefill.
+        let mut m = FakeModel::new(&[7, 8], 10);
+        let g = generate(
+            walk(true),
+            &trie(),
+            &[false, true, true],
+            &[],
+            |t| t == 3,
+            |t| m.forward(t),
+        )
+        .unwrap();
+        assert_eq!(m.calls, vec![vec![1, 2]]);
+        assert!(g.probs[2].is_some());
+        // Nothing banned: the root branches (1 or 5), then after 1 the forced 2 and the branch 3 / 4
+        // need one pass of [1, 2].
+        let mut m = FakeModel::new(&[0], 10);
+        let g = generate(
+            walk(true),
+            &trie(),
+            &[false; 3],
+            &[],
+            |_| false,
+            |t| m.forward(t),
+        )
+        .unwrap();
+        if g.ids[0] == 1 {
+            assert_eq!(m.calls, vec![vec![], vec![1, 2]]);
+        } else {
+            assert_eq!((g.ids.clone(), m.calls.len()), (vec![5], 1));
+        }
+    }
+
+    /// Over many random tries, prompts and ban lists, jump-forward gives the token-by-token answer and
+    /// the same probability for every token both know, with fewer passes.
+    #[test]
+    fn jump_forward_equals_token_by_token_on_random_tries() {
+        let mut state = 0x1234_5678_u64;
+        let mut next = move |n: u64| {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1);
+            (state >> 33) % n
+        };
+        let (mut passes_token, mut passes_jump) = (0, 0);
+        for case in 0..300 {
+            let answers: Vec<Vec<u32>> = (0..2 + next(8))
+                .map(|_| {
+                    // Shared prefixes are likely: tokens from a small alphabet.
+                    (0..1 + next(6)).map(|_| next(4) as u32).collect()
+                })
+                .collect();
+            let trie = AnswerTrie::new(&answers);
+            let banned: Vec<bool> = (0..answers.len()).map(|_| next(4) == 0).collect();
+            if !trie.alive(&banned)[0] {
+                continue;
+            }
+            let prompt: Vec<u32> = (0..1 + next(5)).map(|_| next(16) as u32).collect();
+            let wanted = |t: u32| t == 2;
+            let mut a = FakeModel::new(&prompt, 16);
+            let ga = generate(walk(false), &trie, &banned, &[], wanted, |t| a.forward(t)).unwrap();
+            let mut b = FakeModel::new(&prompt, 16);
+            let gb = generate(walk(true), &trie, &banned, &[], wanted, |t| b.forward(t)).unwrap();
+            assert_eq!(ga.ids, gb.ids, "case {case}: {answers:?} banned {banned:?}");
+            for (pa, pb) in ga.probs.iter().zip(&gb.probs) {
+                if let Some(pb) = pb {
+                    assert_eq!(Some(*pb), *pa, "case {case}");
+                }
+            }
+            let first_wanted = gb.ids.iter().position(|&t| wanted(t)).unwrap_or(0);
+            assert!(gb.probs[first_wanted].is_some(), "case {case}");
+            passes_token += a.calls.len();
+            passes_jump += b.calls.len();
+        }
         assert!(
-            generate(
-                vec![0.; 10],
-                Decoding::Constrained,
-                &trie(),
-                &[true; 3],
-                &[],
-                32,
-                |_| Ok(vec![0.; 10])
-            )
-            .is_err()
+            passes_jump < passes_token,
+            "{passes_jump} vs {passes_token}"
         );
     }
 
     #[test]
     fn free_stops_on_stop_token_or_budget() {
+        let free = |max_new_tokens| Walk {
+            decoding: Decoding::Free,
+            jump_forward: true,
+            max_new_tokens,
+        };
         let g = generate(
-            vec![0., 1., 0.],
-            Decoding::Free,
+            free(32),
             &trie(),
             &[false; 3],
             &[1],
-            32,
-            |_| Ok(vec![0.; 3]),
+            |_| false,
+            |t| Ok(vec![vec![0., 1., 0.]; t.len() + 1]),
         )
         .unwrap();
         assert_eq!(g.ids, vec![1]);
-        assert!((g.probs[0] - (1f32.exp() / (2.0 + 1f32.exp()))).abs() < 1e-6);
+        assert!((g.probs[0].unwrap() - (1f32.exp() / (2.0 + 1f32.exp()))).abs() < 1e-6);
+        let mut calls = 0;
         let g = generate(
-            vec![0., 0., 1.],
-            Decoding::Free,
+            free(4),
             &trie(),
             &[false; 3],
             &[1],
-            4,
-            |_| Ok(vec![0., 0., 1.]),
+            |_| false,
+            |t| {
+                calls += 1;
+                Ok(vec![
+                    vec![0., 0., 1.];
+                    if calls == 1 { t.len() + 1 } else { t.len() }
+                ])
+            },
         )
         .unwrap();
         assert_eq!(g.ids, vec![2, 2, 2, 2]);
+        // The prefill and one pass per token but the last.
+        assert_eq!(calls, 4);
     }
 }

@@ -345,7 +345,8 @@ impl Llama {
         Ok(self.lm_head.forward(hidden)?.to_dtype(DType::F32)?)
     }
 
-    /// f32 logits of the last position of a `[1, L, hidden]` output.
+    /// f32 logits of the last position of a `[1, L, hidden]` output (the parity tests' decode loop).
+    #[cfg(test)]
     pub fn last_logits(&self, hidden: &Tensor) -> Result<Tensor> {
         let l = hidden.dim(1)?;
         self.logits(&hidden.narrow(1, l - 1, 1)?.squeeze(0)?)?

@@ -13,7 +13,7 @@ use serde::Serialize;
 use crate::action::{ANSWERS, Action, ParseError, parse_action};
 use crate::checkpoint::{ModelSource, Weights};
 use crate::config::NavilaConfig;
-use crate::decode::{AnswerTrie, Decoding, generate};
+use crate::decode::{AnswerTrie, Decoding, Walk, generate};
 use crate::error::{ModelError, Result};
 use crate::hub::HubSettings;
 use crate::llama::{Llama, LlamaDims};
@@ -79,6 +79,10 @@ pub struct StepOptions {
     pub max_new_tokens: usize,
     /// Answer sentences constrained decoding may not produce this step.
     pub banned_answers: Vec<String>,
+    /// Constrained decoding runs a forward pass only where the answer trie branches (default). `false`
+    /// runs one pass per answer token: the same answer, kept as the reference the tests and the
+    /// `step` benchmark compare against.
+    pub jump_forward: bool,
 }
 
 impl Default for StepOptions {
@@ -88,6 +92,7 @@ impl Default for StepOptions {
             decoding: Decoding::Constrained,
             max_new_tokens: 32,
             banned_answers: Vec::new(),
+            jump_forward: true,
         }
     }
 }
@@ -139,6 +144,8 @@ pub struct Navila {
     llm: Llama,
     tokenizer: PromptTokenizer,
     answers: AnswerTrie,
+    /// The answers' tokens that carry an action word, whose probability `action_prob` reports.
+    action_word_ids: Vec<u32>,
     black: OnceLock<FrameFeatures>,
     name: String,
     dtype: DType,
@@ -216,8 +223,15 @@ impl Navila {
             ));
         }
         let parameters = parameter_count(&config, llm.dims());
+        let mut action_word_ids = Vec::new();
+        for &id in answer_ids.iter().flatten() {
+            if !action_word_ids.contains(&id) && carries_action_word(&tokenizer.decode(&[id])?) {
+                action_word_ids.push(id);
+            }
+        }
         Ok(Self {
             answers: AnswerTrie::new(&answer_ids),
+            action_word_ids,
             config,
             vision,
             projector,
@@ -390,46 +404,63 @@ impl Navila {
         let started = Instant::now();
         let embeddings = self.splice(layout, frames)?;
         let len = layout.expanded_len;
-        let plan = if opts.taps.is_empty() {
-            None
-        } else {
-            let spans: Vec<_> = layout.frame_spans.clone();
-            Some(TapPlan::new(
-                &opts.taps,
-                (self.llm.dims().layers, self.llm.dims().heads),
-                layout.instruction_span.clone(),
-                &spans,
-                len,
-                self.device(),
-            )?)
-        };
         let budget = match opts.decoding {
             Decoding::Free => opts.max_new_tokens,
             Decoding::Constrained => 64,
         };
         let mut state = self.llm.new_state(len + budget + 1)?;
-        let (hidden, tapped) = self.llm.forward(&embeddings, &mut state, plan.as_ref())?;
-        let first_logits: Vec<f32> = self.llm.last_logits(&hidden)?.to_vec1()?;
-        let attention = match &plan {
-            Some(plan) => plan.collect(tapped)?,
-            None => TappedAttention::empty(layout.frame_spans.len(), layout.instruction_span.len()),
+        let mut attention = None;
+        let mut prefill_ms = 0.0;
+        let walk = Walk {
+            decoding: opts.decoding,
+            jump_forward: opts.jump_forward,
+            max_new_tokens: opts.max_new_tokens,
         };
-        let prefill_ms = started.elapsed().as_secs_f64() * 1e3;
-        let started = Instant::now();
         let generated = generate(
-            first_logits,
-            opts.decoding,
+            walk,
             &self.answers,
             &banned,
             self.tokenizer.stop_ids(),
-            opts.max_new_tokens,
-            |id| {
-                let x = self.llm.embed(&[id])?.unsqueeze(0)?;
-                let (h, _) = self.llm.forward(&x, &mut state, None)?;
-                Ok(self.llm.last_logits(&h)?.to_vec1()?)
+            |id| self.action_word_ids.contains(&id),
+            |tokens| {
+                if attention.is_some() {
+                    let x = self.llm.embed(tokens)?.unsqueeze(0)?;
+                    let (h, _) = self.llm.forward(&x, &mut state, None)?;
+                    return self.logit_rows(&h, tokens.len());
+                }
+                // The prefill: the prompt, then whatever answer tokens the walk already knows.
+                let x = if tokens.is_empty() {
+                    embeddings.clone()
+                } else {
+                    Tensor::cat(&[&embeddings, &self.llm.embed(tokens)?.unsqueeze(0)?], 1)?
+                };
+                let plan = if opts.taps.is_empty() {
+                    None
+                } else {
+                    Some(TapPlan::new(
+                        &opts.taps,
+                        (self.llm.dims().layers, self.llm.dims().heads),
+                        layout.instruction_span.clone(),
+                        &layout.frame_spans,
+                        len + tokens.len(),
+                        self.device(),
+                    )?)
+                };
+                let (h, tapped) = self.llm.forward(&x, &mut state, plan.as_ref())?;
+                let rows = self.logit_rows(&h, tokens.len() + 1)?;
+                attention = Some(match &plan {
+                    Some(plan) => plan.collect(tapped)?,
+                    None => TappedAttention::empty(
+                        layout.frame_spans.len(),
+                        layout.instruction_span.len(),
+                    ),
+                });
+                prefill_ms = started.elapsed().as_secs_f64() * 1e3;
+                Ok(rows)
             },
         )?;
-        let decode_ms = started.elapsed().as_secs_f64() * 1e3;
+        let attention = attention.expect("generate always runs the prefill");
+        let decode_ms = started.elapsed().as_secs_f64() * 1e3 - prefill_ms;
         let text = self.tokenizer.decode(&generated.ids)?.trim().to_string();
         let action_prob = self.action_prob(&generated.ids, &generated.probs)?;
         Ok(StepOutput {
@@ -454,17 +485,27 @@ impl Navila {
         })
     }
 
-    fn action_prob(&self, ids: &[u32], probs: &[f32]) -> Result<f32> {
+    /// f32 logits of the last `n` positions of a `[1, L, hidden]` output, one row each.
+    fn logit_rows(&self, hidden: &Tensor, n: usize) -> Result<Vec<Vec<f32>>> {
+        let l = hidden.dim(1)?;
+        Ok(self
+            .llm
+            .logits(&hidden.narrow(1, l - n, n)?.squeeze(0)?)?
+            .to_vec2()?)
+    }
+
+    fn action_prob(&self, ids: &[u32], probs: &[Option<f32>]) -> Result<f32> {
+        let missing =
+            || ModelError::InvalidRequest("the action token's probability was not computed".into());
         for (id, p) in ids.iter().zip(probs) {
-            let piece = self.tokenizer.decode(&[*id])?.to_lowercase();
-            if ["forward", "left", "right", "stop"]
-                .iter()
-                .any(|w| piece.contains(w))
-            {
-                return Ok(*p);
+            if carries_action_word(&self.tokenizer.decode(&[*id])?) {
+                return p.ok_or_else(missing);
             }
         }
-        Ok(probs.first().copied().unwrap_or(0.0))
+        match probs.first() {
+            Some(p) => p.ok_or_else(missing),
+            None => Ok(0.0),
+        }
     }
 
     /// The LLM, for tests that check it against the reference.
@@ -481,6 +522,14 @@ impl Navila {
     ) -> Result<Tensor> {
         self.splice(layout, frames)
     }
+}
+
+/// HiVLA's `action_prob` reads the first token whose text holds one of these words.
+fn carries_action_word(piece: &str) -> bool {
+    let piece = piece.to_lowercase();
+    ["forward", "left", "right", "stop"]
+        .iter()
+        .any(|w| piece.contains(w))
 }
 
 /// `eos_token_id` of `generation_config.json`, which HF's `generate` stops on besides the keyword.

@@ -189,7 +189,7 @@ fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
                 taps: f.expected.tap_heads.clone(),
                 decoding: Decoding::Free,
                 max_new_tokens: 32,
-                banned_answers: vec![],
+                ..StepOptions::default()
             },
         )
         .unwrap();
@@ -257,4 +257,55 @@ fn llama3_rope_scaling_matches_transformers() {
         1e-4,
         1e-4,
     );
+}
+
+#[derive(Deserialize)]
+struct ConstrainedCase {
+    banned: Vec<String>,
+    generated_token_ids: Vec<u32>,
+    text: String,
+    action_prob: f32,
+}
+
+#[derive(Deserialize)]
+struct ConstrainedFixture {
+    answers: Vec<String>,
+    cases: Vec<ConstrainedCase>,
+}
+
+/// `tests/fixtures/make_constrained_fixture.py`: transformers walks the answer trie one forward per
+/// token; both our walks, token by token and jump-forward, give its answers and `action_prob`.
+#[test]
+fn constrained_decoding_matches_transformers_both_walks() {
+    let f = fixture();
+    let text = std::fs::read_to_string(fixture_dir().join("constrained.json")).unwrap();
+    let expected: ConstrainedFixture = serde_json::from_str(&text).unwrap();
+    assert_eq!(expected.answers, crate::action::ANSWERS);
+    let (layout, frames, _) = spliced(&f);
+    for case in &expected.cases {
+        for jump_forward in [false, true] {
+            let out = f
+                .model
+                .run(
+                    &layout,
+                    (0..8).map(Some).collect(),
+                    &frames,
+                    &StepOptions {
+                        banned_answers: case.banned.clone(),
+                        jump_forward,
+                        ..StepOptions::default()
+                    },
+                )
+                .unwrap();
+            let what = format!("banned {:?}, jump_forward {jump_forward}", case.banned);
+            assert_eq!(out.generated_token_ids, case.generated_token_ids, "{what}");
+            assert_eq!(out.text, case.text, "{what}");
+            assert!(
+                (out.action_prob - case.action_prob).abs() <= 1e-4 * case.action_prob,
+                "{what}: action_prob {} vs {}",
+                out.action_prob,
+                case.action_prob
+            );
+        }
+    }
 }
