@@ -75,7 +75,7 @@ pub fn run(args: ProbeArgs) -> Result<()> {
             DecodingArg::Free => Decoding::Free,
         },
         max_new_tokens: args.max_new_tokens,
-        banned_answers: Vec::new(),
+        ..StepOptions::default()
     };
     let out = model.step(&args.instruction, &frames, &opts)?;
     let a = &out.attention;
