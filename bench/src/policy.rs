@@ -10,16 +10,17 @@ use clap::Args;
 use nalgebra::Point3;
 use navheads_controller::costmap::GRID;
 use navheads_controller::geometry::pose2;
-use navheads_controller::policy::{CpuActor, FusionPrecision};
+use navheads_controller::policy::{ACTION_DIM, CpuActor, FusionPrecision, NetworkWeights};
 use navheads_controller::{Actor, Costmap, CostmapConfig, Smoother, SmootherConfig, Twist};
 
 use crate::stats::{Summary, table};
 
 #[derive(Args)]
 pub struct PolicyArgs {
-    /// The f16 actor for the robot-path row (default: the shipped one).
-    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../controller/policy/actor.safetensors"))]
-    weights: std::path::PathBuf,
+    /// The f16 actor for the robot-path row (safetensors); the shipped actor, embedded in the
+    /// binary, when omitted.
+    #[arg(long)]
+    weights: Option<std::path::PathBuf>,
     /// Repetitions of each measurement.
     #[arg(long, default_value_t = 200)]
     runs: usize,
@@ -86,13 +87,15 @@ pub fn run(args: PolicyArgs) -> Result<()> {
         actor.forward(&input, &goal)?.to_vec2::<f32>()?;
         Ok(())
     })?;
-    let mut cpu_f32 = CpuActor::new(&actor)?;
-    let shipped = Actor::load(&args.weights, "", &dev)?;
+    let mut cpu_f32 = CpuActor::new(&actor.weights()?)?;
+    let shipped = match &args.weights {
+        Some(path) => NetworkWeights::load(path, "", ACTION_DIM)?,
+        None => NetworkWeights::shipped_actor(),
+    };
     let mut cpu_f16 = CpuActor::new(&shipped)?;
     anyhow::ensure!(
         cpu_f16.fusion_precision() == FusionPrecision::F16,
-        "{} is not an f16 actor",
-        args.weights.display()
+        "the actor given by --weights is not an f16 actor"
     );
     let isa = cpu_f16.instruction_set();
     let robot_f16 = time_ms(args.runs, |_| {

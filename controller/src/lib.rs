@@ -18,7 +18,8 @@
 //! - [`watchdog`]: the worker-thread link with timeouts, backoff and stale-answer rejection.
 //! - [`navigator`]: the episode loop tying planner answers, motion and rollback together.
 //!
-//! Support: [`geometry`] (planar poses on nalgebra), [`init`] (seeded weights), [`config`]
+//! Support: [`geometry`] (planar poses on nalgebra), [`init`] (seeded weights), [`tensors`]
+//! (safetensors files without an ML framework), [`config`]
 //! (the validation error every config returns).
 pub mod client;
 pub mod config;
@@ -34,6 +35,7 @@ pub mod recorder;
 pub mod robot;
 pub mod rollback;
 pub mod smoother;
+pub mod tensors;
 pub mod watchdog;
 
 pub use client::{ClientConfig, PlannerClient};
@@ -43,7 +45,9 @@ pub use kinematics::Twist;
 pub use motion::{MotionCommand, MotionConfig};
 pub use navigator::{Navigator, TickOutcome};
 pub use pilot::{Pilot, PilotConfig};
-pub use policy::{Actor, Critic, Policy, PolicyConfig, PolicyError};
+#[cfg(feature = "candle")]
+pub use policy::{Actor, Critic};
+pub use policy::{CpuActor, NetworkWeights, Policy, PolicyConfig, PolicyError};
 pub use recorder::{RecorderConfig, TrajectoryRecorder};
 pub use robot::{CameraFrame, Robot};
 pub use rollback::{Rollback, RollbackConfig, RollbackPath, RollbackPhase};

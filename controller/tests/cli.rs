@@ -1,25 +1,16 @@
 //! `navheads-robot costmap-replay` and `policy-eval` end to end, as a user runs them.
 
-use std::collections::HashMap;
 use std::path::Path;
 use std::process::Command;
 
-use candle_core::{Device, Tensor};
-use navheads_controller::policy::seeded_parameters;
+use navheads_controller::policy::{ACTION_DIM, NetworkWeights};
+use navheads_controller::tensors::{TensorFile, write_f32};
 
 const BIN: &str = env!("CARGO_BIN_EXE_navheads-robot");
 const FIXTURE: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/tests/fixtures/reference.safetensors"
 );
-
-fn save(path: &Path, tensors: Vec<(&str, Tensor)>) {
-    let map: HashMap<String, Tensor> = tensors
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
-        .collect();
-    candle_core::safetensors::save(&map, path).unwrap();
-}
 
 fn run(args: &[&str]) -> (bool, String) {
     let out = Command::new(BIN).args(args).output().unwrap();
@@ -32,26 +23,17 @@ fn run(args: &[&str]) -> (bool, String) {
 #[test]
 fn costmap_replay_writes_maps_and_pngs() {
     let dir = tempfile::tempdir().unwrap();
-    let dev = Device::Cpu;
     let scans = dir.path().join("scans.safetensors");
     // Step 0: an obstacle 1 m ahead, 0.5 m left. Step 1: 0.25 m further, no new points.
-    save(
+    write_f32(
         &scans,
-        vec![
-            (
-                "poses",
-                Tensor::new(&[[0.0f32, 0.0, 0.0], [0.25, 0.0, 0.0]], &dev).unwrap(),
-            ),
-            (
-                "points_0",
-                Tensor::new(&[[1.0f32, 0.5, 0.5]], &dev).unwrap(),
-            ),
-            (
-                "points_1",
-                Tensor::zeros((0, 3), candle_core::DType::F32, &dev).unwrap(),
-            ),
+        &[
+            ("poses", vec![2, 3], &[0.0, 0.0, 0.0, 0.25, 0.0, 0.0]),
+            ("points_0", vec![1, 3], &[1.0, 0.5, 0.5]),
+            ("points_1", vec![0, 3], &[]),
         ],
-    );
+    )
+    .unwrap();
     let out = dir.path().join("maps.safetensors");
     let png = dir.path().join("png");
     let (ok, err) = run(&[
@@ -64,15 +46,16 @@ fn costmap_replay_writes_maps_and_pngs() {
         png.to_str().unwrap(),
     ]);
     assert!(ok, "{err}");
-    let maps = candle_core::safetensors::load(&out, &dev).unwrap();
-    assert_eq!(maps["stored"].dims(), &[2, 128, 128]);
-    assert_eq!(maps["policy_input"].dims(), &[2, 128, 128]);
-    let stored = maps["stored"].to_vec3::<f32>().unwrap();
-    assert_eq!(stored[0][74][84], 1.0);
+    let maps = TensorFile::open(&out).unwrap();
+    let (shape, stored) = maps.f32("stored", &[]).unwrap();
+    assert_eq!(shape, [2, 128, 128]);
+    let cell = |step: usize, row: usize, col: usize| (step * 128 + row) * 128 + col;
+    assert_eq!(stored[cell(0, 74, 84)], 1.0);
     // Warped 5 cells nearer and decayed once.
-    assert!((stored[1][74][79] - 0.9).abs() < 1e-6 && stored[1][74][84] == 0.0);
-    let policy = maps["policy_input"].to_vec3::<f32>().unwrap();
-    assert_eq!(policy[0][43][53], 1.0);
+    assert!((stored[cell(1, 74, 79)] - 0.9).abs() < 1e-6 && stored[cell(1, 74, 84)] == 0.0);
+    let (shape, policy) = maps.f32("policy_input", &[]).unwrap();
+    assert_eq!(shape, [2, 128, 128]);
+    assert_eq!(policy[cell(0, 43, 53)], 1.0);
     let img = image::open(png.join("policy_0000.png")).unwrap().to_luma8();
     assert_eq!(img.get_pixel(53, 43).0[0], 0);
     assert_eq!(img.get_pixel(0, 0).0[0], 255);
@@ -82,21 +65,15 @@ fn costmap_replay_writes_maps_and_pngs() {
 #[test]
 fn costmap_replay_names_what_is_missing() {
     let dir = tempfile::tempdir().unwrap();
-    let dev = Device::Cpu;
     let scans = dir.path().join("scans.safetensors");
-    save(
+    write_f32(
         &scans,
-        vec![
-            (
-                "poses",
-                Tensor::new(&[[0.0f32, 0.0, 0.0], [0.1, 0.0, 0.0]], &dev).unwrap(),
-            ),
-            (
-                "points_0",
-                Tensor::new(&[[1.0f32, 0.5, 0.5]], &dev).unwrap(),
-            ),
+        &[
+            ("poses", vec![2, 3], &[0.0, 0.0, 0.0, 0.1, 0.0, 0.0]),
+            ("points_0", vec![1, 3], &[1.0, 0.5, 0.5]),
         ],
-    );
+    )
+    .unwrap();
     let out = dir.path().join("maps.safetensors");
     let (ok, err) = run(&[
         "costmap-replay",
@@ -134,24 +111,30 @@ fn costmap_replay_names_what_is_missing() {
 #[test]
 fn policy_eval_matches_the_pytorch_fixture() {
     let dir = tempfile::tempdir().unwrap();
-    let dev = Device::Cpu;
     // The fixture's actor, written as a converted checkpoint under a `policy.` prefix.
     let weights = dir.path().join("actor.safetensors");
-    let params: HashMap<String, Tensor> = seeded_parameters(2, 2026, &dev)
-        .unwrap()
-        .into_iter()
-        .map(|(k, v)| (format!("policy.{k}"), v))
+    let seeded = NetworkWeights::seeded(ACTION_DIM, 2026);
+    let named: Vec<(String, Vec<usize>, &[f32])> = seeded
+        .iter()
+        .map(|(name, shape, values)| (format!("policy.{name}"), shape, values))
         .collect();
-    candle_core::safetensors::save(&params, &weights).unwrap();
-    let fixture = candle_core::safetensors::load(FIXTURE, &dev).unwrap();
+    let refs: Vec<(&str, Vec<usize>, &[f32])> = named
+        .iter()
+        .map(|(n, s, v)| (n.as_str(), s.clone(), *v))
+        .collect();
+    write_f32(&weights, &refs).unwrap();
+    let fixture = TensorFile::open(Path::new(FIXTURE)).unwrap();
+    let (map_shape, costmap) = fixture.f32("policy.costmap", &[]).unwrap();
+    let (goal_shape, goal) = fixture.f32("policy.goal", &[]).unwrap();
     let inputs = dir.path().join("inputs.safetensors");
-    save(
+    write_f32(
         &inputs,
-        vec![
-            ("costmap", fixture["policy.costmap"].clone()),
-            ("goal", fixture["policy.goal"].clone()),
+        &[
+            ("costmap", map_shape, &costmap),
+            ("goal", goal_shape, &goal),
         ],
-    );
+    )
+    .unwrap();
     let out = dir.path().join("actions.safetensors");
     let args = |prefix: &str| {
         vec![
@@ -169,17 +152,14 @@ fn policy_eval_matches_the_pytorch_fixture() {
     let a: Vec<String> = args("policy");
     let (ok, err) = run(&a.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(ok, "{err}");
-    let action = candle_core::safetensors::load(&out, &dev).unwrap()["action"].clone();
-    let diff = (action - &fixture["policy.action"])
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let (_, action) = TensorFile::open(&out).unwrap().f32("action", &[]).unwrap();
+    let (_, want) = fixture.f32("policy.action", &[]).unwrap();
+    assert_eq!(action.len(), want.len());
+    let diff = action
+        .iter()
+        .zip(&want)
+        .map(|(a, w)| (a - w).abs())
+        .fold(0.0, f32::max);
     assert!(diff < 2e-5, "differs from torch by {diff}");
     // Without the prefix the tensors are not found, and the error names the first one.
     let a = args("");

@@ -1,123 +1,88 @@
-//! Checks against values computed by PyTorch (`tests/fixtures/make_policy_fixture.py` wrote the
-//! fixture; CI only reads it).
+//! The robot's policy path and costmap against values computed by PyTorch
+//! (`tests/fixtures/make_policy_fixture.py` wrote the fixture; CI only reads it). The lab's candle
+//! networks are checked against the same fixture in `lab/tests/reference.rs`.
 
-use std::collections::HashMap;
+use std::path::Path;
 
-use candle_core::{Device, Tensor};
 use nalgebra::Point3;
 use navheads_controller::costmap::{CELLS, Costmap, CostmapConfig};
 use navheads_controller::geometry::pose2;
-use navheads_controller::policy::{Actor, CpuActor, Critic, FusionPrecision};
+use navheads_controller::policy::{ACTION_DIM, CpuActor, FusionPrecision, NetworkWeights};
+use navheads_controller::tensors::TensorFile;
 
 const FIXTURE: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/tests/fixtures/reference.safetensors"
 );
 
-fn fixture() -> HashMap<String, Tensor> {
-    candle_core::safetensors::load(FIXTURE, &Device::Cpu).expect("fixture loads")
+fn fixture() -> TensorFile {
+    TensorFile::open(Path::new(FIXTURE)).expect("fixture loads")
 }
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+fn values(t: &TensorFile, name: &str) -> Vec<f32> {
+    t.f32(name, &[]).unwrap().1
 }
 
-#[test]
-fn actor_and_critic_forward_match_pytorch() {
+/// `cpu`'s actions on the fixture's policy inputs, one row per sample.
+fn cpu_actions(cpu: &mut CpuActor) -> Vec<[f32; 2]> {
     let t = fixture();
-    let dev = Device::Cpu;
-    let (costmap, goal) = (&t["policy.costmap"], &t["policy.goal"]);
-    let actor = Actor::seeded(2026, &dev).unwrap();
-    let critic = Critic::seeded(2027, &dev).unwrap();
-    let action = actor.forward(costmap, goal).unwrap();
-    let value = critic.forward(costmap, goal).unwrap();
-    // The samples differ by ~1e-3 in the reference, so 2e-5 tells them apart.
-    let da = max_abs_diff(&action, &t["policy.action"]);
-    let dv = max_abs_diff(&value, &t["policy.value"]);
-    assert!(da < 2e-5, "actor differs from torch by {da}");
-    assert!(dv < 2e-5, "critic differs from torch by {dv}");
-    // A different seed is a different network: the comparison above is not vacuous.
-    let other = Actor::seeded(2027, &dev)
-        .unwrap()
-        .forward(costmap, goal)
-        .unwrap();
-    assert!(max_abs_diff(&other, &t["policy.action"]) > 1e-3);
+    let maps = values(&t, "policy.costmap");
+    let goals = values(&t, "policy.goal");
+    maps.chunks_exact(CELLS)
+        .zip(goals.chunks_exact(2))
+        .map(|(m, g)| cpu.forward(m, [g[0], g[1]]).unwrap())
+        .collect()
 }
 
-/// `cpu`'s actions on the fixture's policy inputs are within `tolerance` of `expect` (`[B, 2]`).
-fn assert_cpu_actions(cpu: &mut CpuActor, expect: &Tensor, tolerance: f32, what: &str) {
-    let t = fixture();
-    let maps = t["policy.costmap"]
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
-    let goals = t["policy.goal"].to_vec2::<f32>().unwrap();
-    for (k, want) in expect.to_vec2::<f32>().unwrap().iter().enumerate() {
-        let got = cpu
-            .forward(
-                &maps[k * CELLS..(k + 1) * CELLS],
-                [goals[k][0], goals[k][1]],
-            )
-            .unwrap();
-        for (g, w) in got.iter().zip(want) {
-            assert!(
-                (g - w).abs() < tolerance,
-                "sample {k}: {got:?} vs {what} {want:?}"
-            );
-        }
-    }
+fn max_diff(got: &[[f32; 2]], want: &[f32]) -> f32 {
+    got.iter()
+        .flatten()
+        .zip(want)
+        .map(|(g, w)| (g - w).abs())
+        .fold(0.0, f32::max)
 }
 
 #[test]
 fn the_robots_cpu_path_matches_pytorch() {
-    let mut cpu = CpuActor::new(&Actor::seeded(2026, &Device::Cpu).unwrap()).unwrap();
+    let mut cpu = CpuActor::new(&NetworkWeights::seeded(ACTION_DIM, 2026)).unwrap();
     assert_eq!(cpu.fusion_precision(), FusionPrecision::F32);
-    assert_cpu_actions(&mut cpu, &fixture()["policy.action"], 2e-5, "torch");
+    let want = values(&fixture(), "policy.action");
+    let got = cpu_actions(&mut cpu);
+    assert_eq!(got.len() * 2, want.len());
+    // The samples differ by ~1e-3 in the reference, so 2e-5 tells them apart.
+    let d = max_diff(&got, &want);
+    assert!(d < 2e-5, "the CPU actor differs from torch by {d}");
+    // A different seed is a different network: the comparison above is not vacuous.
+    let mut other = CpuActor::new(&NetworkWeights::seeded(ACTION_DIM, 2027)).unwrap();
+    assert!(max_diff(&cpu_actions(&mut other), &want) > 1e-3);
 }
 
 #[test]
-fn the_shipped_actor_runs_its_fusion_layer_in_f16_and_agrees_with_candle() {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/policy/actor.safetensors");
-    let actor = Actor::load(std::path::Path::new(path), "", &Device::Cpu).unwrap();
-    let mut cpu = CpuActor::new(&actor).unwrap();
+fn the_shipped_actor_is_embedded_and_runs_its_fusion_layer_in_f16() {
+    let on_disk = NetworkWeights::load(
+        Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/policy/actor.safetensors"
+        )),
+        "",
+        ACTION_DIM,
+    )
+    .unwrap();
+    assert_eq!(NetworkWeights::shipped_actor(), on_disk);
+    let cpu = CpuActor::new(&on_disk).unwrap();
     assert_eq!(cpu.fusion_precision(), FusionPrecision::F16);
-    let t = fixture();
-    let expect = actor
-        .forward(&t["policy.costmap"], &t["policy.goal"])
-        .unwrap();
-    assert_cpu_actions(&mut cpu, &expect, 2e-6, "candle");
 }
 
 #[test]
 fn costmap_sequence_matches_pytorch_grid_sample() {
     let t = fixture();
-    let poses = t["costmap.poses"].to_vec2::<f32>().unwrap();
-    let stored = t["costmap.stored"]
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
-    let policy = t["costmap.policy_input"]
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
+    let poses = values(&t, "costmap.poses");
+    let stored = values(&t, "costmap.stored");
+    let policy = values(&t, "costmap.policy_input");
     let mut map = Costmap::new(CostmapConfig::default()).unwrap();
-    for (step, p) in poses.iter().enumerate() {
-        let points: Vec<Point3<f32>> = t[&format!("costmap.points_{step}")]
-            .to_vec2::<f32>()
-            .unwrap()
-            .iter()
+    for (step, p) in poses.chunks_exact(3).enumerate() {
+        let points: Vec<Point3<f32>> = values(&t, &format!("costmap.points_{step}"))
+            .chunks_exact(3)
             .map(|q| Point3::new(q[0], q[1], q[2]))
             .collect();
         map.update(&pose2(p[0].into(), p[1].into(), p[2].into()), &points);

@@ -146,8 +146,9 @@ impl<'a> PolicyDriver<'a> {
     /// Packs one [`CpuActor`] per rayon thread when `device` is the CPU.
     pub fn new(actor: &'a Actor, device: Device) -> Result<Self, PolicyError> {
         let cpu = if device.is_cpu() {
+            let weights = actor.weights()?;
             (0..rayon::current_num_threads())
-                .map(|_| CpuActor::new(actor))
+                .map(|_| CpuActor::new(&weights))
                 .collect::<Result<_, _>>()?
         } else {
             Vec::new()

@@ -6,15 +6,15 @@
 use std::convert::Infallible;
 use std::time::{Duration, Instant};
 
-use candle_core::Device;
 use navheads_controller::geometry::Pose2;
 use navheads_controller::motion::MotionConfig;
 use navheads_controller::navigator::{NavigatorError, NavigatorStats};
+use navheads_controller::policy::ACTION_DIM;
 use navheads_controller::watchdog::LinkStats;
 use navheads_controller::{
-    Actor, Navigator, Pilot, PilotConfig, PlannerLink, Policy, PolicyConfig, RecorderConfig,
-    Rollback, RollbackConfig, RollbackPhase, TickOutcome, TrajectoryRecorder, Twist,
-    WatchdogConfig,
+    Navigator, NetworkWeights, Pilot, PilotConfig, PlannerLink, Policy, PolicyConfig,
+    RecorderConfig, Rollback, RollbackConfig, RollbackPhase, TickOutcome, TrajectoryRecorder,
+    Twist, WatchdogConfig,
 };
 use navheads_sim::SimRobot;
 
@@ -51,10 +51,10 @@ pub const ACTOR_VAR: &str = "NAVHEADS_TEST_ACTOR";
 /// every other config at its default.
 pub fn navigator(url: &str, episode: &str) -> Result<Navigator, HarnessError> {
     let actor = match std::env::var_os(ACTOR_VAR) {
-        Some(path) => Actor::load(std::path::Path::new(&path), "", &Device::Cpu)?,
-        None => Actor::pursuit(PURSUIT_GAIN, &Device::Cpu)?,
+        Some(path) => NetworkWeights::load(std::path::Path::new(&path), "", ACTION_DIM)?,
+        None => NetworkWeights::pursuit(PURSUIT_GAIN),
     };
-    let policy = Policy::new(actor, PolicyConfig::simulation(), Device::Cpu)?;
+    let policy = Policy::new(&actor, PolicyConfig::simulation())?;
     Ok(Navigator::new(
         Pilot::new(PilotConfig::default(), policy)?,
         PlannerLink::new(client(url)?, WatchdogConfig::default())?,

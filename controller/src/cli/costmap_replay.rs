@@ -1,16 +1,13 @@
 //! `costmap-replay`: run recorded poses and scans through the costmap.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use candle_core::{DType, Device, Tensor};
 use nalgebra::Point3;
 use navheads_controller::costmap::{CELLS, GRID};
 use navheads_controller::geometry::pose2;
+use navheads_controller::tensors::{TensorFile, write_f32};
 use navheads_controller::{Costmap, CostmapConfig};
-
-use super::{load_tensors, take};
 
 /// Replay a scan log through the costmap.
 ///
@@ -46,10 +43,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         None => CostmapConfig::default(),
     };
     let mut costmap = Costmap::new(cfg)?;
-    let tensors = load_tensors(&args.scans)?;
-    let poses = take(&tensors, &args.scans, "poses", &[None, Some(3)])?
-        .to_dtype(DType::F64)?
-        .to_vec2::<f64>()?;
+    let tensors = TensorFile::open(&args.scans)?;
+    let (_, poses) = tensors.f64("poses", &[None, Some(3)])?;
+    let poses: Vec<[f64; 3]> = poses.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
     if let Some(dir) = &args.png {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("creating PNG folder {}", dir.display()))?;
@@ -61,7 +57,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         if !p.iter().all(|v| v.is_finite()) {
             anyhow::bail!("{}: pose {t} is not finite: {p:?}", args.scans.display());
         }
-        let points = read_points(&tensors, &args.scans, t)?;
+        let points = read_points(&tensors, t)?;
         costmap.update(&pose2(p[0], p[1], p[2]), &points);
         stored.extend_from_slice(costmap.stored());
         policy.extend_from_slice(costmap.policy_input());
@@ -72,33 +68,24 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             )?;
         }
     }
-    let shape = (steps, GRID, GRID);
-    let out: HashMap<String, Tensor> = [
-        (
-            "stored".to_string(),
-            Tensor::from_vec(stored, shape, &Device::Cpu)?,
-        ),
-        (
-            "policy_input".to_string(),
-            Tensor::from_vec(policy, shape, &Device::Cpu)?,
-        ),
-    ]
-    .into();
-    candle_core::safetensors::save(&out, &args.out)
-        .with_context(|| format!("writing {}", args.out.display()))?;
+    let shape = vec![steps, GRID, GRID];
+    write_f32(
+        &args.out,
+        &[
+            ("stored", shape.clone(), &stored),
+            ("policy_input", shape, &policy),
+        ],
+    )?;
     eprintln!("{steps} updates → {}", args.out.display());
     Ok(())
 }
 
-fn read_points(
-    tensors: &HashMap<String, Tensor>,
-    file: &Path,
-    t: usize,
-) -> anyhow::Result<Vec<Point3<f32>>> {
-    let rows = take(tensors, file, &format!("points_{t}"), &[None, Some(3)])?
-        .to_dtype(DType::F32)?
-        .to_vec2::<f32>()?;
-    Ok(rows.iter().map(|r| Point3::new(r[0], r[1], r[2])).collect())
+fn read_points(tensors: &TensorFile, t: usize) -> anyhow::Result<Vec<Point3<f32>>> {
+    let (_, rows) = tensors.f32(&format!("points_{t}"), &[None, Some(3)])?;
+    Ok(rows
+        .chunks_exact(3)
+        .map(|r| Point3::new(r[0], r[1], r[2]))
+        .collect())
 }
 
 fn write_png(path: &Path, cells: &[f32]) -> anyhow::Result<()> {

@@ -1,14 +1,10 @@
 //! `policy-eval`: run the actor on given inputs.
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 
-use anyhow::Context;
-use candle_core::{DType, Device, Tensor};
-use navheads_controller::Actor;
-use navheads_controller::costmap::GRID;
-
-use super::{load_tensors, take};
+use navheads_controller::costmap::{CELLS, GRID};
+use navheads_controller::policy::{ACTION_DIM, CpuActor, NetworkWeights};
+use navheads_controller::tensors::{TensorFile, write_f32};
 
 /// Evaluate the actor (tanh mean actions) on a batch of observations.
 ///
@@ -33,23 +29,17 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
-    let device = Device::Cpu;
-    let actor = Actor::load(&args.weights, &args.prefix, &device)?;
-    let inputs = load_tensors(&args.inputs)?;
-    let costmap = take(
-        &inputs,
-        &args.inputs,
-        "costmap",
-        &[None, Some(1), Some(GRID), Some(GRID)],
-    )?
-    .to_dtype(DType::F32)?;
-    let batch = costmap.dims()[0];
-    let goal =
-        take(&inputs, &args.inputs, "goal", &[Some(batch), Some(2)])?.to_dtype(DType::F32)?;
-    let action = actor.forward(&costmap, &goal)?;
-    let out: HashMap<String, Tensor> = [("action".to_string(), action)].into();
-    candle_core::safetensors::save(&out, &args.out)
-        .with_context(|| format!("writing {}", args.out.display()))?;
+    let weights = NetworkWeights::load(&args.weights, &args.prefix, ACTION_DIM)?;
+    let mut actor = CpuActor::new(&weights)?;
+    let inputs = TensorFile::open(&args.inputs)?;
+    let (shape, costmap) = inputs.f32("costmap", &[None, Some(1), Some(GRID), Some(GRID)])?;
+    let batch = shape[0];
+    let (_, goal) = inputs.f32("goal", &[Some(batch), Some(2)])?;
+    let mut action = Vec::with_capacity(batch * ACTION_DIM);
+    for (map, goal) in costmap.chunks_exact(CELLS).zip(goal.chunks_exact(2)) {
+        action.extend(actor.forward(map, [goal[0], goal[1]])?);
+    }
+    write_f32(&args.out, &[("action", vec![batch, ACTION_DIM], &action)])?;
     eprintln!("{batch} actions → {}", args.out.display());
     Ok(())
 }

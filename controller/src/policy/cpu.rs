@@ -10,12 +10,10 @@
 //! That fusion layer holds 4.75 M of the 4.89 M weights and reads each once per forward, so it is
 //! memory-bound: its weights are kept in f16 whenever that is lossless (every one exactly
 //! representable, as in the shipped f16 actor), halving the bytes read, and in f32 otherwise.
-//! Results equal candle's forward up to summation order.
-
-use candle_core::{DType, Tensor};
+//! Results equal the lab's candle forward up to summation order.
 
 use super::kernels::{self, Isa, conv_out};
-use super::{ACTION_DIM, Actor, CNN_FEATURES, CNN_SIDE, PolicyError, STATE_DIM, ctx};
+use super::{ACTION_DIM, CNN_FEATURES, CNN_SIDE, NetworkWeights, PolicyError};
 use crate::costmap::{CELLS, GRID};
 
 const C1: usize = 32;
@@ -73,37 +71,22 @@ pub struct CpuActor {
     scratch: Scratch,
 }
 
-fn read(tensors: &[(String, Tensor)], name: &str, len: usize) -> Result<Vec<f32>, PolicyError> {
-    let t = tensors
-        .iter()
-        .find_map(|(n, t)| (n == name).then_some(t))
-        .ok_or_else(|| PolicyError::Candle {
-            context: "cpu actor",
-            source: candle_core::Error::Msg(format!("the actor has no tensor {name}")),
-        })?;
-    let v = t
-        .to_dtype(DType::F32)
-        .and_then(|t| t.flatten_all())
-        .and_then(|t| t.to_vec1::<f32>())
-        .map_err(ctx("cpu actor weights"))?;
-    if v.len() != len {
-        return Err(PolicyError::Candle {
-            context: "cpu actor",
-            source: candle_core::Error::Msg(format!(
-                "{name} has {} values, expected {len}",
-                v.len()
-            )),
-        });
-    }
-    Ok(v)
+/// A tensor's values; [`NetworkWeights`] checked every shape when it was loaded.
+fn read(weights: &NetworkWeights, name: &str) -> Result<Vec<f32>, PolicyError> {
+    weights
+        .get(name)
+        .map(<[f32]>::to_vec)
+        .ok_or_else(|| PolicyError::NotAnActor {
+            tensor: name.to_string(),
+        })
 }
 
 /// OIHW → `[ky][kx][ci][co]`, with the bias as an array of `CO`.
 fn conv<const CI: usize, const CO: usize, const K: usize>(
-    tensors: &[(String, Tensor)],
+    weights: &NetworkWeights,
     name: &str,
 ) -> Result<(Vec<f32>, [f32; CO]), PolicyError> {
-    let oihw = read(tensors, &format!("{name}.weight"), CO * CI * K * K)?;
+    let oihw = read(weights, &format!("{name}.weight"))?;
     let mut packed = vec![0f32; oihw.len()];
     for o in 0..CO {
         for i in 0..CI {
@@ -112,27 +95,27 @@ fn conv<const CI: usize, const CO: usize, const K: usize>(
             }
         }
     }
-    let bias = read(tensors, &format!("{name}.bias"), CO)?;
-    Ok((packed, bias.try_into().expect("length checked by read")))
+    let bias = read(weights, &format!("{name}.bias"))?;
+    Ok((packed, bias.try_into().expect("shape checked when loaded")))
 }
 
-fn dense(
-    tensors: &[(String, Tensor)],
-    name: &str,
-    out: usize,
-    inp: usize,
-) -> Result<Dense, PolicyError> {
+fn dense(weights: &NetworkWeights, name: &str) -> Result<Dense, PolicyError> {
     Ok(Dense {
-        weights: read(tensors, &format!("{name}.weight"), out * inp)?,
-        bias: read(tensors, &format!("{name}.bias"), out)?,
+        weights: read(weights, &format!("{name}.weight"))?,
+        bias: read(weights, &format!("{name}.bias"))?,
     })
 }
 
 impl CpuActor {
-    /// Packs the weights of `actor` (copied: the actor stays usable).
-    pub fn new(actor: &Actor) -> Result<Self, PolicyError> {
-        let t = actor.named_tensors();
-        let nchw = read(&t, "net_fusion.0.weight", HIDDEN1 * FUSION_IN)?;
+    /// Packs an actor's weights (an error if `weights` are a critic's).
+    pub fn new(weights: &NetworkWeights) -> Result<Self, PolicyError> {
+        if weights.out_dim() != ACTION_DIM {
+            return Err(PolicyError::NotAnActor {
+                tensor: "net_fusion.4.weight".into(),
+            });
+        }
+        let t = weights;
+        let nchw = read(t, "net_fusion.0.weight")?;
         let plane = CNN_SIDE * CNN_SIDE;
         let mut fusion = vec![0f32; nchw.len()];
         for (row_out, row_in) in fusion
@@ -155,16 +138,13 @@ impl CpuActor {
         };
         Ok(CpuActor {
             isa: Isa::detect(),
-            conv1: conv::<1, C1, 8>(&t, "net_cnn.0")?,
-            conv2: conv::<C1, C2, 4>(&t, "net_cnn.2")?,
-            conv3: conv::<C2, C3, 3>(&t, "net_cnn.4")?,
-            state: [
-                dense(&t, "net_state.0", STATE_WIDTH, STATE_DIM)?,
-                dense(&t, "net_state.2", STATE_WIDTH, STATE_WIDTH)?,
-            ],
-            fusion0: (fusion, read(&t, "net_fusion.0.bias", HIDDEN1)?),
-            fusion1: dense(&t, "net_fusion.2", HIDDEN2, HIDDEN1)?,
-            fusion2: dense(&t, "net_fusion.4", ACTION_DIM, HIDDEN2)?,
+            conv1: conv::<1, C1, 8>(t, "net_cnn.0")?,
+            conv2: conv::<C1, C2, 4>(t, "net_cnn.2")?,
+            conv3: conv::<C2, C3, 3>(t, "net_cnn.4")?,
+            state: [dense(t, "net_state.0")?, dense(t, "net_state.2")?],
+            fusion0: (fusion, read(t, "net_fusion.0.bias")?),
+            fusion1: dense(t, "net_fusion.2")?,
+            fusion2: dense(t, "net_fusion.4")?,
             scratch: Scratch {
                 conv1: vec![0.0; SIDE1 * SIDE1 * C1],
                 conv2: vec![0.0; SIDE2 * SIDE2 * C2],
@@ -241,13 +221,36 @@ impl CpuActor {
 
 #[cfg(test)]
 mod tests {
-    use std::collections::HashMap;
+    use super::*;
 
+    #[test]
+    fn a_wrong_costmap_size_is_an_error() {
+        let mut cpu = CpuActor::new(&NetworkWeights::seeded(ACTION_DIM, 0)).unwrap();
+        assert!(matches!(
+            cpu.forward(&[0.0; 10], [0.0, 0.0]),
+            Err(PolicyError::InputShape {
+                name: "costmap",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn a_critic_is_not_an_actor() {
+        assert!(matches!(
+            CpuActor::new(&NetworkWeights::seeded(1, 0)),
+            Err(PolicyError::NotAnActor { .. })
+        ));
+    }
+}
+
+/// Against the lab's candle forward, when the crate is built with it.
+#[cfg(all(test, feature = "candle"))]
+mod candle_tests {
     use candle_core::{Device, Tensor};
-    use candle_nn::VarBuilder;
 
     use super::*;
-    use crate::policy::seeded_parameters;
+    use crate::policy::Actor;
 
     fn inputs(batch: usize) -> (Vec<f32>, Vec<[f32; 2]>) {
         let maps = (0..batch * CELLS)
@@ -279,7 +282,7 @@ mod tests {
     fn assert_matches_candle(actor: &Actor, expect: FusionPrecision) {
         let (maps, goals) = inputs(3);
         let reference = candle_actions(actor, &maps, &goals);
-        let mut cpu = CpuActor::new(actor).unwrap();
+        let mut cpu = CpuActor::new(&actor.weights().unwrap()).unwrap();
         assert_eq!(cpu.fusion_precision(), expect);
         let mut isas = vec![Isa::detect()];
         isas.push(Isa::portable());
@@ -306,34 +309,9 @@ mod tests {
 
     #[test]
     fn f16_representable_weights_are_stored_in_f16_and_match_the_candle_forward() {
-        let dev = Device::Cpu;
-        let rounded: HashMap<String, Tensor> = seeded_parameters(ACTION_DIM, 12, &dev)
-            .unwrap()
-            .into_iter()
-            .map(|(n, t)| {
-                (
-                    n,
-                    t.to_dtype(DType::F16)
-                        .unwrap()
-                        .to_dtype(DType::F32)
-                        .unwrap(),
-                )
-            })
-            .collect();
-        let actor = Actor::new(VarBuilder::from_tensors(rounded, DType::F32, &dev)).unwrap();
+        let rounded =
+            NetworkWeights::seeded(ACTION_DIM, 12).map_values(|v| half::f16::from_f32(v).to_f32());
+        let actor = Actor::from_weights(&rounded, &Device::Cpu).unwrap();
         assert_matches_candle(&actor, FusionPrecision::F16);
-    }
-
-    #[test]
-    fn a_wrong_costmap_size_is_an_error() {
-        let actor = Actor::seeded(0, &Device::Cpu).unwrap();
-        let mut cpu = CpuActor::new(&actor).unwrap();
-        assert!(matches!(
-            cpu.forward(&[0.0; 10], [0.0, 0.0]),
-            Err(PolicyError::InputShape {
-                name: "costmap",
-                ..
-            })
-        ));
     }
 }

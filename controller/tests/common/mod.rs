@@ -10,11 +10,11 @@ use std::sync::{Arc, Mutex};
 use std::thread;
 use std::time::{Duration, Instant};
 
-use candle_core::Device;
 use nalgebra::{Isometry3, Point3, Vector3};
 use navheads_controller::kinematics::Twist;
+use navheads_controller::policy::ACTION_DIM;
 use navheads_controller::robot::{CameraFrame, Robot};
-use navheads_controller::{Actor, Pilot, PilotConfig, Policy, PolicyConfig};
+use navheads_controller::{NetworkWeights, Pilot, PilotConfig, Policy, PolicyConfig};
 
 /// A unicycle that executes commands exactly, in a world without obstacles.
 pub struct KinematicRobot {
@@ -78,8 +78,8 @@ pub fn pilot() -> Pilot {
 
 /// A pilot with the seeded actor and `cfg`.
 pub fn pilot_with(cfg: PilotConfig) -> Pilot {
-    let actor = Actor::seeded(0, &Device::Cpu).unwrap();
-    let policy = Policy::new(actor, PolicyConfig::default(), Device::Cpu).unwrap();
+    let actor = NetworkWeights::seeded(ACTION_DIM, 0);
+    let policy = Policy::new(&actor, PolicyConfig::default()).unwrap();
     Pilot::new(cfg, policy).unwrap()
 }
 

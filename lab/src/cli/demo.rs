@@ -9,16 +9,16 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use candle_core::Device;
 use navheads_api::{
     Action, ActionKind, AnomalyState, CreateEpisodeRequest, ErrorCode, FinishRequest, TraceEvent,
 };
 use navheads_controller::client::ClientError;
 use navheads_controller::geometry::{Pose2, pose2, wrap_angle, yaw};
 use navheads_controller::motion::MotionConfig;
+use navheads_controller::policy::ACTION_DIM;
 use navheads_controller::{
-    Actor, ClientConfig, Navigator, Pilot, PilotConfig, PlannerClient, PlannerLink, Policy,
-    PolicyConfig, RecorderConfig, Rollback, RollbackConfig, RollbackPhase, TickOutcome,
+    ClientConfig, Navigator, NetworkWeights, Pilot, PilotConfig, PlannerClient, PlannerLink,
+    Policy, PolicyConfig, RecorderConfig, Rollback, RollbackConfig, RollbackPhase, TickOutcome,
     TrajectoryRecorder, Twist, WatchdogConfig,
 };
 use navheads_server::{ModelChoice, RunningServer, ServeConfig};
@@ -26,8 +26,6 @@ use navheads_sim::{Camera, CameraConfig, Lidar, LidarConfig, SimRobot, Terrain, 
 use plotters::prelude::*;
 use serde_json::json;
 
-/// Where the trainer's shipped actor lives (`navheads-robot train` → `actor.safetensors`).
-const SHIPPED_POLICY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/policy/actor.safetensors");
 /// Gain of the pursuit stand-in: a = tanh(40 · d / 20 m), full speed from about a metre out.
 const PURSUIT_GAIN: f32 = 40.0;
 /// Longest wait for the server's first forward pass.
@@ -79,7 +77,7 @@ pub struct Args {
     rollback_timeout_s: f64,
     /// The actor: a safetensors file (paper tensor names), `pursuit` (a hand-set law that drives
     /// straight at the goal and avoids nothing) or `seeded` (untrained); default: the shipped
-    /// actor if present, else `pursuit`.
+    /// actor, embedded in the binary.
     #[arg(long)]
     policy: Option<String>,
     /// Seed of the evaluation-tile terrain; the robot starts at its centre, facing the clearest way.
@@ -215,7 +213,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         start,
     );
     let (actor, policy_config) = choose_actor(args.policy.as_deref())?;
-    let policy = Policy::new(actor, policy_config, Device::Cpu)?;
+    let policy = Policy::new(&actor, policy_config)?;
     let mut nav = Navigator::new(
         Pilot::new(PilotConfig::default(), policy)?,
         PlannerLink::new(client.clone(), WatchdogConfig::default())?,
@@ -430,47 +428,41 @@ fn wait_ready(client: &PlannerClient, url: &str) -> anyhow::Result<()> {
     }
 }
 
-/// The actor for `--policy` and its observation/action config: a trained actor gets the robot's
-/// deployment config (near subgoals rescaled so they do not read as "arrived", ω dead-zone), the
-/// pursuit law the simulation one (its gain is set on the plain encoding).
-fn choose_actor(choice: Option<&str>) -> anyhow::Result<(Actor, PolicyConfig)> {
-    let dev = Device::Cpu;
-    let loud = |what: &str| {
-        let bar = "!".repeat(96);
-        eprintln!("\n{bar}\nPOLICY: {what}\n{bar}\n");
-    };
-    let trained = |file: &Path| -> anyhow::Result<(Actor, PolicyConfig)> {
-        let actor = Actor::load(file, "", &dev)
-            .with_context(|| format!("loading the actor {}", file.display()))?;
-        println!("policy: {}", file.display());
-        Ok((actor, PolicyConfig::default()))
-    };
+/// The actor for `--policy` and its observation/action config: a trained actor (the shipped one
+/// by default, embedded in the binary) gets the robot's deployment config (near subgoals rescaled
+/// so they do not read as "arrived", ω dead-zone), the pursuit law the simulation one (its gain is
+/// set on the plain encoding).
+fn choose_actor(choice: Option<&str>) -> anyhow::Result<(NetworkWeights, PolicyConfig)> {
     match choice {
         Some("pursuit") => {
             println!("policy: pursuit (hand-set: straight at each subgoal, avoids nothing)");
-            Ok((pursuit(&dev)?, PolicyConfig::simulation()))
+            Ok((
+                NetworkWeights::pursuit(PURSUIT_GAIN),
+                PolicyConfig::simulation(),
+            ))
         }
         Some("seeded") => {
-            loud(
-                "SEEDED, UNTRAINED weights: expect the robot to barely move (forward motions time out).",
+            let bar = "!".repeat(96);
+            eprintln!(
+                "\n{bar}\nPOLICY: SEEDED, UNTRAINED weights: expect the robot to barely move \
+                 (forward motions time out).\n{bar}\n"
             );
-            Ok((Actor::seeded(0, &dev)?, PolicyConfig::default()))
+            Ok((
+                NetworkWeights::seeded(ACTION_DIM, 0),
+                PolicyConfig::default(),
+            ))
         }
-        Some(file) => trained(Path::new(file)),
-        None if Path::new(SHIPPED_POLICY).is_file() => trained(Path::new(SHIPPED_POLICY)),
+        Some(file) => {
+            let actor = NetworkWeights::load(Path::new(file), "", ACTION_DIM)
+                .with_context(|| format!("loading the actor {file}"))?;
+            println!("policy: {file}");
+            Ok((actor, PolicyConfig::default()))
+        }
         None => {
-            loud(&format!(
-                "no trained actor at {SHIPPED_POLICY}; driving with the hand-set PURSUIT law \
-                 (straight at each subgoal, avoids nothing). Train one with `navheads-robot train` \
-                 or pass --policy FILE."
-            ));
-            Ok((pursuit(&dev)?, PolicyConfig::simulation()))
+            println!("policy: the shipped actor");
+            Ok((NetworkWeights::shipped_actor(), PolicyConfig::default()))
         }
     }
-}
-
-fn pursuit(dev: &Device) -> anyhow::Result<Actor> {
-    Ok(Actor::pursuit(PURSUIT_GAIN, dev)?)
 }
 
 /// Prints the trace events not printed yet.
