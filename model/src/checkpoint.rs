@@ -173,14 +173,19 @@ impl Weights {
         }
     }
 
-    pub fn linear(&self, in_dim: usize, out_dim: usize, bias: bool) -> Result<candle_nn::Linear> {
+    pub fn linear(
+        &self,
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+    ) -> Result<crate::linear::Linear> {
         let weight = self.get((out_dim, in_dim), "weight")?;
         let bias = if bias {
             Some(self.get(out_dim, "bias")?)
         } else {
             None
         };
-        Ok(candle_nn::Linear::new(weight, bias))
+        Ok(crate::linear::Linear::new(weight, bias))
     }
 
     pub fn layer_norm(&self, dim: usize, eps: f64) -> Result<candle_nn::LayerNorm> {

@@ -55,6 +55,12 @@ pub enum ModelError {
         max_width: u32,
         max_height: u32,
     },
+    #[error("{message}")]
+    DeviceUnavailable {
+        message: String,
+        #[source]
+        source: Option<candle_core::Error>,
+    },
     #[error("invalid request: {0}")]
     InvalidRequest(String),
     #[error("tensor computation: {0}")]

@@ -12,6 +12,7 @@ mod decode;
 mod error;
 mod hub;
 mod image;
+mod linear;
 mod llama;
 mod navila;
 mod projector;
@@ -33,7 +34,8 @@ pub use image::{ImageLimits, decode_image, resize_bicubic};
 pub use llama::LlamaDims;
 pub use navheads_api::ActionKind;
 pub use navila::{
-    FrameFeatures, LoadOptions, ModelSummary, Navila, StepOptions, StepOutput, StepTiming,
+    DeviceChoice, FrameFeatures, LoadOptions, ModelSummary, Navila, Precision, StepOptions,
+    StepOutput, StepTiming,
 };
 pub use prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, prompt_text, select_frames};
 pub use taps::{TapPlan, TappedAttention};

@@ -8,8 +8,10 @@
 use std::ops::Range;
 
 use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::RmsNorm;
 use candle_nn::kv_cache::KvCache;
-use candle_nn::{Linear, RmsNorm};
+
+use crate::linear::Linear;
 
 use crate::checkpoint::Weights;
 use crate::config::{LlamaConfig, Rope};

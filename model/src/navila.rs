@@ -22,12 +22,83 @@ use crate::prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, select_fra
 use crate::siglip::VisionTower;
 use crate::taps::{TapPlan, TappedAttention};
 
+/// Where the model runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DeviceChoice {
+    Cpu,
+    /// CUDA device 0; needs a build with the feature `cuda` and a usable GPU.
+    Cuda,
+}
+
+impl DeviceChoice {
+    /// `cuda` in a build with the feature `cuda`, else `cpu`.
+    pub fn build_default() -> Self {
+        if cfg!(feature = "cuda") {
+            Self::Cuda
+        } else {
+            Self::Cpu
+        }
+    }
+}
+
+impl std::str::FromStr for DeviceChoice {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "cpu" => Ok(Self::Cpu),
+            "cuda" => Ok(Self::Cuda),
+            other => Err(format!("unknown device `{other}` (cpu or cuda)")),
+        }
+    }
+}
+
+/// Precision of the weights and of the activations between layers. Attention probabilities (and so
+/// the taps) and logits are f32 in every case.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Precision {
+    F32,
+    Bf16,
+    F16,
+}
+
+impl Precision {
+    pub fn dtype(self) -> DType {
+        match self {
+            Self::F32 => DType::F32,
+            Self::Bf16 => DType::BF16,
+            Self::F16 => DType::F16,
+        }
+    }
+
+    /// bf16 on CUDA (NaVILA's training precision), f32 on the CPU.
+    pub fn default_for(device: DeviceChoice) -> Self {
+        match device {
+            DeviceChoice::Cpu => Self::F32,
+            DeviceChoice::Cuda => Self::Bf16,
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        match s {
+            "f32" => Ok(Self::F32),
+            "bf16" => Ok(Self::Bf16),
+            "f16" => Ok(Self::F16),
+            other => Err(format!("unknown dtype `{other}` (f32, bf16 or f16)")),
+        }
+    }
+}
+
 /// Where and in which precision the model runs.
 #[derive(Debug, Clone)]
 pub struct LoadOptions {
-    /// Default: CUDA device 0 when built with the `cuda` feature and one is present, else the CPU.
+    /// Default: the CPU. [`LoadOptions::new`] opens a GPU.
     pub device: Device,
-    /// Default: bf16 on CUDA, f32 on CPU (candle's CPU matmul has no bf16).
+    /// Default: f32. Weights are converted to it as they are read, so bf16 halves their memory.
     pub dtype: DType,
     /// Hub cache and network settings for hub ids. Default: from the environment.
     pub hub: HubSettings,
@@ -35,21 +106,42 @@ pub struct LoadOptions {
 
 impl Default for LoadOptions {
     fn default() -> Self {
-        let device = if cfg!(feature = "cuda") {
-            Device::new_cuda(0).unwrap_or(Device::Cpu)
-        } else {
-            Device::Cpu
-        };
-        let dtype = if device.is_cpu() {
-            DType::F32
-        } else {
-            DType::BF16
-        };
         Self {
+            device: Device::Cpu,
+            dtype: DType::F32,
+            hub: HubSettings::from_env(),
+        }
+    }
+}
+
+impl LoadOptions {
+    /// Opens the chosen device, in `precision` or the device's default. CUDA never falls back to
+    /// the CPU: without the feature `cuda` or a usable GPU it is an error that says `--device cpu`.
+    pub fn new(device: DeviceChoice, precision: Option<Precision>) -> Result<Self> {
+        let dtype = precision.unwrap_or(Precision::default_for(device)).dtype();
+        let device = match device {
+            DeviceChoice::Cpu => Device::Cpu,
+            DeviceChoice::Cuda if !cfg!(feature = "cuda") => {
+                return Err(ModelError::DeviceUnavailable {
+                    message: "this build has no CUDA support: rebuild with `--features cuda`, or \
+                              pass `--device cpu`"
+                        .into(),
+                    source: None,
+                });
+            }
+            DeviceChoice::Cuda => {
+                Device::new_cuda(0).map_err(|e| ModelError::DeviceUnavailable {
+                    message: "CUDA device 0 is not usable; pass `--device cpu` to run on the CPU"
+                        .into(),
+                    source: Some(e),
+                })?
+            }
+        };
+        Ok(Self {
             device,
             dtype,
             hub: HubSettings::from_env(),
-        }
+        })
     }
 }
 

@@ -18,6 +18,7 @@ fn fixture_dir() -> PathBuf {
 
 #[derive(Deserialize)]
 struct Expected {
+    decode_top2_margins: Vec<f32>,
     instruction: String,
     prompt_token_ids: Vec<i64>,
     frame_spans: Vec<(usize, usize)>,
@@ -36,6 +37,10 @@ struct Fixture {
 }
 
 fn fixture() -> Fixture {
+    fixture_in(DType::F32)
+}
+
+fn fixture_in(dtype: DType) -> Fixture {
     let dir = fixture_dir();
     let text = std::fs::read_to_string(dir.join("expected.json")).unwrap();
     let expected: Expected = serde_json::from_str(&text).unwrap();
@@ -43,7 +48,7 @@ fn fixture() -> Fixture {
         candle_core::safetensors::load(dir.join("expected.safetensors"), &Device::Cpu).unwrap();
     let opts = LoadOptions {
         device: Device::Cpu,
-        dtype: DType::F32,
+        dtype,
         ..LoadOptions::default()
     };
     let model = Navila::load(dir.join("checkpoint").to_str().unwrap(), &opts).unwrap();
@@ -307,5 +312,119 @@ fn constrained_decoding_matches_transformers_both_walks() {
                 case.action_prob
             );
         }
+    }
+}
+
+/// bf16 and f16 against the f32 reference, with tolerances measured on this fixture and stated
+/// here (its weights are scaled for sharp attention, so this is a hard case for 8 mantissa bits).
+/// The fixture's largest tapped value is 5.0e-3 and a uniform row gives 4.8e-4.
+struct Tolerance {
+    dtype: DType,
+    projector: f32,
+    logits: f32,
+    taps: f32,
+    /// The greedy token must equal the reference's wherever f32's top-2 gap exceeds this.
+    gap: f32,
+}
+
+#[test]
+fn reduced_precision_agrees_with_f32_within_stated_tolerances() {
+    // Measured: bf16 projector 0.044, logits 0.18, taps 3.7e-4; f16 0.0077, 0.014, 7.3e-5.
+    let cases = [
+        Tolerance {
+            dtype: DType::BF16,
+            projector: 0.1,
+            logits: 0.3,
+            taps: 5e-4,
+            gap: 0.6,
+        },
+        Tolerance {
+            dtype: DType::F16,
+            projector: 0.02,
+            logits: 0.05,
+            taps: 1e-4,
+            gap: 0.1,
+        },
+    ];
+    for tol in cases {
+        let f = fixture_in(tol.dtype);
+        let name = |what: &str| format!("{:?} {what}", tol.dtype);
+        let (layout, frames, embeddings) = spliced(&f);
+        assert_eq!(
+            frames[0].tensor().dtype(),
+            tol.dtype,
+            "weights and activations in the dtype"
+        );
+        let projected: Vec<Tensor> = frames
+            .iter()
+            .map(|x| x.tensor().to_dtype(DType::F32).unwrap())
+            .collect();
+        let projected = Tensor::stack(&projected, 0).unwrap();
+        let reference = &f.tensors["projector_out"];
+        assert_close(
+            &name("projector_out"),
+            &projected,
+            reference,
+            tol.projector,
+            0.0,
+        );
+        let out = f
+            .model
+            .run(
+                &layout,
+                (0..8).map(Some).collect(),
+                &frames,
+                &StepOptions {
+                    taps: f.expected.tap_heads.clone(),
+                    decoding: Decoding::Free,
+                    max_new_tokens: 32,
+                    ..StepOptions::default()
+                },
+            )
+            .unwrap();
+        let a = &out.attention;
+        let taps = Tensor::from_vec(
+            a.values.clone(),
+            (a.heads.len(), a.frames, a.tokens),
+            &Device::Cpu,
+        )
+        .unwrap();
+        assert_close(&name("taps"), &taps, &f.tensors["taps"], tol.taps, 0.0);
+        // Teacher-forced on the reference tokens, so one flipped near-tie does not derail the rest.
+        let llm = f.model.llm();
+        let mut state = llm.new_state(layout.expanded_len + 40).unwrap();
+        let (hidden, _) = llm.forward(&embeddings, &mut state, None).unwrap();
+        let l = hidden.dim(1).unwrap();
+        let tail = llm
+            .logits(&hidden.narrow(1, l - 8, 8).unwrap().squeeze(0).unwrap())
+            .unwrap();
+        assert_close(
+            &name("logits_tail"),
+            &tail,
+            &f.tensors["logits_tail"],
+            tol.logits,
+            0.0,
+        );
+        let mut logits = llm.last_logits(&hidden).unwrap();
+        let tokens = &f.expected.generated_token_ids;
+        let mut checked = 0;
+        for (i, &want) in tokens.iter().enumerate() {
+            let row: Vec<f32> = logits.to_vec1().unwrap();
+            let best = (0..row.len()).fold(0, |b, j| if row[j] > row[b] { j } else { b });
+            if f.expected.decode_top2_margins[i] > tol.gap {
+                assert_eq!(best as u32, want, "{}: token {i}", name("greedy"));
+                checked += 1;
+            }
+            if i + 1 < tokens.len() {
+                let x = llm.embed(&[want]).unwrap().unsqueeze(0).unwrap();
+                let (h, _) = llm.forward(&x, &mut state, None).unwrap();
+                logits = llm.last_logits(&h).unwrap();
+            }
+        }
+        assert!(
+            checked >= 5,
+            "{}: only {checked} tokens checked",
+            name("greedy")
+        );
     }
 }

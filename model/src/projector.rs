@@ -3,7 +3,9 @@
 //! column-major token order, then LayerNorm → Linear → GELU (exact erf) → Linear.
 
 use candle_core::{Module, Tensor};
-use candle_nn::{LayerNorm, Linear};
+use candle_nn::LayerNorm;
+
+use crate::linear::Linear;
 
 use crate::checkpoint::Weights;
 use crate::error::Result;

@@ -2,8 +2,10 @@
 //! patch embedding, learned position embedding, pre-LN encoder blocks. Neither the post-layernorm
 //! nor the attention-pool head is loaded: VILA never runs them (reference/navila.md §2.2).
 
-use candle_core::{Module, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, LayerNorm, Linear};
+use candle_core::{DType, Module, Tensor};
+use candle_nn::LayerNorm;
+
+use crate::linear::{Linear, matmul_dtype};
 
 use crate::checkpoint::Weights;
 use crate::config::SiglipVisionConfig;
@@ -33,9 +35,11 @@ impl Attention {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, n, c) = x.dims3()?;
+        let dt = matmul_dtype(x);
         let split = |t: Tensor| -> Result<Tensor> {
             Ok(t.reshape((b, n, self.heads, self.head_dim))?
                 .transpose(1, 2)?
+                .to_dtype(dt)?
                 .contiguous()?)
         };
         let q = split(self.q_proj.forward(x)?)?;
@@ -43,9 +47,13 @@ impl Attention {
         let v = split(self.v_proj.forward(x)?)?;
         let scale = (self.head_dim as f64).powf(-0.5);
         let scores = (q.matmul(&k.t()?)? * scale)?;
-        let probs = candle_nn::ops::softmax_last_dim(&scores.to_dtype(candle_core::DType::F32)?)?
-            .to_dtype(v.dtype())?;
-        let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
+        let probs =
+            candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(dt)?;
+        let out = probs
+            .matmul(&v)?
+            .to_dtype(x.dtype())?
+            .transpose(1, 2)?
+            .reshape((b, n, c))?;
         Ok(self.out_proj.forward(&out)?)
     }
 }
@@ -99,7 +107,10 @@ impl EncoderLayer {
 
 /// SigLIP truncated after `layers_used` encoder layers.
 pub struct VisionTower {
-    patch_embedding: Conv2d,
+    /// The stride-p convolution as a product over flattened patches: `[hidden, 3·p·p]`.
+    patch_embedding: Linear,
+    patch: usize,
+    grid: usize,
     position_embedding: Tensor,
     layers: Vec<EncoderLayer>,
 }
@@ -115,14 +126,7 @@ impl VisionTower {
             .pp("patch_embedding")
             .get((h, cfg.num_channels, p, p), "weight")?;
         let conv_b = emb.pp("patch_embedding").get(h, "bias")?;
-        let patch_embedding = Conv2d::new(
-            conv_w,
-            Some(conv_b),
-            Conv2dConfig {
-                stride: p,
-                ..Default::default()
-            },
-        );
+        let patch_embedding = Linear::new(conv_w.flatten_from(1)?, Some(conv_b));
         let position_embedding = emb.pp("position_embedding").get((patches, h), "weight")?;
         let enc = w.pp("encoder.layers");
         let layers = (0..layers_used)
@@ -130,6 +134,8 @@ impl VisionTower {
             .collect::<Result<_>>()?;
         Ok(Self {
             patch_embedding,
+            patch: p,
+            grid: cfg.grid(),
             position_embedding,
             layers,
         })
@@ -137,9 +143,20 @@ impl VisionTower {
 
     /// `[B, 3, S, S]` pixels → `[B, patches, hidden]` hidden state of the selected layer.
     pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
-        let x = self.patch_embedding.forward(pixels)?; // [B, C, g, g]
-        let x = x.flatten_from(2)?.transpose(1, 2)?; // row-major patches: token = row * g + col
-        let mut x = x.broadcast_add(&self.position_embedding)?.contiguous()?;
+        // A stride-p, p×p convolution without padding is one product over the patches (the
+        // trailing S − g·p pixels are outside every patch, as the convolution drops them), with
+        // each patch flattened as (channel, row, column) like the kernel.
+        let (b, c, _, _) = pixels.dims4()?;
+        let (g, p) = (self.grid, self.patch);
+        let patches = pixels
+            .narrow(2, 0, g * p)?
+            .narrow(3, 0, g * p)?
+            .reshape((b, c, g, p, g, p))?
+            .permute((0, 2, 4, 1, 3, 5))? // [B, row, col, C, p, p]: token = row * g + col
+            .contiguous()?
+            .reshape((b, g * g, c * p * p))?;
+        let x = self.patch_embedding.forward(&patches)?;
+        let mut x = x.broadcast_add(&self.position_embedding)?;
         for layer in &self.layers {
             x = layer.forward(&x)?;
         }

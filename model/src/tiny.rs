@@ -8,14 +8,14 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use serde_json::{Value, json};
 use tokenizers::Tokenizer;
 
 use crate::checkpoint::Weights;
 use crate::config::{LlamaConfig, NavilaConfig, ProjectorConfig, SiglipVisionConfig, TopConfig};
 use crate::error::{ModelError, Result};
-use crate::navila::{Navila, Parts, TensorMap};
+use crate::navila::{LoadOptions, Navila, Parts, TensorMap};
 use crate::prompt::PromptTokenizer;
 
 /// Model size.
@@ -488,8 +488,13 @@ impl Navila {
         Self::tiny(&TinySpec::default())
     }
 
-    /// Any tiny checkpoint, built in memory on the CPU.
+    /// Any tiny checkpoint, built in memory on the CPU in f32.
     pub fn tiny(spec: &TinySpec) -> Result<Self> {
+        Self::tiny_with(spec, &LoadOptions::default())
+    }
+
+    /// Any tiny checkpoint, built in memory and moved to the options' device and precision.
+    pub fn tiny_with(spec: &TinySpec, opts: &LoadOptions) -> Result<Self> {
         let ckpt = build(spec)?;
         let top: TopConfig = from_value(ckpt.top, "config.json")?;
         let llm: LlamaConfig = from_value(ckpt.llm, "llm/config.json")?;
@@ -512,21 +517,16 @@ impl Navila {
             })?;
         let bos = tokenizer.token_to_id("<|begin_of_text|>");
         let tokenizer = PromptTokenizer::new(tokenizer, bos, &[]);
-        let dev = Device::Cpu;
+        let (dev, dt) = (&opts.device, opts.dtype);
         let parts = Parts {
-            llm: Weights::from_tensors(ckpt.llm_tensors, "llm", DType::F32, &dev),
-            vision: Weights::from_tensors(ckpt.vision_tensors, "vision_tower", DType::F32, &dev),
-            projector: Weights::from_tensors(
-                ckpt.projector_tensors,
-                "mm_projector",
-                DType::F32,
-                &dev,
-            ),
+            llm: Weights::from_tensors(ckpt.llm_tensors, "llm", dt, dev),
+            vision: Weights::from_tensors(ckpt.vision_tensors, "vision_tower", dt, dev),
+            projector: Weights::from_tensors(ckpt.projector_tensors, "mm_projector", dt, dev),
         };
         let name = match spec.preset {
             TinyPreset::Tiny => "navheads-tiny",
             TinyPreset::Small => "navheads-small",
         };
-        Self::from_parts(config, parts, tokenizer, name.into(), DType::F32)
+        Self::from_parts(config, parts, tokenizer, name.into(), dt)
     }
 }
