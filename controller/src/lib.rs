@@ -18,10 +18,11 @@
 //! - [`watchdog`]: the worker-thread link with timeouts, backoff and stale-answer rejection.
 //! - [`navigator`]: the episode loop tying planner answers, motion and rollback together.
 //!
-//! Support: [`geometry`] (planar poses on nalgebra), [`init`] (seeded weights), [`tensors`]
+//! Support: [`clock`] (the injectable time of timeouts), [`geometry`] (planar poses on nalgebra), [`init`] (seeded weights), [`tensors`]
 //! (safetensors files without an ML framework), [`config`]
 //! (the validation error every config returns).
 pub mod client;
+pub mod clock;
 pub mod config;
 pub mod costmap;
 pub mod geometry;

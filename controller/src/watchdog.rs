@@ -2,16 +2,22 @@
 //! blocks; an answer that is late is abandoned and the request retried with exponential backoff;
 //! an answer that is stale (for an abandoned request, or for a pose the robot has since left) is
 //! dropped, never executed. While anything is outstanding the loop holds zero through the smoother.
+//!
+//! Timeouts and backoff are read from an injected [`Clock`]. The server's latency is real, so a
+//! robot and the simulator's end-to-end runs use the monotonic clock; the watchdog's own tests use
+//! a [`crate::clock::ManualClock`] and move it by exact amounts.
 
+use std::sync::Arc;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::thread;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use nalgebra::Isometry3;
 use navheads_api::{RollbackResponse, StepResponse};
 use serde::{Deserialize, Serialize};
 
 use crate::client::{ClientError, PlannerClient, step_request};
+use crate::clock::{Clock, MonotonicClock};
 use crate::config::{Check, ConfigError};
 use crate::geometry::{Pose2, planar, wrap_angle, yaw};
 use crate::robot::CameraFrame;
@@ -131,7 +137,8 @@ enum Reply {
 struct Outstanding {
     id: u64,
     kind: CallKind,
-    sent: Instant,
+    /// Clock time the request was sent.
+    sent: Duration,
     pose: Pose2,
 }
 
@@ -143,15 +150,26 @@ pub struct PlannerLink {
     outstanding: Option<Outstanding>,
     next_id: u64,
     failures: u32,
-    retry_at: Option<Instant>,
+    /// Clock time after which a retry may go out.
+    retry_at: Option<Duration>,
     stats: LinkStats,
+    clock: Arc<dyn Clock>,
 }
 
 impl PlannerLink {
-    /// Starts the worker.
+    /// Starts the worker, timing answers and backoff on the process's monotonic clock.
     /// Fails if `cfg` does not validate, or if its answer timeout is shorter than the client's
     /// request timeout (the single worker would still be blocked on the abandoned call).
     pub fn new(client: PlannerClient, cfg: WatchdogConfig) -> Result<Self, ConfigError> {
+        Self::with_clock(client, cfg, Arc::new(MonotonicClock::new()))
+    }
+
+    /// [`PlannerLink::new`] with answer timeouts and backoff measured on `clock`.
+    pub fn with_clock(
+        client: PlannerClient,
+        cfg: WatchdogConfig,
+        clock: Arc<dyn Clock>,
+    ) -> Result<Self, ConfigError> {
         cfg.validate()?;
         if cfg.answer_timeout_s < client.request_timeout_s() {
             return Err(ConfigError::new(
@@ -198,6 +216,7 @@ impl PlannerLink {
             failures: 0,
             retry_at: None,
             stats: LinkStats::default(),
+            clock,
         })
     }
 
@@ -208,7 +227,7 @@ impl PlannerLink {
 
     /// True when a request may be made now (nothing outstanding, no backoff running).
     pub fn ready(&self) -> bool {
-        self.outstanding.is_none() && self.retry_at.is_none_or(|t| Instant::now() >= t)
+        self.outstanding.is_none() && self.retry_at.is_none_or(|t| self.clock.now() >= t)
     }
 
     /// Sends a step for `frame` taken at `odometry`. Does nothing unless [`Self::ready`].
@@ -253,7 +272,7 @@ impl PlannerLink {
         self.outstanding = Some(Outstanding {
             id,
             kind,
-            sent: Instant::now(),
+            sent: self.clock.now(),
             pose,
         });
     }
@@ -261,7 +280,7 @@ impl PlannerLink {
     fn schedule_retry(&mut self, kind: CallKind, error: String) -> LinkEvent {
         self.outstanding = None;
         self.failures += 1;
-        self.retry_at = Some(Instant::now() + self.cfg.backoff(self.failures));
+        self.retry_at = Some(self.clock.now() + self.cfg.backoff(self.failures));
         LinkEvent::Retry { kind, error }
     }
 
@@ -306,7 +325,10 @@ impl PlannerLink {
             };
         }
         match &self.outstanding {
-            Some(out) if out.sent.elapsed().as_secs_f64() > self.cfg.answer_timeout_s => {
+            Some(out)
+                if (self.clock.now().saturating_sub(out.sent)).as_secs_f64()
+                    > self.cfg.answer_timeout_s =>
+            {
                 let kind = out.kind;
                 self.stats.timeouts += 1;
                 let limit = self.cfg.answer_timeout_s;

@@ -1,13 +1,17 @@
-//! The planner link against loopback servers that never answer, answer late, or refuse.
+//! The planner link against loopback servers that never answer, answer late, or refuse. Its
+//! timeouts and backoff run on a manual clock, so every timing below is exact: the tests wait
+//! for answers over loopback, never for time to pass.
 
 mod common;
 
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use common::{
     KinematicRobot, ORIGIN, ScriptedServer, SilentServer, pilot, pilot_with, step_answer,
 };
 use navheads_api::ActionKind;
+use navheads_controller::clock::{Clock, ManualClock};
 use navheads_controller::geometry::pose2;
 use navheads_controller::kinematics::Twist;
 use navheads_controller::motion::MotionConfig;
@@ -18,26 +22,31 @@ use navheads_controller::{
     RollbackConfig, SmootherConfig, TrajectoryRecorder, WatchdogConfig,
 };
 
-fn link(url: &str, answer_timeout_s: f64) -> PlannerLink {
+/// A link on `clock` whose answer timeout and client request timeout are `timeout_s`, with a
+/// backoff of 1 s, 3 s, 9 s, …
+fn link(url: &str, timeout_s: f64, clock: &ManualClock) -> PlannerLink {
     let client = PlannerClient::new(&ClientConfig {
         base_url: url.to_string(),
-        request_timeout_s: answer_timeout_s,
+        request_timeout_s: timeout_s,
         ..ClientConfig::default()
     })
     .unwrap();
-    PlannerLink::new(
+    PlannerLink::with_clock(
         client,
         WatchdogConfig {
-            answer_timeout_s,
-            backoff_initial_s: 0.1,
+            answer_timeout_s: timeout_s,
+            backoff_initial_s: 1.0,
             backoff_factor: 3.0,
+            backoff_max_s: 60.0,
             ..WatchdogConfig::default()
         },
+        Arc::new(clock.clone()),
     )
     .unwrap()
 }
 
-/// Polls until something other than Waiting arrives (bounded).
+/// Polls until something other than Waiting arrives over loopback (bounded in wall time; the
+/// link's clock does not move, so no timeout can fire meanwhile).
 fn wait(link: &mut PlannerLink, at: &navheads_controller::geometry::Pose2) -> LinkEvent {
     let start = Instant::now();
     loop {
@@ -52,22 +61,29 @@ fn wait(link: &mut PlannerLink, at: &navheads_controller::geometry::Pose2) -> Li
 
 #[test]
 fn silent_server_holds_zero_and_retries_with_growing_backoff() {
+    // A server that accepts and never answers; the client gives up on its own after 30 s of
+    // wall time, far beyond this test, so every retry below is the watchdog's.
     let server = SilentServer::start();
+    let clock = ManualClock::new();
     let mut robot = KinematicRobot::at(1.0, 2.0, 0.3);
     let mut nav = Navigator::new(
         pilot(),
-        link(&server.url, 0.2),
+        link(&server.url, 30.0, &clock),
         "ep",
         MotionConfig::default(),
         Rollback::new(RollbackConfig::default(), MotionConfig::default()).unwrap(),
         TrajectoryRecorder::new(RecorderConfig::default()).unwrap(),
     )
     .unwrap();
-    let start = Instant::now();
-    while server.accepts.lock().unwrap().len() < 4 {
+    let tick = Duration::from_millis(500);
+    let mut sends = Vec::new();
+    while sends.len() < 4 {
         nav.tick(&mut robot).unwrap();
-        std::thread::sleep(Duration::from_millis(10));
-        assert!(start.elapsed() < Duration::from_secs(10), "no retries");
+        if nav.link_stats().sent as usize > sends.len() {
+            sends.push(clock.now().as_secs_f64());
+        }
+        clock.advance(tick);
+        assert!(clock.now() < Duration::from_secs(300), "no retries");
     }
     // Every command the robot got was zero; it never moved.
     assert!(!robot.commands.is_empty());
@@ -76,15 +92,18 @@ fn silent_server_holds_zero_and_retries_with_growing_backoff() {
     assert_eq!(nav.stats().actions, 0);
     assert_eq!(nav.stats().held_ticks, nav.stats().ticks);
     let stats = nav.link_stats();
-    assert!(
-        stats.sent >= 4 && stats.timeouts + stats.retryable_errors >= 3,
-        "{stats:?}"
+    assert_eq!((stats.sent, stats.timeouts), (4, 3), "{stats:?}");
+    // Gaps between attempts: the 30 s answer timeout (to the next tick) plus a backoff of 1, 3 and
+    // 9 s, exactly.
+    let gaps: Vec<f64> = sends.windows(2).map(|w| w[1] - w[0]).collect();
+    assert!((30.0..=31.5).contains(&(gaps[0] - 1.0)), "{gaps:?}");
+    assert_eq!(gaps[1] - gaps[0], 2.0, "{gaps:?}");
+    assert_eq!(gaps[2] - gaps[1], 6.0, "{gaps:?}");
+    assert_eq!(
+        server.accepts.lock().unwrap().len(),
+        1,
+        "one call, still blocked"
     );
-    // Gaps between attempts: 0.2 s of waiting plus a backoff of 0.1, 0.3, 0.9 s.
-    let t = server.accepts.lock().unwrap().clone();
-    let gaps: Vec<f64> = t.windows(2).map(|w| (w[1] - w[0]).as_secs_f64()).collect();
-    assert!(gaps[1] > gaps[0] + 0.1, "{gaps:?}");
-    assert!(gaps[2] > gaps[1] + 0.3, "{gaps:?}");
 }
 
 #[test]
@@ -108,7 +127,8 @@ fn a_moving_robot_ramps_down_while_the_answer_is_late() {
         )
         .unwrap();
     }
-    let mut link = link(&server.url, 0.2);
+    let clock = ManualClock::new();
+    let mut link = link(&server.url, 30.0, &clock);
     let pose = p.sense(&mut robot).unwrap();
     let frame = robot.camera().unwrap();
     let odom = robot.odometry().unwrap();
@@ -124,13 +144,18 @@ fn a_moving_robot_ramps_down_while_the_answer_is_late() {
     for (got, want) in held.iter().zip([0.4, 0.3, 0.2, 0.1, 0.0, 0.0]) {
         assert!((got - want).abs() < 1e-9, "{held:?}");
     }
+    // Just inside the answer timeout nothing happens; just past it the call is retried.
+    clock.advance(Duration::from_secs(30));
+    assert!(matches!(link.poll(&pose), LinkEvent::Waiting));
+    clock.advance(Duration::from_millis(1));
     assert!(matches!(
-        wait(&mut link, &pose),
+        link.poll(&pose),
         LinkEvent::Retry {
             kind: CallKind::Step,
             ..
         }
     ));
+    assert_eq!(link.stats().timeouts, 1);
 }
 
 #[test]
@@ -147,7 +172,8 @@ fn stale_answer_for_a_pose_the_robot_left_is_dropped() {
             Duration::from_millis(50),
         )
     }));
-    let mut link = link(&server.url, 5.0);
+    let clock = ManualClock::new();
+    let mut link = link(&server.url, 5.0, &clock);
     let mut robot = KinematicRobot::at(0.0, 0.0, 0.0);
     let frame = robot.camera().unwrap();
     let odom = robot.odometry().unwrap();
@@ -175,7 +201,8 @@ fn busy_server_is_retried_and_a_bad_request_is_not() {
             _ => (404, body("episode_not_found"), Duration::ZERO),
         }
     }));
-    let mut link = link(&server.url, 5.0);
+    let clock = ManualClock::new();
+    let mut link = link(&server.url, 5.0, &clock);
     let mut robot = KinematicRobot::at(0.0, 0.0, 0.0);
     let frame = robot.camera().unwrap();
     let odom = robot.odometry().unwrap();
@@ -188,10 +215,11 @@ fn busy_server_is_retried_and_a_bad_request_is_not() {
             ..
         }
     ));
-    // Backing off: no new request may go out yet.
+    // Backing off for 1 s: no new request may go out before it has passed.
+    clock.advance(Duration::from_millis(999));
     assert!(!link.ready());
     assert!(!link.request_step("busy", &frame, &odom).unwrap());
-    std::thread::sleep(Duration::from_millis(150));
+    clock.advance(Duration::from_millis(1));
     assert!(link.request_step("gone", &frame, &odom).unwrap());
     match wait(&mut link, &here) {
         LinkEvent::Failed { error, .. } => {
