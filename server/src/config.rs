@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use navheads_heads::DetectorConfig;
-use navheads_model::ImageLimits;
+use navheads_model::{ImageLimits, LoadOptions};
 
 /// VLN-CE's `MAX_EPISODE_STEPS` (reference/navila.md §3.6): one frame per 25 cm / 15° primitive, so
 /// an R2R episode never holds more frames than this.
@@ -38,7 +38,7 @@ impl ConfigError {
 pub enum ModelChoice {
     /// `Navila::embedded_tiny()`: built in memory, no file; its actions are meaningless.
     EmbeddedTiny,
-    /// A checkpoint directory or hub id, loaded with the default device and dtype.
+    /// A checkpoint directory or hub id, loaded with [`ServeConfig::load`].
     Load(String),
 }
 
@@ -49,6 +49,9 @@ pub struct ServeConfig {
     pub bind: SocketAddr,
     /// The model. Default: the embedded tiny model.
     pub model: ModelChoice,
+    /// Device and precision of the model, embedded or loaded (`--device`, `--dtype`). Default: the
+    /// CPU in f32.
+    pub load: LoadOptions,
     /// The server's detector, used by episodes that bring none. Default (`None`): the paper's
     /// K = 3, W = 10, P = 9, τ = 0.95 heads `[21,12], [16,1], [14,1]`; on a model too small for those
     /// heads, the same W, P, τ on the last layer's first heads.
@@ -87,6 +90,7 @@ impl Default for ServeConfig {
         ServeConfig {
             bind: SocketAddr::from(([127, 0, 0, 1], 8080)),
             model: ModelChoice::EmbeddedTiny,
+            load: LoadOptions::default(),
             detector: None,
             log_dir: None,
             api_key: None,

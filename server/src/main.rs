@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod device_args;
 mod make_tiny;
 mod probe;
 mod serve_cmd;

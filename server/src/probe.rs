@@ -6,7 +6,9 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use navheads_heads::config::parse_head_list;
-use navheads_model::{Decoding, ImageLimits, LoadOptions, Navila, StepOptions, decode_image};
+use navheads_model::{Decoding, ImageLimits, Navila, StepOptions, TinySpec, decode_image};
+
+use crate::device_args::DeviceArgs;
 use serde_json::json;
 
 #[derive(Args)]
@@ -31,6 +33,8 @@ pub struct ProbeArgs {
     /// `constrained` only produces NaVILA's ten answers; `free` is plain greedy decoding.
     #[arg(long, value_enum, default_value_t = DecodingArg::Constrained)]
     decoding: DecodingArg,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Print the whole result as JSON.
     #[arg(long)]
     json: bool,
@@ -43,15 +47,15 @@ enum DecodingArg {
 }
 
 pub fn run(args: ProbeArgs) -> Result<()> {
+    let load = args.device.load_options()?;
     let started = Instant::now();
     let model = match &args.model {
-        Some(source) => Navila::load(source, &LoadOptions::default())
-            .with_context(|| format!("loading {source}"))?,
+        Some(source) => Navila::load(source, &load).with_context(|| format!("loading {source}"))?,
         None => {
             eprintln!(
                 "warning: no --model given: using the embedded tiny model, whose actions are meaningless"
             );
-            Navila::embedded_tiny()?
+            Navila::tiny_with(&TinySpec::default(), &load)?
         }
     };
     let load_ms = ms(started);

@@ -14,6 +14,8 @@ use navheads_server::{ModelChoice, ServeConfig};
 
 use navheads_heads::config::parse_head_list;
 
+use crate::device_args::DeviceArgs;
+
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum DirectionArg {
     Above,
@@ -26,6 +28,8 @@ pub struct ServeArgs {
     /// an embedded tiny model built at start-up, whose actions are meaningless.
     #[arg(long)]
     model: Option<String>,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Address to listen on (loopback by default; expose deliberately).
     #[arg(long, default_value_t = ServeConfig::default().bind)]
     bind: SocketAddr,
@@ -121,6 +125,7 @@ impl ServeArgs {
                 .model
                 .clone()
                 .map_or(ModelChoice::EmbeddedTiny, ModelChoice::Load),
+            load: self.device.load_options()?,
             detector: self.detector()?,
             log_dir: self.log_dir.clone(),
             api_key: self.api_key.clone(),

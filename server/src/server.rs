@@ -155,6 +155,7 @@ pub async fn serve(
         config.model.clone(),
         WorkerOptions {
             queue: config.queue,
+            load: config.load.clone(),
             delay: config.worker_delay,
         },
         metrics.queue_depth.clone(),

@@ -13,7 +13,9 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use image::RgbImage;
-use navheads_model::{Decoding, FrameFeatures, ModelError, Navila, StepOptions, StepOutput};
+use navheads_model::{
+    Decoding, FrameFeatures, LoadOptions, ModelError, Navila, StepOptions, StepOutput, TinySpec,
+};
 use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{mpsc, oneshot, watch};
 
@@ -100,6 +102,8 @@ pub struct WorkerOptions {
     pub queue: usize,
     /// Pause before each job (test hook, see `ServeConfig::worker_delay`).
     pub delay: Duration,
+    /// Device and precision the model is built or loaded with.
+    pub load: LoadOptions,
 }
 
 impl Worker {
@@ -115,7 +119,7 @@ impl Worker {
         let thread_depth = depth.clone();
         let thread = std::thread::Builder::new()
             .name("navheads-inference".into())
-            .spawn(move || run_thread(model, options.delay, rx, status_tx, thread_depth))?;
+            .spawn(move || run_thread(model, options, rx, status_tx, thread_depth))?;
         Ok((
             Arc::new(Worker {
                 tx: Mutex::new(Some(tx)),
@@ -211,12 +215,13 @@ fn deadline_error() -> ApiError {
 
 fn run_thread(
     choice: ModelChoice,
-    delay: Duration,
+    options: WorkerOptions,
     mut rx: mpsc::Receiver<Envelope>,
     status: watch::Sender<WorkerStatus>,
     depth: Gauge,
 ) {
-    let started = catch_unwind(AssertUnwindSafe(|| start_model(&choice)))
+    let delay = options.delay;
+    let started = catch_unwind(AssertUnwindSafe(|| start_model(&choice, &options.load)))
         .unwrap_or_else(|_| Err("the model panicked while loading".to_string()));
     let model = match started {
         Ok((model, info)) => {
@@ -256,14 +261,14 @@ fn run_thread(
     tracing::info!("inference worker drained and stopped");
 }
 
-fn start_model(choice: &ModelChoice) -> Result<(Navila, ModelInfo), String> {
+fn start_model(choice: &ModelChoice, load: &LoadOptions) -> Result<(Navila, ModelInfo), String> {
     let (model, source, embedded_tiny) = match choice {
-        ModelChoice::EmbeddedTiny => (Navila::embedded_tiny(), "embedded".to_string(), true),
-        ModelChoice::Load(source) => (
-            Navila::load(source, &Default::default()),
-            source.clone(),
-            false,
+        ModelChoice::EmbeddedTiny => (
+            Navila::tiny_with(&TinySpec::default(), load),
+            "embedded".to_string(),
+            true,
         ),
+        ModelChoice::Load(source) => (Navila::load(source, load), source.clone(), false),
     };
     let model = model.map_err(|e| e.to_string())?;
     let info =
