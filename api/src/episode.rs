@@ -4,7 +4,8 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::{Action, Anomaly, Checkpoint, DetectorConfig, Pose};
+use crate::limits::{MAX_INSTRUCTION_CHARS, MAX_SOURCE_ID_CHARS, SPL_MAX, SPL_MIN, check_text};
+use crate::{Action, Anomaly, Checkpoint, DetectorConfig, FieldError, Pose};
 
 /// Which tapped attention matrices the episode log keeps per step.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -21,8 +22,15 @@ pub enum RecordHeads {
 /// `POST /v1/episodes`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "openapi", schema(example = json!({
+    "instruction": "Walk past the sofa and stop at the door.",
+    "detector": {"heads": [[1, 0], [1, 1]], "window": 3, "patience": 2, "threshold": 1.05},
+    "source_episode_id": "1"
+})))]
 pub struct CreateEpisodeRequest {
-    /// The navigation instruction, verbatim.
+    /// The navigation instruction, verbatim: not blank, at most [`MAX_INSTRUCTION_CHARS`]
+    /// characters.
+    #[cfg_attr(feature = "openapi", schema(schema_with = crate::schema::instruction))]
     pub instruction: String,
     /// Per-episode detector; the server's when omitted.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -34,9 +42,26 @@ pub struct CreateEpisodeRequest {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ban_after_rollback: Option<bool>,
     /// The dataset episode this run follows (an R2R `episode_id`), written to the log header so
-    /// `navheads study label` finds its reference path; the server's id is used when absent.
+    /// `navheads study label` finds its reference path; the server's id is used when absent. Not
+    /// blank, at most [`MAX_SOURCE_ID_CHARS`] characters.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(
+        feature = "openapi",
+        schema(schema_with = crate::schema::source_episode_id)
+    )]
     pub source_episode_id: Option<String>,
+}
+
+impl CreateEpisodeRequest {
+    /// Checks the fields that need no model: the instruction and the source id (the detector is
+    /// checked against the model by the server). The error names the field.
+    pub fn validate(&self) -> Result<(), FieldError> {
+        check_text("instruction", &self.instruction, MAX_INSTRUCTION_CHARS)?;
+        if let Some(source) = &self.source_episode_id {
+            check_text("source_episode_id", source, MAX_SOURCE_ID_CHARS)?;
+        }
+        Ok(())
+    }
 }
 
 /// 201 answer to `POST /v1/episodes`: the id and the settings in force.
@@ -56,15 +81,30 @@ pub struct CreateEpisodeResponse {
 /// `POST /v1/episodes/{id}/finish`: the outcome, written to the episode summary.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "openapi", schema(example = json!({"success": true, "spl": 0.8, "ndtw": 0.7})))]
 pub struct FinishRequest {
     /// Whether the episode reached its goal.
     pub success: bool,
     /// Success weighted by path length, in [0, 1].
+    #[cfg_attr(feature = "openapi", schema(schema_with = crate::schema::spl))]
     pub spl: f64,
     /// Any further metrics (e.g. `ndtw`, `distance_to_goal`), kept verbatim in the summary.
     #[serde(flatten)]
     #[cfg_attr(feature = "openapi", schema(value_type = Object))]
     pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+impl FinishRequest {
+    /// `spl` in [[`SPL_MIN`], [`SPL_MAX`]].
+    pub fn validate(&self) -> Result<(), FieldError> {
+        if !(SPL_MIN..=SPL_MAX).contains(&self.spl) {
+            return Err(FieldError::new(
+                "spl",
+                format!("must be in [0, 1], got {}", self.spl),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// 200 answer to finish.

@@ -9,12 +9,14 @@
 //! |---|---|
 //! | [`routes`] | route paths |
 //! | [`error`] | [`ErrorBody`], [`ErrorCode`] and the one code → HTTP status map |
+//! | [`limits`] | the bounds a request body must keep, which the server enforces and the document states |
 //! | [`action`] | [`ActionKind`], the wire [`Action`], the primitive sizes 0.25 m / 15° |
 //! | [`pose`] | [`Pose`]: metres and radians in the episode's world frame |
 //! | [`detector`] | [`DetectorConfig`] (K heads, W, P, τ), [`Direction`], [`HeadId`] |
 //! | [`episode`] | episode creation, finish, state and trace bodies |
 //! | [`step`] | step and rollback bodies: the action, the [`Anomaly`] block, the [`Checkpoint`] |
 //! | [`service`] | health, readiness and model description |
+//! | `schema` | (feature `openapi`) the OpenAPI schemas of the constrained fields, built from [`limits`] |
 //!
 //! Units: metres, radians (`yaw`), degrees only in `angle_deg` (NaVILA's own text unit),
 //! milliseconds in `timing_ms`. Robot frame: x forward, y left, yaw counter-clockwise.
@@ -23,8 +25,11 @@ pub mod action;
 pub mod detector;
 pub mod episode;
 pub mod error;
+pub mod limits;
 pub mod pose;
 pub mod routes;
+#[cfg(feature = "openapi")]
+pub mod schema;
 pub mod service;
 pub mod step;
 

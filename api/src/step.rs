@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::{Action, Pose};
+use crate::{Action, FieldError, Pose};
 
 /// How the answer is decoded.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -19,8 +19,13 @@ pub enum Decoding {
 /// `POST /v1/episodes/{id}/steps`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "openapi", schema(example = json!({
+    "image": "iVBORw0KGgoAAAANSUhEUgAAAAIAAAACCAIAAAD91JpzAAAAEklEQVR4nGM4UaEhF7WAAUIBACQ6BQGeGTxoAAAAAElFTkSuQmCC",
+    "pose": {"x": 1.5, "y": -0.25, "z": 0.0, "yaw": 0.3}
+})))]
 pub struct StepRequest {
     /// The current RGB frame, base64 PNG or JPEG (a `data:image/…;base64,` prefix is accepted).
+    #[cfg_attr(feature = "openapi", schema(schema_with = crate::schema::image))]
     pub image: String,
     /// The robot's pose when the frame was taken.
     pub pose: Pose,
@@ -33,6 +38,28 @@ pub struct StepRequest {
     /// Add the tapped frame × instruction matrices to the answer; default false.
     #[serde(default)]
     pub return_attention: bool,
+}
+
+impl StepRequest {
+    /// Every coordinate of the pose finite (JSON has no NaN or infinity, but a client built on these
+    /// types can still hold them). The image is checked when it is decoded.
+    pub fn validate(&self) -> Result<(), FieldError> {
+        let p = &self.pose;
+        for (field, v) in [
+            ("pose.x", p.x),
+            ("pose.y", p.y),
+            ("pose.z", p.z),
+            ("pose.yaw", p.yaw),
+        ] {
+            if !v.is_finite() {
+                return Err(FieldError::new(
+                    field,
+                    format!("must be a finite number, got {v}"),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 fn default_true() -> bool {

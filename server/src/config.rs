@@ -8,8 +8,8 @@ use std::time::Duration;
 use navheads_heads::DetectorConfig;
 use navheads_model::{ImageLimits, LoadOptions};
 
-/// VLN-CE's `MAX_EPISODE_STEPS` (reference/navila.md §3.6): one frame per 25 cm / 15° primitive, so
-/// an R2R episode never holds more frames than this.
+/// VLN-CE's `MAX_EPISODE_STEPS` (`docs/conventions.md#primitive-sizes-and-the-episode-limit`): one
+/// frame per 25 cm / 15° primitive, so an R2R episode never holds more frames than this.
 pub const VLNCE_MAX_EPISODE_STEPS: usize = 500;
 
 /// Events kept in an episode's trace (`GET /v1/episodes/{id}`); older ones are dropped.
@@ -77,9 +77,6 @@ pub struct ServeConfig {
     pub body_limit: usize,
     /// Largest image accepted, checked from the header before decoding; larger is 413. Default 4096×4096.
     pub image_limits: ImageLimits,
-    /// Longest instruction, bytes. Default 4000 (NaVILA's 4,096-token context holds 8 × 196 image
-    /// tokens and ≈ 150 prompt tokens; this leaves room for ≈ 1,000 instruction tokens).
-    pub max_instruction_bytes: usize,
     /// Artificial pause before each inference job, for tests that need a slow worker to fill the
     /// queue or overlap two steps of one episode. Default 0; never set it in production.
     pub worker_delay: Duration,
@@ -102,7 +99,6 @@ impl Default for ServeConfig {
             deadline: Duration::from_secs(30),
             body_limit: 8 << 20,
             image_limits: ImageLimits::default(),
-            max_instruction_bytes: 4000,
             worker_delay: Duration::ZERO,
         }
     }
@@ -122,7 +118,6 @@ impl ServeConfig {
         at_least_one("max_episodes", self.max_episodes)?;
         at_least_one("max_frames", self.max_frames)?;
         at_least_one("cache_mib", self.cache_mib)?;
-        at_least_one("max_instruction_bytes", self.max_instruction_bytes)?;
         if self.body_limit < 1024 {
             return Err(ConfigError::new(
                 "body_limit",

@@ -457,12 +457,7 @@ impl Episode {
         if self.finished {
             return Err(self.finished_error());
         }
-        if !(0.0..=1.0).contains(&req.spl) {
-            return Err(ApiError::invalid_field(
-                "spl",
-                format!("must be in [0, 1], got {}", req.spl),
-            ));
-        }
+        crate::validate::field(req.validate())?;
         self.finished = true;
         self.frames.clear();
         self.pending_ban = None;

@@ -71,10 +71,7 @@ impl IntoResponse for ApiError {
                     .headers_mut()
                     .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
             }
-            ErrorCode::QueueFull
-            | ErrorCode::CacheFull
-            | ErrorCode::EpisodeLimitExceeded
-            | ErrorCode::NotReady => {
+            code if retry_after(code) => {
                 response
                     .headers_mut()
                     .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
@@ -83,6 +80,17 @@ impl IntoResponse for ApiError {
         }
         response
     }
+}
+
+/// Whether a code's answer carries `Retry-After: 1`: the refusals that clear by themselves.
+pub fn retry_after(code: ErrorCode) -> bool {
+    matches!(
+        code,
+        ErrorCode::QueueFull
+            | ErrorCode::CacheFull
+            | ErrorCode::EpisodeLimitExceeded
+            | ErrorCode::NotReady
+    )
 }
 
 #[cfg(test)]

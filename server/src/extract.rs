@@ -59,21 +59,28 @@ impl<S: Send + Sync> FromRequestParts<S> for EpisodeId {
     }
 }
 
-/// Parses a body: bad syntax is 400 `malformed_json`, a schema mismatch (missing field, wrong type,
-/// unknown enum value) is 422 `invalid_body`.
+/// Parses a body: bad syntax is 400 `malformed_json`; JSON that does not match the schema (missing
+/// field, wrong type, wrong shape, unknown enum value) is 422 `invalid_body` naming the field's
+/// path (`detector.heads[0]`). The syntax is checked first, on its own, so that no shape error can
+/// ever be reported as a syntax error.
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
-    serde_json::from_slice(bytes).map_err(|e| {
-        use serde_json::error::Category;
-        match e.classify() {
-            Category::Data => ApiError::new(
-                ErrorCode::InvalidBody,
-                format!("request body does not match the schema: {e}"),
-            ),
-            Category::Syntax | Category::Eof | Category::Io => ApiError::new(
-                ErrorCode::MalformedJson,
-                format!("request body is not valid JSON: {e}"),
-            ),
-        }
+    let value: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| {
+        ApiError::new(
+            ErrorCode::MalformedJson,
+            format!("request body is not valid JSON: {e}"),
+        )
+    })?;
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        let path = e.path().to_string();
+        let message = if path == "." {
+            format!("request body does not match the schema: {}", e.inner())
+        } else {
+            format!(
+                "request body does not match the schema: `{path}`: {}",
+                e.inner()
+            )
+        };
+        ApiError::new(ErrorCode::InvalidBody, message)
     })
 }
 
@@ -97,6 +104,26 @@ mod tests {
         }
         let err = parse_json::<CreateEpisodeRequest>(b"{}").unwrap_err();
         assert!(err.message.contains("instruction"), "{}", err.message);
+    }
+
+    #[test]
+    fn a_wrong_shape_deep_inside_is_422_naming_its_path() {
+        let heads = ["7"; 13].join(", ");
+        let body = format!(
+            r#"{{"instruction": "go", "detector": {{"heads": [[{heads}]], "window": 2, "patience": 1, "threshold": 1}}}}"#
+        );
+        let err = parse_json::<CreateEpisodeRequest>(body.as_bytes()).unwrap_err();
+        assert_eq!(err.code, ErrorCode::InvalidBody, "{}", err.message);
+        assert!(
+            err.message
+                .contains("`detector.heads[0]`: invalid length 13, expected a [layer, head] pair"),
+            "{}",
+            err.message
+        );
+        let err =
+            parse_json::<CreateEpisodeRequest>(br#"{"instruction": "go", "record_heads": "some"}"#)
+                .unwrap_err();
+        assert!(err.message.contains("`record_heads`"), "{}", err.message);
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! The HTTP handlers, the router, and the OpenAPI document generated from the handlers' own
-//! annotations (utoipa-axum registers route and documentation together, so they cannot drift).
+//! annotations (utoipa-axum registers route and documentation together, so they cannot drift;
+//! `crate::openapi` completes it with each route's errors, security and links).
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -12,8 +13,7 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::Router;
 use http_body_util::BodyExt;
-use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
-use utoipa::{Modify, OpenApi};
+use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
@@ -27,9 +27,7 @@ use crate::error::ApiError;
 use crate::extract::{ApiJson, EpisodeId};
 use crate::metrics::Stage;
 use crate::server::AppState;
-use crate::validate::{
-    check_detector, check_instruction, check_pose, check_source_id, decode_step_image,
-};
+use crate::validate::{check_detector, decode_step_image, field};
 use crate::worker::Job;
 
 type AppResult<T> = Result<T, ApiError>;
@@ -44,23 +42,10 @@ type St = State<Arc<AppState>>;
                        Errors are always {\"error\": {\"code\", \"message\"}}."
     ),
     components(schemas(ErrorBody, ErrorCode)),
-    modifiers(&BearerAuth),
     tags((name = "service", description = "health, readiness, metrics, this document"),
          (name = "episodes", description = "the action API a robot drives"))
 )]
 struct ApiDoc;
-
-struct BearerAuth;
-
-impl Modify for BearerAuth {
-    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
-        let components = openapi.components.get_or_insert_with(Default::default);
-        components.add_security_scheme(
-            "bearer",
-            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
-        );
-    }
-}
 
 /// The whole app: routes, auth on `/v1/*`, body limit, metrics, JSON 404/405. Also returns the
 /// OpenAPI document of exactly these routes.
@@ -118,53 +103,94 @@ async fn method_not_allowed(req: Request) -> ApiError {
 /// Reads every request body to its end (under the body limit) before any handler or check runs.
 /// A request refused early (401, 404, 409) with its body unread would otherwise make hyper drop
 /// the keep-alive connection without saying so, and the client's next request on it fails with
-/// EOF. A body over the limit is still drained up to [`OVERSIZE_DRAIN_FACTOR`] × the limit, so a
-/// client that is still writing reads the 413 instead of a broken pipe; past that it is cut off.
+/// EOF.
+///
+/// A body over the limit is answered 413 at once: before a byte of it is read when its
+/// `Content-Length` says so (a client waiting on `Expect: 100-continue` then never sends it), else
+/// as soon as the bytes read pass the limit. Either way the rest of the body is then read and
+/// discarded in the background ([`discard_rest`]), so a client that writes its whole body before
+/// reading, as Python's urllib and requests do, reads the 413 instead of a broken pipe.
 async fn read_whole_body(State(state): St, req: Request, next: Next) -> Response {
     let (parts, mut body) = req.into_parts();
     let limit = state.config.body_limit;
-    let mut kept: Vec<u8> = Vec::new();
-    let mut seen = 0usize;
-    let refuse = |error: ApiError| {
-        let mut response = error.into_response();
-        response
-            .headers_mut()
-            .insert(header::CONNECTION, HeaderValue::from_static("close"));
-        response
-    };
+    let declared = parts
+        .headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok()?.parse::<u64>().ok());
+    let waits_for_continue = parts
+        .headers
+        .get(header::EXPECT)
+        .is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"100-continue"));
+    if declared.is_some_and(|n| n > limit as u64) {
+        let rest = if waits_for_continue { None } else { Some(body) };
+        return too_large(limit, rest);
+    }
+    let mut kept: Vec<u8> = Vec::with_capacity(declared.map_or(0, |n| n as usize).min(limit));
     while let Some(frame) = body.frame().await {
         let frame = match frame {
             Ok(frame) => frame,
             Err(e) => {
-                return refuse(ApiError::new(
+                let mut response = ApiError::new(
                     ErrorCode::MalformedJson,
                     format!("cannot read the request body: {e}"),
-                ));
+                )
+                .into_response();
+                close_after(&mut response);
+                return response;
             }
         };
         let Ok(data) = frame.into_data() else {
             continue;
         };
-        seen = seen.saturating_add(data.len());
-        if seen <= limit {
-            kept.extend_from_slice(&data);
-        } else if seen > limit.saturating_mul(OVERSIZE_DRAIN_FACTOR) {
-            break;
+        if kept.len() + data.len() > limit {
+            return too_large(limit, Some(body));
         }
-    }
-    if seen > limit {
-        return refuse(ApiError::new(
-            ErrorCode::PayloadTooLarge,
-            format!(
-                "request body is over the server's body limit of {limit} bytes (`--body-limit-mib`)"
-            ),
-        ));
+        kept.extend_from_slice(&data);
     }
     next.run(Request::from_parts(parts, Body::from(kept))).await
 }
 
-/// How far past the body limit an oversized body is still read (and discarded) before the 413.
-const OVERSIZE_DRAIN_FACTOR: usize = 4;
+/// The 413 for a body over `limit`; `rest` is what is left of the body to discard.
+fn too_large(limit: usize, rest: Option<Body>) -> Response {
+    if let Some(rest) = rest {
+        tokio::spawn(discard_rest(rest));
+    }
+    let mut response = ApiError::new(
+        ErrorCode::PayloadTooLarge,
+        format!(
+            "request body is over the server's body limit of {limit} bytes (`--body-limit-mib`)"
+        ),
+    )
+    .into_response();
+    close_after(&mut response);
+    response
+}
+
+fn close_after(response: &mut Response) {
+    response
+        .headers_mut()
+        .insert(header::CONNECTION, HeaderValue::from_static("close"));
+}
+
+/// Most an oversized body is read past the 413 ([`discard_rest`]): enough for a client sending a
+/// few hundred MiB by mistake to read its answer, not an unbounded sink.
+const DISCARD_BYTES: usize = 1 << 30;
+/// Longest an oversized body is read past the 413.
+const DISCARD_TIME: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// Reads and drops the rest of an oversized body, up to [`DISCARD_BYTES`] or [`DISCARD_TIME`],
+/// whichever comes first. While it reads, the connection stays open, so the client's writes
+/// succeed and it goes on to read the 413 already sent; then the connection closes cleanly.
+async fn discard_rest(mut body: Body) {
+    let deadline = tokio::time::Instant::now() + DISCARD_TIME;
+    let mut seen = 0usize;
+    while let Ok(Some(Ok(frame))) = tokio::time::timeout_at(deadline, body.frame()).await {
+        seen = seen.saturating_add(frame.data_ref().map_or(0, |d| d.len()));
+        if seen > DISCARD_BYTES {
+            break;
+        }
+    }
+}
 
 async fn require_api_key(State(state): St, req: Request, next: Next) -> Response {
     if let Some(key) = &state.api_key {
@@ -201,7 +227,7 @@ async fn track_request(State(state): St, req: Request, next: Next) -> Response {
 }
 
 /// Liveness: the process answers.
-#[utoipa::path(get, path = paths::HEALTHZ, tag = "service", responses((status = 200, body = HealthResponse)))]
+#[utoipa::path(get, path = paths::HEALTHZ, tag = "service", responses((status = 200, description = "the process answers", body = HealthResponse)))]
 async fn healthz() -> Json<HealthResponse> {
     Json(HealthResponse {
         status: "ok".into(),
@@ -209,10 +235,7 @@ async fn healthz() -> Json<HealthResponse> {
 }
 
 /// Readiness: 200 only once the model has completed a real forward pass (and not while draining).
-#[utoipa::path(get, path = paths::READYZ, tag = "service", responses(
-    (status = 200, body = ReadyResponse),
-    (status = 503, body = ErrorBody, description = "`not_ready` or `shutting_down`"),
-))]
+#[utoipa::path(get, path = paths::READYZ, tag = "service", responses((status = 200, description = "the model is warm and the server takes episodes", body = ReadyResponse)))]
 async fn readyz(State(state): St) -> AppResult<Json<ReadyResponse>> {
     state.accepting()?;
     state.ready()?;
@@ -222,7 +245,7 @@ async fn readyz(State(state): St) -> AppResult<Json<ReadyResponse>> {
 }
 
 /// Prometheus metrics (OpenMetrics text).
-#[utoipa::path(get, path = paths::METRICS, tag = "service", responses((status = 200, content_type = "application/openmetrics-text", body = String)))]
+#[utoipa::path(get, path = paths::METRICS, tag = "service", responses((status = 200, description = "every metric of the server", content_type = "application/openmetrics-text", body = String)))]
 async fn metrics(State(state): St) -> impl IntoResponse {
     (
         [(
@@ -234,7 +257,7 @@ async fn metrics(State(state): St) -> impl IntoResponse {
 }
 
 /// This document.
-#[utoipa::path(get, path = paths::OPENAPI, tag = "service", responses((status = 200, content_type = "application/json", body = Object)))]
+#[utoipa::path(get, path = paths::OPENAPI, tag = "service", responses((status = 200, description = "the OpenAPI document of this server", content_type = "application/json", body = Object)))]
 async fn openapi_json(State(state): St) -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, "application/json")],
@@ -243,10 +266,7 @@ async fn openapi_json(State(state): St) -> impl IntoResponse {
 }
 
 /// The served model and the server's detector.
-#[utoipa::path(get, path = paths::MODEL, tag = "episodes", security(("bearer" = [])), responses(
-    (status = 200, body = ModelResponse),
-    (status = 401, body = ErrorBody), (status = 503, body = ErrorBody),
-))]
+#[utoipa::path(get, path = paths::MODEL, tag = "episodes", responses((status = 200, description = "the model and the server's detector", body = ModelResponse)))]
 async fn get_model(State(state): St) -> AppResult<Json<ModelResponse>> {
     let ready = state.ready()?;
     let m = &ready.model;
@@ -264,14 +284,8 @@ async fn get_model(State(state): St) -> AppResult<Json<ModelResponse>> {
 }
 
 /// Starts an episode.
-#[utoipa::path(post, path = paths::EPISODES, tag = "episodes", security(("bearer" = [])), request_body = CreateEpisodeRequest, responses(
-    (status = 201, body = CreateEpisodeResponse),
-    (status = 400, body = ErrorBody, description = "`malformed_json`"),
-    (status = 401, body = ErrorBody),
-    (status = 413, body = ErrorBody),
-    (status = 422, body = ErrorBody, description = "`invalid_body`, `invalid_field`, `invalid_detector`"),
-    (status = 429, body = ErrorBody, description = "`episode_limit_exceeded`"),
-    (status = 503, body = ErrorBody),
+#[utoipa::path(post, path = paths::EPISODES, tag = "episodes", request_body = CreateEpisodeRequest, responses(
+    (status = 201, description = "the episode and the settings in force", body = CreateEpisodeResponse, headers(("Location" = String, description = "`/v1/episodes/{id}` of the new episode"))),
 ))]
 async fn create_episode(
     State(state): St,
@@ -283,7 +297,7 @@ async fn create_episode(
 )> {
     state.accepting()?;
     let ready = state.ready()?;
-    check_instruction(&req.instruction, state.config.max_instruction_bytes)?;
+    field(req.validate())?;
     let detector = match &req.detector {
         Some(cfg) => {
             check_detector(cfg, ready.model.layers, ready.model.heads)?;
@@ -291,9 +305,6 @@ async fn create_episode(
         }
         None => ready.detector.clone(),
     };
-    if let Some(source) = &req.source_episode_id {
-        check_source_id(source)?;
-    }
     let settings = EpisodeSettings {
         instruction: req.instruction,
         source_episode_id: req.source_episode_id,
@@ -321,11 +332,8 @@ async fn create_episode(
 }
 
 /// The episode's state and trace.
-#[utoipa::path(get, path = paths::EPISODE, tag = "episodes", security(("bearer" = [])),
-    params(("id" = String, Path, description = "episode id")), responses(
-    (status = 200, body = EpisodeResponse),
-    (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
-))]
+#[utoipa::path(get, path = paths::EPISODE, tag = "episodes",
+    params(("id" = String, Path, description = "episode id")), responses((status = 200, description = "the episode's state and its latest trace events", body = EpisodeResponse)))]
 async fn get_episode(
     State(state): St,
     EpisodeId(id): EpisodeId,
@@ -345,11 +353,8 @@ async fn get_episode(
 }
 
 /// Deletes the episode and frees its frames (its log is closed, not removed).
-#[utoipa::path(delete, path = paths::EPISODE, tag = "episodes", security(("bearer" = [])),
-    params(("id" = String, Path, description = "episode id")), responses(
-    (status = 204, description = "deleted"),
-    (status = 401, body = ErrorBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody),
-))]
+#[utoipa::path(delete, path = paths::EPISODE, tag = "episodes",
+    params(("id" = String, Path, description = "episode id")), responses((status = 204, description = "deleted: frames freed, log closed")))]
 async fn delete_episode(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<StatusCode> {
     if let Some(e) = state.episodes.delete(&id)? {
         state.log_failed(&id, &e);
@@ -358,18 +363,8 @@ async fn delete_episode(State(state): St, EpisodeId(id): EpisodeId) -> AppResult
 }
 
 /// One step: the robot's current frame and pose in, the action, anomaly block and checkpoint out.
-#[utoipa::path(post, path = paths::STEPS, tag = "episodes", security(("bearer" = [])),
-    params(("id" = String, Path, description = "episode id")), request_body = StepRequest, responses(
-    (status = 200, body = StepResponse),
-    (status = 400, body = ErrorBody, description = "`malformed_json`, `bad_base64`"),
-    (status = 401, body = ErrorBody),
-    (status = 404, body = ErrorBody),
-    (status = 409, body = ErrorBody, description = "`episode_busy`, `episode_finished`"),
-    (status = 413, body = ErrorBody, description = "`payload_too_large`, `image_too_large`"),
-    (status = 422, body = ErrorBody, description = "`invalid_body`, `invalid_field`, `invalid_image`, `frame_limit_exceeded`"),
-    (status = 429, body = ErrorBody, description = "`queue_full`, `cache_full`"),
-    (status = 503, body = ErrorBody, description = "`not_ready`, `deadline_exceeded`, `shutting_down`"),
-))]
+#[utoipa::path(post, path = paths::STEPS, tag = "episodes",
+    params(("id" = String, Path, description = "episode id")), request_body = StepRequest, responses((status = 200, description = "the step's answer", body = StepResponse)))]
 async fn post_step(
     State(state): St,
     EpisodeId(id): EpisodeId,
@@ -379,7 +374,7 @@ async fn post_step(
     let deadline = started + state.config.deadline;
     state.accepting()?;
     let ready = state.ready()?;
-    check_pose(&req.pose)?;
+    field(req.validate())?;
     let mut episode = state.episodes.lock(&id)?;
     episode.check_can_post()?;
 
@@ -446,12 +441,8 @@ async fn post_step(
 }
 
 /// Restores frame history, detector buffer and step counter to the safe checkpoint.
-#[utoipa::path(post, path = paths::ROLLBACK, tag = "episodes", security(("bearer" = [])),
-    params(("id" = String, Path, description = "episode id")), responses(
-    (status = 200, body = RollbackResponse),
-    (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
-    (status = 409, body = ErrorBody, description = "`episode_busy`, `episode_finished`, `no_checkpoint`, `rollback_not_supported`"),
-))]
+#[utoipa::path(post, path = paths::ROLLBACK, tag = "episodes",
+    params(("id" = String, Path, description = "episode id")), responses((status = 200, description = "the checkpoint restored", body = RollbackResponse)))]
 async fn rollback(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<Json<RollbackResponse>> {
     let mut episode = state.episodes.lock(&id)?;
     let (response, log_error) = episode.rollback()?;
@@ -464,13 +455,8 @@ async fn rollback(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<Json<
 }
 
 /// Closes the episode and writes its summary to the log.
-#[utoipa::path(post, path = paths::FINISH, tag = "episodes", security(("bearer" = [])),
-    params(("id" = String, Path, description = "episode id")), request_body = FinishRequest, responses(
-    (status = 200, body = FinishResponse),
-    (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
-    (status = 409, body = ErrorBody, description = "`episode_busy`, `episode_finished`"),
-    (status = 422, body = ErrorBody),
-))]
+#[utoipa::path(post, path = paths::FINISH, tag = "episodes",
+    params(("id" = String, Path, description = "episode id")), request_body = FinishRequest, responses((status = 200, description = "the episode's counts; its log is closed", body = FinishResponse)))]
 async fn finish(
     State(state): St,
     EpisodeId(id): EpisodeId,

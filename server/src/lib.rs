@@ -7,6 +7,7 @@
 //! | [`config`] | [`ServeConfig`]: every knob, defaults, validation |
 //! | [`server`] | [`serve`], [`RunningServer`]: life cycle, readiness, drain on shutdown |
 //! | [`handlers`] | the routes and the OpenAPI document generated from them |
+//! | [`openapi`] | completes that document: each route's errors, security with `--api-key`, links, the model's bounds |
 //! | [`episode`] | one episode: frames, detector, checkpoint, rollback ban, trace, log |
 //! | [`store`] | the live episodes: ids, limit, per-episode locking, idle eviction |
 //! | [`worker`] | the inference worker thread (the only code that touches the model) |
@@ -27,6 +28,7 @@ pub mod extract;
 pub mod handlers;
 pub mod logs;
 pub mod metrics;
+pub mod openapi;
 pub mod server;
 pub mod store;
 pub mod validate;

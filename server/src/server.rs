@@ -38,6 +38,8 @@ pub enum ServeError {
     Detector(String),
     #[error("the server thread panicked")]
     Panicked,
+    #[error("generating the OpenAPI document: {0}")]
+    Document(String),
 }
 
 impl ServeError {
@@ -67,7 +69,10 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     pub api_key: Option<ApiKey>,
     ready: OnceLock<Ready>,
-    openapi: OnceLock<String>,
+    /// The document as generated and completed for this server's configuration.
+    openapi: OnceLock<serde_json::Value>,
+    /// The same, with the loaded model's bounds: what `/openapi.json` serves once it is set.
+    openapi_with_model: OnceLock<String>,
     draining: AtomicBool,
 }
 
@@ -97,8 +102,16 @@ impl AppState {
         }
     }
 
+    /// `/openapi.json`: with the model's head bounds once the model is loaded, before that without.
     pub fn openapi_json(&self) -> String {
-        self.openapi.get().cloned().unwrap_or_default()
+        match self.openapi_with_model.get() {
+            Some(doc) => doc.clone(),
+            None => self
+                .openapi
+                .get()
+                .map(serde_json::Value::to_string)
+                .unwrap_or_default(),
+        }
     }
 
     /// A failed episode-log write: loud, counted, never fatal to the robot's step.
@@ -178,11 +191,16 @@ pub async fn serve(
         metrics,
         ready: OnceLock::new(),
         openapi: OnceLock::new(),
+        openapi_with_model: OnceLock::new(),
         draining: AtomicBool::new(false),
         config,
     });
     let (app, openapi) = router(Arc::clone(&state));
-    let _ = state.openapi.set(openapi.to_json().unwrap_or_default());
+    let generated =
+        serde_json::to_value(&openapi).map_err(|e| ServeError::Document(e.to_string()))?;
+    let _ = state
+        .openapi
+        .set(crate::openapi::complete(generated, state.api_key.is_some()));
 
     let (fatal_tx, fatal_rx) = oneshot::channel::<ServeError>();
     let readiness = tokio::spawn(watch_readiness(Arc::clone(&state), fatal_tx));
@@ -244,6 +262,14 @@ async fn watch_readiness(state: Arc<AppState>, fatal: oneshot::Sender<ServeError
                     Ok(detector) => {
                         tracing::info!(heads = ?detector.heads, window = detector.window, patience = detector.patience,
                             threshold = detector.threshold, "ready: server detector set");
+                        if let Some(doc) = state.openapi.get() {
+                            let doc = crate::openapi::with_model_bounds(
+                                doc.clone(),
+                                model.layers,
+                                model.heads,
+                            );
+                            let _ = state.openapi_with_model.set(doc.to_string());
+                        }
                         let _ = state.ready.set(Ready { model, detector });
                         None
                     }

@@ -5,7 +5,7 @@ use base64::Engine;
 use image::RgbImage;
 use navheads_model::{ImageLimits, ModelError};
 
-use crate::api::{DetectorConfig, ErrorCode, Pose};
+use crate::api::{DetectorConfig, ErrorCode, FieldError};
 use crate::error::ApiError;
 
 /// Decodes a step's `image`: base64 (an optional `data:image/…;base64,` prefix), then the header
@@ -37,63 +37,26 @@ fn strip_data_url(image: &str) -> &str {
     }
 }
 
-/// Every coordinate finite.
-pub fn check_pose(pose: &Pose) -> Result<(), ApiError> {
-    for (name, v) in [
-        ("pose.x", pose.x),
-        ("pose.y", pose.y),
-        ("pose.z", pose.z),
-        ("pose.yaw", pose.yaw),
-    ] {
-        if !v.is_finite() {
-            return Err(ApiError::invalid_field(
-                name,
-                format!("must be a finite number, got {v}"),
-            ));
-        }
-    }
-    Ok(())
+/// A field-level check of the contract types (`navheads_api`'s `validate` methods) as the
+/// contract's 422 `invalid_field`, naming the field.
+pub fn field(result: Result<(), FieldError>) -> Result<(), ApiError> {
+    result.map_err(|e| ApiError::invalid_field(e.field, e.message))
 }
 
-/// Not blank, not over `max_bytes`.
-pub fn check_instruction(instruction: &str, max_bytes: usize) -> Result<(), ApiError> {
-    if instruction.trim().is_empty() {
-        return Err(ApiError::invalid_field("instruction", "must not be empty"));
-    }
-    if instruction.len() > max_bytes {
-        return Err(ApiError::invalid_field(
-            "instruction",
-            format!("is {} bytes, the limit is {max_bytes}", instruction.len()),
-        ));
-    }
-    Ok(())
-}
-
-/// Longest `source_episode_id`, bytes (R2R ids are a few digits).
-pub const MAX_SOURCE_ID_BYTES: usize = 256;
-
-/// A dataset episode id: not blank, at most [`MAX_SOURCE_ID_BYTES`].
-pub fn check_source_id(id: &str) -> Result<(), ApiError> {
-    if id.trim().is_empty() || id.len() > MAX_SOURCE_ID_BYTES {
-        return Err(ApiError::invalid_field(
-            "source_episode_id",
-            format!("must be a non-blank id of at most {MAX_SOURCE_ID_BYTES} bytes"),
-        ));
-    }
-    Ok(())
-}
-
-/// Largest W and P accepted, VLA steps: twice VLN-CE's 500-step episode limit (the paper sweeps
-/// 1..10). A bound keeps a hostile config from sizing the detector's buffer.
-pub const MAX_WINDOW_OR_PATIENCE: usize = 1000;
-
-/// Every head inside the model, W and P bounded, then the heads crate's own validation (run last:
-/// its duplicate check is quadratic in the number of heads, which the first check bounds).
+/// Every head inside the model, then the contract's own detector checks (at least one head, none
+/// twice, W and P in 1 ..= 1,000, τ finite and ≥ 0), as 422 `invalid_detector` naming the field.
+/// The model's bounds run first: they cap the number of heads, which bounds the quadratic
+/// duplicate check.
 pub fn check_detector(cfg: &DetectorConfig, layers: usize, heads: usize) -> Result<(), ApiError> {
     let invalid = |message: String| ApiError::new(ErrorCode::InvalidDetector, message);
-    if let Some((l, h)) = cfg.heads.iter().find(|(l, h)| *l >= layers || *h >= heads) {
+    if let Some((i, (l, h))) = cfg
+        .heads
+        .iter()
+        .enumerate()
+        .find(|(_, (l, h))| *l >= layers || *h >= heads)
+    {
         return Err(invalid(format!(
-            "`detector.heads`: [{l}, {h}] is not a head of this model ({layers} layers x {heads} heads)"
+            "`detector.heads[{i}]`: [{l}, {h}] is not a head of this model ({layers} layers x {heads} heads)"
         )));
     }
     if cfg.heads.len() > layers * heads {
@@ -102,13 +65,6 @@ pub fn check_detector(cfg: &DetectorConfig, layers: usize, heads: usize) -> Resu
             cfg.heads.len(),
             layers * heads
         )));
-    }
-    for (field, value) in [("window", cfg.window), ("patience", cfg.patience)] {
-        if value > MAX_WINDOW_OR_PATIENCE {
-            return Err(invalid(format!(
-                "`detector.{field}`: {value} steps, the limit is {MAX_WINDOW_OR_PATIENCE}"
-            )));
-        }
     }
     cfg.validate()
         .map_err(|e| invalid(format!("`detector.{}`: {}", e.field, e.message)))
@@ -203,34 +159,15 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn pose_and_instruction_checks_name_the_field() {
-        let pose = Pose {
-            x: 0.0,
-            y: f64::NAN,
-            z: 0.0,
-            yaw: 0.0,
-        };
-        assert!(check_pose(&pose).unwrap_err().message.contains("pose.y"));
-        assert!(check_pose(&Pose { y: 1.0, ..pose }).is_ok());
-        assert_eq!(
-            check_instruction("  ", 10).unwrap_err().code,
-            ErrorCode::InvalidField
-        );
-        assert!(
-            check_instruction("go to the kitchen", 10)
-                .unwrap_err()
-                .message
-                .contains("limit is 10")
-        );
-        assert!(check_instruction("go", 10).is_ok());
-        assert!(check_source_id("1534").is_ok());
-        assert!(
-            check_source_id(" ")
-                .unwrap_err()
-                .message
-                .contains("source_episode_id")
-        );
-        assert!(check_source_id(&"9".repeat(MAX_SOURCE_ID_BYTES + 1)).is_err());
+    fn field_errors_become_invalid_field_naming_the_field() {
+        let err = field(Err(FieldError::new(
+            "pose.y",
+            "must be a finite number, got NaN",
+        )))
+        .unwrap_err();
+        assert_eq!(err.code, ErrorCode::InvalidField);
+        assert_eq!(err.message, "`pose.y`: must be a finite number, got NaN");
+        assert!(field(Ok(())).is_ok());
     }
 
     #[test]
@@ -242,7 +179,11 @@ pub(crate) mod tests {
         assert!(check_detector(&cfg, 2, 4).is_ok());
         let err = check_detector(&cfg, 2, 3).unwrap_err();
         assert_eq!(err.code, ErrorCode::InvalidDetector);
-        assert!(err.message.contains("[1, 3]"), "{}", err.message);
+        assert!(
+            err.message.contains("`detector.heads[0]`: [1, 3]"),
+            "{}",
+            err.message
+        );
         let err = check_detector(
             &DetectorConfig {
                 window: 0,
@@ -261,7 +202,7 @@ pub(crate) mod tests {
             check_detector(&huge, 2, 4)
                 .unwrap_err()
                 .message
-                .contains("limit is 1000")
+                .contains("1 to 1000")
         );
         let many = DetectorConfig {
             heads: vec![(0, 0); 9],
