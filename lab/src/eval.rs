@@ -277,11 +277,7 @@ pub fn run_trials(
     let batch = batch.clamp(1, trials.len().max(1));
     let mut envs: Vec<NavEnv> = (0..batch)
         .map(|k| NavEnv::new(env_cfg.clone(), terrain.clone(), 0, 0, k as u64))
-        .collect::<Result<_, _>>()
-        .map_err(|e| PolicyError::Candle {
-            context: "eval env",
-            source: candle_core::Error::Msg(e.to_string()),
-        })?;
+        .collect::<Result<_, _>>()?;
     let mut slot_trial: Vec<Option<usize>> = vec![None; batch];
     let mut stats = vec![(0.0f64, 0.0f64, 0usize); batch];
     let mut results: Vec<Option<TrialResult>> = vec![None; trials.len()];

@@ -44,7 +44,6 @@ fn cloning_beats_the_untrained_policy_and_resumes_into_ppo() {
         bc_epochs: 3,
         bc_batch: 32,
         bc_learning_rate: 1e-3,
-        bc_goal_range: (5.0, 5.0),
         ppo: PpoConfig {
             rollouts: 4,
             ..PpoConfig::default()

@@ -7,7 +7,8 @@ use std::sync::Arc;
 use anyhow::{Context, bail};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use navheads_controller::{Actor, PolicyConfig};
+use navheads_controller::policy::ACTION_DIM;
+use navheads_controller::{Actor, NetworkWeights, PolicyConfig};
 use navheads_lab::eval::{
     Driver, EvalConfig, ExpertDriver, PlannerDriver, PolicyDriver, Report, TrialResult,
     make_trials, run_trials, table,
@@ -23,9 +24,10 @@ pub struct Args {
     /// Comma-separated controllers: rl, apf, dwa, mppi, teb, expert (A* on the known map).
     #[arg(long, default_value = "rl,apf,dwa,mppi,teb")]
     planner: String,
-    /// Actor weights for `rl` (safetensors, paper tensor names; f16 or f32).
-    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/policy/actor.safetensors"))]
-    weights: PathBuf,
+    /// Actor weights for `rl` (safetensors, paper tensor names; f16 or f32); the shipped actor,
+    /// embedded in the binary, when omitted.
+    #[arg(long)]
+    weights: Option<PathBuf>,
     /// Trials per distance.
     #[arg(long, default_value_t = 512)]
     trials: usize,
@@ -118,7 +120,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         let actor;
         let mut driver: Box<dyn Driver> = match name {
             "rl" => {
-                actor = Actor::load(&args.weights, "", &device)?;
+                let weights = match &args.weights {
+                    Some(path) => NetworkWeights::load(path, "", ACTION_DIM)?,
+                    None => NetworkWeights::shipped_actor(),
+                };
+                actor = Actor::from_weights(&weights, &device)?;
                 Box::new(PolicyDriver::new(&actor, device.clone())?)
             }
             "expert" => Box::new(ExpertDriver {

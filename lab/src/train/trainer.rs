@@ -24,11 +24,13 @@ use serde::{Deserialize, Serialize};
 
 use super::dataset::Dataset;
 use super::expert::{ClearanceMap, Expert, ExpertConfig};
-use super::log::{self, LogRow};
+use super::log::{self, LogRow, PlotError};
 use super::ppo::{self, PpoConfig, RunningScaler};
 use navheads_controller::config::{Check, ConfigError};
 use navheads_controller::costmap::{CELLS, GRID};
-use navheads_controller::policy::{ACTION_DIM, Actor, Critic, PolicyConfig, seed_varmap};
+use navheads_controller::policy::{
+    ACTION_DIM, Actor, Critic, PolicyConfig, PolicyError, seed_varmap,
+};
 use navheads_sim::curriculum::Curriculum;
 use navheads_sim::{EnvConfig, LidarConfig, Observations, Outcome, Terrain, TerrainConfig, VecEnv};
 
@@ -59,8 +61,6 @@ pub struct TrainConfig {
     pub bc_learning_rate: f64,
     /// Samples kept in the DAgger dataset. Default 20000.
     pub dataset_capacity: usize,
-    /// Goal distances while cloning: the curriculum's full range (m). Default (5, 20).
-    pub bc_goal_range: (f64, f64),
     /// PPO updates after cloning. Default 0.
     pub ppo_iterations: usize,
     /// log σ of the policy Gaussian when PPO starts from a cloned actor. Default −1.0.
@@ -93,7 +93,6 @@ impl Default for TrainConfig {
             bc_batch: 64,
             bc_learning_rate: 5e-4,
             dataset_capacity: 20_000,
-            bc_goal_range: (5.0, 20.0),
             ppo_iterations: 0,
             ppo_initial_log_std: -1.0,
             ppo_initial_level: 0.0,
@@ -114,13 +113,6 @@ impl TrainConfig {
         c.positive("bc_batch", self.bc_batch as f64)?;
         c.positive("bc_learning_rate", self.bc_learning_rate)?;
         c.positive("dataset_capacity", self.dataset_capacity as f64)?;
-        c.positive("bc_goal_range.0", self.bc_goal_range.0)?;
-        c.less(
-            "bc_goal_range.0",
-            self.bc_goal_range.0,
-            "bc_goal_range.1",
-            self.bc_goal_range.1 + 1e-9,
-        )?;
         c.positive("lidar_azimuth_step_deg", self.lidar_azimuth_step_deg)?;
         self.env_config().policy.validate()?;
         self.ppo.validate()?;
@@ -181,19 +173,60 @@ pub enum TrainError {
         context: &'static str,
         source: candle_core::Error,
     },
+    /// A network failed to seed or run.
+    #[error("training: {0}")]
+    Policy(#[from] PolicyError),
     /// A run file could not be read or written.
-    #[error("{path}: {message}")]
-    File { path: PathBuf, message: String },
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// The run state did not (de)serialize.
+    #[error("{}: {source}", path.display())]
+    State {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    /// A checkpoint or actor file could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Checkpoint {
+        path: PathBuf,
+        source: candle_core::Error,
+    },
+    /// The actor file lacks one of the actor's tensors.
+    #[error("{}: no tensor named `{name}`", path.display())]
+    MissingTensor { path: PathBuf, name: String },
+    /// The learning curve could not be drawn.
+    #[error(transparent)]
+    Plot(#[from] PlotError),
+    /// The run folder is not in a state this call can work from.
+    #[error("{}: {reason}", path.display())]
+    Run { path: PathBuf, reason: &'static str },
 }
 
 fn cx(context: &'static str) -> impl FnOnce(candle_core::Error) -> TrainError {
     move |source| TrainError::Candle { context, source }
 }
 
-fn file_err(path: &Path) -> impl FnOnce(String) -> TrainError + '_ {
-    move |message| TrainError::File {
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
         path: path.to_path_buf(),
-        message,
+        source,
+    }
+}
+
+fn state_err(path: &Path) -> impl FnOnce(serde_json::Error) -> TrainError + '_ {
+    move |source| TrainError::State {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn checkpoint_err(path: &Path) -> impl FnOnce(candle_core::Error) -> TrainError + '_ {
+    move |source| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        source,
     }
 }
 
@@ -213,16 +246,8 @@ impl Models {
     /// Seeded networks (actor from `seed`, critic from `seed + 1`), log σ = 0.
     pub fn seeded(seed: u64, device: &Device) -> Result<Self, TrainError> {
         let varmap = VarMap::new();
-        seed_varmap(&varmap, "policy", ACTION_DIM, seed, device).map_err(|e| {
-            TrainError::Candle {
-                context: "seeding the actor",
-                source: candle_core::Error::Msg(e.to_string()),
-            }
-        })?;
-        seed_varmap(&varmap, "value", 1, seed + 1, device).map_err(|e| TrainError::Candle {
-            context: "seeding the critic",
-            source: candle_core::Error::Msg(e.to_string()),
-        })?;
+        seed_varmap(&varmap, "policy", ACTION_DIM, seed, device)?;
+        seed_varmap(&varmap, "value", 1, seed + 1, device)?;
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         let actor = Actor::new(vb.pp("policy")).map_err(cx("actor"))?;
         let critic = Critic::new(vb.pp("value")).map_err(cx("critic"))?;
@@ -257,32 +282,28 @@ impl Models {
 
     /// Saves every var.
     pub fn save(&self, path: &Path) -> Result<(), TrainError> {
-        self.varmap
-            .save(path)
-            .map_err(|e| file_err(path)(e.to_string()))
+        self.varmap.save(path).map_err(checkpoint_err(path))
     }
 
     /// Overwrites the vars from a checkpoint.
     pub fn load(&mut self, path: &Path) -> Result<(), TrainError> {
-        self.varmap
-            .load(path)
-            .map_err(|e| file_err(path)(e.to_string()))
+        self.varmap.load(path).map_err(checkpoint_err(path))
     }
 
     /// Sets the actor's weights from an actor file with the paper's tensor names (f16 or f32),
     /// e.g. the shipped policy, so PPO can fine-tune it.
     pub fn load_actor(&mut self, path: &Path) -> Result<(), TrainError> {
-        let tensors = candle_core::safetensors::load(path, &self.device)
-            .map_err(|e| file_err(path)(e.to_string()))?;
+        let tensors =
+            candle_core::safetensors::load(path, &self.device).map_err(checkpoint_err(path))?;
         let data = self.varmap.data().lock().unwrap_or_else(|e| e.into_inner());
         for (name, var) in data.iter() {
             if let Some(bare) = name.strip_prefix("policy.") {
-                let t = tensors
-                    .get(bare)
-                    .ok_or_else(|| file_err(path)(format!("no tensor named `{bare}`")))?;
+                let t = tensors.get(bare).ok_or_else(|| TrainError::MissingTensor {
+                    path: path.to_path_buf(),
+                    name: bare.to_string(),
+                })?;
                 let t = t.to_dtype(DType::F32).map_err(cx("actor dtype"))?;
-                var.set(&t)
-                    .map_err(|e| file_err(path)(format!("tensor `{bare}`: {e}")))?;
+                var.set(&t).map_err(checkpoint_err(path))?;
             }
         }
         Ok(())
@@ -302,7 +323,7 @@ impl Models {
                 );
             }
         }
-        candle_core::safetensors::save(&out, path).map_err(|e| file_err(path)(e.to_string()))
+        candle_core::safetensors::save(&out, path).map_err(checkpoint_err(path))
     }
 
     fn tensors(&self, obs: &Observations) -> Result<(Tensor, Tensor), TrainError> {
@@ -397,7 +418,7 @@ impl Trainer {
         terrain_cfg: TerrainConfig,
     ) -> Result<Self, TrainError> {
         cfg.validate()?;
-        std::fs::create_dir_all(dir).map_err(|e| file_err(dir)(e.to_string()))?;
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         let device = Device::Cpu;
         let mut models = Models::seeded(cfg.seed, &device)?;
         let ckpt = dir.join("checkpoint.safetensors");
@@ -409,14 +430,13 @@ impl Trainer {
         };
         if resume {
             models.load(&ckpt)?;
-            let text = std::fs::read_to_string(&state_path)
-                .map_err(|e| file_err(&state_path)(e.to_string()))?;
-            state =
-                serde_json::from_str(&text).map_err(|e| file_err(&state_path)(e.to_string()))?;
+            let text = std::fs::read_to_string(&state_path).map_err(io_err(&state_path))?;
+            state = serde_json::from_str(&text).map_err(state_err(&state_path))?;
         } else if ckpt.exists() {
-            return Err(file_err(&ckpt)(
-                "a checkpoint exists here; pass --resume or pick another --out".into(),
-            ));
+            return Err(TrainError::Run {
+                path: ckpt,
+                reason: "a checkpoint exists here; pass --resume or pick another --out",
+            });
         }
         let terrain = Arc::new(Terrain::generate(terrain_cfg)?);
         let map = Arc::new(ClearanceMap::new(&terrain, cfg.expert.clone())?);
@@ -438,9 +458,10 @@ impl Trainer {
     /// trained keeps its own weights.
     pub fn init_actor(&mut self, path: &Path) -> Result<(), TrainError> {
         if self.state.bc_rounds_done + self.state.ppo_iterations_done > 0 {
-            return Err(file_err(path)(
-                "the run has already trained; --init-actor only starts a fresh run".into(),
-            ));
+            return Err(TrainError::Run {
+                path: path.to_path_buf(),
+                reason: "the run has already trained; --init-actor only starts a fresh run",
+            });
         }
         self.models.load_actor(path)
     }
@@ -607,10 +628,7 @@ impl Trainer {
                     .models
                     .actor
                     .forward(&v, &s)
-                    .map_err(|e| TrainError::Candle {
-                        context: "bc forward",
-                        source: candle_core::Error::Msg(e.to_string()),
-                    })?;
+                    .map_err(TrainError::from)?;
                 let loss = mean
                     .sub(&a)
                     .and_then(|d| d.sqr())
@@ -649,10 +667,7 @@ impl Trainer {
             .models
             .actor
             .forward(&v, &s)
-            .map_err(|e| TrainError::Candle {
-                context: "actor forward",
-                source: candle_core::Error::Msg(e.to_string()),
-            })?
+            .map_err(TrainError::from)?
             .to_vec2::<f32>()
             .map_err(cx("actions"))?;
         Ok(a.into_iter().map(|r| [r[0], r[1]]).collect())
@@ -664,10 +679,7 @@ impl Trainer {
             .models
             .critic
             .forward(&v, &s)
-            .map_err(|e| TrainError::Candle {
-                context: "critic forward",
-                source: candle_core::Error::Msg(e.to_string()),
-            })?
+            .map_err(TrainError::from)?
             .flatten_all()
             .and_then(|t| t.to_vec1::<f32>())
             .map_err(cx("values"))?;
@@ -765,18 +777,12 @@ impl Trainer {
                     .models
                     .actor
                     .forward(&v, &s)
-                    .map_err(|e| TrainError::Candle {
-                        context: "ppo actor",
-                        source: candle_core::Error::Msg(e.to_string()),
-                    })?;
+                    .map_err(TrainError::from)?;
                 let value = self
                     .models
                     .critic
                     .forward(&v, &s)
-                    .map_err(|e| TrainError::Candle {
-                        context: "ppo critic",
-                        source: candle_core::Error::Msg(e.to_string()),
-                    })?
+                    .map_err(TrainError::from)?
                     .flatten_all()
                     .map_err(cx("value"))?;
                 let new_logp = ppo::log_prob(&a, &mean, self.models.log_std.as_tensor())
@@ -833,14 +839,12 @@ impl Trainer {
         self.models
             .export_actor(&self.dir.join("actor.safetensors"))?;
         let state_path = self.dir.join("state.json");
-        let text = serde_json::to_string_pretty(&self.state)
-            .map_err(|e| file_err(&state_path)(e.to_string()))?;
-        std::fs::write(&state_path, text).map_err(|e| file_err(&state_path)(e.to_string()))?;
+        let text = serde_json::to_string_pretty(&self.state).map_err(state_err(&state_path))?;
+        std::fs::write(&state_path, text).map_err(io_err(&state_path))?;
         let csv = self.dir.join("log.csv");
-        log::append(&csv, &row).map_err(|e| file_err(&csv)(e.to_string()))?;
-        let rows = log::read(&csv).map_err(|e| file_err(&csv)(e.to_string()))?;
-        let png = self.dir.join("curve.png");
-        log::plot(&rows, &png).map_err(|e| file_err(&png)(e.to_string()))?;
+        log::append(&csv, &row).map_err(io_err(&csv))?;
+        let rows = log::read(&csv).map_err(io_err(&csv))?;
+        log::plot(&rows, &self.dir.join("curve.png"))?;
         Ok(row)
     }
 }
