@@ -3,6 +3,8 @@
 use clap::{Parser, Subcommand};
 
 mod device_args;
+#[cfg(test)]
+mod docs_tables;
 mod make_tiny;
 mod probe;
 mod serve_cmd;

@@ -1,4 +1,4 @@
-//! `navheads serve`: the HTTP action API (see `navheads_server` and `shared/DESIGN.md`).
+//! `navheads serve`: the HTTP action API (see `navheads_server` and `docs/http-contract.md`).
 
 use std::io::IsTerminal;
 use std::net::SocketAddr;

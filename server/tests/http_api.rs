@@ -436,6 +436,103 @@ fn openapi_document_validates_and_lists_every_route() {
     ] {
         assert!(schemas.contains_key(name), "schema {name} missing");
     }
+
+    // With a key: bearer on every /v1 route and its 401, none on the service routes.
+    assert_eq!(
+        doc["components"]["securitySchemes"]["bearer"]["scheme"],
+        "bearer"
+    );
+    for (method, path) in &expected {
+        let op = &doc["paths"][path][method];
+        let v1 = path.starts_with("/v1/");
+        assert_eq!(op["security"].is_array(), v1, "{method} {path}");
+        assert_eq!(op["responses"]["401"].is_object(), v1, "{method} {path}");
+    }
+    // Every error code a step can send is listed under its status.
+    let step = &doc["paths"][routes::STEPS]["post"]["responses"];
+    for code in [
+        "bad_base64",
+        "image_too_large",
+        "queue_full",
+        "deadline_exceeded",
+    ] {
+        let status = navheads_server::api::ErrorCode::ALL
+            .iter()
+            .find(|c| c.as_str() == code)
+            .unwrap()
+            .status();
+        let listed = step[status.to_string()]["description"].as_str().unwrap();
+        assert!(
+            listed.contains(&format!("`{code}`")),
+            "{code} under {status}: {listed}"
+        );
+    }
+    // Episode creation links to every route that takes its id.
+    let links = doc["paths"][routes::EPISODES]["post"]["responses"]["201"]["links"]
+        .as_object()
+        .unwrap();
+    let operations: BTreeSet<&str> = doc["paths"]
+        .as_object()
+        .unwrap()
+        .values()
+        .flat_map(|ops| ops.as_object().unwrap().values())
+        .filter_map(|op| op["operationId"].as_str())
+        .collect();
+    assert_eq!(links.len(), 5);
+    for link in links.values() {
+        assert!(
+            operations.contains(link["operationId"].as_str().unwrap()),
+            "{link}"
+        );
+        assert_eq!(link["parameters"]["id"], "$response.body#/episode_id");
+    }
+    // The bounds the validators enforce are in the schemas, the model's among them.
+    let create = &schemas["CreateEpisodeRequest"]["properties"];
+    assert_eq!(create["instruction"]["maxLength"], 4000);
+    assert_eq!(create["instruction"]["minLength"], 1);
+    let detector = &schemas["DetectorConfig"]["properties"];
+    assert_eq!(detector["window"]["maximum"], 1000);
+    let (_, model) = t.get(routes::MODEL);
+    let layers = model["config"]["llm"]["layers"].as_u64();
+    let pair = &detector["heads"]["items"]["prefixItems"];
+    assert_eq!(
+        pair[0]["maximum"].as_u64().map(|m| m + 1),
+        layers,
+        "{model}"
+    );
+    // `extra` is flattened, so the finish schema is an allOf of the fields and a free object.
+    let spl = schemas["FinishRequest"]["allOf"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find_map(|part| part["properties"].get("spl"))
+        .unwrap();
+    assert_eq!(
+        (spl["minimum"].as_f64(), spl["maximum"].as_f64()),
+        (Some(0.0), Some(1.0))
+    );
+    assert_eq!(
+        schemas["StepRequest"]["properties"]["image"]["format"],
+        "byte"
+    );
+}
+
+#[test]
+fn openapi_document_of_an_open_server_declares_no_security() {
+    let t = TestServer::start(test_config());
+    let (status, doc) = t.get(routes::OPENAPI);
+    assert_eq!(status, 200);
+    assert!(
+        doc["components"].get("securitySchemes").is_none(),
+        "{}",
+        doc["components"]
+    );
+    let text = doc.to_string();
+    assert!(
+        !text.contains("\"security\""),
+        "no operation may ask for a key"
+    );
+    assert!(!text.contains("`unauthorized`"), "no route can answer 401");
 }
 
 fn collect_refs(v: &Value, out: &mut Vec<String>) {

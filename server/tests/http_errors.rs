@@ -354,3 +354,56 @@ fn early_refusals_keep_the_connection_usable() {
         assert_eq!(status, if i % 2 == 0 { 401 } else { 404 }, "{v}");
     }
 }
+
+#[test]
+fn a_head_of_the_wrong_shape_is_422_naming_the_field() {
+    let t = guarded_server();
+    let heads = ["1"; 13].join(", ");
+    let body = format!(
+        r#"{{"instruction": "go", "detector": {{"heads": [[{heads}]], "window": 2, "patience": 1, "threshold": 1.0}}}}"#
+    );
+    let (status, v) = t.post_bytes("/v1/episodes", body.as_bytes());
+    assert_error(
+        "13 numbers for a head",
+        (status, v.clone()),
+        422,
+        "invalid_body",
+    );
+    let message = v["error"]["message"].as_str().unwrap();
+    assert!(
+        message.contains("`detector.heads[0]`: invalid length 13, expected a [layer, head] pair"),
+        "{message}"
+    );
+    // JSON Schema's integers include 2.0: a count written so is taken.
+    let (status, v) = t.post(
+        "/v1/episodes",
+        &json!({"instruction": "go", "detector": {"heads": [[0.0, 1.0]], "window": 2.0, "patience": 1, "threshold": 1}}),
+    );
+    assert_eq!(status, 201, "{v}");
+    assert_eq!(v["detector"]["heads"], json!([[0, 1]]));
+}
+
+#[test]
+fn over_limit_bodies_are_answered_413_with_and_without_content_length() {
+    let t = guarded_server(); // body limit 256 KiB
+    let body = json!({"image": "A".repeat(10 << 20), "pose": pose()}).to_string();
+    let url = t.url("/v1/episodes/ep-nope/steps");
+    // ureq sends a byte slice with Content-Length, a reader without one (chunked); either way it
+    // writes the whole 10 MiB before it reads, so it only sees the 413 if the server takes it all.
+    let sized = ureq::post(&url)
+        .set("Authorization", &format!("Bearer {KEY}"))
+        .send_bytes(body.as_bytes());
+    assert_error(
+        "10 MiB with Content-Length",
+        answer(sized),
+        413,
+        "payload_too_large",
+    );
+    let chunked = ureq::post(&url)
+        .set("Authorization", &format!("Bearer {KEY}"))
+        .send(std::io::Cursor::new(body.clone().into_bytes()));
+    assert_error("10 MiB chunked", answer(chunked), 413, "payload_too_large");
+    // The server is fine afterwards, on a fresh connection.
+    let (status, _) = t.get("/healthz");
+    assert_eq!(status, 200);
+}
