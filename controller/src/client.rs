@@ -1,4 +1,4 @@
-//! A blocking HTTP client for the navheads server (DESIGN.md "HTTP contract (v1)"), on the wire
+//! A blocking HTTP client for the navheads server (`docs/http-contract.md`), on the wire
 //! types of `navheads_api`. It runs on the planner link's worker thread, never in the
 //! control loop.
 

@@ -1,9 +1,9 @@
-//! The ego-centric LiDAR costmap of the paper (Appendix B.2; HiVLA `costmap.py`, hivla.md §A.4).
+//! The ego-centric LiDAR costmap of the paper (Appendix B.2; HiVLA `costmap.py`, `docs/conventions.md#costmap`).
 //!
 //! Two orientations, stated once here and tested below:
 //! - **raw** (`stored`, `inflated`): `R[v][u]`, row `v` grows with +y (robot-left), column `u` grows
 //!   with +x (forward). A point (x, y) lands at `u = trunc(x/res + 64)`, `v = trunc(y/res + 64)`.
-//! - **policy input** (§A.2): `O[i][j] = R[127−j][127−i]`, so row 0 is the farthest ahead (x max)
+//! - **policy input** (`docs/conventions.md#costmap`): `O[i][j] = R[127−j][127−i]`, so row 0 is the farthest ahead (x max)
 //!   and column 0 is the leftmost (y max). The robot origin cell (64, 64) lands at (63, 63).
 //!
 //! One update is: warp the stored map by the motion since the last update (nearest sampling, zero
@@ -17,12 +17,12 @@ use serde::{Deserialize, Serialize};
 use crate::config::{Check, ConfigError};
 use crate::geometry::{Pose2, motion_delta, yaw};
 
-/// Cells per side of the map (§A.4 `GRID_RES`); the policy network is built for this size.
+/// Cells per side of the map (`GRID_RES`, `docs/conventions.md#costmap`); the policy network is built for this size.
 pub const GRID: usize = 128;
 /// Cells in one map.
 pub const CELLS: usize = GRID * GRID;
 
-/// Costmap parameters; defaults are the paper's training values (Appendix B.2, hivla.md §A.4).
+/// Costmap parameters; defaults are the paper's training values (Appendix B.2, `docs/conventions.md#costmap`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CostmapConfig {

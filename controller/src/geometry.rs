@@ -1,4 +1,4 @@
-//! Planar poses on nalgebra: the robot frame is x forward, y left, yaw counter-clockwise (DESIGN.md).
+//! Planar poses on nalgebra: the robot frame is x forward, y left, yaw counter-clockwise (`docs/conventions.md#units-and-frames`).
 
 use nalgebra::{Isometry2, Isometry3, Point2, Vector2};
 

@@ -1,4 +1,4 @@
-//! VLA actions turned into motion (hivla.md §D.4): `forward d` becomes a subgoal d ahead on the
+//! VLA actions turned into motion (`docs/conventions.md#actions-to-motion`): `forward d` becomes a subgoal d ahead on the
 //! current heading that the policy drives to; `turn θ` an in-place rotation closed on odometry
 //! yaw (the paper's robot turns open loop for θ/0.5 s); `stop` zero and done.
 

@@ -1,4 +1,4 @@
-//! The robot loop of one episode (DESIGN.md "One VLA step, end to end", steps 1 and 7): ask the
+//! The robot loop of one episode (`docs/architecture.md#one-step-end-to-end`): ask the
 //! planner, turn its action into motion, drive it through the pilot, and on `anomaly.fired` roll
 //! back to the checkpoint and have the server restore its history. Any tick without an action to
 //! execute holds zero through the smoother.

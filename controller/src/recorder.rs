@@ -1,4 +1,4 @@
-//! The trajectory recorder (hivla.md §D): the odometry path the robot has driven, so a rollback
+//! The trajectory recorder (`docs/conventions.md#trajectory-recorder`): the odometry path the robot has driven, so a rollback
 //! can retrace it (known to be free) or find the recorded pose nearest a checkpoint.
 
 use std::collections::VecDeque;

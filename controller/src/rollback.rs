@@ -1,4 +1,4 @@
-//! The rollback state machine (hivla.md §D.3–D.4): on `anomaly.fired` the robot goes
+//! The rollback state machine (`docs/conventions.md#rollback-on-the-robot`): on `anomaly.fired` the robot goes
 //! Navigating → Recovering (the policy drives to the checkpoint position, within 0.10 m) →
 //! Aligning (rotate to its heading, within 0.05 rad) → Restoring (the server's rollback call
 //! restores frame history and entropy buffer) → Navigating.

@@ -1,5 +1,5 @@
 //! The kinematic action smoother (Appendix C.2, Eq. 7–10, Table 11) with what Nav2's
-//! `velocity_smoother` adds (robotics.md §1.1): sign-aware accel/decel, a command timeout that
+//! `velocity_smoother` adds (`docs/conventions.md#velocity-smoother`): sign-aware accel/decel, a command timeout that
 //! ramps to zero under the limits, NaN/Inf rejection, limits validated at construction, and a
 //! synchronized mode that keeps the commanded curvature v/ω while limiting.
 //!

@@ -1,4 +1,4 @@
-//! The online path-deviation detector (Eq. 5, §3.4, §C.5) and its safe checkpoint.
+//! The online path-deviation detector (Eq. 5, §3.4; `docs/method.md#the-detector`) and its safe checkpoint.
 
 use std::collections::VecDeque;
 
@@ -9,7 +9,7 @@ use crate::{
     config::head_key, entropy::e_system,
 };
 
-/// ε of Eq. 5, added to the rolling mean (§C.5).
+/// ε of Eq. 5, added to the rolling mean (`docs/method.md#relative-entropy-r_t`).
 pub const R_T_EPS: f64 = 1e-6;
 
 /// R_t of Eq. 5: E_t over the mean of the previous W values of E plus ε.

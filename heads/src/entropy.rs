@@ -1,11 +1,11 @@
-//! Per-head detection metrics of one step (§C.2): normalised entropy per frame, `e_system` (their
+//! Per-head detection metrics of one step (`docs/method.md#normalised-entropy`): normalised entropy per frame, `e_system` (their
 //! mean, the H(A) of Eq. 5) and the current frame's `s_peak` (the statistic of Cohen's d, Eq. 4).
 
 use serde::{Deserialize, Serialize};
 
 use crate::FrameInstructionMatrix;
 
-/// Added inside the logarithm and used as the floor of a frame's sum (§C.2).
+/// Added inside the logarithm and used as the floor of a frame's sum (`docs/method.md#normalised-entropy`).
 pub const ENTROPY_EPS: f64 = 1e-10;
 
 /// The three numbers the paper's logger keeps per head and step (`metrics_per_head` in its JSONL).
@@ -31,7 +31,7 @@ impl HeadMetrics {
     }
 }
 
-/// Normalised Shannon entropy of one frame (§C.2): −Σ a·ln(a + 1e-10) / ln(max(N, 2)) with
+/// Normalised Shannon entropy of one frame (`docs/method.md#normalised-entropy`): −Σ a·ln(a + 1e-10) / ln(max(N, 2)) with
 /// a = row / max(Σ row, 1e-10).
 ///
 /// Clamped to [0, 1]: the +1e-10 inside the log makes a one-hot row come out at about −1e-10, and a
@@ -52,12 +52,12 @@ pub fn normalized_entropy(row: &[f32]) -> f64 {
     (h / (row.len().max(2) as f64).ln()).clamp(0.0, 1.0)
 }
 
-/// `e_system` (§C.2): the mean normalised entropy over all frames of the matrix.
+/// `e_system` (`docs/method.md#normalised-entropy`): the mean normalised entropy over all frames of the matrix.
 pub fn e_system(m: &FrameInstructionMatrix) -> f64 {
     m.rows().map(normalized_entropy).sum::<f64>() / m.frames.max(1) as f64
 }
 
-/// Current-frame `s_peak` (§C.2): max of the last row divided by max(Σ last row, 1e-10).
+/// Current-frame `s_peak` (`docs/method.md#normalised-entropy`): max of the last row divided by max(Σ last row, 1e-10).
 pub fn s_peak_current(m: &FrameInstructionMatrix) -> f64 {
     let Some(row) = m.rows().last() else {
         return 0.0;

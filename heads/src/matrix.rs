@@ -7,7 +7,7 @@ use crate::HeadsError;
 /// One head's instruction-to-frame attention for one VLA step: `frames` × `tokens`, row-major.
 ///
 /// `values[k * tokens + j]` = A\[k\]\[j\] = mean attention of instruction token j over frame k's image
-/// tokens (§C.0 "frame_instr": the 196 image tokens of a frame are averaged). Frame 0 is the oldest
+/// tokens (`docs/conventions.md#attention-capture-and-frame-pooling`: the 196 image tokens of a frame are averaged). Frame 0 is the oldest
 /// sampled frame, the last row is the current frame. Values are raw softmax weights, not normalised.
 /// The model returns one matrix per tapped head.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,4 +1,4 @@
-//! Spatio-temporal alignment scores of one head on one step (Eq. 1–3, §C.1): S_uniform, per-frame
+//! Spatio-temporal alignment scores of one head on one step (Eq. 1–3; `docs/conventions.md#alignment-scores-where-code-and-paper-differ`): S_uniform, per-frame
 //! focus, S_peak, S_diag, S_shift and I_diag.
 //!
 //! Where the paper and its code differ we follow the code (`head_extraction.py`), as the reference
@@ -14,11 +14,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::FrameInstructionMatrix;
 
-/// Frames whose total attention is below this are treated as empty (§C.1).
+/// Frames whose total attention is below this are treated as empty (`docs/conventions.md#alignment-scores-where-code-and-paper-differ`).
 pub const ENERGY_FLOOR: f64 = 1e-10;
-/// Half-width of the focus window as a fraction of N: ±⌊0.2·N⌋ tokens, at least 1 (§C.1).
+/// Half-width of the focus window as a fraction of N: ±⌊0.2·N⌋ tokens, at least 1 (`docs/conventions.md#alignment-scores-where-code-and-paper-differ`).
 pub const FOCUS_WINDOW_FRACTION: f64 = 0.2;
-/// λ of Eq. 3, the weight of S_diag against S_shift (0.60 in the code, §C.1).
+/// λ of Eq. 3, the weight of S_diag against S_shift (0.60 in the paper's code).
 pub const LAMBDA: f64 = 0.6;
 
 /// The four components and their product for one head on one step.

@@ -1,6 +1,6 @@
 //! Cohen's d (Eq. 4) and the running mean/variance it is computed from.
 
-/// Pooled standard deviations below this give d = 0 (§C.4).
+/// Pooled standard deviations below this give d = 0 (`docs/method.md#ranking-by-cohens-d`).
 pub const POOLED_STD_FLOOR: f64 = 1e-10;
 
 /// Streaming count, mean and sample variance (Welford), so head selection never holds the samples.
@@ -49,7 +49,7 @@ impl FromIterator<f64> for RunningStats {
 }
 
 /// Cohen's d (Eq. 4): |μ_a − μ_b| / σ_pooled with ddof-1 variances; 0 when either group has fewer
-/// than two samples or σ_pooled < 1e-10 (§C.4). Symmetric in its arguments.
+/// than two samples or σ_pooled < 1e-10 (`docs/method.md#ranking-by-cohens-d`). Symmetric in its arguments.
 pub fn cohens_d(a: &RunningStats, b: &RunningStats) -> f64 {
     if a.n < 2 || b.n < 2 {
         return 0.0;

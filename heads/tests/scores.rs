@@ -1,4 +1,4 @@
-//! Hand-computed values for every score (Eq. 1–5, §C.1–C.2), and property tests with a seeded
+//! Hand-computed values for every score (Eq. 1–5; `docs/conventions.md#alignment-scores-where-code-and-paper-differ`), and property tests with a seeded
 //! generator.
 
 use navheads_heads::FrameInstructionMatrix;

@@ -1,4 +1,4 @@
-//! The Table 9 evaluation (hivla.md §B.5) with one protocol for every controller: spawn at the
+//! The Table 9 evaluation (`docs/conventions.md#table-9-protocol`) with one protocol for every controller: spawn at the
 //! centre of the evaluation tile, goal at 5, 10, 15, 20 m in a uniform direction (redrawn until
 //! it lies in [3, 57]²), a uniform yaw, goals re-aimed from a second stream until the point and
 //! its 8 probes of 0.7 m are free; one zero-action refresh step, then the controller drives
@@ -21,7 +21,7 @@ use navheads_controller::policy::{Actor, CpuActor, PolicyError};
 use navheads_sim::env::probe_free;
 use navheads_sim::{EnvConfig, NavEnv, Outcome, Terrain};
 
-/// Protocol parameters; defaults are the paper's (§B.5).
+/// Protocol parameters; defaults are the paper's (`docs/conventions.md#table-9-protocol`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvalConfig {

@@ -1,5 +1,5 @@
 //! NaVILA's answer sentences and how its evaluation code turns text into an action
-//! (reference/navila.md §3.5–3.6): the first class pattern that matches wins, in the order stop,
+//! (`docs/conventions.md#the-answer-set`, `docs/conventions.md#parsing-and-snapping`): the first class pattern that matches wins, in the order stop,
 //! forward, left, right; distances and angles default to one primitive and are snapped to the trained
 //! values when they are not a multiple of the primitive.
 

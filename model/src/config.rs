@@ -2,7 +2,7 @@
 //!
 //! Fields the model cannot run without have no serde default, so a missing one is an error that names
 //! the field and the file. Defaults that do exist are the values of the released NaVILA checkpoint
-//! (reference/navila.md §1.2–1.4) or of the HF config classes.
+//! (`docs/conventions.md#checkpoint-layout-and-configuration`) or of the HF config classes.
 
 use std::path::{Path, PathBuf};
 

@@ -1,5 +1,5 @@
 //! Frame preprocessing exactly as NaVILA's: RGB, a plain (aspect-ignoring) bicubic resize to the
-//! tower's input size, then `(x/255 − 0.5)/0.5` per channel (reference/navila.md §2.1).
+//! tower's input size, then `(x/255 − 0.5)/0.5` per channel (`docs/conventions.md#image-preprocessing`).
 //!
 //! The resize re-implements Pillow's `Image.resize(…, BICUBIC)` (the filter NaVILA's preprocessing
 //! runs through): a separable convolution with the a = −0.5 cubic kernel whose support widens with the

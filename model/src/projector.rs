@@ -1,4 +1,4 @@
-//! VILA's `mlp_downsample` projector as NaVILA's own copy has it (reference/navila.md §2.3):
+//! VILA's `mlp_downsample` projector as NaVILA's own copy has it (`docs/conventions.md#projector-token-order`):
 //! zero-pad the patch grid to even sides, merge 2×2 neighbourhoods into one token in the copy's
 //! column-major token order, then LayerNorm → Linear → GELU (exact erf) → Linear.
 

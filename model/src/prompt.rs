@@ -1,6 +1,6 @@
 //! NaVILA's prompt: which frames a step sees, the exact prompt text in the llama_3 template, and its
 //! tokenization by VILA's `tokenizer_image_token` rule, laid out in the expanded sequence the LLM runs
-//! on (reference/navila.md §3.1–3.3).
+//! on (`docs/conventions.md#prompt-template`).
 
 use std::ops::Range;
 use std::path::Path;

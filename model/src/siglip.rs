@@ -1,6 +1,6 @@
 //! The SigLIP vision tower up to the layer VILA selects (`mm_vision_select_layer`, −2 for NaVILA):
 //! patch embedding, learned position embedding, pre-LN encoder blocks. Neither the post-layernorm
-//! nor the attention-pool head is loaded: VILA never runs them (reference/navila.md §2.2).
+//! nor the attention-pool head is loaded: VILA never runs them (`docs/conventions.md#vision-tower-and-the-selected-layer`).
 
 use candle_core::{DType, Module, Tensor};
 use candle_nn::LayerNorm;

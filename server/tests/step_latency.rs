@@ -13,7 +13,7 @@ use serde_json::json;
 
 const STEPS: usize = 200;
 
-/// NaVILA-8B: 196 projector tokens per frame, LLaMA-3-8B hidden size 4096 (reference/navila.md §4).
+/// NaVILA-8B: 196 projector tokens per frame, LLaMA-3-8B hidden size 4096 (`docs/conventions.md#language-model`).
 const TOKENS_PER_FRAME: usize = 196;
 const HIDDEN_8B: usize = 4096;
 

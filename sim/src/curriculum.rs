@@ -1,4 +1,4 @@
-//! The goal-distance curriculum (hivla.md §B.3, `nav_task.py:456-560`): the level starts at 0,
+//! The goal-distance curriculum (`docs/conventions.md#curriculum`, `nav_task.py:456-560`): the level starts at 0,
 //! goals are drawn at U[5, 5 + 15·level] m, and every 200 finished episodes the level moves by
 //! +0.05 (success rate > 0.6) or −0.02 (< 0.3).
 

@@ -1,4 +1,4 @@
-//! One navigation environment: the MDP of hivla.md §B.1–B.3 on the 2-D world.
+//! One navigation environment: the MDP of `docs/conventions.md#mdp-step-order-and-resets` on the 2-D world.
 //!
 //! A control step (15 Hz) is, in the paper code's order: the costmap is updated with the scan
 //! taken *before* the action (so the visual observation lags the goal observation by one step,
@@ -266,7 +266,7 @@ impl NavEnv {
     }
 
     /// Starts an episode at the tile centre with a random yaw and a goal at a distance drawn
-    /// from `goal_range` (m), resampled while it is invalid (§B.3).
+    /// from `goal_range` (m), resampled while it is invalid (`docs/conventions.md#curriculum`).
     pub fn reset_random(&mut self, goal_range: (f64, f64)) {
         let yaw = self
             .rng
@@ -389,7 +389,7 @@ impl NavEnv {
     }
 }
 
-/// Outside every obstacle, with 8 horizontal probes of `probe` metres free (§B.3 goal check).
+/// Outside every obstacle, with 8 horizontal probes of `probe` metres free (`docs/conventions.md#curriculum`, goal check).
 pub fn probe_free(terrain: &Terrain, p: Vector2<f64>, probe: f64) -> bool {
     if terrain.occupied(p) {
         return false;

@@ -1,4 +1,4 @@
-//! The 2-D counterpart of the paper's IsaacLab setup (hivla.md §B.1–B.4): procedural obstacle
+//! The 2-D counterpart of the paper's IsaacLab setup (`docs/conventions.md#the-simulator-and-training`): procedural obstacle
 //! tiles, the robot's footprint and unicycle motion, a 32-channel LiDAR, a first-person camera
 //! and `N` environments stepped in parallel.
 

@@ -1,4 +1,4 @@
-//! The simulated 32-channel LiDAR (Helios RS-32 as configured in `nav_env.py`, hivla.md §B.1):
+//! The simulated 32-channel LiDAR (Helios RS-32 as configured in `nav_env.py`, `docs/conventions.md#simulated-robot-and-lidar`):
 //! elevations −55°…+15°, a full turn at 0.2°, 10 m, mounted 0.63 m above the ground, against the
 //! ground plane and the vertical obstacle prisms.
 //!

@@ -1,4 +1,4 @@
-//! The 12-term dense reward of the paper code (hivla.md §B.2, `nav_task.py:95-324`), with the
+//! The 12-term dense reward of the paper code (`docs/conventions.md#reward`, `nav_task.py:95-324`), with the
 //! LiDAR corridor and side-zone features it reads. Where the paper's Table 6 differs from the
 //! code (collision −30 vs −50, the goal shaping, the danger radius), the code wins: it is what
 //! trained the published policy. IsaacLab scales the sum by the control period (×1/15).

@@ -1,4 +1,4 @@
-//! Procedural obstacle tiles (hivla.md §B.4, `terrain_eval.py`): 60 × 60 m tiles with 80
+//! Procedural obstacle tiles (`docs/conventions.md#terrain`, `terrain_eval.py`): 60 × 60 m tiles with 80
 //! "cylinders" (IsaacLab builds them as 4- or 5-sided prisms) and 60 wall-shaped boxes, placed
 //! by rejection sampling with a centre-distance clearance and a free platform at each centre.
 

@@ -1,4 +1,4 @@
-//! Each reward term on a hand-built state, against the formulas of `nav_task.py` (hivla.md §B.2),
+//! Each reward term on a hand-built state, against the formulas of `nav_task.py` (`docs/conventions.md#reward`),
 //! and the LiDAR features on hand-placed points.
 
 use nalgebra::Point3;

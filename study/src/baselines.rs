@@ -1,4 +1,4 @@
-//! The three rule-based detectors of Table 2 (§C.6), as per-step scores for [`crate::evaluate`].
+//! The three rule-based detectors of Table 2 (`docs/conventions.md#baseline-rules`), as per-step scores for [`crate::evaluate`].
 //! Each runs over the labelled steps of an episode only, in order, and alarms on score > 0.5 with
 //! patience 1 ([`BASELINE_RULE`]). Positions are 3-D, after each step's action.
 

@@ -94,7 +94,7 @@ impl StudySet {
         self.episodes.iter().map(|e| e.steps.len()).sum()
     }
 
-    /// E_t per episode and step: the NaN-skipping mean `e_system` of the first `k` heads (§C.5),
+    /// E_t per episode and step: the NaN-skipping mean `e_system` of the first `k` heads (`docs/method.md#signal-and-r_t-per-k-and-w`),
     /// NaN where none of them was logged.
     pub fn signal(&self, k: usize) -> Vec<Vec<f64>> {
         let h = self.heads.len();
@@ -140,7 +140,7 @@ pub fn r_t_series(signal: &[f64], w: usize) -> Vec<f64> {
         .collect()
 }
 
-/// The natural threshold of §C.5: the midpoint of the mean score on normal and on anomaly steps,
+/// The natural threshold (`docs/method.md#natural-threshold-and-direction`): the midpoint of the mean score on normal and on anomaly steps,
 /// with the direction pointing at the anomaly side. `None` (and `Below`, as `grid_search.py`
 /// returns) when either class has no scored step.
 pub fn natural_threshold(set: &StudySet, scores: &[Vec<f64>]) -> (Option<f64>, Direction) {

@@ -1,4 +1,4 @@
-//! Scoring a detector against ground truth (§C.5, §C.6): the alarm rule with patience, episode-level
+//! Scoring a detector against ground truth (`docs/conventions.md#step-level-scoring`): the alarm rule with patience, episode-level
 //! EDR / FER / Gap / latency, and step-level precision / recall / F1 in both of the paper's scorings.
 //!
 //! All inputs are the *labelled* steps of an episode in order (unlabelled steps never enter).

@@ -1,4 +1,4 @@
-//! Ground-truth phase labels (§3.2, §C.3): waypoint tracking, Δd, the one-way state machine with
+//! Ground-truth phase labels (§3.2; `docs/conventions.md#phase-labeler-details`): waypoint tracking, Δd, the one-way state machine with
 //! patience, truncation, episode categories, and the `labels.jsonl` file.
 
 use std::collections::HashMap;
@@ -9,9 +9,9 @@ use serde::{Deserialize, Serialize};
 
 use navheads_heads::{ActionKind, HeadsError};
 
-/// P_gt of the labeler: consecutive deviated (or, in 𝒜, on-track) steps that switch state (§C.3).
+/// P_gt of the labeler: consecutive deviated (or, in 𝒜, on-track) steps that switch state (`docs/conventions.md#phase-labeler-details`).
 pub const LABEL_PATIENCE: usize = 3;
-/// Δd above this (metres) marks a step deviated (§C.3: 0.0).
+/// Δd above this (metres) marks a step deviated (0.0, `docs/conventions.md#phase-labeler-details`).
 pub const DIST_DELTA_THRESHOLD_M: f64 = 0.0;
 
 /// The labeler's parameters.
@@ -94,9 +94,9 @@ pub enum EpisodeCategory {
 }
 
 impl EpisodeCategory {
-    /// The labeler's rule (§C.3): no anomaly → only_normal; the first anomaly among the labelled
+    /// The labeler's rule (`docs/conventions.md#episode-categories`): no anomaly → only_normal; the first anomaly among the labelled
     /// steps at index ≤ 1 → only_anomaly; otherwise normal_to_anomaly. (`grid_search.py` re-derives
-    /// the category from the set of labels instead (§0.14); EDR and FER only use "has an anomaly",
+    /// the category from the set of labels instead (`docs/conventions.md#episode-categories`); EDR and FER only use "has an anomaly",
     /// which both agree on, so we keep this one everywhere.)
     pub fn from_labels(labels: impl IntoIterator<Item = GtLabel>) -> Self {
         let first = labels
@@ -151,7 +151,7 @@ pub struct EpisodeLabels {
 /// Labels one trajectory: `steps[t]` = (action of step t, agent position after it), in the frame
 /// of `reference_path` (any frame works as long as both agree; distances are 3-D).
 ///
-/// §C.3, in order: the target starts at waypoint 1 (or the last one for 1-point paths) and moves to
+/// The labeler of `docs/conventions.md#phase-labeler-details`, in order: the target starts at waypoint 1 (or the last one for 1-point paths) and moves to
 /// the nearest waypoint at or after it (strictly closer wins); in 𝒩 rotations are skipped, an
 /// on-track step flushes the pending deviated steps as 0, and the P-th consecutive deviated step
 /// switches to 𝒜 labelling all pending ones 1; in 𝒜 rotations and deviated steps are 1 (flushing
@@ -214,7 +214,7 @@ pub fn label_episode(
     })
 }
 
-/// Target tracking and Δd for every step (rotations included), §C.3 `compute_step_metrics`.
+/// Target tracking and Δd for every step (rotations included, `docs/conventions.md#phase-labeler-details`), `compute_step_metrics`.
 fn track_progress(
     path: &[[f64; 3]],
     steps: &[(ActionKind, [f64; 3])],

@@ -1,4 +1,4 @@
-//! The offline navigation-heads study (arXiv 2603.13782 §3.2–3.4, appendix §C): from episode logs
+//! The offline navigation-heads study (arXiv 2603.13782 §3.2–3.4; `docs/method.md`): from episode logs
 //! to a model's navigation heads and detector settings, as a pipeline of stages that each read
 //! files and write one (`navheads study …`). The online detector it tunes is `navheads-heads`.
 //!

@@ -18,7 +18,7 @@ use crate::sweep::{FER_BAND, SweepGrid, SweepRow, evaluate_setting, run_sweep};
 use navheads_heads::config::head_key;
 use navheads_heads::{DetectorConfig, HeadsError};
 
-/// τ values of the threshold ablation: 0.85 to 1.05 in steps of 0.005 (§C.5 "ablations").
+/// τ values of the threshold ablation: 0.85 to 1.05 in steps of 0.005 (the paper's threshold ablation).
 const TAU_ABLATION: (f64, f64, f64) = (0.85, 1.05, 0.005);
 const SIZE: (u32, u32) = (900, 540);
 

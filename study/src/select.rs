@@ -1,6 +1,6 @@
-//! Head selection (§3.3): H_tmp candidates by I_diag over ideal episodes (§C.1), then H_nav by
+//! Head selection (§3.3): H_tmp candidates by I_diag over ideal episodes (`docs/method.md#candidates-by-i_diag`), then H_nav by
 //! Cohen's d of the current-frame `s_peak` between normal and anomaly steps, with the elbow rule
-//! for K (§C.4).
+//! for K (`docs/method.md#choosing-k-with-the-elbow-rule`).
 
 use std::collections::BTreeMap;
 
@@ -12,15 +12,15 @@ use navheads_heads::scores::alignment_scores;
 use navheads_heads::stats::{RunningStats, cohens_d};
 use navheads_heads::{HeadId, config::head_str};
 
-/// Share of ranked heads kept as H_tmp candidates (`RATIO` = 0.1, §C.1): 102 of 1,024.
+/// Share of ranked heads kept as H_tmp candidates (`RATIO` = 0.1, `docs/method.md#candidates-by-i_diag`): 102 of 1,024.
 pub const HTMP_TOP_RATIO: f64 = 0.1;
-/// Episodes with SPL at or above this are "ideal" (`SPL_THRESHOLD` = 1.0, §C.1).
+/// Episodes with SPL at or above this are "ideal" (`SPL_THRESHOLD` = 1.0, `docs/method.md#candidates-by-i_diag`).
 pub const IDEAL_SPL: f64 = 1.0;
-/// Length of the H_nav list (`head_importance.csv` keeps the top 20, §C.4).
+/// Length of the H_nav list (`head_importance.csv` keeps the top 20, `docs/method.md#ranking-by-cohens-d`).
 pub const TOP_HEADS: usize = 20;
-/// Elbow rule: a head whose share of the cumulative d is above this (%) extends K (§C.4).
+/// Elbow rule: a head whose share of the cumulative d is above this (%) extends K (`docs/method.md#choosing-k-with-the-elbow-rule`).
 pub const ELBOW_EXTEND_PCT: f64 = 25.0;
-/// Elbow rule: the scan stops at the first share below this (%) (§C.4).
+/// Elbow rule: the scan stops at the first share below this (%) (`docs/method.md#choosing-k-with-the-elbow-rule`).
 pub const ELBOW_STOP_PCT: f64 = 15.0;
 
 /// One head's mean I_diag.
@@ -176,7 +176,7 @@ impl SelectionAccumulator {
     }
 }
 
-/// The elbow rule (§C.4) over d values sorted descending: walking down the list with a running sum,
+/// The elbow rule (`docs/method.md#choosing-k-with-the-elbow-rule`) over d values sorted descending: walking down the list with a running sum,
 /// each head whose share d_i/Σ exceeds 25 % sets K = i+1, and the walk stops at the first share
 /// below 15 %. At least 1; stops when the running sum is not positive.
 pub fn elbow_k(ds: &[f64]) -> usize {

@@ -1,4 +1,4 @@
-//! The offline study as pipeline stages on plain types (§3.2–3.4, §C.3–C.6). Each stage streams the
+//! The offline study as pipeline stages on plain types (§3.2–3.4; `docs/method.md`). Each stage streams the
 //! logs it needs once; the `navheads study …` subcommands are a thin layer over these functions.
 //!
 //! label → htmp (optional, needs matrices) → select → sweep → compare → report

@@ -1,4 +1,4 @@
-//! The (K, W, P, τ) grid search of §C.5 and the choice of the best configuration.
+//! The (K, W, P, τ) grid search (`docs/method.md#the-sweep`) and the choice of the best configuration.
 
 use std::io::Write;
 use std::path::Path;
@@ -10,9 +10,9 @@ use crate::dataset::{StudySet, detect, detect_patiences, natural_threshold, r_t_
 use crate::evaluate::{AlarmRule, DetectionMetrics, StepMetrics};
 use navheads_heads::{DetectorConfig, Direction, HeadId, HeadsError};
 
-/// Fixed thresholds of the grid (`_T_ENT`, §C.5); the natural threshold of each (K, W) joins them.
+/// Fixed thresholds of the grid (`_T_ENT`, `docs/method.md#the-grid`); the natural threshold of each (K, W) joins them.
 pub const FIXED_THRESHOLDS: [f64; 8] = [0.85, 0.90, 0.93, 0.95, 0.97, 1.00, 1.02, 1.05];
-/// FER band the selection prefers (§C.5: 0.05 ≤ FER ≤ 0.10).
+/// FER band the selection prefers (0.05 ≤ FER ≤ 0.10, `docs/conventions.md#sweep-selection-and-fallbacks`).
 pub const FER_BAND: (f64, f64) = (0.05, 0.10);
 /// The hard default when no configuration has 0 < FER ≤ 0.10: (W, K, P, τ) = (10, 2, 10, 0.85).
 pub const FALLBACK: (usize, usize, usize, f64) = (10, 2, 10, 0.85);
@@ -85,7 +85,7 @@ pub struct SweepRow {
     pub metrics: DetectionMetrics,
 }
 
-/// How the best setting was chosen (§C.5).
+/// How the best setting was chosen (`docs/conventions.md#sweep-selection-and-fallbacks`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Selection {
@@ -298,7 +298,7 @@ pub fn evaluate_setting(set: &StudySet, k: usize, w: usize, p: usize, tau: f64) 
     }
 }
 
-/// §C.5 selection over rows in sweep order: max Gap within 0.05 ≤ FER ≤ 0.10, ties to the lower FER
+/// The selection (`docs/conventions.md#sweep-selection-and-fallbacks`) over rows in sweep order: max Gap within 0.05 ≤ FER ≤ 0.10, ties to the lower FER
 /// and then the earlier row; else the same within 0 < FER ≤ 0.10; else `None`.
 pub fn select_best(rows: &[SweepRow]) -> Option<(usize, Selection)> {
     let pick = |keep: &dyn Fn(f64) -> bool| {

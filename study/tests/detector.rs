@@ -1,4 +1,4 @@
-//! The online detector (Eq. 5, §C.5): hand-checked R_t, patience, firing, the safe checkpoint and
+//! The online detector (Eq. 5; `docs/method.md#the-detector`): hand-checked R_t, patience, firing, the safe checkpoint and
 //! restore, errors on bad input, and agreement with the offline sweep scoring.
 
 use navheads_heads::detector::relative_entropy;

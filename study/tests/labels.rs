@@ -1,4 +1,4 @@
-//! The phase labeler (§3.2, §C.3): every branch of the state machine on hand-made paths, and the
+//! The phase labeler (§3.2; `docs/conventions.md#phase-labeler-details`): every branch of the state machine on hand-made paths, and the
 //! real VLN-CE R2R files (episodes and teacher paths).
 
 use navheads_heads::ActionKind::{self, Forward as F, Stop as S, TurnLeft as L, TurnRight as R};

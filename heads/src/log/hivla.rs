@@ -1,4 +1,4 @@
-//! One row of the paper's public JSONL (`anomaly_metrics_chunk*.jsonl`, §C.2).
+//! One row of the paper's public JSONL (`anomaly_metrics_chunk*.jsonl`, `docs/conventions.md#log-formats`).
 
 use std::collections::BTreeMap;
 

@@ -70,7 +70,7 @@ pub struct StepRecord {
     pub step: usize,
     /// The action the VLA chose.
     pub action: ActionKind,
-    /// Probability of the action's first decisive token (§C.0 `action_prob`); `null` if unknown.
+    /// Probability of the action's first decisive token (`action_prob`, `docs/conventions.md#action-probability`); `null` if unknown.
     #[serde(default)]
     pub action_prob: Option<f64>,
     /// The pose the robot posted with this step's image, i.e. *before* the action. The study takes

@@ -44,7 +44,7 @@ pub struct Args {
     #[arg(long, default_value_t = 0.2)]
     azimuth_step: f64,
     /// Floor of the norm of `rl`'s encoded goal (the goal in metres / 20). The default 0.25 is
-    /// the robot's encoding (hivla.md §A.2), which the shipped policy runs with; 0 gives the
+    /// the robot's encoding (docs/conventions.md#goal-encoding-and-its-025-floor), which the shipped policy runs with; 0 gives the
     /// paper's IsaacLab encoding, under which a goal 1 m away reaches the network as a 0.05 vector.
     #[arg(long, default_value_t = 0.25)]
     min_goal_norm: f64,

@@ -1,4 +1,4 @@
-//! The classical local planners of the paper's comparison (hivla.md §B.6,
+//! The classical local planners of the paper's comparison (`docs/conventions.md#classical-planners`,
 //! `evaluate_classical.py`): APF, DWA, MPPI and a simplified TEB. They read what the policy
 //! reads: the inflated costmap in **raw orientation** (row = y, column = x, robot at cell
 //! (64, 64)) and the goal in the robot frame in metres; they answer a normalised action in
@@ -27,7 +27,7 @@ pub const CENTER: usize = 64;
 /// Linear speed of a normalised 1.0 in the planners' rollouts (m/s).
 pub const MAX_V: f64 = 0.5;
 /// Angular speed of a normalised 1.0 in the planners' rollouts (rad/s); the actuator applies
-/// 1.0 rad/s (hivla.md finding 4), kept as in the paper code.
+/// 1.0 rad/s (`docs/conventions.md#classical-planners`), kept as in the paper code.
 pub const MAX_W: f64 = 1.5;
 
 /// A local planner: one decision per control step.

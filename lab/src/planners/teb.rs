@@ -4,7 +4,7 @@
 //!
 //! **Sign fix.** The paper code adds the Laplacian b_{i−1} − 2b_i + b_{i+1} to the gradient and
 //! then steps `band −= lr·grad`, which pulls poses *away* from their neighbours' midpoint
-//! (anti-smoothing, hivla.md finding 12). Here the path and smoothness terms enter the gradient
+//! (anti-smoothing, `docs/conventions.md#classical-planners`). Here the path and smoothness terms enter the gradient
 //! with the opposite sign, so the step moves each pose toward the midpoint. `paper_sign`
 //! restores the original behaviour for comparison.
 

@@ -1,4 +1,4 @@
-//! PPO as skrl 1.4 runs it with the paper's settings (hivla.md §B.7, Table 7): GAE, the clipped
+//! PPO as skrl 1.4 runs it with the paper's settings (`docs/conventions.md#ppo`, the paper's Table 7): GAE, the clipped
 //! surrogate, a value loss on standardised returns, an entropy bonus, gradient-norm clipping and
 //! the KL-adaptive learning rate.
 

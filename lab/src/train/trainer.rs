@@ -74,7 +74,7 @@ pub struct TrainConfig {
     pub lidar_azimuth_step_deg: f64,
     /// Floor of the encoded goal's norm while training ([`PolicyConfig::min_goal_norm`]).
     /// Default None: the paper's training encoding. 0.25 trains on the encoding the robot runs
-    /// (hivla.md §A.2), under which goals nearer than 5 m keep the magnitude of a 5 m goal.
+    /// (`docs/conventions.md#goal-encoding-and-its-025-floor`), under which goals nearer than 5 m keep the magnitude of a 5 m goal.
     pub min_goal_norm: Option<f64>,
     /// The expert.
     pub expert: ExpertConfig,
