@@ -25,6 +25,12 @@ export NAVHEADS_LLAMA3_TOKENIZER
 # The tests, then the contract against Schemathesis on the binary the tests built; each runs even
 # when the other fails, and either failing fails the script.
 status=0
+# The robot runtime links no model, server, study or ML-framework code (docs/architecture.md).
+if cargo tree --locked -p navheads-controller -e normal --prefix none |
+    grep -E '^(navheads-model|navheads-server|navheads-study|axum|hf-hub|tokenizers|utoipa|plotters|candle-core) '; then
+    echo "navheads-controller's normal dependency tree holds the crates above; the robot must not link them" >&2
+    status=1
+fi
 cargo test --workspace --locked --no-fail-fast "$@" || status=$?
 scripts/fuzz-api.sh || status=$?
 exit "$status"
