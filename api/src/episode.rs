@@ -76,6 +76,10 @@ pub struct CreateEpisodeResponse {
     pub ban_after_rollback: bool,
     /// Frames this episode may hold before steps are refused with `frame_limit_exceeded`.
     pub max_frames: usize,
+    /// Why the episode runs without a log although the server logs (`--log-dir`): its log could
+    /// not be created. Absent when it logs, or the server does not.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_error: Option<String>,
 }
 
 /// `POST /v1/episodes/{id}/finish`: the outcome, written to the episode summary.
@@ -119,9 +123,14 @@ pub struct FinishResponse {
     /// Times the alarm fired.
     pub anomalies_fired: u64,
     pub rollbacks: u64,
-    /// The JSONL log of the episode, when the server logs (`--log-dir`).
+    /// The JSONL log of the episode, when the server logs (`--log-dir`) and its log was closed
+    /// whole.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub log_path: Option<String>,
+    /// Why the log stopped before the episode ended (creating or writing it failed); the file then
+    /// holds the whole records written before the failure.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_error: Option<String>,
 }
 
 /// Whether an episode still accepts steps.
@@ -178,6 +187,13 @@ pub struct EpisodeResponse {
     pub anomaly: Option<Anomaly>,
     /// The most recent events, oldest first (at most the server's trace cap, 1,000).
     pub trace: Vec<TraceEvent>,
+    /// The episode's JSONL log, when the server logs (`--log-dir`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_path: Option<String>,
+    /// Why the log stopped (or never started): its creation or a write failed, and the episode
+    /// goes on without it. The file holds the whole records written before the failure.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_error: Option<String>,
 }
 
 #[cfg(test)]

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use navheads_heads::log::{EpisodeHeader, RecordHeads as LogRecordHeads, StepRecord};
-use navheads_heads::{Detector, DetectorConfig, FrameInstructionMatrix, HeadId};
+use navheads_heads::{Detector, DetectorConfig, FrameInstructionMatrix, HeadId, HeadsError};
 use navheads_model::{ANSWERS, Decoding as ModelDecoding, FrameFeatures, StepOptions, StepOutput};
 
 use crate::api::{
@@ -77,11 +77,17 @@ pub struct Episode {
     anomalies_fired: u64,
     rollbacks: u64,
     log: Option<EpisodeLog>,
+    /// Where the log is (or was to be) written, with `--log-dir`.
+    log_path: Option<std::path::PathBuf>,
+    /// The first log failure; from it on the episode runs without a log.
+    log_error: Option<String>,
     last_used: Instant,
 }
 
 impl Episode {
-    /// A new episode; with `log_dir`, its log is created and the header written.
+    /// A new episode; with `log_dir`, its log is created and the header written. A log that cannot
+    /// be created does not stop the episode: it runs without one and reports why
+    /// ([`Episode::log_error`]), as it does when a later write fails.
     pub fn new(
         id: String,
         settings: EpisodeSettings,
@@ -97,6 +103,8 @@ impl Episode {
             max_frames,
             all_heads,
         } = settings;
+        let mut log_error = None;
+        let log_path = log_dir.map(|dir| logs::jsonl_path(dir, &id));
         let log = match log_dir {
             Some(dir) => {
                 let (heads, sidecar, log_heads) = match record_heads {
@@ -119,10 +127,13 @@ impl Episode {
                     sidecar: None,
                     model: Some(model_name.to_string()),
                 };
-                let log = EpisodeLog::create(dir, header, sidecar).map_err(|e| {
-                    ApiError::internal(format!("cannot create the episode log: {e}"))
-                })?;
-                Some(log)
+                match EpisodeLog::create(dir, header, sidecar) {
+                    Ok(log) => Some(log),
+                    Err(e) => {
+                        log_error = Some(format!("cannot create the episode log: {e}"));
+                        None
+                    }
+                }
             }
             None => None,
         };
@@ -147,8 +158,35 @@ impl Episode {
             anomalies_fired: 0,
             rollbacks: 0,
             log,
+            log_path,
+            log_error,
             last_used: Instant::now(),
         })
+    }
+
+    /// Why this episode's log stopped (or never started), if it did: the first failure, kept.
+    pub fn log_error(&self) -> Option<&str> {
+        self.log_error.as_deref()
+    }
+
+    /// Runs one write on the log. The first failure ends the log: the writer has cut the file back
+    /// to its last whole record, and writing on after a gap would give the study a log whose
+    /// poses skip a step; so the log is closed as it stands, the episode goes on without one, and
+    /// the failure is kept for [`Episode::log_error`] and returned to be counted.
+    fn write_log(
+        &mut self,
+        write: impl FnOnce(&mut EpisodeLog) -> Result<(), HeadsError>,
+    ) -> Option<String> {
+        let log = self.log.as_mut()?;
+        let error = write(log).err()?.to_string();
+        if let Some(log) = self.log.take()
+            && let Err(e) = log.close()
+        {
+            tracing::error!(episode = %self.id, "closing the failed log: {e}");
+        }
+        self.log_error
+            .get_or_insert_with(|| format!("episode log stopped: {error}"));
+        Some(error)
     }
 
     pub fn id(&self) -> &str {
@@ -303,9 +341,7 @@ impl Episode {
             anomaly,
         });
 
-        let log_error = self
-            .log_step(step, &pose, out, &action, anomaly, &tapped)
-            .err();
+        let log_error = self.log_step(step, &pose, out, &action, anomaly, &tapped);
         let attention = return_attention
             .then(|| wire_attention(&self.detector.config().heads, &detector_matrices));
         Ok(AppliedStep {
@@ -360,10 +396,8 @@ impl Episode {
         action: &Action,
         decision: Anomaly,
         tapped: &[FrameInstructionMatrix],
-    ) -> Result<(), String> {
-        let Some(log) = &mut self.log else {
-            return Ok(());
-        };
+    ) -> Option<String> {
+        self.log.as_ref()?;
         let record = StepRecord {
             episode_id: self.id.clone(),
             step,
@@ -375,8 +409,8 @@ impl Episode {
             matrices: Default::default(),
             metrics_per_head: Default::default(),
         };
-        log.step(record, &out.attention.heads, tapped)
-            .map_err(|e| e.to_string())
+        let heads = &out.attention.heads;
+        self.write_log(|log| log.step(record, heads, tapped))
     }
 
     /// The safe checkpoint in wire form.
@@ -436,10 +470,7 @@ impl Episode {
         self.push_trace(TraceEvent::Rollback {
             checkpoint: wire.clone(),
         });
-        let log_error = match &mut self.log {
-            Some(log) => log.rollback(checkpoint.step).err().map(|e| e.to_string()),
-            None => None,
-        };
+        let log_error = self.write_log(|log| log.rollback(checkpoint.step));
         let response = RollbackResponse {
             checkpoint: wire,
             next_step: self.next_step as u64,
@@ -465,7 +496,7 @@ impl Episode {
             success: req.success,
             spl: req.spl,
         });
-        let (log_path, log_error) = match self.log.take() {
+        let (log_path, failed) = match self.log.take() {
             Some(log) => {
                 match log.finish(logs::summary(&self.id, req.success, req.spl, &req.extra)) {
                     Ok(path) => (Some(path.display().to_string()), None),
@@ -474,6 +505,10 @@ impl Episode {
             }
             None => (None, None),
         };
+        if let Some(e) = &failed {
+            self.log_error
+                .get_or_insert_with(|| format!("episode log stopped: {e}"));
+        }
         let response = FinishResponse {
             episode_id: self.id.clone(),
             steps: self.steps_run,
@@ -481,8 +516,9 @@ impl Episode {
             anomalies_fired: self.anomalies_fired,
             rollbacks: self.rollbacks,
             log_path,
+            log_error: self.log_error.clone(),
         };
-        Ok((response, log_error))
+        Ok((response, failed))
     }
 
     /// Frees the frames and closes the log without a summary (delete, eviction, shutdown).
@@ -510,6 +546,8 @@ impl Episode {
             checkpoint: self.checkpoint(),
             anomaly: self.last_anomaly,
             trace: self.trace.iter().cloned().collect(),
+            log_path: self.log_path.as_ref().map(|p| p.display().to_string()),
+            log_error: self.log_error.clone(),
         }
     }
 
@@ -522,6 +560,7 @@ impl Episode {
             record_heads: self.record_heads,
             ban_after_rollback: self.ban_after_rollback,
             max_frames: self.max_frames,
+            log_error: self.log_error.clone(),
         }
     }
 

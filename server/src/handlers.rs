@@ -322,6 +322,9 @@ async fn create_episode(
         .episodes
         .create(|id| Episode::new(id, settings, log_dir.as_deref(), &model_name))?;
     let created = slot.lock().await.created();
+    if let Some(e) = &created.log_error {
+        state.log_failed(&created.episode_id, e);
+    }
     let location = paths::episode_path(paths::EPISODE, &created.episode_id);
     tracing::info!(episode = %created.episode_id, "episode created");
     Ok((

@@ -40,7 +40,7 @@ impl EpisodeLog {
             }
             None => None,
         };
-        let mut jsonl = EpisodeLogWriter::create_new(dir.join(format!("{id}.jsonl")))?;
+        let mut jsonl = EpisodeLogWriter::create_new(jsonl_path(dir, &id))?;
         jsonl.write(&LogRecord::Header(header))?;
         Ok(EpisodeLog {
             episode_id: id,
@@ -102,6 +102,11 @@ impl EpisodeLog {
         }
         Ok(self.jsonl.path().to_path_buf())
     }
+}
+
+/// `<dir>/<episode_id>.jsonl`.
+pub fn jsonl_path(dir: &Path, episode_id: &str) -> PathBuf {
+    dir.join(format!("{episode_id}.jsonl"))
 }
 
 /// The summary's optional fields, taken from a finish request's extra metrics when present

@@ -1,18 +1,25 @@
 //! Append-only writer of our episode log, flushed after every record.
 
 use std::fs::{File, OpenOptions};
-use std::io::{BufWriter, Write};
+use std::io::{Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use super::LogRecord;
 use crate::HeadsError;
 
-/// Writes [`LogRecord`]s as JSON lines. Each `write` ends with a flush, so a crash loses at most
-/// the record being written and readers may follow the file while it grows.
+/// Writes [`LogRecord`]s as JSON lines, so that the file is always whole records:
+///
+/// - each record goes to the file in one `write` of the complete line, newline included, so a
+///   process killed between two records (SIGKILL included) leaves only whole lines, and readers may
+///   follow the file while it grows;
+/// - a write that fails part-way (disk full, file size limit) is undone: the file is cut back to
+///   the end of the last whole record, so the log stays valid JSONL up to it.
 #[derive(Debug)]
 pub struct EpisodeLogWriter {
     path: PathBuf,
-    out: BufWriter<File>,
+    file: File,
+    /// Bytes of whole records in the file.
+    len: u64,
 }
 
 impl EpisodeLogWriter {
@@ -36,19 +43,36 @@ impl EpisodeLogWriter {
 
     fn open(path: impl AsRef<Path>, options: &OpenOptions) -> Result<Self, HeadsError> {
         let path = path.as_ref();
-        let file = options.open(path).map_err(|e| HeadsError::io(path, e))?;
+        let err = |e| HeadsError::io(path, e);
+        let mut file = options.open(path).map_err(err)?;
+        let len = file.seek(SeekFrom::End(0)).map_err(err)?;
         Ok(EpisodeLogWriter {
             path: path.into(),
-            out: BufWriter::new(file),
+            file,
+            len,
         })
     }
 
-    /// Appends one record and flushes.
+    /// Appends one record as one line. On failure the partial line is cut off again (see the type's
+    /// doc); the error is the write's.
     pub fn write(&mut self, record: &LogRecord) -> Result<(), HeadsError> {
-        let err = |e| HeadsError::io(&self.path, e);
-        serde_json::to_writer(&mut self.out, record).map_err(|e| err(e.into()))?;
-        self.out.write_all(b"\n").map_err(err)?;
-        self.out.flush().map_err(err)
+        let mut line =
+            serde_json::to_vec(record).map_err(|e| HeadsError::io(&self.path, e.into()))?;
+        line.push(b'\n');
+        match self.file.write_all(&line).and_then(|()| self.file.flush()) {
+            Ok(()) => {
+                self.len += line.len() as u64;
+                Ok(())
+            }
+            Err(e) => {
+                // Best effort: if even the cut fails, the reader names the broken line.
+                let _ = self
+                    .file
+                    .set_len(self.len)
+                    .and_then(|()| self.file.seek(SeekFrom::Start(self.len)).map(drop));
+                Err(HeadsError::io(&self.path, e))
+            }
+        }
     }
 
     /// The file being written.
