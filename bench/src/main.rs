@@ -5,10 +5,12 @@ use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod frames;
+mod model;
 mod overhead;
 mod policy;
 mod server;
 mod stats;
+mod step;
 mod sweep;
 mod tap8b;
 
@@ -27,6 +29,9 @@ struct Cli {
 enum Command {
     /// One full VLA step with taps + detector against the same step without (interleaved A/B).
     Overhead(overhead::OverheadArgs),
+    /// One whole VLA step on 8 frames, by stage (vision, prefill, decode); constrained decoding times
+    /// jump-forward against token by token.
+    Step(step::StepArgs),
     /// The isolated cost of tapping three heads and running the detector at NaVILA-8B shapes.
     #[command(name = "tap-8b")]
     Tap8b(tap8b::Tap8bArgs),
@@ -41,6 +46,7 @@ enum Command {
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Overhead(args) => overhead::run(args),
+        Command::Step(args) => step::run(args),
         Command::Tap8b(args) => tap8b::run(args),
         Command::Policy(args) => policy::run(args),
         Command::Sweep(args) => sweep::run(args),

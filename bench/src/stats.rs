@@ -39,6 +39,42 @@ impl Summary {
     }
 }
 
+/// Mean of paired differences with its two-sided 95 % confidence interval (Student's t), the
+/// figure an A/B of two noisy timings supports: an interval that spans 0 resolves no difference.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct MeanInterval {
+    pub mean: f64,
+    pub low: f64,
+    pub high: f64,
+    pub n: usize,
+}
+
+impl MeanInterval {
+    /// Needs at least two samples.
+    pub fn of(samples: &[f64]) -> Self {
+        let n = samples.len();
+        let mean = samples.iter().sum::<f64>() / n as f64;
+        let var = samples.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n as f64 - 1.0);
+        let half = t_975((n - 1) as f64) * (var / n as f64).sqrt();
+        Self {
+            mean,
+            low: mean - half,
+            high: mean + half,
+            n,
+        }
+    }
+}
+
+/// The 97.5 % quantile of Student's t with `df` degrees of freedom: the normal quantile with the
+/// Cornish–Fisher expansion in 1/df (within 0.8 % of the table at df = 3, 0.3 % from df = 4).
+pub fn t_975(df: f64) -> f64 {
+    let z: f64 = 1.959_963_984_540_054;
+    let (z3, z5, z7) = (z.powi(3), z.powi(5), z.powi(7));
+    z + (z3 + z) / (4.0 * df)
+        + (5.0 * z5 + 16.0 * z3 + 3.0 * z) / (96.0 * df * df)
+        + (3.0 * z7 + 19.0 * z5 + 17.0 * z3 - 15.0 * z) / (384.0 * df.powi(3))
+}
+
 /// A Markdown table.
 pub fn table(header: &[&str], rows: &[Vec<String>]) -> String {
     let mut out = format!(
@@ -63,5 +99,31 @@ mod tests {
         assert_eq!(s.p90, 9.0);
         assert_eq!((s.min, s.max), (1.0, 10.0));
         assert_eq!(Summary::of(&[2.0, 1.0, 3.0], "ms").median, 2.0);
+    }
+
+    #[test]
+    fn t_quantile_matches_the_table_and_the_interval_its_formula() {
+        // Student's t table, 97.5 %: df 3, 9, 19, 60.
+        for (df, table) in [
+            (3.0, 3.182),
+            (4.0, 2.776),
+            (9.0, 2.262),
+            (19.0, 2.093),
+            (60.0, 2.000),
+        ] {
+            assert!(
+                (t_975(df) / table - 1.0).abs() < 0.008,
+                "df {df}: {}",
+                t_975(df)
+            );
+        }
+        // Mean 2, sample variance 2.5 over 5 samples: half-width t(4)·sqrt(2.5/5) = 2.776·0.7071.
+        let ci = MeanInterval::of(&[0.0, 1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(ci.mean, 2.0);
+        assert!(
+            (ci.high - ci.mean - 2.776 * 0.5f64.sqrt()).abs() < 0.01,
+            "{ci:?}"
+        );
+        assert!((ci.mean - ci.low - (ci.high - ci.mean)).abs() < 1e-12);
     }
 }

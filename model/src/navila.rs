@@ -193,6 +193,9 @@ impl Default for StepOptions {
 pub struct StepTiming {
     pub prefill_ms: f64,
     pub decode_ms: f64,
+    /// Inside the prefill: building the tap plan, reducing the tapped heads layer by layer and
+    /// gathering the matrices (0 without taps). Wall time on the CPU; on a GPU the launches only.
+    pub taps_ms: f64,
 }
 
 /// Everything one step produced.
@@ -394,6 +397,23 @@ impl Navila {
         Ok(FrameFeatures(self.projector.forward(&hidden)?.squeeze(0)?))
     }
 
+    /// Encodes several frames in one batch through SigLIP and the projector (larger products than
+    /// one frame at a time); the same features as [`Navila::encode_frame`] on each.
+    pub fn encode_frames(&self, images: &[RgbImage]) -> Result<Vec<FrameFeatures>> {
+        if images.is_empty() {
+            return Ok(Vec::new());
+        }
+        let pixels = images
+            .iter()
+            .map(|image| self.pixels(image))
+            .collect::<Result<Vec<_>>>()?;
+        let hidden = self.vision_hidden(&Tensor::cat(&pixels, 0)?)?;
+        let projected = self.projector.forward(&hidden)?;
+        (0..images.len())
+            .map(|i| Ok(FrameFeatures(projected.get(i)?)))
+            .collect()
+    }
+
     /// The features of NaVILA's black pad frame (computed once).
     pub fn black_frame(&self) -> Result<FrameFeatures> {
         if let Some(f) = self.black.get() {
@@ -503,6 +523,7 @@ impl Navila {
         let mut state = self.llm.new_state(len + budget + 1)?;
         let mut attention = None;
         let mut prefill_ms = 0.0;
+        let mut taps_ms = 0.0;
         let walk = Walk {
             decoding: opts.decoding,
             jump_forward: opts.jump_forward,
@@ -541,7 +562,11 @@ impl Navila {
                 let (h, tapped) = self.llm.forward(&x, &mut state, plan.as_ref())?;
                 let rows = self.logit_rows(&h, tokens.len() + 1)?;
                 attention = Some(match &plan {
-                    Some(plan) => plan.collect(tapped)?,
+                    Some(plan) => {
+                        let tapped = plan.collect(tapped)?;
+                        taps_ms = plan.time_spent().as_secs_f64() * 1e3;
+                        tapped
+                    }
                     None => TappedAttention::empty(
                         layout.frame_spans.len(),
                         layout.instruction_span.len(),
@@ -573,6 +598,7 @@ impl Navila {
             timing: StepTiming {
                 prefill_ms,
                 decode_ms,
+                taps_ms,
             },
         })
     }

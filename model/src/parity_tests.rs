@@ -161,6 +161,22 @@ fn vision_tower_and_projector_match_transformers() {
         1e-4,
         1e-4,
     );
+    // The same 8 frames as one batch.
+    let batch: Vec<Tensor> = f
+        .model
+        .encode_frames(&f.frames)
+        .unwrap()
+        .iter()
+        .map(|x| x.tensor().clone())
+        .collect();
+    let batch = Tensor::stack(&batch, 0).unwrap();
+    assert_close(
+        "projector_out (batch)",
+        &batch,
+        &f.tensors["projector_out"],
+        1e-4,
+        1e-4,
+    );
 }
 
 #[test]

@@ -6,7 +6,9 @@
 //! `A[k][j] = mean over frame k's keys of p(query j → key)`. Layers without tapped heads, and passes
 //! without taps, do no extra work at all.
 
+use std::cell::Cell;
 use std::ops::Range;
+use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
@@ -53,6 +55,9 @@ pub struct TapPlan {
     /// `[keys, frames]`: 1/len(span) at each frame's key positions, zero elsewhere.
     pool: Tensor,
     frames: usize,
+    /// Time spent building the plan, reducing and collecting: the taps' whole cost inside a step.
+    /// On a GPU it counts the launches, not the kernels, which run asynchronously.
+    spent: Cell<Duration>,
 }
 
 impl TapPlan {
@@ -65,6 +70,7 @@ impl TapPlan {
         keys: usize,
         device: &Device,
     ) -> Result<Self> {
+        let started = Instant::now();
         let mut per_layer = vec![Vec::new(); layers];
         for (order, &(layer, head)) in heads.iter().enumerate() {
             if layer >= layers || head >= heads_per_layer {
@@ -98,7 +104,20 @@ impl TapPlan {
             query,
             pool: Tensor::from_vec(pool, (keys, frames), device)?,
             frames,
+            spent: Cell::new(started.elapsed()),
         })
+    }
+
+    /// Wall time spent in this plan so far (build, every layer's reduction, collection).
+    pub fn time_spent(&self) -> Duration {
+        self.spent.get()
+    }
+
+    fn timed<T>(&self, f: impl FnOnce() -> Result<T>) -> Result<T> {
+        let started = Instant::now();
+        let out = f();
+        self.spent.set(self.spent.get() + started.elapsed());
+        out
     }
 
     /// The query span (instruction tokens) in the expanded sequence.
@@ -119,6 +138,15 @@ impl TapPlan {
         let Some(wanted) = self.per_layer.get(layer).filter(|w| !w.is_empty()) else {
             return Ok(Vec::new());
         };
+        self.timed(|| self.reduce(wanted, probs, rows))
+    }
+
+    fn reduce(
+        &self,
+        wanted: &[(usize, usize)],
+        probs: &Tensor,
+        rows: Range<usize>,
+    ) -> Result<Vec<(usize, Tensor)>> {
         let (_, _, n, keys) = probs.dims4()?;
         if n != rows.len() || rows.end > self.query.len() || keys > self.pool.dim(0)? {
             return Err(ModelError::InvalidRequest(format!(
@@ -144,6 +172,10 @@ impl TapPlan {
 
     /// Gathers the per-head matrices (already in request order) into host memory, once per pass.
     pub fn collect(&self, matrices: Vec<Tensor>) -> Result<TappedAttention> {
+        self.timed(|| self.gather(matrices))
+    }
+
+    fn gather(&self, matrices: Vec<Tensor>) -> Result<TappedAttention> {
         let n = self.query.len();
         let values = if matrices.is_empty() {
             Vec::new()
