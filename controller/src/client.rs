@@ -257,19 +257,15 @@ pub fn step_request(
     })
 }
 
-/// Forward distance when the answer names none: NaVILA's smallest step (0.25 m).
-const DEFAULT_FORWARD_M: f64 = 0.25;
-/// Turn angle when the answer names none: NaVILA's smallest turn (15°).
-const DEFAULT_TURN_DEG: f64 = 15.0;
-
-/// The motion for a VLA action (degrees to radians; left is counter-clockwise).
+/// The motion for a VLA action (degrees to radians; left is counter-clockwise). A distance or
+/// angle the answer does not name is one primitive (0.25 m, 15°).
 pub fn motion_command(action: &api::Action) -> MotionCommand {
     let turn = |sign: f64| MotionCommand::Turn {
-        angle_rad: sign * action.angle_deg.unwrap_or(DEFAULT_TURN_DEG) * PI / 180.0,
+        angle_rad: sign * action.angle_or_primitive() * PI / 180.0,
     };
     match action.kind {
         ActionKind::Forward => MotionCommand::Forward {
-            distance_m: action.distance_m.unwrap_or(DEFAULT_FORWARD_M),
+            distance_m: action.distance_or_primitive(),
         },
         ActionKind::TurnLeft => turn(1.0),
         ActionKind::TurnRight => turn(-1.0),
