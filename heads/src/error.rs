@@ -22,6 +22,14 @@ pub enum HeadsError {
         path: PathBuf,
         source: std::io::Error,
     },
+    /// Reading a line of a log failed part-way through the file (a truncated or corrupt gzip
+    /// stream, bytes that are not UTF-8): `line` is the 1-based line being read.
+    #[error("{}:{line}: cannot read the line: {source}", path.display())]
+    Read {
+        path: PathBuf,
+        line: usize,
+        source: std::io::Error,
+    },
     /// A JSON document or JSONL line did not parse (`line` is 1-based, 0 for a whole-file document).
     #[error("{}:{line}: {source}", path.display())]
     Json {

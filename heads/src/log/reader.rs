@@ -170,7 +170,11 @@ impl Lines {
             let n = self
                 .inner
                 .read_line(&mut buf)
-                .map_err(|e| HeadsError::io(&self.path, e))?;
+                .map_err(|source| HeadsError::Read {
+                    path: self.path.clone(),
+                    line: self.number + 1,
+                    source,
+                })?;
             if n == 0 {
                 return Ok(None);
             }
@@ -273,6 +277,8 @@ struct RawStep {
 
 struct OpenEpisode {
     header: super::EpisodeHeader,
+    /// The header's line, which episode-level errors name.
+    line: usize,
     steps: Vec<RawStep>,
 }
 
@@ -298,6 +304,7 @@ impl NavheadsFile {
                         h.episode_id.clone(),
                         OpenEpisode {
                             header: h,
+                            line: n,
                             steps: Vec::new(),
                         },
                     );
@@ -361,7 +368,16 @@ impl NavheadsFile {
         summary: Option<&super::EpisodeSummary>,
         opts: &ReadOptions,
     ) -> Result<LoggedEpisode, HeadsError> {
-        let OpenEpisode { header, mut steps } = ep;
+        let OpenEpisode {
+            header,
+            line,
+            mut steps,
+        } = ep;
+        let at_header = |e: HeadsError| HeadsError::Format {
+            path: self.lines.path.clone(),
+            line,
+            message: format!("episode {}: {e}", header.episode_id),
+        };
         if let Some(name) = &header.sidecar {
             // Only open the sidecar when a wanted head lacks data inline.
             let lacking =
@@ -375,13 +391,14 @@ impl NavheadsFile {
             });
             if needs_sidecar {
                 let dir = self.lines.path.parent().unwrap_or(Path::new("."));
-                fill_from_sidecar(&dir.join(name), &mut steps, opts)?;
+                fill_from_sidecar(&dir.join(name), &mut steps, opts).map_err(at_header)?;
             }
         }
+        let episode_id = header.episode_id.clone();
         assemble(header, steps, summary, opts).map_err(|e| HeadsError::Format {
             path: self.lines.path.clone(),
-            line: 0,
-            message: e.to_string(),
+            line,
+            message: format!("episode {episode_id}: {e}"),
         })
     }
 }
