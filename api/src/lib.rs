@@ -14,6 +14,7 @@
 //! | [`pose`] | [`Pose`]: metres and radians in the episode's world frame |
 //! | [`detector`] | [`DetectorConfig`] (K heads, W, P, τ), [`Direction`], [`HeadId`] |
 //! | [`episode`] | episode creation, finish, state and trace bodies |
+//! | [`events`] | the episode list and the Server-Sent Events of an episode's live view |
 //! | [`step`] | step and rollback bodies: the action, the [`Anomaly`] block, the [`Checkpoint`] |
 //! | [`service`] | health, readiness and model description |
 //! | `schema` | (feature `openapi`) the OpenAPI schemas of the constrained fields, built from [`limits`] |
@@ -25,6 +26,7 @@ pub mod action;
 pub mod detector;
 pub mod episode;
 pub mod error;
+pub mod events;
 pub mod limits;
 pub mod pose;
 pub mod routes;
@@ -40,6 +42,9 @@ pub use episode::{
     FinishResponse, RecordHeads, TraceEvent,
 };
 pub use error::{ErrorBody, ErrorCode, ErrorDetail};
+pub use events::{
+    CameraFrame, EpisodeEvent, EpisodeList, EpisodeSummary, FinishEvent, Resync, StepEvent,
+};
 pub use pose::Pose;
 pub use service::{HealthResponse, ModelResponse, ReadyResponse};
 pub use step::{

@@ -10,6 +10,9 @@ pub const EPISODE: &str = "/v1/episodes/{id}";
 pub const STEPS: &str = "/v1/episodes/{id}/steps";
 pub const ROLLBACK: &str = "/v1/episodes/{id}/rollback";
 pub const FINISH: &str = "/v1/episodes/{id}/finish";
+pub const EVENTS: &str = "/v1/episodes/{id}/events";
+/// The dashboard page (no key needed: it holds no data and asks `/v1/*` with the key typed into it).
+pub const UI: &str = "/ui";
 
 /// A templated route with its `{id}` filled in.
 pub fn episode_path(template: &str, id: &str) -> String {

@@ -54,6 +54,9 @@ pub struct AppliedStep {
     pub fired: bool,
     /// Writing the log failed (the step itself stands).
     pub log_error: Option<String>,
+    /// The detector heads' matrices, whether or not the answer carries them (the live view
+    /// always shows them).
+    pub attention: Attention,
 }
 
 /// An episode.
@@ -342,8 +345,7 @@ impl Episode {
         });
 
         let log_error = self.log_step(step, &pose, out, &action, anomaly, &tapped);
-        let attention = return_attention
-            .then(|| wire_attention(&self.detector.config().heads, &detector_matrices));
+        let attention = wire_attention(&self.detector.config().heads, &detector_matrices);
         Ok(AppliedStep {
             response: api::StepResponse {
                 step: step as u64,
@@ -356,10 +358,11 @@ impl Episode {
                     detect: detect_ms,
                     ..Default::default()
                 },
-                attention,
+                attention: return_attention.then(|| attention.clone()),
             },
             fired: anomaly.fired,
             log_error,
+            attention,
         })
     }
 

@@ -52,11 +52,12 @@ struct ApiDoc;
 pub fn router(state: Arc<AppState>) -> (Router, utoipa::openapi::OpenApi) {
     let v1 = OpenApiRouter::new()
         .routes(routes!(get_model))
-        .routes(routes!(create_episode))
+        .routes(routes!(create_episode, crate::events::list_episodes))
         .routes(routes!(get_episode, delete_episode))
         .routes(routes!(post_step))
         .routes(routes!(rollback))
         .routes(routes!(finish))
+        .routes(routes!(crate::events::episode_events))
         .route_layer(middleware::from_fn_with_state(
             Arc::clone(&state),
             require_api_key,
@@ -68,7 +69,7 @@ pub fn router(state: Arc<AppState>) -> (Router, utoipa::openapi::OpenApi) {
         .routes(routes!(openapi_json))
         .merge(v1)
         .split_for_parts();
-    let router = router
+    let router = crate::ui::routes(router)
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::extract::DefaultBodyLimit::max(
@@ -322,6 +323,7 @@ async fn create_episode(
         .episodes
         .create(|id| Episode::new(id, settings, log_dir.as_deref(), &model_name))?;
     let created = slot.lock().await.created();
+    crate::events::opened(&state, &created);
     if let Some(e) = &created.log_error {
         state.log_failed(&created.episode_id, e);
     }
@@ -362,6 +364,9 @@ async fn delete_episode(State(state): St, EpisodeId(id): EpisodeId) -> AppResult
     if let Some(e) = state.episodes.delete(&id)? {
         state.log_failed(&id, &e);
     }
+    if let Some(hub) = state.events.get(&id) {
+        hub.removed();
+    }
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -384,9 +389,13 @@ async fn post_step(
     let limits = state.config.image_limits;
     let image_b64 = req.image;
     let decode_started = Instant::now();
-    let image = tokio::task::spawn_blocking(move || decode_step_image(&image_b64, &limits))
-        .await
-        .map_err(|e| ApiError::internal(format!("image decoding task failed: {e}")))??;
+    // The posted base64 comes back with the image: the live view shows it as it was posted.
+    let (image, posted) = tokio::task::spawn_blocking(move || {
+        decode_step_image(&image_b64, &limits).map(|image| (image, image_b64))
+    })
+    .await
+    .map_err(|e| ApiError::internal(format!("image decoding task failed: {e}")))??;
+    let hub = state.events.get(&id);
     let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
     state.metrics.observe_stage(Stage::Decode, decode_ms / 1e3);
 
@@ -399,6 +408,7 @@ async fn post_step(
             history: episode.history(),
             image,
             options,
+            label_tokens: hub.as_ref().is_some_and(|h| h.needs_tokens()),
         }
     } else {
         Job::Encode { image }
@@ -406,10 +416,12 @@ async fn post_step(
     let output = state.worker.run(job, deadline).await?;
     let frame = reservation.hold(output.frame);
 
+    let mut attention = None;
     let mut response = match &output.step {
         Some(step) => {
             let applied =
                 episode.apply_step(frame, req.pose, step, ban_enforced, req.return_attention)?;
+            attention = Some(applied.attention);
             state.metrics.inference_steps.inc();
             if applied.fired {
                 state.metrics.anomalies_fired.inc();
@@ -440,6 +452,12 @@ async fn post_step(
         state.metrics.observe_stage(stage, ms / 1e3);
     }
     state.metrics.observe_stage(Stage::Step, t.total / 1e3);
+    if let Some(hub) = hub {
+        if let Some(tokens) = output.tokens {
+            hub.set_tokens(tokens);
+        }
+        hub.step(req.pose, &response, attention, Some(posted));
+    }
     Ok(Json(response))
 }
 
@@ -454,6 +472,9 @@ async fn rollback(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<Json<
         state.log_failed(&id, &e);
     }
     tracing::info!(episode = %id, to_step = response.checkpoint.step, "rolled back");
+    if let Some(hub) = state.events.get(&id) {
+        hub.rollback(&response);
+    }
     Ok(Json(response))
 }
 
@@ -471,5 +492,8 @@ async fn finish(
         state.log_failed(&id, &e);
     }
     tracing::info!(episode = %id, success = req.success, spl = req.spl, "episode finished");
+    if let Some(hub) = state.events.get(&id) {
+        hub.finish(req, &response);
+    }
     Ok(Json(response))
 }

@@ -10,6 +10,8 @@
 //! | [`openapi`] | completes that document: each route's errors, security with `--api-key`, links, the model's bounds |
 //! | [`episode`] | one episode: frames, detector, checkpoint, rollback ban, trace, log |
 //! | [`store`] | the live episodes: ids, limit, per-episode locking, idle eviction |
+//! | [`events`] | the live view: each episode's event journal, the episode list, the SSE stream |
+//! | [`ui`] | the dashboard page at `/ui`, embedded in the binary |
 //! | [`worker`] | the inference worker thread (the only code that touches the model) |
 //! | [`cache`] | the frame-feature cache budget |
 //! | [`logs`] | episode logs (JSONL + safetensors sidecar) in the study's format |
@@ -24,6 +26,7 @@ pub mod cache;
 pub mod config;
 pub mod episode;
 pub mod error;
+pub mod events;
 pub mod extract;
 pub mod handlers;
 pub mod logs;
@@ -31,6 +34,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod server;
 pub mod store;
+pub mod ui;
 pub mod validate;
 pub mod worker;
 

@@ -16,7 +16,8 @@ use serde_json::{Value, json};
 use crate::api::{ErrorCode, routes as paths};
 
 /// The operations that take the `episode_id` of `POST /v1/episodes` as their `{id}`: (link name,
-/// operation id, what it does).
+/// operation id, what it does). The event stream is not among them: it stays open while the
+/// episode lives, and a client that follows links to read whole answers would wait on it forever.
 const EPISODE_LINKS: [(&str, &str, &str); 5] = [
     ("GetEpisode", "get_episode", "the episode's state and trace"),
     ("PostStep", "post_step", "post a step of the episode"),
@@ -49,6 +50,7 @@ pub fn route_errors(method: &str, path: &str) -> &'static [ErrorCode] {
             ShuttingDown,
         ],
         ("get", paths::EPISODE) => &[EpisodeNotFound, DeadlineExceeded],
+        ("get", paths::EVENTS) => &[EpisodeNotFound],
         ("delete", paths::EPISODE) => &[EpisodeNotFound, EpisodeBusy],
         ("post", paths::STEPS) => &[
             BadBase64,

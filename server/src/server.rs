@@ -16,6 +16,7 @@ use crate::auth::ApiKey;
 use crate::cache::FrameCache;
 use crate::config::{ConfigError, ModelChoice, ServeConfig};
 use crate::error::ApiError;
+use crate::events::EventRegistry;
 use crate::handlers::router;
 use crate::metrics::Metrics;
 use crate::store::EpisodeStore;
@@ -68,6 +69,9 @@ pub struct AppState {
     pub cache: Arc<FrameCache>,
     pub metrics: Arc<Metrics>,
     pub api_key: Option<ApiKey>,
+    /// Every episode's live events (`GET /v1/episodes/{id}/events`), held apart from the episodes
+    /// so a listener never takes an episode's lock.
+    pub events: EventRegistry,
     ready: OnceLock<Ready>,
     /// The document as generated and completed for this server's configuration.
     openapi: OnceLock<serde_json::Value>,
@@ -187,6 +191,7 @@ pub async fn serve(
             metrics.episodes_evicted.clone(),
         ),
         api_key: config.api_key.as_deref().map(ApiKey::new),
+        events: EventRegistry::default(),
         worker,
         metrics,
         ready: OnceLock::new(),
@@ -224,6 +229,8 @@ pub async fn serve(
             }
         }
         draining_state.draining.store(true, Ordering::Release);
+        // Open event streams would hold the drain forever: the server waits for connections.
+        draining_state.events.close();
     };
     let served = axum::serve(listener, app)
         .with_graceful_shutdown(stop)

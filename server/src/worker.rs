@@ -64,6 +64,9 @@ pub enum Job {
         history: Vec<FrameFeatures>,
         image: RgbImage,
         options: StepOptions,
+        /// Also return the instruction's tokens as text (the live view's heatmap labels; asked
+        /// for once per episode).
+        label_tokens: bool,
     },
 }
 
@@ -78,6 +81,8 @@ pub struct JobOutput {
     pub vision_ms: f64,
     /// Time spent waiting in the queue, ms.
     pub queue_ms: f64,
+    /// The instruction's tokens as text, when the step asked for them.
+    pub tokens: Option<Vec<String>>,
 }
 
 struct Envelope {
@@ -320,6 +325,7 @@ fn run_job(model: &Navila, job: Job) -> Result<JobOutput, ApiError> {
                 step: None,
                 vision_ms,
                 queue_ms: 0.0,
+                tokens: None,
             })
         }
         Job::Step {
@@ -327,18 +333,41 @@ fn run_job(model: &Navila, job: Job) -> Result<JobOutput, ApiError> {
             mut history,
             image,
             options,
+            label_tokens,
         } => {
             let (frame, vision_ms) = encode(&image)?;
             history.push(frame.clone());
             let out = model
                 .step(&instruction, &history, &options)
                 .map_err(model_error)?;
+            let tokens = label_tokens.then(|| instruction_tokens(model, &out));
             Ok(JobOutput {
                 frame,
                 step: Some(out),
                 vision_ms,
                 queue_ms: 0.0,
+                tokens,
             })
         }
     }
+}
+
+/// The instruction's tokens as text, one per column of the tapped matrices. The instruction comes
+/// after every image in NaVILA's prompt, so its span in the unexpanded ids is the expanded span
+/// moved back by what the image placeholders grew by.
+fn instruction_tokens(model: &Navila, out: &StepOutput) -> Vec<String> {
+    let grown = out.sequence_len.saturating_sub(out.prompt_token_ids.len());
+    let (start, end) = out.instruction_span;
+    let ids = out
+        .prompt_token_ids
+        .get(start.saturating_sub(grown)..end.saturating_sub(grown))
+        .unwrap_or_default();
+    ids.iter()
+        .map(|&id| {
+            u32::try_from(id)
+                .ok()
+                .and_then(|id| model.tokenizer().decode(&[id]).ok())
+                .unwrap_or_else(|| format!("#{id}"))
+        })
+        .collect()
 }

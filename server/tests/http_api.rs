@@ -396,6 +396,8 @@ fn openapi_document_validates_and_lists_every_route() {
         ("post", routes::STEPS),
         ("post", routes::ROLLBACK),
         ("post", routes::FINISH),
+        ("get", routes::EPISODES),
+        ("get", routes::EVENTS),
     ]
     .into_iter()
     .map(|(m, p)| (m.to_string(), p.to_string()))
