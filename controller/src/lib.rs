@@ -18,6 +18,9 @@
 //! - [`watchdog`]: the worker-thread link with timeouts, backoff and stale-answer rejection.
 //! - [`navigator`]: the episode loop tying planner answers, motion and rollback together.
 //!
+//! On a real robot: `ros2` (feature `ros2`, on by default), the `Robot` trait over ROS 2 topics
+//! and the episode loop of `navheads-robot drive --ros2`.
+//!
 //! Support: [`clock`] (the injectable time of timeouts), [`geometry`] (planar poses on nalgebra), [`init`] (seeded weights), [`tensors`]
 //! (safetensors files without an ML framework), [`config`]
 //! (the validation error every config returns).
@@ -35,6 +38,8 @@ pub mod policy;
 pub mod recorder;
 pub mod robot;
 pub mod rollback;
+#[cfg(feature = "ros2")]
+pub mod ros2;
 pub mod smoother;
 pub mod tensors;
 pub mod watchdog;

@@ -1,5 +1,6 @@
-//! `navheads-robot`: the robot-side tool. Debug commands replay logs through the costmap and the
-//! policy, so both can be checked from outside.
+//! `navheads-robot`: the robot-side tool. `drive --ros2` runs an episode on a robot over ROS 2;
+//! debug commands replay logs through the costmap and the policy, so both can be checked from
+//! outside.
 
 mod cli;
 
@@ -20,11 +21,15 @@ struct Cli {
 enum Command {
     CostmapReplay(cli::costmap_replay::Args),
     PolicyEval(cli::policy_eval::Args),
+    #[cfg(feature = "ros2")]
+    Drive(cli::drive::Args),
 }
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::CostmapReplay(args) => cli::costmap_replay::run(&args),
         Command::PolicyEval(args) => cli::policy_eval::run(&args),
+        #[cfg(feature = "ros2")]
+        Command::Drive(args) => cli::drive::run(&args),
     }
 }

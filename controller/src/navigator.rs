@@ -3,6 +3,7 @@
 //! back to the checkpoint and have the server restore its history. Any tick without an action to
 //! execute holds zero through the smoother.
 
+use nalgebra::Point2;
 use navheads_api::StepResponse;
 
 use crate::client::{ClientError, motion_command, planar_pose};
@@ -71,6 +72,7 @@ pub struct Navigator {
     task: Task,
     rollback_call_pending: bool,
     stats: NavigatorStats,
+    last_answer: Option<Box<StepResponse>>,
 }
 
 impl Navigator {
@@ -95,6 +97,7 @@ impl Navigator {
             task: Task::NeedPlan,
             rollback_call_pending: false,
             stats: NavigatorStats::default(),
+            last_answer: None,
         })
     }
 
@@ -121,6 +124,27 @@ impl Navigator {
     /// The pilot (costmap, last command).
     pub fn pilot(&self) -> &Pilot {
         &self.pilot
+    }
+
+    /// The last step answer the navigator acted on (an action, or an alarm that started a
+    /// rollback).
+    pub fn last_answer(&self) -> Option<&StepResponse> {
+        self.last_answer.as_deref()
+    }
+
+    /// The subgoal (odometry frame) of the forward motion being driven, if any.
+    pub fn subgoal(&self) -> Option<Point2<f64>> {
+        match &self.task {
+            Task::Moving(motion) => motion.subgoal(),
+            _ => None,
+        }
+    }
+
+    /// A safety hold stopped the robot outside the loop: the smoother restarts from rest. The
+    /// task, the rollback and the planner link are kept, so the episode goes on when the hold
+    /// ends.
+    pub fn halt(&mut self) {
+        self.pilot.halt();
     }
 
     /// One control tick.
@@ -192,6 +216,7 @@ impl Navigator {
         if !matches!(self.task, Task::AwaitingPlan) {
             return Ok(());
         }
+        self.last_answer = Some(Box::new(resp.clone()));
         let fired = resp.anomaly.as_ref().is_some_and(|a| a.fired);
         if fired {
             let checkpoint = resp.checkpoint.as_ref().ok_or(NavigatorError::Answer {

@@ -115,6 +115,14 @@ impl Pilot {
         Ok(cmd)
     }
 
+    /// Zero at once, without the deceleration ramp: for a robot that a safety hold has already
+    /// stopped, so that the next command ramps up from rest instead of from the speed before the
+    /// hold. The costmap is kept.
+    pub fn halt(&mut self) {
+        self.smoother.reset();
+        self.last_command = Twist::ZERO;
+    }
+
     /// Forgets the costmap and the motion state (a new episode).
     pub fn reset(&mut self) {
         self.costmap.reset();

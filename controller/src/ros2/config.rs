@@ -1,0 +1,561 @@
+//! The drive configuration: one JSON file with the ROS 2 side (domain, topics, frames, QoS, rates,
+//! sensor mounts, staleness limits) and the runtime's own configs. Every struct rejects unknown
+//! fields and validates at load, with an error naming the struct and the field. The defaults are
+//! the paper's robot: an AgileX Scout Mini whose base publishes `/odom`, a LiDAR 0.63 m up on
+//! `/points`, an RGB camera, driven through `/cmd_vel` (`controller/config/scout_mini.json`).
+
+use std::path::Path;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use ros2_client::Name;
+use ros2_client::qos::{Durability, History, QosProfile, Reliability, WhenFull};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Check, ConfigError};
+use crate::motion::MotionConfig;
+use crate::pilot::PilotConfig;
+use crate::policy::PolicyConfig;
+use crate::recorder::RecorderConfig;
+use crate::rollback::RollbackConfig;
+use crate::watchdog::WatchdogConfig;
+
+/// Whether samples are resent until acknowledged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReliabilityKind {
+    /// Lost samples stay lost; a best-effort reader matches every writer.
+    BestEffort,
+    /// Lost samples are resent.
+    Reliable,
+}
+
+/// Whether a late-joining reader gets the last samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DurabilityKind {
+    /// Only samples written after the reader joined.
+    Volatile,
+    /// The last `depth` samples too (what RViz's map display asks for).
+    TransientLocal,
+}
+
+/// One topic's QoS: the three policies ROS 2 profiles set.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QosConfig {
+    pub reliability: ReliabilityKind,
+    pub durability: DurabilityKind,
+    /// History depth (samples, ≥ 1).
+    pub depth: usize,
+}
+
+impl QosConfig {
+    /// `rclcpp::SensorDataQoS`: best effort, volatile, depth 5.
+    pub fn sensor_data() -> Self {
+        Self {
+            reliability: ReliabilityKind::BestEffort,
+            durability: DurabilityKind::Volatile,
+            depth: 5,
+        }
+    }
+
+    /// The ROS 2 default profile: reliable, volatile, depth 10.
+    pub fn default_profile() -> Self {
+        Self {
+            reliability: ReliabilityKind::Reliable,
+            durability: DurabilityKind::Volatile,
+            depth: 10,
+        }
+    }
+
+    /// A latched topic (`nav2_map_server`'s map profile): reliable, transient local, depth 1.
+    pub fn latched() -> Self {
+        Self {
+            reliability: ReliabilityKind::Reliable,
+            durability: DurabilityKind::TransientLocal,
+            depth: 1,
+        }
+    }
+
+    /// The profile as `ros2-client` takes it.
+    pub fn profile(&self) -> QosProfile {
+        let reliability = match self.reliability {
+            ReliabilityKind::BestEffort => Reliability::BestEffort,
+            // Never block the control loop on a slow reader: a full history drops the oldest.
+            ReliabilityKind::Reliable => Reliability::Reliable {
+                when_full: WhenFull::Fail,
+            },
+        };
+        let durability = match self.durability {
+            DurabilityKind::Volatile => Durability::Volatile,
+            DurabilityKind::TransientLocal => Durability::TransientLocal,
+        };
+        QosProfile::subscription_default()
+            .reliability(reliability)
+            .durability(durability)
+            .history(History::KeepLast { depth: self.depth })
+    }
+}
+
+/// A sensor's mounting pose on the robot: sensor frame → robot frame, with z the height above
+/// the ground (the costmap's z band is measured from the ground).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Mount {
+    /// Forward offset (m).
+    pub x_m: f64,
+    /// Leftward offset (m).
+    pub y_m: f64,
+    /// Height above the ground (m).
+    pub z_m: f64,
+    /// Roll about x (rad).
+    pub roll_rad: f64,
+    /// Pitch about y (rad).
+    pub pitch_rad: f64,
+    /// Yaw about z (rad).
+    pub yaw_rad: f64,
+}
+
+impl Default for Mount {
+    fn default() -> Self {
+        Self {
+            x_m: 0.0,
+            y_m: 0.0,
+            z_m: 0.0,
+            roll_rad: 0.0,
+            pitch_rad: 0.0,
+            yaw_rad: 0.0,
+        }
+    }
+}
+
+impl Mount {
+    /// A sensor `z_m` above the ground over the robot's centre, level and facing forward.
+    pub fn at_height(z_m: f64) -> Self {
+        Self {
+            z_m,
+            ..Self::default()
+        }
+    }
+
+    /// The extrinsic that [`crate::robot::to_robot_frame`] applies.
+    pub fn isometry(&self) -> Isometry3<f32> {
+        Isometry3::from_parts(
+            Translation3::new(self.x_m as f32, self.y_m as f32, self.z_m as f32),
+            UnitQuaternion::from_euler_angles(
+                self.roll_rad as f32,
+                self.pitch_rad as f32,
+                self.yaw_rad as f32,
+            ),
+        )
+    }
+
+    fn validate(&self, check: &Check, parameter: &'static str) -> Result<(), ConfigError> {
+        let all = [
+            self.x_m,
+            self.y_m,
+            self.z_m,
+            self.roll_rad,
+            self.pitch_rad,
+            self.yaw_rad,
+        ];
+        if all.iter().all(|v| v.is_finite()) {
+            Ok(())
+        } else {
+            Err(ConfigError::new(
+                check.0,
+                parameter,
+                format!("{self:?}"),
+                "every offset and angle must be finite",
+            ))
+        }
+    }
+}
+
+/// How the camera's frames arrive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraFormat {
+    /// `sensor_msgs/msg/Image`, rgb8 or bgr8.
+    Raw,
+    /// `sensor_msgs/msg/CompressedImage`, JPEG or PNG (`image_transport`'s `compressed`).
+    Compressed,
+}
+
+/// The ROS 2 side of the robot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Ros2Config {
+    /// DDS domain (0–232); default none: `ROS_DOMAIN_ID` from the environment, else 0, as
+    /// every ROS 2 node does.
+    pub domain_id: Option<u16>,
+    /// Node namespace. Default `/`.
+    pub namespace: String,
+    /// Node name. Default `navheads_robot`.
+    pub node_name: String,
+    /// `nav_msgs/msg/Odometry` in. Default `/odom` (the Scout Mini base driver's topic).
+    pub odom_topic: String,
+    /// `sensor_msgs/msg/PointCloud2` in (x, y, z float32 fields). Default `/points`; `null`
+    /// turns it off (then `scan_topic` must be set).
+    pub points_topic: Option<String>,
+    /// `sensor_msgs/msg/LaserScan` in, merged with the cloud when both are set. Default none.
+    pub scan_topic: Option<String>,
+    /// Camera frames in. Default `/camera/color/image_raw`.
+    pub camera_topic: String,
+    /// The camera topic's type. Default `raw`.
+    pub camera_format: CameraFormat,
+    /// `geometry_msgs/msg/Twist` out. Default `/cmd_vel`.
+    pub cmd_vel_topic: String,
+    /// `nav_msgs/msg/OccupancyGrid` out, the policy's inflated costmap. Default
+    /// `/navheads/costmap`.
+    pub costmap_topic: String,
+    /// `std_msgs/msg/String` out, one JSON object of episode state per control tick. Default
+    /// `/navheads/status`.
+    pub status_topic: String,
+    /// The robot's base frame: the costmap's `frame_id` (the map is ego-centric). Default
+    /// `base_link`.
+    pub base_frame: String,
+    /// The LiDAR cloud's mounting pose. Default 0.63 m up, level, forward (the simulator's
+    /// LiDAR and the training data).
+    pub points_mount: Mount,
+    /// The laser scanner's mounting pose. Default 0.30 m up, level, forward.
+    pub scan_mount: Mount,
+    /// QoS of the sensor subscriptions. Default `SensorDataQoS` (best effort, depth 5), which
+    /// matches reliable and best-effort drivers alike.
+    pub sensor_qos: QosConfig,
+    /// QoS of `/cmd_vel`. Default reliable, volatile, depth 10.
+    pub cmd_vel_qos: QosConfig,
+    /// QoS of the costmap. Default reliable, transient local, depth 1.
+    pub costmap_qos: QosConfig,
+    /// QoS of the status topic. Default reliable, volatile, depth 10.
+    pub status_qos: QosConfig,
+    /// Costmap publication rate (Hz, at most the control rate). Default 2.
+    pub costmap_rate_hz: f64,
+    /// Odometry older than this holds the robot at zero (s). Default 0.2 (ten periods of the
+    /// Scout Mini base's 50 Hz odometry).
+    pub odom_timeout_s: f64,
+    /// A point cloud (or scan) older than this holds the robot at zero (s). Default 0.25 (a
+    /// 10 Hz LiDAR may drop one scan).
+    pub points_timeout_s: f64,
+    /// A camera frame older than this holds the robot at zero (s). Default 0.25.
+    pub camera_timeout_s: f64,
+    /// No answer from the server's `/healthz` for this long holds the robot at zero (s).
+    /// Default 0.3.
+    pub server_timeout_s: f64,
+    /// How often `/healthz` is asked (s). Default 0.1.
+    pub heartbeat_period_s: f64,
+}
+
+impl Default for Ros2Config {
+    fn default() -> Self {
+        Self {
+            domain_id: None,
+            namespace: "/".into(),
+            node_name: "navheads_robot".into(),
+            odom_topic: "/odom".into(),
+            points_topic: Some("/points".into()),
+            scan_topic: None,
+            camera_topic: "/camera/color/image_raw".into(),
+            camera_format: CameraFormat::Raw,
+            cmd_vel_topic: "/cmd_vel".into(),
+            costmap_topic: "/navheads/costmap".into(),
+            status_topic: "/navheads/status".into(),
+            base_frame: "base_link".into(),
+            points_mount: Mount::at_height(0.63),
+            scan_mount: Mount::at_height(0.30),
+            sensor_qos: QosConfig::sensor_data(),
+            cmd_vel_qos: QosConfig::default_profile(),
+            costmap_qos: QosConfig::latched(),
+            status_qos: QosConfig::default_profile(),
+            costmap_rate_hz: 2.0,
+            odom_timeout_s: 0.2,
+            points_timeout_s: 0.25,
+            camera_timeout_s: 0.25,
+            server_timeout_s: 0.3,
+            heartbeat_period_s: 0.1,
+        }
+    }
+}
+
+/// The highest domain id whose ports the DDS port mapping keeps below 65535.
+pub const MAX_DOMAIN_ID: u16 = 232;
+
+impl Ros2Config {
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let c = Check("Ros2Config");
+        if let Some(id) = self.domain_id
+            && id > MAX_DOMAIN_ID
+        {
+            return Err(ConfigError::new(
+                c.0,
+                "domain_id",
+                id,
+                "must be at most 232",
+            ));
+        }
+        if ros2_client::NodeName::new(&self.namespace, &self.node_name).is_err() {
+            return Err(ConfigError::new(
+                c.0,
+                "node_name",
+                format!("{}/{}", self.namespace, self.node_name),
+                "must be a ROS node name (letters, digits, _) in an absolute namespace",
+            ));
+        }
+        let topics = [
+            ("odom_topic", Some(&self.odom_topic)),
+            ("points_topic", self.points_topic.as_ref()),
+            ("scan_topic", self.scan_topic.as_ref()),
+            ("camera_topic", Some(&self.camera_topic)),
+            ("cmd_vel_topic", Some(&self.cmd_vel_topic)),
+            ("costmap_topic", Some(&self.costmap_topic)),
+            ("status_topic", Some(&self.status_topic)),
+        ];
+        for (parameter, topic) in topics {
+            if let Some(t) = topic
+                && Name::parse(t).is_err()
+            {
+                return Err(ConfigError::new(
+                    c.0,
+                    parameter,
+                    t,
+                    "must be a ROS topic name such as /odom",
+                ));
+            }
+        }
+        if self.points_topic.is_none() && self.scan_topic.is_none() {
+            return Err(ConfigError::new(
+                c.0,
+                "points_topic",
+                "null",
+                "a point cloud or a laser scan is needed (set points_topic or scan_topic)",
+            ));
+        }
+        if self.base_frame.is_empty() {
+            return Err(ConfigError::new(
+                c.0,
+                "base_frame",
+                "\"\"",
+                "must not be empty",
+            ));
+        }
+        self.points_mount.validate(&c, "points_mount")?;
+        self.scan_mount.validate(&c, "scan_mount")?;
+        for (parameter, qos) in [
+            ("sensor_qos", &self.sensor_qos),
+            ("cmd_vel_qos", &self.cmd_vel_qos),
+            ("costmap_qos", &self.costmap_qos),
+            ("status_qos", &self.status_qos),
+        ] {
+            if qos.depth == 0 {
+                return Err(ConfigError::new(
+                    c.0,
+                    parameter,
+                    "depth 0",
+                    "depth must be at least 1",
+                ));
+            }
+        }
+        c.positive("costmap_rate_hz", self.costmap_rate_hz)?;
+        c.positive("odom_timeout_s", self.odom_timeout_s)?;
+        c.positive("points_timeout_s", self.points_timeout_s)?;
+        c.positive("camera_timeout_s", self.camera_timeout_s)?;
+        c.positive("server_timeout_s", self.server_timeout_s)?;
+        c.positive("heartbeat_period_s", self.heartbeat_period_s)?;
+        c.less(
+            "heartbeat_period_s",
+            self.heartbeat_period_s,
+            "server_timeout_s",
+            self.server_timeout_s,
+        )?;
+        Ok(())
+    }
+
+    /// The domain to join: the configured one, else `ROS_DOMAIN_ID` (`env`), else 0. A
+    /// `ROS_DOMAIN_ID` that is not a number in 0–232 is an error, as in `rcl`.
+    pub fn domain(&self, env: Option<&str>) -> Result<u16, ConfigError> {
+        if let Some(id) = self.domain_id {
+            return Ok(id);
+        }
+        match env.map(str::trim) {
+            None | Some("") => Ok(0),
+            Some(text) => text
+                .parse::<u16>()
+                .ok()
+                .filter(|&id| id <= MAX_DOMAIN_ID)
+                .ok_or_else(|| {
+                    ConfigError::new(
+                        "ROS_DOMAIN_ID",
+                        "value",
+                        text,
+                        "must be a whole number in 0–232",
+                    )
+                }),
+        }
+    }
+}
+
+/// Everything `navheads-robot drive --ros2` reads from `--config`: the ROS 2 side and the
+/// runtime's configs, each section optional and defaulted.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DriveConfig {
+    pub ros2: Ros2Config,
+    /// Control period, costmap (z band, self-mask) and smoother.
+    pub pilot: PilotConfig,
+    pub policy: PolicyConfig,
+    pub motion: MotionConfig,
+    pub rollback: RollbackConfig,
+    pub recorder: RecorderConfig,
+    pub watchdog: WatchdogConfig,
+}
+
+/// Why a drive config could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum DriveConfigError {
+    #[error("reading {path}: {source}")]
+    Read {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Not JSON, an unknown field, or a value of the wrong type; serde's message names the field
+    /// and the line.
+    #[error("{path}: {source}")]
+    Parse {
+        path: String,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{path}: {source}")]
+    Invalid {
+        path: String,
+        #[source]
+        source: ConfigError,
+    },
+}
+
+impl DriveConfig {
+    /// Reads and validates a config file.
+    pub fn load(path: &Path) -> Result<Self, DriveConfigError> {
+        let shown = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| DriveConfigError::Read {
+            path: shown.clone(),
+            source,
+        })?;
+        let cfg: Self = serde_json::from_str(&text).map_err(|source| DriveConfigError::Parse {
+            path: shown.clone(),
+            source,
+        })?;
+        cfg.validate().map_err(|source| DriveConfigError::Invalid {
+            path: shown,
+            source,
+        })?;
+        Ok(cfg)
+    }
+
+    /// Validates every section; the error names the first bad field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.ros2.validate()?;
+        Check("PilotConfig").positive("dt_s", self.pilot.dt_s)?;
+        self.pilot.costmap.validate()?;
+        self.pilot.smoother.validate()?;
+        self.policy.validate()?;
+        self.motion.validate()?;
+        self.rollback.validate()?;
+        self.watchdog.validate()?;
+        // The recorder validates at construction only; build one to check.
+        crate::recorder::TrajectoryRecorder::new(self.recorder.clone())?;
+        let control_hz = 1.0 / self.pilot.dt_s;
+        if self.ros2.costmap_rate_hz > control_hz * (1.0 + 1e-9) {
+            return Err(ConfigError::new(
+                "Ros2Config",
+                "costmap_rate_hz",
+                format!(
+                    "{} (> 1 / PilotConfig.dt_s = {control_hz})",
+                    self.ros2.costmap_rate_hz
+                ),
+                "must not exceed the control rate",
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shipped() -> String {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/scout_mini.json");
+        std::fs::read_to_string(path).unwrap()
+    }
+
+    #[test]
+    fn the_shipped_file_is_the_defaults() {
+        let file: DriveConfig = serde_json::from_str(&shipped()).unwrap();
+        assert_eq!(file, DriveConfig::default());
+        file.validate().unwrap();
+    }
+
+    #[test]
+    fn unknown_fields_and_bad_values_name_the_field() {
+        let typo = r#"{"ros2": {"odom_topik": "/odom"}}"#;
+        let err = serde_json::from_str::<DriveConfig>(typo)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("odom_topik"), "{err}");
+
+        let bad = |json: &str| {
+            serde_json::from_str::<DriveConfig>(json)
+                .unwrap()
+                .validate()
+                .unwrap_err()
+        };
+        let e = bad(r#"{"ros2": {"cmd_vel_topic": "cmd vel!"}}"#);
+        assert_eq!((e.config, e.parameter), ("Ros2Config", "cmd_vel_topic"));
+        let e = bad(r#"{"ros2": {"domain_id": 233}}"#);
+        assert_eq!(e.parameter, "domain_id");
+        let e = bad(r#"{"ros2": {"points_topic": null}}"#);
+        assert_eq!(e.parameter, "points_topic");
+        let e = bad(r#"{"ros2": {"odom_timeout_s": 0}}"#);
+        assert_eq!(e.parameter, "odom_timeout_s");
+        let e = bad(
+            r#"{"ros2": {"sensor_qos": {"reliability": "reliable", "durability": "volatile", "depth": 0}}}"#,
+        );
+        assert_eq!(e.parameter, "sensor_qos");
+        // JSON has no NaN, but a config built in code can.
+        let mut nan = DriveConfig::default();
+        nan.ros2.points_mount.z_m = f64::NAN;
+        assert_eq!(nan.validate().unwrap_err().parameter, "points_mount");
+        let e = bad(r#"{"ros2": {"costmap_rate_hz": 20}}"#);
+        assert_eq!(e.parameter, "costmap_rate_hz");
+        let e = bad(r#"{"pilot": {"costmap": {"decay": 2}}}"#);
+        assert_eq!((e.config, e.parameter), ("CostmapConfig", "decay"));
+        let e = bad(r#"{"rollback": {"position_tolerance_m": -1}}"#);
+        assert_eq!(
+            (e.config, e.parameter),
+            ("RollbackConfig", "position_tolerance_m")
+        );
+    }
+
+    #[test]
+    fn the_domain_comes_from_the_file_then_the_environment() {
+        let mut cfg = Ros2Config::default();
+        assert_eq!(cfg.domain(None).unwrap(), 0);
+        assert_eq!(cfg.domain(Some("42")).unwrap(), 42);
+        assert_eq!(cfg.domain(Some("")).unwrap(), 0);
+        assert_eq!(cfg.domain(Some("300")).unwrap_err().config, "ROS_DOMAIN_ID");
+        assert!(cfg.domain(Some("seven")).is_err());
+        cfg.domain_id = Some(7);
+        assert_eq!(cfg.domain(Some("42")).unwrap(), 7);
+    }
+
+    #[test]
+    fn mounts_lift_points_to_the_ground_frame() {
+        let p = Mount::at_height(0.63)
+            .isometry()
+            .transform_point(&nalgebra::Point3::new(1.0, 0.0, -0.5));
+        assert!((p - nalgebra::Point3::new(1.0, 0.0, 0.13)).norm() < 1e-6);
+    }
+}
