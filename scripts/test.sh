@@ -33,4 +33,6 @@ if cargo tree --locked -p navheads-controller -e normal --prefix none |
 fi
 cargo test --workspace --locked --no-fail-fast "$@" || status=$?
 scripts/fuzz-api.sh || status=$?
+# The robot on ROS 2 against Cyclone DDS, in a private network namespace it creates itself.
+scripts/ros2-peer.sh || status=$?
 exit "$status"
