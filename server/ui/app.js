@@ -371,7 +371,7 @@ function tickLabel(v) {
 function frame(svg, { width, height, x, y, xTitle, yTitle, xInteger }) {
   svg.replaceChildren();
   svg.setAttribute("viewBox", `0 0 ${width} ${height}`);
-  const m = { left: 58, right: 14, top: 12, bottom: 40 };
+  const m = { left: 72, right: 14, top: 12, bottom: 40 };
   const sx = (v) => m.left + ((v - x[0]) / (x[1] - x[0] || 1)) * (width - m.left - m.right);
   const sy = (v) => height - m.bottom - ((v - y[0]) / (y[1] - y[0] || 1)) * (height - m.top - m.bottom);
   const axis = el("g", { class: "axis" }, svg);
@@ -422,7 +422,7 @@ function renderRt(steps, det) {
   for (const rb of model.rollbacks) {
     const x = f.sx(rb.after + 0.5);
     el("line", { class: "rollback-marker", x1: x, x2: x, y1: f.m.top, y2: f.height - f.m.bottom }, svg);
-    text(svg, x + 4, f.m.top + 12, `↩ rollback to step ${rb.rollback.checkpoint.step}`, { class: "rollback-label" });
+    text(svg, x + 4, f.height - f.m.bottom - 8, `↩ rollback to step ${rb.rollback.checkpoint.step}`, { class: "rollback-label" });
   }
   // Runs of steps between rollbacks are joined; a rollback breaks the line.
   let run = [];
@@ -495,13 +495,14 @@ function renderHeatmaps(last, tokens) {
     return;
   }
   $("heatmap-caption").textContent = `frames × instruction tokens at step ${last.step}; colour: attention weight (softmax probability, per-head scale)`;
-  const cellW = 22;
-  const cellH = 18;
   const labels = att.tokens === tokens.length ? tokens : Array.from({ length: att.tokens }, (_, j) => `#${j}`);
-  const left = 92;
+  const left = 96;
   const top = 8;
-  const bottom = 86;
-  const width = left + att.tokens * cellW + 60;
+  const bottom = 90;
+  // Drawn at the card's pixel width, so the labels keep their size however many tokens there are.
+  const width = Math.max(320, Math.round(box.clientWidth || 640));
+  const cellW = Math.max(4, Math.min(40, (width - left - 70) / Math.max(1, att.tokens)));
+  const cellH = 22;
   const height = top + att.frames * cellH + bottom;
   att.values.forEach((matrix, k) => {
     const wrap = document.createElement("div");
