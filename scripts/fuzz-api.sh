@@ -18,6 +18,14 @@ EXAMPLES="${FUZZ_EXAMPLES:-200}"
 BIN=target/debug/navheads
 VENV=target/schemathesis
 KEY="fuzz-$(od -An -N8 -tx1 /dev/urandom | tr -d ' \n')"
+# The live event stream stays open while its episode lives, so a request/response fuzzer would
+# only wait on it until its timeout; server/tests/http_events.rs tests it as a stream.
+EVENTS=episode_events
+# The episode list is fuzzed in a run of its own without the stateful phase: in the stateful phase
+# its answers (every episode the fuzzer has made) become ids for links inferred from it, and the
+# scenarios then spend themselves on those instead of following creation's links through whole
+# episodes (5 of 18 links covered with it, 12 of 15 without).
+LIST=list_episodes
 # Bounds the whole of one Schemathesis run; the two runs take about a minute each on 2 cores.
 RUN_LIMIT_S=600
 
@@ -67,28 +75,32 @@ start_server() {
     exit 1
 }
 
-# One Schemathesis run over every check and phase; extra arguments go to `st run`.
+# One Schemathesis run over every check, with the phases given; extra arguments go to `st run`.
 fuzz() {
-    local name="$1"
-    shift
-    echo "== Schemathesis $SCHEMATHESIS_VERSION, $name: seed $SEED, $EXAMPLES examples per operation"
+    local name="$1" phases="$2"
+    shift 2
+    echo "== Schemathesis $SCHEMATHESIS_VERSION, $name: $phases, seed $SEED, $EXAMPLES examples per operation"
     # In a fresh folder: Schemathesis keeps a cache of past cases in the working directory, and a
     # run must depend on the seed alone, not on what an earlier run left behind.
     mkdir "$WORK/$name"
     (cd "$WORK/$name" && SCHEMATHESIS_HOOKS=fuzz_hooks PYTHONPATH="$ROOT/scripts" \
         timeout "$RUN_LIMIT_S" "$ROOT/$VENV/bin/st" run "$URL/openapi.json" \
-        --checks all --phases examples,coverage,fuzzing,stateful \
+        --checks all --phases "$phases" \
         --seed "$SEED" --max-examples "$EXAMPLES" --workers 1 \
         --request-timeout 60 --no-color "$@")
 }
 
+ALL=examples,coverage,fuzzing,stateful
 start_server with-key --api-key "$KEY"
-fuzz with-key -H "Authorization: Bearer $KEY"
+AUTH=(-H "Authorization: Bearer $KEY")
+fuzz with-key "$ALL" "${AUTH[@]}" --exclude-operation-id "$EVENTS" --exclude-operation-id "$LIST"
+fuzz with-key-list examples,coverage,fuzzing "${AUTH[@]}" --include-operation-id "$LIST"
 "$VENV/bin/python" scripts/oversize_body.py "$URL" "$KEY"
 stop_server
 
 start_server open
-fuzz open
+fuzz open "$ALL" --exclude-operation-id "$EVENTS" --exclude-operation-id "$LIST"
+fuzz open-list examples,coverage,fuzzing --include-operation-id "$LIST"
 "$VENV/bin/python" scripts/oversize_body.py "$URL"
 stop_server
 echo "fuzz-api: no failures"

@@ -119,6 +119,13 @@ pub fn complete(mut doc: Value, with_api_key: bool) -> Value {
         for (status, codes) in by_status(&codes) {
             responses[status.to_string()] = error_response(&codes);
         }
+        if let Some(responses) = responses.as_object_mut() {
+            for response in responses.values_mut() {
+                if let Some(stream) = response.pointer_mut("/content/text~1event-stream") {
+                    stream["schema"] = sse_event_schema();
+                }
+            }
+        }
     }
     if let Some(components) = doc["components"].as_object_mut() {
         if with_api_key {
@@ -163,6 +170,24 @@ pub fn with_model_bounds(mut doc: Value, layers: usize, heads: usize) -> Value {
         }
     }
     doc
+}
+
+/// One Server-Sent Event as the stream carries it: its `event:` name and its `data:`, a JSON
+/// document (OpenAPI 3.1 has no item schema for streams; validators such as Schemathesis apply a
+/// `text/event-stream` schema to each event).
+fn sse_event_schema() -> Value {
+    use crate::api::events::event_names::*;
+    json!({
+        "type": "object",
+        "required": ["event", "data"],
+        "properties": {
+            "event": {"type": "string", "enum": [EPISODE, STEP, FRAME, CAMERA, ROLLBACK, FINISH, RESYNC, REMOVED]},
+            "data": {"type": "string", "contentMediaType": "application/json",
+                "description": "the event's payload as JSON: `EpisodeEvent` names its type per event"},
+            "id": {"type": "string"},
+            "retry": {"type": "integer"},
+        },
+    })
 }
 
 fn by_status(codes: &[ErrorCode]) -> BTreeMap<u16, Vec<ErrorCode>> {
