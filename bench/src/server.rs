@@ -2,6 +2,11 @@
 //! blocking client: it renders its camera frame, posts the step, waits for the answer and moves by
 //! the answered action, M times. Measures throughput, per-step latency as the robot sees it, and
 //! every refused or failed step; nothing is retried, so a full queue shows up as errors.
+//!
+//! It also holds the server to the contract under load: every answer must be 200 or a documented
+//! refusal (429 `queue_full`, 503 `deadline_exceeded` / `not_ready` / `shutting_down`), and every
+//! episode must finish at once afterwards (none left busy). Anything else is listed and makes the
+//! command fail after the table is printed.
 
 use std::collections::BTreeMap;
 use std::f64::consts::TAU;
@@ -14,7 +19,9 @@ use nalgebra::{Isometry3, Vector3};
 use navheads_controller::client::{ClientError, step_request};
 use navheads_controller::geometry::{Pose2, pose2, yaw};
 use navheads_controller::{ClientConfig, PlannerClient};
-use navheads_server::api::{ActionKind, CreateEpisodeRequest, FinishRequest, StepResponse};
+use navheads_server::api::{
+    ActionKind, CreateEpisodeRequest, ErrorCode, FinishRequest, StepResponse,
+};
 use navheads_server::{RunningServer, ServeConfig};
 use navheads_sim::{Camera, CameraConfig, Terrain, TerrainConfig};
 use serde::Serialize;
@@ -55,6 +62,23 @@ struct RobotRun {
     queue_ms: Vec<f64>,
     /// Failed steps by error code (`transport` for no answer).
     errors: BTreeMap<String, usize>,
+    /// Answers outside the contract's documented refusals, as `status code`.
+    unexpected: Vec<String>,
+    /// Why the episode could not be finished after the run (it was left stuck), if it could not.
+    stuck: Option<String>,
+}
+
+/// The refusals a step may get under load without anything being wrong: the documented 429 and
+/// 503s. Everything else (another status, no answer, an unreadable one) breaks the contract.
+fn documented(status: u16, code: ErrorCode) -> bool {
+    matches!(
+        (status, code),
+        (429, ErrorCode::QueueFull)
+            | (
+                503,
+                ErrorCode::DeadlineExceeded | ErrorCode::NotReady | ErrorCode::ShuttingDown
+            )
+    )
 }
 
 #[derive(Serialize)]
@@ -67,6 +91,10 @@ struct Report {
     steps_ok: usize,
     errors: usize,
     errors_by_code: BTreeMap<String, usize>,
+    /// Answers outside the documented refusals (must be empty).
+    unexpected: Vec<String>,
+    /// Episodes that could not be finished after the run (must be 0).
+    stuck_episodes: usize,
     wall_s: f64,
     throughput_steps_per_s: f64,
     latency_p50_ms: f64,
@@ -158,6 +186,8 @@ pub fn run(args: ServerArgs) -> Result<()> {
             percentile(v, p)
         }
     };
+    let unexpected: Vec<String> = runs.iter().flat_map(|r| r.unexpected.clone()).collect();
+    let stuck: Vec<&String> = runs.iter().filter_map(|r| r.stuck.as_ref()).collect();
     let report = Report {
         url,
         in_process: args.url.is_none(),
@@ -167,6 +197,8 @@ pub fn run(args: ServerArgs) -> Result<()> {
         steps_ok: latency.len(),
         errors: errors_by_code.values().sum(),
         errors_by_code,
+        unexpected: unexpected.clone(),
+        stuck_episodes: stuck.len(),
         wall_s,
         throughput_steps_per_s: latency.len() as f64 / wall_s,
         latency_p50_ms: pct(&latency, 50.0),
@@ -175,9 +207,22 @@ pub fn run(args: ServerArgs) -> Result<()> {
         queue_p50_ms: pct(&queue_ms, 50.0),
         queue_p99_ms: pct(&queue_ms, 99.0),
     };
+    let broken = || {
+        if unexpected.is_empty() && stuck.is_empty() {
+            Ok(())
+        } else {
+            bail!(
+                "the server broke the contract under load: {} undocumented answers {:?}, {} stuck episodes {:?}",
+                unexpected.len(),
+                unexpected.iter().take(10).collect::<Vec<_>>(),
+                stuck.len(),
+                stuck.iter().take(10).collect::<Vec<_>>()
+            )
+        }
+    };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
-        return Ok(());
+        return broken();
     }
     println!(
         "{} server {} ({} robots × {} steps, 384×384 PNG frames, constrained decoding){}\n",
@@ -233,7 +278,13 @@ pub fn run(args: ServerArgs) -> Result<()> {
         "\nlatency: post to answer as the robot sees it (frame rendering and PNG encoding excluded); \
          server: its own total; queue: waiting for the inference worker"
     );
-    Ok(())
+    println!(
+        "contract: {} undocumented answers, {} of {} episodes stuck",
+        report.unexpected.len(),
+        report.stuck_episodes,
+        report.clients
+    );
+    broken()
 }
 
 fn wait_ready(client: &PlannerClient, url: &str) -> Result<()> {
@@ -284,11 +335,22 @@ fn robot(
             }
             Err(e) => {
                 let code = match &e {
-                    ClientError::Api { code, .. } => code.as_str().to_string(),
+                    ClientError::Api { status, code, .. } => {
+                        if !documented(*status, *code) {
+                            run.unexpected.push(format!("{status} {}", code.as_str()));
+                        }
+                        code.as_str().to_string()
+                    }
                     ClientError::Transport { .. } => "transport".to_string(),
                     ClientError::Decode { .. } => "unreadable_answer".to_string(),
                     ClientError::Image(_) => return Err(e.into()),
                 };
+                if matches!(
+                    e,
+                    ClientError::Transport { .. } | ClientError::Decode { .. }
+                ) {
+                    run.unexpected.push(e.to_string());
+                }
                 *run.errors.entry(code).or_insert(0) += 1;
             }
         }
@@ -298,9 +360,9 @@ fn robot(
         spl: 0.0,
         extra: Default::default(),
     };
-    client
-        .finish(&id, &finish)
-        .with_context(|| format!("finishing bench episode {id}"))?;
+    if let Err(e) = client.finish(&id, &finish) {
+        run.stuck = Some(format!("{id}: {e}"));
+    }
     Ok(run)
 }
 
