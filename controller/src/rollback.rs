@@ -21,11 +21,13 @@ pub enum RollbackPath {
     Retrace,
 }
 
-/// Rollback parameters; defaults are the paper's executor (`run.py` ROLLBACK_THRESHOLD etc.).
+/// Rollback parameters; the tolerances are the paper's executor (`run.py` ROLLBACK_THRESHOLD
+/// etc.), the path and the turns in place are ours ([rollback on the
+/// robot](../../docs/conventions.md#rollback-on-the-robot)).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RollbackConfig {
-    /// How the robot drives back. Default `direct`.
+    /// How the robot drives back. Default `retrace`.
     pub path: RollbackPath,
     /// The checkpoint position is reached within this (m). Default 0.10.
     pub position_tolerance_m: f64,
@@ -35,16 +37,22 @@ pub struct RollbackConfig {
     pub retrace_spacing_m: f64,
     /// `retrace`: an intermediate waypoint is passed within this (m). Default 0.15.
     pub retrace_tolerance_m: f64,
+    /// A waypoint farther off the heading than this (rad) is first turned to in place, until it
+    /// lies within `MotionConfig.turn_tolerance_rad`; only then does the policy drive. Default
+    /// 0.8 (46°). The policy alone turns round on a 1 m radius at its top speeds, which is what
+    /// made rollbacks loop around the checkpoint.
+    pub turn_in_place_rad: f64,
 }
 
 impl Default for RollbackConfig {
     fn default() -> Self {
         Self {
-            path: RollbackPath::Direct,
+            path: RollbackPath::Retrace,
             position_tolerance_m: 0.10,
             heading_tolerance_rad: 0.05,
             retrace_spacing_m: 0.5,
             retrace_tolerance_m: 0.15,
+            turn_in_place_rad: 0.8,
         }
     }
 }
@@ -57,6 +65,15 @@ impl RollbackConfig {
         c.positive("heading_tolerance_rad", self.heading_tolerance_rad)?;
         c.positive("retrace_spacing_m", self.retrace_spacing_m)?;
         c.positive("retrace_tolerance_m", self.retrace_tolerance_m)?;
+        c.positive("turn_in_place_rad", self.turn_in_place_rad)?;
+        if self.turn_in_place_rad > std::f64::consts::PI {
+            return Err(ConfigError::new(
+                "RollbackConfig",
+                "turn_in_place_rad",
+                self.turn_in_place_rad,
+                "must be at most π (a larger bearing never occurs)",
+            ));
+        }
         Ok(())
     }
 }
@@ -105,6 +122,8 @@ enum Phase {
         waypoints: Vec<Point2<f64>>,
         next: usize,
         keep: usize,
+        /// Turning in place toward the waypoint before driving to it.
+        turning: bool,
     },
     Aligning {
         rotation: Rotation,
@@ -165,6 +184,7 @@ impl Rollback {
             waypoints,
             next: 0,
             keep,
+            turning: false,
         };
         Ok(())
     }
@@ -179,6 +199,7 @@ impl Rollback {
                     waypoints,
                     next,
                     keep,
+                    turning,
                 } => {
                     let last = *next + 1 == waypoints.len();
                     let tolerance = if last {
@@ -188,8 +209,19 @@ impl Rollback {
                     };
                     let goal = to_robot_frame(pose, &waypoints[*next]);
                     if goal.norm() >= tolerance {
-                        return RollbackStep::Act(Directive::Goal(goal));
+                        let bearing = goal.y.atan2(goal.x);
+                        if bearing.abs() > self.cfg.turn_in_place_rad {
+                            *turning = true;
+                        } else if bearing.abs() < self.motion.turn_tolerance_rad {
+                            *turning = false;
+                        }
+                        return RollbackStep::Act(if *turning {
+                            Directive::Rotate(self.motion.rotation_speed(bearing))
+                        } else {
+                            Directive::Goal(goal)
+                        });
                     }
+                    *turning = false;
                     if !last {
                         *next += 1;
                         continue;
@@ -255,6 +287,7 @@ mod tests {
     use super::*;
     use crate::geometry::pose2;
     use crate::recorder::RecorderConfig;
+    use std::f64::consts::{FRAC_PI_2, PI};
 
     fn machine(path: RollbackPath) -> Rollback {
         Rollback::new(
@@ -281,14 +314,29 @@ mod tests {
             rb.begin(checkpoint, &recorder),
             Err(RollbackError::Busy(_))
         ));
-        // Far away, facing away: the goal is behind the robot (−x in its frame).
+        // Far away, facing away: the goal is behind the robot, so it first turns in place.
         match rb.step(&pose2(3.0, 0.0, 0.0)) {
-            RollbackStep::Act(Directive::Goal(g)) => {
-                assert!((g.x + 2.0).abs() < 1e-12 && g.y.abs() < 1e-12)
-            }
+            RollbackStep::Act(Directive::Rotate(w)) => assert!(w != 0.0),
             other => panic!("{other:?}"),
         }
         assert_eq!(rb.phase(), RollbackPhase::Recovering);
+        // Halfway round, the goal 90° to its left: it keeps turning until the goal is ahead.
+        match rb.step(&pose2(3.0, 0.0, FRAC_PI_2)) {
+            RollbackStep::Act(Directive::Rotate(w)) => assert!(w > 0.0),
+            other => panic!("{other:?}"),
+        }
+        // Facing it, the policy drives straight at it (+x in the robot frame).
+        match rb.step(&pose2(3.0, 0.0, PI)) {
+            RollbackStep::Act(Directive::Goal(g)) => {
+                assert!((g.x - 2.0).abs() < 1e-9 && g.y.abs() < 1e-9, "{g}")
+            }
+            other => panic!("{other:?}"),
+        }
+        // A small bearing does not start another turn: the policy steers.
+        assert!(matches!(
+            rb.step(&pose2(2.5, 0.0, PI - 0.3)),
+            RollbackStep::Act(Directive::Goal(_))
+        ));
         // 0.12 m off is not yet there (0.10 m tolerance).
         assert!(matches!(
             rb.step(&pose2(1.12, 0.0, 3.1)),
@@ -332,18 +380,24 @@ mod tests {
         }
         let mut rb = machine(RollbackPath::Retrace);
         rb.begin(pose2(0.0, 0.0, 0.0), &recorder).unwrap();
-        // Walk a scripted robot straight at each waypoint it is given; it must pass the corner.
-        let mut pose = pose2(2.0, 2.0, 0.0);
+        // A scripted robot, facing away from the way back: it turns as told and walks straight at
+        // each waypoint it is given; it must pass the corner, and it is never given a waypoint
+        // to drive to that lies far off its heading.
+        let mut pose = pose2(2.0, 2.0, FRAC_PI_2);
         let mut visited_corner = false;
-        for _ in 0..500 {
+        for _ in 0..2000 {
             match rb.step(&pose) {
+                RollbackStep::Act(Directive::Rotate(w)) => {
+                    pose = pose2(pose.translation.x, pose.translation.y, yaw(&pose) + w * 0.1);
+                }
                 RollbackStep::Act(Directive::Goal(g)) => {
+                    assert!(g.y.atan2(g.x).abs() <= 0.8 + 1e-9, "{g} at {pose}");
                     let world = pose.transform_vector(&g);
                     let step = world.normalize() * world.norm().min(0.05);
                     pose = pose2(
                         pose.translation.x + step.x,
                         pose.translation.y + step.y,
-                        0.0,
+                        yaw(&pose),
                     );
                     visited_corner |=
                         (pose.translation.x - 2.0).abs() < 0.2 && pose.translation.y.abs() < 0.2;

@@ -56,6 +56,39 @@ fn demo_rolls_back_on_a_forced_anomaly_and_writes_its_figures() {
     assert_eq!(logs.len(), 1);
 }
 
+/// Item 4 of issue 14: with the shipped actor, a rollback drives at most 1.5× the path it undoes
+/// and touches nothing. Seeds 3 and 7 were the worst before the turns in place (5.2× looping
+/// round the checkpoint, and never reaching it); both the default `retrace` and `direct` are
+/// checked.
+#[test]
+fn rollbacks_with_the_shipped_actor_are_short() {
+    for (seed, path) in [("3", "retrace"), ("7", "retrace"), ("7", "direct")] {
+        let out = tempfile::tempdir().unwrap();
+        let run = Command::new(BIN)
+            .args(["demo", "--force-anomaly-at", "4", "--terrain-seed", seed])
+            .args(["--rollback-path", path, "--out"])
+            .arg(out.path())
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&run.stdout);
+        assert!(run.status.success(), "{stdout}");
+        assert!(stdout.contains("policy: the shipped actor"), "{stdout}");
+        assert!(!stdout.contains("TOUCHED"), "seed {seed} {path}: {stdout}");
+        let line = stdout
+            .lines()
+            .find(|l| l.contains("ROLLBACK: drove"))
+            .unwrap_or_else(|| panic!("seed {seed} {path}: no rollback finished\n{stdout}"));
+        // "…, 1.02× the 1.96 m driven from it to the alarm; …"
+        let ratio: f64 = line
+            .split('×')
+            .next()
+            .and_then(|head| head.rsplit(' ').next())
+            .and_then(|r| r.parse().ok())
+            .unwrap_or_else(|| panic!("no ratio in {line}"));
+        assert!(ratio <= 1.5, "seed {seed} {path}: {line}");
+    }
+}
+
 #[test]
 fn demo_names_bad_arguments() {
     for (args, says) in [
@@ -65,6 +98,10 @@ fn demo_names_bad_arguments() {
         ),
         (&["demo", "--max-steps", "0"][..], "--max-steps"),
         (&["demo", "--max-sim-s=-1"][..], "--max-sim-s"),
+        (
+            &["demo", "--rollback-path", "around"][..],
+            "direct or retrace",
+        ),
         (
             &["demo", "--policy", "/nonexistent.safetensors"][..],
             "/nonexistent.safetensors",

@@ -94,11 +94,12 @@ pub enum DriveError {
     Policy(#[from] PolicyError),
     #[error("server: {0}")]
     Client(#[from] ClientError),
+    /// Boxed: the navigator's error is large, and this one travels up every return.
     #[error("episode {episode}: {source}")]
     Navigator {
         episode: String,
         #[source]
-        source: NavigatorError<Ros2Error>,
+        source: Box<NavigatorError<Ros2Error>>,
     },
     #[error("{what} within {limit_s} s (--start-timeout-s)")]
     StartTimeout { what: String, limit_s: f64 },
@@ -255,7 +256,7 @@ fn run(
             }
             None => nav.tick(robot).map_err(|source| DriveError::Navigator {
                 episode: episode.clone(),
-                source,
+                source: Box::new(source),
             })?,
         };
         let now = clock.now();

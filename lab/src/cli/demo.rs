@@ -18,8 +18,8 @@ use navheads_controller::motion::MotionConfig;
 use navheads_controller::policy::ACTION_DIM;
 use navheads_controller::{
     ClientConfig, Navigator, NetworkWeights, Pilot, PilotConfig, PlannerClient, PlannerLink,
-    Policy, PolicyConfig, RecorderConfig, Rollback, RollbackConfig, RollbackPhase, TickOutcome,
-    TrajectoryRecorder, Twist, WatchdogConfig,
+    Policy, PolicyConfig, RecorderConfig, Rollback, RollbackConfig, RollbackPath, RollbackPhase,
+    TickOutcome, TrajectoryRecorder, Twist, WatchdogConfig,
 };
 use navheads_server::{ModelChoice, RunningServer, ServeConfig};
 use navheads_sim::{Camera, CameraConfig, Lidar, LidarConfig, SimRobot, Terrain, TerrainConfig};
@@ -80,6 +80,11 @@ pub struct Args {
     /// actor, embedded in the binary.
     #[arg(long)]
     policy: Option<String>,
+    /// How a rollback drives back to the checkpoint: `retrace` (back along the recorded path) or
+    /// `direct` (the policy straight at it, the paper's way); default: the runtime's
+    /// (`RollbackConfig::default()`).
+    #[arg(long, value_parser = parse_rollback_path)]
+    rollback_path: Option<RollbackPath>,
     /// Seed of the evaluation-tile terrain; the robot starts at its centre, facing the clearest way.
     #[arg(long, default_value_t = 10)]
     terrain_seed: u64,
@@ -219,7 +224,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         PlannerLink::new(client.clone(), WatchdogConfig::default())?,
         id.clone(),
         MotionConfig::default(),
-        Rollback::new(RollbackConfig::default(), MotionConfig::default())?,
+        Rollback::new(rollback_config(args), MotionConfig::default())?,
         TrajectoryRecorder::new(RecorderConfig::default())?,
     )?;
 
@@ -265,6 +270,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
                     checkpoint: pose2(cp.pose.x, cp.pose.y, cp.pose.yaw),
                 });
                 reporter.rollback_from = ticks.len() - 1;
+                reporter.recorded_m =
+                    recorded_since(&ticks, &attempts[attempts.len() - 1].checkpoint);
             }
             seen = now;
             reporter.catch_up(&view.trace, clock_s, &ticks);
@@ -356,7 +363,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         println!(
             "the policy came within {closest:.2} m of the checkpoint, the rollback needs {:.2} m \
              (RollbackConfig.position_tolerance_m); `--policy pursuit` drives straight to it",
-            RollbackConfig::default().position_tolerance_m
+            rollback_config(args).position_tolerance_m
         );
     }
     if finished.rollbacks == 0 && args.force_anomaly_at.is_none() {
@@ -475,6 +482,8 @@ struct Reporter {
     patience: usize,
     /// The tick the current rollback began at.
     rollback_from: usize,
+    /// The path driven from the checkpoint to the alarm (m), what the rollback undoes.
+    recorded_m: f64,
 }
 
 impl Reporter {
@@ -518,10 +527,13 @@ impl Reporter {
                         .sum();
                     println!(
                         "{:>4} {clock_s:>6.1}s  {}  ROLLBACK: drove {back_m:.2} m back to step {}'s pose \
-                         ({off_m:.3} m / {off_rad:.3} rad off); the server restored its {} frames",
+                         ({off_m:.3} m / {off_rad:.3} rad off), {:.2}× the {:.2} m driven from it to \
+                         the alarm; the server restored its {} frames",
                         "",
                         fmt_pose(robot),
                         checkpoint.step,
+                        back_m / self.recorded_m.max(1e-9),
+                        self.recorded_m,
                         checkpoint.frames
                     );
                 }
@@ -530,6 +542,21 @@ impl Reporter {
         }
         self.printed = trace.len();
     }
+}
+
+/// The length of the path driven since the robot was last at `checkpoint`'s position (the tick
+/// nearest to it, the latest of equals): what a rollback from the last tick has to undo.
+fn recorded_since(ticks: &[Tick], checkpoint: &Pose2) -> f64 {
+    let cp = checkpoint.translation.vector;
+    let dist = |t: &Tick| (t.pose.translation.vector - cp).norm();
+    let from = (0..ticks.len())
+        .rev()
+        .min_by(|&a, &b| dist(&ticks[a]).total_cmp(&dist(&ticks[b])))
+        .unwrap_or(0);
+    ticks[from..]
+        .windows(2)
+        .map(|w| (w[1].pose.translation.vector - w[0].pose.translation.vector).norm())
+        .sum()
 }
 
 fn fmt_pose(p: &Pose2) -> String {
@@ -547,6 +574,18 @@ fn fmt_action(a: &Action) -> String {
         ActionKind::TurnLeft => format!("left {:.0}°", a.angle_deg.unwrap_or(15.0)),
         ActionKind::TurnRight => format!("right {:.0}°", a.angle_deg.unwrap_or(15.0)),
         ActionKind::Stop => "stop".into(),
+    }
+}
+
+fn parse_rollback_path(text: &str) -> Result<RollbackPath, String> {
+    serde_json::from_value(json!(text)).map_err(|_| format!("`{text}`: direct or retrace"))
+}
+
+fn rollback_config(args: &Args) -> RollbackConfig {
+    let default = RollbackConfig::default();
+    RollbackConfig {
+        path: args.rollback_path.unwrap_or(default.path),
+        ..default
     }
 }
 
