@@ -10,6 +10,7 @@ mod checkpoint;
 mod config;
 mod decode;
 mod error;
+mod fast;
 mod hub;
 mod image;
 mod linear;

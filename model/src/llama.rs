@@ -101,7 +101,7 @@ impl Attention {
                 Some(mask) => scores.broadcast_add(mask)?,
                 None => scores,
             };
-            let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+            let probs = crate::fast::softmax_last_dim(&scores)?;
             if let Some((plan, layer)) = taps {
                 // The tapped rows this chunk holds (the span may straddle chunks).
                 let q = plan.query();

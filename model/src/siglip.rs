@@ -47,8 +47,7 @@ impl Attention {
         let v = split(self.v_proj.forward(x)?)?;
         let scale = (self.head_dim as f64).powf(-0.5);
         let scores = (q.matmul(&k.t()?)? * scale)?;
-        let probs =
-            candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(dt)?;
+        let probs = crate::fast::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(dt)?;
         let out = probs
             .matmul(&v)?
             .to_dtype(x.dtype())?
@@ -70,7 +69,7 @@ impl Mlp {
         let h = if self.exact_gelu {
             h.gelu_erf()?
         } else {
-            h.gelu()?
+            crate::fast::gelu_tanh(&h)?
         };
         Ok(self.fc2.forward(&h)?)
     }

@@ -1,0 +1,219 @@
+//! Element-wise hot spots of the CPU forward pass, vectorised: the softmax of every attention row and
+//! SigLIP's tanh GELU.
+//!
+//! candle's CPU kernels call libm's scalar `expf` / `tanhf` once per element; on the `small` step
+//! those two were about a fifth of the CPU time (`perf record` over `navheads-bench step`), for about
+//! 270 M exponentials and 70 M tanh per step. Here both go through one branch-free exponential
+//! (Cody–Waite range reduction, a degree-6 polynomial, relative error below 3e-7 over the range the
+//! softmax and GELU use) that the compiler turns into SIMD, with rows spread over threads. Other
+//! dtypes and devices use candle's own kernels.
+
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
+use rayon::prelude::*;
+
+/// e^x for x ≤ 88 (larger overflows to +∞ as expf does); below −87.3, 0.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    // ln 2 split in a part with few mantissa bits and the rest (Cody–Waite), so n·LN2_HI is exact.
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.clamp(-87.3, 88.0);
+    // Round to nearest by adding 1.5·2²³: the integer then sits in the low mantissa bits of `t`,
+    // read back with integer operations (a float-to-int cast would not vectorise: Rust's saturates).
+    const SHIFT: f32 = 12_582_912.0;
+    let t = x * LOG2E + SHIFT;
+    let n = t - SHIFT;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    // Taylor coefficients to r⁶/6!: |r| ≤ ln2/2, so the truncation error is below 1.5e-7 relative.
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // 2^n through the exponent bits; n ∈ [−126, 127] after the clamp.
+    let n_int = t.to_bits().wrapping_sub(SHIFT.to_bits()) as i32;
+    let scale = f32::from_bits((n_int.wrapping_add(127) as u32) << 23);
+    let y = p * scale;
+    if x <= -87.3 { 0.0 } else { y }
+}
+
+/// Eight independent lanes, so the loops vectorise without reassociating a float reduction.
+const LANES: usize = 8;
+
+fn row_max(row: &[f32]) -> f32 {
+    let mut m = [f32::NEG_INFINITY; LANES];
+    let chunks = row.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for i in 0..LANES {
+            m[i] = if c[i] > m[i] { c[i] } else { m[i] };
+        }
+    }
+    tail.iter()
+        .chain(&m)
+        .copied()
+        .fold(f32::NEG_INFINITY, f32::max)
+}
+
+fn row_sum(row: &[f32]) -> f32 {
+    let mut s = [0f32; LANES];
+    let chunks = row.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for i in 0..LANES {
+            s[i] += c[i];
+        }
+    }
+    s.iter().sum::<f32>() + tail.iter().sum::<f32>()
+}
+
+/// In place: each row of `width` values becomes its softmax.
+fn softmax_rows(data: &mut [f32], width: usize) {
+    let rows_per_task = (16_384 / width.max(1)).max(1);
+    data.par_chunks_mut(width * rows_per_task).for_each(|rows| {
+        for row in rows.chunks_mut(width) {
+            // A fully masked row (max = −∞) comes out NaN, as from candle's kernel.
+            let max = row_max(row);
+            for v in row.iter_mut() {
+                *v = exp(*v - max);
+            }
+            let inv = 1.0 / row_sum(row);
+            for v in row.iter_mut() {
+                *v *= inv;
+            }
+        }
+    });
+}
+
+/// `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`, with tanh(u) = 1 − 2/(e^{2u} + 1).
+fn gelu_tanh_slice(data: &mut [f32]) {
+    const C: f32 = 0.797_884_6; // √(2/π)
+    data.par_chunks_mut(16_384).for_each(|chunk| {
+        for v in chunk.iter_mut() {
+            let x = *v;
+            let u = (C * (x + 0.044_715 * x * x * x)).clamp(-10.0, 10.0);
+            let tanh = 1.0 - 2.0 / (exp(2.0 * u) + 1.0);
+            *v = 0.5 * x * (1.0 + tanh);
+        }
+    });
+}
+
+/// A contiguous f32 CPU tensor's values, copied for an op to work on in place.
+fn owned_f32(storage: &CpuStorage, layout: &Layout) -> Option<Vec<f32>> {
+    match (storage, layout.contiguous_offsets()) {
+        (CpuStorage::F32(data), Some((start, end))) => Some(data[start..end].to_vec()),
+        _ => None,
+    }
+}
+
+struct Softmax;
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "navheads-softmax-last-dim"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let mut data = owned_f32(storage, layout)
+            .ok_or_else(|| candle_core::Error::Msg("softmax: contiguous f32 expected".into()))?;
+        let width = *layout.dims().last().unwrap_or(&1);
+        softmax_rows(&mut data, width);
+        Ok((CpuStorage::F32(data), layout.shape().clone()))
+    }
+}
+
+struct GeluTanh;
+
+impl CustomOp1 for GeluTanh {
+    fn name(&self) -> &'static str {
+        "navheads-gelu-tanh"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let mut data = owned_f32(storage, layout)
+            .ok_or_else(|| candle_core::Error::Msg("gelu: contiguous f32 expected".into()))?;
+        gelu_tanh_slice(&mut data);
+        Ok((CpuStorage::F32(data), layout.shape().clone()))
+    }
+}
+
+fn vectorised(x: &Tensor) -> bool {
+    x.dtype() == DType::F32 && x.device().is_cpu()
+}
+
+/// Softmax over the last dimension.
+pub(crate) fn softmax_last_dim(x: &Tensor) -> candle_core::Result<Tensor> {
+    if vectorised(x) {
+        x.contiguous()?.apply_op1_no_bwd(&Softmax)
+    } else {
+        candle_nn::ops::softmax_last_dim(x)
+    }
+}
+
+/// GELU, tanh approximation (`gelu_pytorch_tanh`).
+pub(crate) fn gelu_tanh(x: &Tensor) -> candle_core::Result<Tensor> {
+    if vectorised(x) {
+        x.contiguous()?.apply_op1_no_bwd(&GeluTanh)
+    } else {
+        x.gelu()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn exp_is_within_3e7_relative_of_libm_over_the_range_used() {
+        let mut worst = 0f64;
+        for i in -870_000..=880_000 {
+            let x = i as f32 * 1e-4;
+            let want = f64::from(x).exp();
+            let got = f64::from(exp(x));
+            if want > 1e-37 {
+                worst = worst.max((got - want).abs() / want);
+            }
+        }
+        assert!(worst < 3e-7, "worst relative error {worst}");
+        assert_eq!(exp(-100.0), 0.0);
+        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+    }
+
+    #[test]
+    fn softmax_and_gelu_match_candles_kernels() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 3.0, (7, 300), &dev).unwrap();
+        let close = |a: &Tensor, b: &Tensor, tol: f32| {
+            let d = (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d <= tol, "max difference {d}");
+        };
+        close(
+            &softmax_last_dim(&x).unwrap(),
+            &candle_nn::ops::softmax_last_dim(&x).unwrap(),
+            5e-7,
+        );
+        close(&gelu_tanh(&x).unwrap(), &x.gelu().unwrap(), 2e-6);
+        // A masked key (−∞) gets exactly 0.
+        let m = Tensor::new(&[[0f32, f32::NEG_INFINITY, 1.0]], &dev).unwrap();
+        let p: Vec<Vec<f32>> = softmax_last_dim(&m).unwrap().to_vec2().unwrap();
+        assert_eq!(p[0][1], 0.0);
+    }
+}
