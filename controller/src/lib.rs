@@ -17,6 +17,7 @@
 //! - [`client`]: the blocking HTTP client on `navheads_api` types.
 //! - [`watchdog`]: the worker-thread link with timeouts, backoff and stale-answer rejection.
 //! - [`navigator`]: the episode loop tying planner answers, motion and rollback together.
+//! - [`recording`]: the episode as an MCAP file (`--record`), from a wrapper around the robot.
 //!
 //! On a real robot: `ros2` (feature `ros2`, on by default), the `Robot` trait over ROS 2 topics
 //! and the episode loop of `navheads-robot drive --ros2`.
@@ -36,6 +37,7 @@ pub mod navigator;
 pub mod pilot;
 pub mod policy;
 pub mod recorder;
+pub mod recording;
 pub mod robot;
 pub mod rollback;
 #[cfg(feature = "ros2")]

@@ -9,6 +9,8 @@ mod make_tiny;
 mod probe;
 mod serve_cmd;
 #[cfg(feature = "study")]
+mod export_mcap;
+#[cfg(feature = "study")]
 mod study;
 
 #[derive(Parser)]

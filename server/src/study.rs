@@ -42,6 +42,24 @@ pub enum StudyCommand {
     /// Stage 6: PNG figures (Cohen's d per head, EDR/FER/Gap against K, W, P and τ, one episode's
     /// R_t trace with its GT phases and the alarm) and a Markdown summary.
     Report(ReportArgs),
+    /// One episode log (our JSONL) as an MCAP recording: poses, actions, R_t/E_t, anomalies and
+    /// rollbacks on Foxglove-readable schemas (record/README.md). The log has no clock: its
+    /// records are laid out --step-s apart from the Unix epoch.
+    #[command(name = "export-mcap")]
+    ExportMcap(ExportMcapArgs),
+}
+
+#[derive(Args)]
+pub struct ExportMcapArgs {
+    /// The episode's log file (`<episode_id>.jsonl` in the server's --log-dir).
+    #[arg(long)]
+    log: PathBuf,
+    /// The MCAP file to write (created or truncated).
+    #[arg(long)]
+    out: PathBuf,
+    /// Seconds between two consecutive records in the recording.
+    #[arg(long, default_value_t = 1.0)]
+    step_s: f64,
 }
 
 /// Log formats on the command line.
@@ -201,6 +219,21 @@ pub fn run(cmd: StudyCommand) -> Result<()> {
         StudyCommand::Sweep(a) => sweep(a),
         StudyCommand::Compare(a) => compare(a),
         StudyCommand::Report(a) => report(a),
+        StudyCommand::ExportMcap(a) => {
+            let done = crate::export_mcap::export(&a.log, &a.out, a.step_s)?;
+            let counts: Vec<String> = done
+                .counts
+                .iter()
+                .map(|(topic, n)| format!("{} {n}", topic.name()))
+                .collect();
+            println!(
+                "wrote {} (episode {}): {}",
+                a.out.display(),
+                done.episode_id,
+                counts.join(", ")
+            );
+            Ok(())
+        }
     }
 }
 

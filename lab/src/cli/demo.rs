@@ -16,6 +16,7 @@ use navheads_controller::client::ClientError;
 use navheads_controller::geometry::{Pose2, pose2, wrap_angle, yaw};
 use navheads_controller::motion::MotionConfig;
 use navheads_controller::policy::ACTION_DIM;
+use navheads_controller::recording::{RecordingRobot, unix_now};
 use navheads_controller::{
     ClientConfig, Navigator, NetworkWeights, Pilot, PilotConfig, PlannerClient, PlannerLink,
     Policy, PolicyConfig, RecorderConfig, Rollback, RollbackConfig, RollbackPath, RollbackPhase,
@@ -91,6 +92,11 @@ pub struct Args {
     /// Output folder (created); the in-process server logs the episode into its `logs/`.
     #[arg(long, default_value = "demo-out")]
     out: PathBuf,
+    /// Record the episode into this MCAP file (poses, camera frames, costmap, actions, R_t/E_t,
+    /// anomalies, rollbacks; time stamps on the simulated clock from the demo's start), for
+    /// Foxglove, ROS 2 bag tools or the `mcap` Python package.
+    #[arg(long, value_name = "FILE.mcap")]
+    record: Option<PathBuf>,
 }
 
 /// Why the episode ended.
@@ -211,12 +217,18 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         centre.y,
         terrain.clearest_heading(centre, START_CORRIDOR_M, 10.0, 72),
     );
-    let mut robot = SimRobot::new(
+    let sim = SimRobot::new(
         Arc::clone(&terrain),
         Lidar::new(LidarConfig::default())?,
         Camera::new(CameraConfig::default())?,
         start,
     );
+    let mut robot = match &args.record {
+        Some(path) => RecordingRobot::create(sim, path, Some(spec.threshold))
+            .with_context(|| format!("--record {}", path.display()))?,
+        None => RecordingRobot::unrecorded(sim),
+    };
+    let recording_epoch = unix_now();
     let (actor, policy_config) = choose_actor(args.policy.as_deref())?;
     let policy = Policy::new(&actor, policy_config)?;
     let mut nav = Navigator::new(
@@ -246,11 +258,13 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let end = loop {
         let tick_started = Instant::now();
         let held_before = nav.stats().held_ticks;
+        robot.set_time(recording_epoch + (clock_s * 1e9) as u64);
         let outcome = nav
             .tick(&mut robot)
             .map_err(|e| anyhow::anyhow!("episode {id}: {e}"))?;
+        robot.after_tick(&nav);
         clock_s += nav.pilot().dt();
-        let pose = robot.pose();
+        let pose = robot.inner().pose();
         let phase = nav.rollback_phase();
         ticks.push(Tick { pose, phase });
         let stats = nav.stats();
@@ -313,7 +327,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             ("demo".to_string(), json!(true)),
             ("stopped".to_string(), json!(end == End::Stopped)),
             ("path_length_m".to_string(), json!(path_m)),
-            ("collided".to_string(), json!(robot.collided())),
+            ("collided".to_string(), json!(robot.inner().collided())),
         ]
         .into_iter()
         .collect(),
@@ -348,7 +362,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         path_m,
         clock_s,
         started.elapsed().as_secs_f64(),
-        if robot.collided() {
+        if robot.inner().collided() {
             ", TOUCHED AN OBSTACLE"
         } else {
             ""
@@ -392,6 +406,14 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     );
     if let Some(log) = finished.log_path {
         println!("episode log: {log}");
+    }
+    let recorded = robot.finish().context("recording the episode (--record)")?;
+    if let Some(path) = &args.record {
+        let counts: Vec<String> = recorded
+            .iter()
+            .map(|(topic, n)| format!("{} {n}", topic.name()))
+            .collect();
+        println!("recorded {}: {}", path.display(), counts.join(", "));
     }
     Ok(())
 }
