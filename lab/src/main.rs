@@ -2,6 +2,8 @@
 //! the whole system end to end in the simulator.
 
 mod cli;
+#[cfg(test)]
+mod docs_tables;
 
 use clap::{Parser, Subcommand};
 
