@@ -4,6 +4,7 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+mod events;
 mod frames;
 mod model;
 mod overhead;

@@ -13,6 +13,7 @@ use navheads_heads::{Detector, DetectorConfig, FrameInstructionMatrix, Pose};
 use navheads_model::StepOptions;
 use serde::Serialize;
 
+use crate::events::EventsProbe;
 use crate::frames::{INSTRUCTION, frame};
 use crate::model::{ModelArgs, default_heads};
 use crate::stats::{MeanInterval, Summary, table};
@@ -31,6 +32,10 @@ pub struct OverheadArgs {
     /// counting instructions (`valgrind --tool=callgrind`), which wall-clock noise does not touch.
     #[arg(long, value_enum, default_value_t = Variant::Both)]
     variant: Variant,
+    /// Also publish each tapped step to an episode's live event stream, as the server does, with
+    /// N listener threads taking each event's JSON (0: nobody listening); timed inside the step.
+    #[arg(long, value_name = "N")]
+    listeners: Option<usize>,
     #[arg(long)]
     json: bool,
 }
@@ -58,6 +63,9 @@ struct Report {
     paired_diff_ms: MeanInterval,
     /// The cost measured inside the tapped steps themselves, which the A/B's noise cannot hide.
     instrumented: Instrumented,
+    /// With `--listeners`: publishing each step to the live event stream.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    events: Option<EventsCost>,
     tap_output_bytes: usize,
     transient_pool_bytes: usize,
 }
@@ -72,9 +80,20 @@ struct Instrumented {
     share_percent: f64,
 }
 
+/// Publishing to the live event stream, inside the tapped steps: median and p90 (ms) with
+/// `listeners` listeners, as a share of the median untapped step, and the JSON they took.
+#[derive(Serialize)]
+struct EventsCost {
+    listeners: usize,
+    publish: Summary,
+    share_percent: f64,
+    json_bytes_taken: u64,
+}
+
 /// One timed step: wall time, sequence length, and for a tapped step the time inside the taps and
 /// the detector.
 struct Timed {
+    events_ms: f64,
     ms: f64,
     tokens: usize,
     taps_ms: f64,
@@ -94,6 +113,10 @@ pub fn run(args: OverheadArgs) -> Result<()> {
         heads: heads.clone(),
         ..DetectorConfig::default()
     };
+    let probe = args
+        .listeners
+        .map(|n| EventsProbe::new(&detector_cfg, n, &frame(7)))
+        .transpose()?;
     let mut detector: Detector = Detector::new(detector_cfg)?;
     let history: Vec<_> = (0..7)
         .map(|i| model.encode_frame(&frame(i)))
@@ -115,6 +138,7 @@ pub fn run(args: OverheadArgs) -> Result<()> {
             if with_taps { &tapped } else { &plain },
         )?;
         let mut detector_ms = 0.0;
+        let mut events_ms = 0.0;
         if with_taps {
             let detecting = Instant::now();
             let a = &out.attention;
@@ -122,14 +146,18 @@ pub fn run(args: OverheadArgs) -> Result<()> {
                 .map(|h| FrameInstructionMatrix::new(a.frames, a.tokens, a.head(h).to_vec()))
                 .collect::<Result<Vec<_>, _>>()?;
             step_index += 1;
-            detector.update(step_index, Pose::default(), &matrices, ())?;
+            let anomaly = detector.update(step_index, Pose::default(), &matrices, ())?;
             detector_ms = detecting.elapsed().as_secs_f64() * 1e3;
+            if let Some(probe) = &probe {
+                events_ms = probe.publish(step_index as u64, &out, &heads, &matrices, anomaly);
+            }
         }
         Ok(Timed {
             ms: started.elapsed().as_secs_f64() * 1e3,
             tokens: out.sequence_len,
             taps_ms: out.timing.taps_ms,
             detector_ms,
+            events_ms,
         })
     };
     if args.variant != Variant::Both {
@@ -146,7 +174,7 @@ pub fn run(args: OverheadArgs) -> Result<()> {
         one_step(false)?;
     }
     let (mut a, mut b) = (Vec::new(), Vec::new());
-    let (mut taps_ms, mut detector_ms) = (Vec::new(), Vec::new());
+    let (mut taps_ms, mut detector_ms, mut events_ms) = (Vec::new(), Vec::new(), Vec::new());
     let mut tokens = 0;
     for i in 0..args.runs {
         // A B, then B A: each side goes first half of the time.
@@ -161,6 +189,7 @@ pub fn run(args: OverheadArgs) -> Result<()> {
                 a.push(t.ms);
                 taps_ms.push(t.taps_ms);
                 detector_ms.push(t.detector_ms);
+                events_ms.push(t.events_ms);
             } else {
                 b.push(t.ms)
             }
@@ -193,9 +222,22 @@ pub fn run(args: OverheadArgs) -> Result<()> {
                 share_percent: 100.0 * (taps + det) / without.median,
             }
         },
+        events: args.listeners.map(|listeners| {
+            let publish = Summary::of(&events_ms, "ms");
+            EventsCost {
+                listeners,
+                share_percent: 100.0 * publish.median / without.median,
+                publish,
+                json_bytes_taken: 0,
+            }
+        }),
         without_taps: without,
         with_taps_and_detector: with,
     };
+    let mut report = report;
+    if let (Some(probe), Some(events)) = (probe, report.events.as_mut()) {
+        events.json_bytes_taken = probe.finish();
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
@@ -249,6 +291,12 @@ pub fn run(args: OverheadArgs) -> Result<()> {
         "instrumented inside the tapped step (medians): taps {:.3} ms + detector {:.3} ms = {:.4} % of the untapped step\npaper: +19.8 ms on 583.5 ms (+3.4 %)",
         inst.taps_ms, inst.detector_ms, inst.share_percent
     );
+    if let Some(e) = &report.events {
+        println!(
+            "live event stream with {} listener(s): publishing {:.4} ms median (p90 {:.4} ms) = {:.4} % of the untapped step; the listeners took {} B of JSON",
+            e.listeners, e.publish.median, e.publish.p90, e.share_percent, e.json_bytes_taken
+        );
+    }
     println!(
         "memory: {} B of tapped matrices returned, {} B pooling matrix alive during the prefill only",
         report.tap_output_bytes, report.transient_pool_bytes

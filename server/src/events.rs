@@ -273,6 +273,41 @@ impl EventHub {
     }
 }
 
+/// A listener outside HTTP: what the SSE handler does with each event (receive it, take its JSON),
+/// for measuring the publishing side with someone listening (`navheads-bench overhead
+/// --listeners`).
+pub struct HubListener {
+    rx: broadcast::Receiver<Arc<Published>>,
+}
+
+impl HubListener {
+    /// The next event's name and JSON, waiting for it; `None` once the hub is gone. Events missed
+    /// by falling behind are skipped (the SSE handler resyncs instead).
+    pub fn blocking_next(&mut self) -> Option<(&'static str, String)> {
+        loop {
+            match self.rx.blocking_recv() {
+                Ok(event) => {
+                    let json = event
+                        .json
+                        .get_or_init(|| event.event.data_json().map_err(|e| e.to_string()));
+                    return Some((event.event.name(), json.clone().unwrap_or_default()));
+                }
+                Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(broadcast::error::RecvError::Closed) => return None,
+            }
+        }
+    }
+}
+
+impl EventHub {
+    /// A listener of what is published from now on.
+    pub fn listen(&self) -> HubListener {
+        HubListener {
+            rx: self.tx.subscribe(),
+        }
+    }
+}
+
 /// The frame as the stream sends it: base64 without a `data:` prefix, with its media type.
 fn camera_frame(step: u64, mut posted: String) -> Option<CameraFrame> {
     let trimmed_end = posted.trim_end().len();

@@ -1,0 +1,114 @@
+//! The live view's cost on the step path (`overhead --listeners N`): after each tapped step, what
+//! `post_step` does for the episode's event stream (build the step event with the detector heads'
+//! matrices and the posted frame, journal it, hand it to the listeners), timed inside the step,
+//! with N listener threads that take each event's JSON as the SSE handler does.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use base64::Engine;
+use navheads_api::{
+    Action, ActionKind, Anomaly, Attention, CreateEpisodeResponse, DetectorConfig, Pose,
+    StepResponse, TimingMs,
+};
+use navheads_heads::FrameInstructionMatrix;
+use navheads_model::StepOutput;
+use navheads_server::events::EventHub;
+
+/// An episode hub with its listeners.
+pub struct EventsProbe {
+    hub: std::sync::Arc<EventHub>,
+    image: String,
+    listeners: Vec<std::thread::JoinHandle<u64>>,
+}
+
+impl EventsProbe {
+    /// A hub for an episode of `detector`, `listeners` threads reading it, and `frame` as the
+    /// posted image (base64 PNG, as a robot posts it).
+    pub fn new(
+        detector: &DetectorConfig,
+        listeners: usize,
+        frame: &image::RgbImage,
+    ) -> Result<Self> {
+        let hub = EventHub::new(&CreateEpisodeResponse {
+            episode_id: "bench".into(),
+            instruction: crate::frames::INSTRUCTION.into(),
+            detector: detector.clone(),
+            record_heads: Default::default(),
+            ban_after_rollback: true,
+            max_frames: 500,
+            log_error: None,
+        });
+        let listeners = (0..listeners)
+            .map(|_| {
+                let mut listener = hub.listen();
+                std::thread::spawn(move || {
+                    let mut bytes = 0u64;
+                    while let Some((_, json)) = listener.blocking_next() {
+                        bytes += json.len() as u64;
+                    }
+                    bytes
+                })
+            })
+            .collect();
+        let mut png = std::io::Cursor::new(Vec::new());
+        frame.write_to(&mut png, image::ImageFormat::Png)?;
+        Ok(EventsProbe {
+            hub,
+            image: base64::engine::general_purpose::STANDARD.encode(png.into_inner()),
+            listeners,
+        })
+    }
+
+    /// Publishes one step as `post_step` does; returns the time it took, ms. The posted image is
+    /// copied before the clock starts: the server moves the request's own string.
+    pub fn publish(
+        &self,
+        step: u64,
+        out: &StepOutput,
+        heads: &[(usize, usize)],
+        matrices: &[FrameInstructionMatrix],
+        anomaly: Anomaly,
+    ) -> f64 {
+        let image = self.image.clone();
+        let started = Instant::now();
+        let (frames, tokens) = matrices.first().map_or((0, 0), |m| (m.frames, m.tokens));
+        let attention = Attention {
+            heads: heads.iter().map(|&(l, h)| [l, h]).collect(),
+            frames,
+            tokens,
+            values: matrices
+                .iter()
+                .map(|m| m.rows().map(<[f32]>::to_vec).collect())
+                .collect(),
+        };
+        let answer = StepResponse {
+            step,
+            frames: 8,
+            action: Some(Action {
+                kind: out.action.as_ref().map_or(ActionKind::Forward, |a| a.kind),
+                distance_m: None,
+                angle_deg: None,
+                raw_text: out.text.clone(),
+                fallback: out.action.is_err(),
+            }),
+            anomaly: Some(anomaly),
+            checkpoint: None,
+            banned_answer: None,
+            timing_ms: TimingMs::default(),
+            attention: None,
+        };
+        self.hub
+            .step(Pose::default(), &answer, Some(attention), Some(image));
+        started.elapsed().as_secs_f64() * 1e3
+    }
+
+    /// Ends the listeners; the bytes of JSON they took.
+    pub fn finish(self) -> u64 {
+        drop(self.hub);
+        self.listeners
+            .into_iter()
+            .map(|l| l.join().unwrap_or(0))
+            .sum()
+    }
+}
