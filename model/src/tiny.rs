@@ -5,10 +5,9 @@
 //! stream is seeded from the checkpoint seed and the tensor's name, so the values do not depend on
 //! the order tensors are built in.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use serde_json::{Value, json};
 use tokenizers::Tokenizer;
 
@@ -27,6 +26,10 @@ pub enum TinyPreset {
     /// Real shapes at ~100M parameters with the Llama-3 tokenizer: 384×384 frames, 196 tokens each,
     /// SigLIP 256-wide × 12 used layers, LLaMA 384-wide × 8 layers (6 heads of 64, 2 KV heads).
     Small,
+    /// NaVILA-8B's exact shapes (SigLIP-So400M: 1152 wide × 27 layers, 16 heads; LLaMA-3-8B: 4096
+    /// wide × 32 layers, 32 heads, 8 KV heads, MLP 14336; the Llama-3 vocabulary with `[PAD]`), in
+    /// bf16 with the LLM in four shards like the release. Written to disk only (16 GB).
+    Navila8b,
 }
 
 /// Which tokenizer the checkpoint ships.
@@ -57,6 +60,10 @@ struct Dims {
     heads: usize,
     kv_heads: usize,
     weight_std: f32,
+    /// Precision the files store.
+    stored: DType,
+    /// LLM shards: the release has four.
+    shards: usize,
 }
 
 impl Dims {
@@ -73,6 +80,8 @@ impl Dims {
                 heads: 4,
                 kv_heads: 2,
                 weight_std: 0.1,
+                stored: DType::F32,
+                shards: 2,
             },
             TinyPreset::Small => Self {
                 vision_hidden: 256,
@@ -85,6 +94,22 @@ impl Dims {
                 heads: 6,
                 kv_heads: 2,
                 weight_std: 0.04,
+                stored: DType::F32,
+                shards: 2,
+            },
+            TinyPreset::Navila8b => Self {
+                vision_hidden: 1152,
+                vision_intermediate: 4304,
+                vision_layers: 27,
+                vision_heads: 16,
+                hidden: 4096,
+                intermediate: 14336,
+                layers: 32,
+                heads: 32,
+                kv_heads: 8,
+                weight_std: 0.02,
+                stored: DType::BF16,
+                shards: 4,
             },
         }
     }
@@ -122,22 +147,112 @@ impl Rng {
     }
 }
 
+/// One tensor to generate: its name, shape and the normal distribution of its values.
+#[derive(Debug, Clone)]
+struct Spec {
+    name: String,
+    shape: Vec<usize>,
+    mean: f32,
+    std: f32,
+}
+
+impl Spec {
+    fn elements(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// The values, from the tensor's own stream (so the order tensors are generated in is free).
+    fn values(&self, seed: u64) -> impl Iterator<Item = f32> + '_ {
+        let mut rng = Rng::for_tensor(seed, &self.name);
+        (0..self.elements()).map(move |_| self.mean + self.std * rng.normal())
+    }
+
+    fn tensor(&self, seed: u64) -> Result<Tensor> {
+        let data: Vec<f32> = self.values(seed).collect();
+        Ok(Tensor::from_vec(data, self.shape.as_slice(), &Device::Cpu)?)
+    }
+
+    /// Little-endian bytes in `dtype` (f32 or bf16).
+    fn bytes(&self, seed: u64, dtype: DType) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.elements() * dtype.size_in_bytes());
+        if dtype == DType::BF16 {
+            for v in self.values(seed) {
+                out.extend_from_slice(&half::bf16::from_f32(v).to_le_bytes());
+            }
+        } else {
+            for v in self.values(seed) {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        out
+    }
+}
+
+#[derive(Default)]
 struct Builder {
-    seed: u64,
-    tensors: TensorMap,
+    specs: Vec<Spec>,
 }
 
 impl Builder {
     fn add(&mut self, name: &str, shape: &[usize], mean: f32, std: f32) -> Result<()> {
-        let mut rng = Rng::for_tensor(self.seed, name);
-        let n: usize = shape.iter().product();
-        let data: Vec<f32> = (0..n).map(|_| mean + std * rng.normal()).collect();
-        self.tensors.insert(
-            name.to_string(),
-            Tensor::from_vec(data, shape, &Device::Cpu)?,
-        );
+        self.specs.push(Spec {
+            name: name.to_string(),
+            shape: shape.to_vec(),
+            mean,
+            std,
+        });
         Ok(())
     }
+}
+
+/// Writes a safetensors file tensor by tensor: the header first (every offset is known from the
+/// shapes), then each tensor's bytes as they are generated, a few tensors in parallel. Memory stays
+/// at a few tensors, never the file (the 8B preset's LLM is 16 GB).
+fn write_streaming(path: &Path, specs: &[&Spec], seed: u64, dtype: DType) -> Result<()> {
+    use std::io::Write;
+    let mut specs: Vec<&Spec> = specs.to_vec();
+    specs.sort_by(|a, b| a.name.cmp(&b.name));
+    let tag = if dtype == DType::BF16 { "BF16" } else { "F32" };
+    let mut header = serde_json::Map::new();
+    header.insert("__metadata__".into(), json!({"format": "pt"}));
+    let mut offset = 0usize;
+    for s in &specs {
+        let end = offset + s.elements() * dtype.size_in_bytes();
+        header.insert(
+            s.name.clone(),
+            json!({"dtype": tag, "shape": s.shape, "data_offsets": [offset, end]}),
+        );
+        offset = end;
+    }
+    let mut text = Value::Object(header).to_string();
+    // The data after the header stays 8-byte aligned, as safetensors writers keep it.
+    while !text.len().is_multiple_of(8) {
+        text.push(' ');
+    }
+    let io = |e| ModelError::io(path, e);
+    let mut file = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
+    file.write_all(&(text.len() as u64).to_le_bytes())
+        .map_err(io)?;
+    file.write_all(text.as_bytes()).map_err(io)?;
+    for batch in specs.chunks(rayon::current_num_threads().max(1)) {
+        use rayon::prelude::*;
+        let bytes: Vec<Vec<u8>> = batch.par_iter().map(|s| s.bytes(seed, dtype)).collect();
+        for b in bytes {
+            file.write_all(&b).map_err(io)?;
+        }
+    }
+    file.flush().map_err(io)
+}
+
+fn refs(specs: &[Spec]) -> Vec<&Spec> {
+    specs.iter().collect()
+}
+
+fn tensors(specs: &[Spec], seed: u64) -> Result<TensorMap> {
+    specs
+        .iter()
+        .map(|s| Ok((s.name.clone(), s.tensor(seed)?)))
+        .collect()
 }
 
 const SPECIALS: [&str; 6] = [
@@ -235,13 +350,26 @@ struct TinyCheckpoint {
     vision: Value,
     projector: Value,
     tokenizer: Value,
-    llm_tensors: TensorMap,
-    vision_tensors: TensorMap,
-    projector_tensors: TensorMap,
+    llm_specs: Vec<Spec>,
+    vision_specs: Vec<Spec>,
+    projector_specs: Vec<Spec>,
+    dims: Dims,
 }
 
 fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
     let d = Dims::of(spec.preset);
+    if spec.preset == TinyPreset::Navila8b && spec.tokenizer == TinyTokenizer::Generated {
+        return Err(ModelError::InvalidRequest(
+            "the navila-8b preset needs the Llama-3 tokenizer.json (`--tokenizer`): its 128,257 ids \
+             give the release's embedding shape"
+                .into(),
+        ));
+    }
+    let torch_dtype = if d.stored == DType::BF16 {
+        "bfloat16"
+    } else {
+        "float32"
+    };
     let tokenizer_json = match &spec.tokenizer {
         TinyTokenizer::Generated => generated_tokenizer(),
         TinyTokenizer::Llama3(path) => llama3_with_pad(path)?,
@@ -263,18 +391,18 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
         "num_key_value_heads": d.kv_heads, "hidden_act": "silu", "rms_norm_eps": 1e-5,
         "rope_theta": 500000.0, "rope_scaling": null, "max_position_embeddings": 8192,
         "tie_word_embeddings": false, "attention_bias": false, "vocab_size": vocab,
-        "bos_token_id": bos, "eos_token_id": eos, "torch_dtype": "float32"
+        "bos_token_id": bos, "eos_token_id": eos, "torch_dtype": torch_dtype
     });
     let vision = json!({
         "architectures": ["SiglipVisionModel"], "model_type": "siglip_vision_model",
         "hidden_size": d.vision_hidden, "intermediate_size": d.vision_intermediate,
         "num_hidden_layers": d.vision_layers, "num_attention_heads": d.vision_heads,
         "image_size": 384, "patch_size": 14, "num_channels": 3,
-        "hidden_act": "gelu_pytorch_tanh", "layer_norm_eps": 1e-6, "torch_dtype": "float32"
+        "hidden_act": "gelu_pytorch_tanh", "layer_norm_eps": 1e-6, "torch_dtype": torch_dtype
     });
     let projector = json!({
         "architectures": ["MultimodalProjector"], "mm_projector_type": "mlp_downsample",
-        "model_type": "v2l_projector", "torch_dtype": "float32"
+        "model_type": "v2l_projector", "torch_dtype": torch_dtype
     });
     let with_path = |v: &Value, p: &str| {
         let mut v = v.clone();
@@ -287,17 +415,14 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
         "mm_vision_select_layer": -2, "mm_vision_select_feature": "cls_patch",
         "image_aspect_ratio": "resize", "num_video_frames": 8,
         "mm_use_im_start_end": false, "mm_use_im_patch_token": false,
-        "model_dtype": "torch.float32", "navheads_tiny_seed": spec.seed,
+        "model_dtype": format!("torch.{torch_dtype}"), "navheads_tiny_seed": spec.seed,
         "llm_cfg": with_path(&llm, "./llm"),
         "vision_tower_cfg": with_path(&vision, "./vision_tower"),
         "mm_projector_cfg": with_path(&projector, "./mm_projector")
     });
 
     let std = d.weight_std;
-    let mut b = Builder {
-        seed: spec.seed,
-        tensors: HashMap::new(),
-    };
+    let mut b = Builder::default();
     let (vh, vi) = (d.vision_hidden, d.vision_intermediate);
     b.add(
         "vision_model.embeddings.patch_embedding.weight",
@@ -335,7 +460,7 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
     // Stored but never run, as in the released checkpoint.
     b.add("vision_model.post_layernorm.weight", &[vh], 1.0, 0.1)?;
     b.add("vision_model.post_layernorm.bias", &[vh], 0.0, 0.02)?;
-    let vision_tensors = std::mem::take(&mut b.tensors);
+    let vision_specs = std::mem::take(&mut b.specs);
 
     let merged = 4 * vh;
     b.add("layers.1.weight", &[merged], 1.0, 0.1)?;
@@ -344,7 +469,7 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
     b.add("layers.2.bias", &[d.hidden], 0.0, 0.02)?;
     b.add("layers.4.weight", &[d.hidden, d.hidden], 0.0, std)?;
     b.add("layers.4.bias", &[d.hidden], 0.0, 0.02)?;
-    let projector_tensors = std::mem::take(&mut b.tensors);
+    let projector_specs = std::mem::take(&mut b.specs);
 
     let (h, q, kv) = (d.hidden, d.heads * head_dim, d.kv_heads * head_dim);
     b.add("model.embed_tokens.weight", &[vocab, h], 0.0, std)?;
@@ -382,7 +507,7 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
     }
     b.add("model.norm.weight", &[h], 1.0, 0.1)?;
     b.add("lm_head.weight", &[vocab, h], 0.0, std)?;
-    let llm_tensors = std::mem::take(&mut b.tensors);
+    let llm_specs = std::mem::take(&mut b.specs);
 
     Ok(TinyCheckpoint {
         top,
@@ -390,9 +515,10 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
         vision,
         projector,
         tokenizer: tokenizer_json,
-        llm_tensors,
-        vision_tensors,
-        projector_tensors,
+        llm_specs,
+        vision_specs,
+        projector_specs,
+        dims: d,
     })
 }
 
@@ -408,13 +534,9 @@ fn write_json(path: &Path, value: &Value) -> Result<()> {
     std::fs::write(path, text).map_err(|e| ModelError::io(path, e))
 }
 
-fn save(path: &Path, tensors: &TensorMap) -> Result<()> {
-    candle_core::safetensors::save(tensors, path)
-        .map_err(|e| ModelError::io(path, std::io::Error::other(e.to_string())))
-}
-
-/// Writes a complete VILA-layout checkpoint to `dir` (created if needed). The LLM is sharded in two
-/// files with an index, like the released checkpoint.
+/// Writes a complete VILA-layout checkpoint to `dir` (created if needed), streaming each tensor to
+/// its file: the LLM in shards with an index like the released checkpoint (two for `tiny` and
+/// `small`, the release's four for `navila-8b`), f32, or bf16 for `navila-8b`.
 pub fn make_tiny(dir: &Path, spec: &TinySpec) -> Result<()> {
     let ckpt = build(spec)?;
     for sub in ["llm", "vision_tower", "mm_projector"] {
@@ -446,33 +568,52 @@ pub fn make_tiny(dir: &Path, spec: &TinySpec) -> Result<()> {
                 "image_processor_type": "SiglipImageProcessor"}),
     )?;
     write_json(&dir.join("mm_projector/config.json"), &ckpt.projector)?;
-    save(
+    let (seed, stored) = (spec.seed, ckpt.dims.stored);
+    write_streaming(
         &dir.join("vision_tower/model.safetensors"),
-        &ckpt.vision_tensors,
+        &refs(&ckpt.vision_specs),
+        seed,
+        stored,
     )?;
-    save(
+    write_streaming(
         &dir.join("mm_projector/model.safetensors"),
-        &ckpt.projector_tensors,
+        &refs(&ckpt.projector_specs),
+        seed,
+        stored,
     )?;
-
-    let files = [
-        "model-00001-of-00002.safetensors",
-        "model-00002-of-00002.safetensors",
-    ];
-    let mut shards: [TensorMap; 2] = [HashMap::new(), HashMap::new()];
+    let n = ckpt.dims.shards;
+    let layers = ckpt.dims.layers;
+    let shard_of = |name: &str| -> usize {
+        if name.starts_with("lm_head") || name.starts_with("model.norm") {
+            return n - 1;
+        }
+        match name
+            .strip_prefix("model.layers.")
+            .and_then(|rest| rest.split('.').next())
+            .and_then(|l| l.parse::<usize>().ok())
+        {
+            // Two shards: layer 1 and the head in the second, as the parity fixture splits them.
+            Some(l) if n == 2 => usize::from(l == 1),
+            Some(l) => l * n / layers,
+            None => 0,
+        }
+    };
+    let files: Vec<String> = (1..=n)
+        .map(|i| format!("model-{i:05}-of-{n:05}.safetensors"))
+        .collect();
     let mut weight_map = serde_json::Map::new();
     let mut total = 0usize;
-    for (name, tensor) in &ckpt.llm_tensors {
-        let second = name.starts_with("lm_head")
-            || name.starts_with("model.norm")
-            || name.starts_with("model.layers.1");
-        let i = usize::from(second);
-        total += tensor.elem_count() * 4;
-        weight_map.insert(name.clone(), json!(files[i]));
-        shards[i].insert(name.clone(), tensor.clone());
+    for s in &ckpt.llm_specs {
+        total += s.elements() * stored.size_in_bytes();
+        weight_map.insert(s.name.clone(), json!(files[shard_of(&s.name)]));
     }
-    for (file, shard) in files.iter().zip(&shards) {
-        save(&dir.join("llm").join(file), shard)?;
+    for (i, file) in files.iter().enumerate() {
+        let shard: Vec<&Spec> = ckpt
+            .llm_specs
+            .iter()
+            .filter(|s| shard_of(&s.name) == i)
+            .collect();
+        write_streaming(&dir.join("llm").join(file), &shard, seed, stored)?;
     }
     write_json(
         &dir.join("llm/model.safetensors.index.json"),
@@ -495,6 +636,13 @@ impl Navila {
 
     /// Any tiny checkpoint, built in memory and moved to the options' device and precision.
     pub fn tiny_with(spec: &TinySpec, opts: &LoadOptions) -> Result<Self> {
+        if spec.preset == TinyPreset::Navila8b {
+            return Err(ModelError::InvalidRequest(
+                "the navila-8b preset is only written to disk (`navheads make-tiny --preset \
+                 navila-8b`); load it from there"
+                    .into(),
+            ));
+        }
         let ckpt = build(spec)?;
         let top: TopConfig = from_value(ckpt.top, "config.json")?;
         let llm: LlamaConfig = from_value(ckpt.llm, "llm/config.json")?;
@@ -519,14 +667,124 @@ impl Navila {
         let tokenizer = PromptTokenizer::new(tokenizer, bos, &[]);
         let (dev, dt) = (&opts.device, opts.dtype);
         let parts = Parts {
-            llm: Weights::from_tensors(ckpt.llm_tensors, "llm", dt, dev),
-            vision: Weights::from_tensors(ckpt.vision_tensors, "vision_tower", dt, dev),
-            projector: Weights::from_tensors(ckpt.projector_tensors, "mm_projector", dt, dev),
+            llm: Weights::from_tensors(tensors(&ckpt.llm_specs, spec.seed)?, "llm", dt, dev),
+            vision: Weights::from_tensors(
+                tensors(&ckpt.vision_specs, spec.seed)?,
+                "vision_tower",
+                dt,
+                dev,
+            ),
+            projector: Weights::from_tensors(
+                tensors(&ckpt.projector_specs, spec.seed)?,
+                "mm_projector",
+                dt,
+                dev,
+            ),
         };
         let name = match spec.preset {
             TinyPreset::Tiny => "navheads-tiny",
             TinyPreset::Small => "navheads-small",
+            TinyPreset::Navila8b => "navheads-navila-8b",
         };
         Self::from_parts(config, parts, tokenizer, name.into(), dt)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn streamed_files_hold_the_generated_values_in_f32_and_bf16() {
+        let dir = tempfile::tempdir().unwrap();
+        let specs = [
+            Spec {
+                name: "b".into(),
+                shape: vec![3, 5],
+                mean: 1.0,
+                std: 0.5,
+            },
+            Spec {
+                name: "a".into(),
+                shape: vec![7],
+                mean: 0.0,
+                std: 2.0,
+            },
+        ];
+        for dtype in [DType::F32, DType::BF16] {
+            let path = dir.path().join("t.safetensors");
+            write_streaming(&path, &refs(&specs), 9, dtype).unwrap();
+            let read = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+            for s in &specs {
+                let want = s.tensor(9).unwrap().to_dtype(dtype).unwrap();
+                let got = &read[&s.name];
+                assert_eq!((got.dtype(), got.dims()), (dtype, want.dims()));
+                let diff = (got.to_dtype(DType::F32).unwrap() - want.to_dtype(DType::F32).unwrap())
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .max(0)
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
+                assert_eq!(diff, 0.0, "{dtype:?} {}", s.name);
+            }
+        }
+    }
+
+    /// The release's shapes (shared with NaVILA's llm/, vision_tower/, mm_projector/ safetensors).
+    #[test]
+    fn navila_8b_preset_has_the_release_shapes() {
+        let Some(tokenizer) = std::env::var_os("NAVHEADS_LLAMA3_TOKENIZER") else {
+            panic!("NAVHEADS_LLAMA3_TOKENIZER must point at the Llama-3 tokenizer.json");
+        };
+        let ckpt = build(&TinySpec {
+            seed: 0,
+            preset: TinyPreset::Navila8b,
+            tokenizer: TinyTokenizer::Llama3(tokenizer.into()),
+        })
+        .unwrap();
+        let shape = |specs: &[Spec], name: &str| -> Vec<usize> {
+            specs.iter().find(|s| s.name == name).unwrap().shape.clone()
+        };
+        let l = &ckpt.llm_specs;
+        assert_eq!(shape(l, "model.embed_tokens.weight"), [128_257, 4096]);
+        assert_eq!(shape(l, "lm_head.weight"), [128_257, 4096]);
+        assert_eq!(
+            shape(l, "model.layers.31.self_attn.k_proj.weight"),
+            [1024, 4096]
+        );
+        assert_eq!(
+            shape(l, "model.layers.0.mlp.down_proj.weight"),
+            [4096, 14336]
+        );
+        let v = &ckpt.vision_specs;
+        assert_eq!(
+            shape(v, "vision_model.embeddings.patch_embedding.weight"),
+            [1152, 3, 14, 14]
+        );
+        assert_eq!(
+            shape(v, "vision_model.encoder.layers.26.mlp.fc1.weight"),
+            [4304, 1152]
+        );
+        assert_eq!(
+            shape(&ckpt.projector_specs, "layers.2.weight"),
+            [4096, 4608]
+        );
+        let count = |specs: &[Spec]| specs.iter().map(Spec::elements).sum::<usize>();
+        // LLaMA-3-8B with the [PAD] row: 8,030,261,248 + 2 × 4096 (embedding and lm_head rows).
+        assert_eq!(count(l), 8_030_269_440);
+        assert_eq!(count(&ckpt.projector_specs), 35_668_992);
+        assert_eq!((ckpt.dims.stored, ckpt.dims.shards), (DType::BF16, 4));
+        assert_eq!(ckpt.llm["num_key_value_heads"], 8);
+        assert!(
+            Navila::tiny(&TinySpec {
+                preset: TinyPreset::Navila8b,
+                ..TinySpec::default()
+            })
+            .is_err()
+        );
     }
 }

@@ -19,7 +19,9 @@ pub struct MakeTinyArgs {
     #[arg(long)]
     tokenizer: Option<PathBuf>,
     /// `tiny`: milliseconds per step. `small`: the real frame/prompt shapes at ~100M parameters
-    /// (use it with --tokenizer for the real vocabulary).
+    /// (use it with --tokenizer for the real vocabulary). `navila-8b`: NaVILA-8B's exact shapes in
+    /// bf16, the LLM in four shards like the release (needs --tokenizer; 17 GB on disk, written
+    /// tensor by tensor in a few GB of memory).
     #[arg(long, value_enum, default_value_t = PresetArg::Tiny)]
     preset: PresetArg,
 }
@@ -28,6 +30,8 @@ pub struct MakeTinyArgs {
 enum PresetArg {
     Tiny,
     Small,
+    #[value(name = "navila-8b")]
+    Navila8b,
 }
 
 pub fn run(args: MakeTinyArgs) -> Result<()> {
@@ -36,6 +40,7 @@ pub fn run(args: MakeTinyArgs) -> Result<()> {
         preset: match args.preset {
             PresetArg::Tiny => TinyPreset::Tiny,
             PresetArg::Small => TinyPreset::Small,
+            PresetArg::Navila8b => TinyPreset::Navila8b,
         },
         tokenizer: match args.tokenizer {
             Some(path) => TinyTokenizer::Llama3(path),
