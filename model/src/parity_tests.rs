@@ -46,11 +46,12 @@ fn fixture_in(dtype: DType) -> Fixture {
     let expected: Expected = serde_json::from_str(&text).unwrap();
     let tensors =
         candle_core::safetensors::load(dir.join("expected.safetensors"), &Device::Cpu).unwrap();
-    let opts = LoadOptions {
-        device: Device::Cpu,
-        dtype,
-        ..LoadOptions::default()
+    // NAVHEADS_TEST_DEVICE=cuda runs the comparisons on the GPU (scripts/gpu-report.sh).
+    let device = match std::env::var("NAVHEADS_TEST_DEVICE").as_deref() {
+        Ok("cuda") => crate::navila::DeviceChoice::Cuda,
+        _ => crate::navila::DeviceChoice::Cpu,
     };
+    let opts = LoadOptions::new(device, Some(precision_of(dtype))).unwrap();
     let model = Navila::load(dir.join("checkpoint").to_str().unwrap(), &opts).unwrap();
     let frames = expected
         .images
@@ -68,6 +69,15 @@ fn fixture_in(dtype: DType) -> Fixture {
         tensors,
         model,
         frames,
+    }
+}
+
+fn precision_of(dtype: DType) -> crate::navila::Precision {
+    use crate::navila::Precision;
+    match dtype {
+        DType::BF16 => Precision::Bf16,
+        DType::F16 => Precision::F16,
+        _ => Precision::F32,
     }
 }
 
@@ -260,7 +270,8 @@ fn llama3_rope_scaling_matches_transformers() {
         Some(serde_json::from_value(f.expected.rope_scaling.clone()).unwrap());
     let rope = config.llm.rope(&dir).unwrap();
     assert!(rope.llama3.is_some());
-    let weights = crate::checkpoint::Weights::open(&dir, "llm", DType::F32, &Device::Cpu).unwrap();
+    let weights =
+        crate::checkpoint::Weights::open(&dir, "llm", DType::F32, f.model.device()).unwrap();
     let llm = crate::llama::Llama::load(&weights, &config.llm, rope, DType::F32).unwrap();
     let layout = f.model.layout(&f.expected.instruction).unwrap();
     let frames: Vec<_> = f
