@@ -79,7 +79,8 @@ fi
 
 "$ROBOT_BIN" drive --ros2 --server "$URL" \
     --instruction "Walk forward along the corridor and stop at the end." \
-    --start-timeout-s 120 --max-duration-s 200 >"$WORK/robot.out" 2>"$WORK/robot.err" &
+    --start-timeout-s 120 --max-duration-s 200 --record "$WORK/drive.mcap" \
+    >"$WORK/robot.out" 2>"$WORK/robot.err" &
 ROBOT_PID=$!
 
 status=0
@@ -93,6 +94,22 @@ ROBOT_PID=""
 echo "ros2-peer: navheads-robot exited with $robot_status; summary: $(cat "$WORK/robot.out")"
 if [ "$robot_status" != 0 ]; then
     cat "$WORK/robot.err" >&2
+    status=1
+fi
+# Its --record file, read back with the PyPI reader: poses and camera frames every tick, the
+# answers it acted on, the costmap once a second.
+if ! python3 record/tests/read_mcap.py "$WORK/drive.mcap" >"$WORK/drive.json" ||
+    ! python3 - "$WORK/drive.json" <<'PY'
+import json, sys
+r = json.load(open(sys.argv[1]))
+counts = {c["topic"]: c["count"] for c in r["channels"]}
+print("ros2-peer: drive.mcap", counts)
+need = ["/navheads/pose", "/navheads/camera", "/navheads/action", "/navheads/costmap"]
+assert all(counts.get(t, 0) >= 1 for t in need), counts
+assert counts["/navheads/pose"] >= 10 and r["log_time_ordered"], r
+PY
+then
+    echo "ros2-peer: the robot's --record file does not hold the episode" >&2
     status=1
 fi
 if [ "$status" != 0 ]; then

@@ -80,6 +80,11 @@ impl<R: Robot> RecordingRobot<R> {
         &self.inner
     }
 
+    /// The robot being recorded, for calls the recorder does not see (a driver's own output).
+    pub fn inner_mut(&mut self) -> &mut R {
+        &mut self.inner
+    }
+
     /// The time stamp of what is recorded next (the simulator's clock, or [`unix_now`]).
     pub fn set_time(&mut self, now: Nanos) {
         self.now = now;

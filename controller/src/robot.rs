@@ -39,6 +39,28 @@ pub trait Robot {
     fn apply(&mut self, cmd: Twist, dt: f64) -> Result<(), Self::Error>;
 }
 
+/// A borrowed robot drives like the robot itself, so a wrapper (such as the recorder) can hold a
+/// driver that its owner still reaches for driver-specific calls.
+impl<R: Robot + ?Sized> Robot for &mut R {
+    type Error = R::Error;
+
+    fn odometry(&mut self) -> Result<Isometry3<f64>, Self::Error> {
+        (**self).odometry()
+    }
+
+    fn lidar(&mut self, points: &mut Vec<Point3<f32>>) -> Result<(), Self::Error> {
+        (**self).lidar(points)
+    }
+
+    fn camera(&mut self) -> Result<CameraFrame, Self::Error> {
+        (**self).camera()
+    }
+
+    fn apply(&mut self, cmd: Twist, dt: f64) -> Result<(), Self::Error> {
+        (**self).apply(cmd, dt)
+    }
+}
+
 /// Moves sensor-frame points into the robot frame in place, with the sensor's mounting pose
 /// (`extrinsic`: sensor → robot base; its z carries the mounting height above the ground).
 pub fn to_robot_frame(extrinsic: &Isometry3<f32>, points: &mut [Point3<f32>]) {

@@ -437,11 +437,12 @@ fn sigterm_drains_the_steps_in_flight_within_the_deadline() {
         logs.path().to_str().unwrap(),
         "--deadline-ms",
         "20000",
+        // Room for all nine in the queue: they may all arrive before the worker takes the first.
         "--queue",
-        "8",
+        "9",
     ]);
     let client = agent();
-    // One running job and eight queued: nine steps in flight, each on its own episode.
+    // Nine steps in flight, each on its own episode: one running, the rest queued.
     let ids: Vec<String> = (0..9)
         .map(|i| {
             let (status, v) = send(

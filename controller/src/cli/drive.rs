@@ -56,6 +56,11 @@ pub struct Args {
     /// End the episode after this many seconds; default: run until the model says stop.
     #[arg(long)]
     max_duration_s: Option<f64>,
+    /// Record the episode into this MCAP file (poses, the frames sent to the planner, answers,
+    /// R_t/E_t, anomalies, rollbacks, the costmap once a second; wall-clock stamps), for Foxglove,
+    /// ROS 2 bag tools or the `mcap` Python package.
+    #[arg(long, value_name = "FILE.mcap")]
+    record: Option<PathBuf>,
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
@@ -95,6 +100,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         instruction: args.instruction.clone(),
         start_timeout_s: args.start_timeout_s,
         max_duration_s: args.max_duration_s,
+        record: args.record.clone(),
     };
     eprintln!(
         "navheads-robot: ROS 2 on domain {}, node {}/{}; server {}",

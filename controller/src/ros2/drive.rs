@@ -3,11 +3,13 @@
 //! smoother, rollback) while the safety holds watch the inputs and the server, publishing the
 //! costmap and one status object per tick. Every way out publishes zero on `/cmd_vel` last.
 
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use navheads_api::{Action, CreateEpisodeRequest, ErrorCode, FinishRequest};
+use navheads_record::RecordError;
 use serde::Serialize;
 
 use super::config::DriveConfig;
@@ -21,6 +23,7 @@ use crate::navigator::{Navigator, NavigatorError, TickOutcome};
 use crate::pilot::Pilot;
 use crate::policy::{NetworkWeights, Policy, PolicyError};
 use crate::recorder::TrajectoryRecorder;
+use crate::recording::{RecordingRobot, unix_now};
 use crate::robot::Robot;
 use crate::rollback::{Rollback, RollbackPhase};
 use crate::watchdog::PlannerLink;
@@ -36,6 +39,8 @@ pub struct DriveOptions {
     pub start_timeout_s: f64,
     /// End the episode after this long (s); none: until `stop`, a fatal error or a signal.
     pub max_duration_s: Option<f64>,
+    /// Record the episode into this MCAP file (`crate::recording`), stamped with the wall clock.
+    pub record: Option<PathBuf>,
 }
 
 /// Why the episode ended without an error.
@@ -107,6 +112,8 @@ pub enum DriveError {
     Heartbeat(#[source] std::io::Error),
     #[error("interrupted by a signal before the episode started")]
     Interrupted,
+    #[error("recording the episode (--record): {0}")]
+    Record(#[from] RecordError),
 }
 
 /// The episode state published on the status topic each tick.
@@ -231,6 +238,12 @@ fn run(
         TrajectoryRecorder::new(cfg.recorder.clone())?,
     )?;
 
+    // The recorder wraps the driver for the navigator; the ROS 2 calls of its own go through
+    // `inner_mut`.
+    let mut robot = match &opts.record {
+        Some(path) => RecordingRobot::create(robot, path, None)?,
+        None => RecordingRobot::unrecorded(robot),
+    };
     let costmap_every = Duration::from_secs_f64(1.0 / cfg.ros2.costmap_rate_hz);
     let episode_start = clock.now();
     let mut next_costmap = episode_start;
@@ -243,7 +256,9 @@ fn run(
             break End::Signal;
         }
         ticks += 1;
+        robot.set_time(unix_now());
         let hold = robot
+            .inner_mut()
             .stale()
             .map(Hold::Stale)
             .or((!heartbeat.alive()).then_some(Hold::Server));
@@ -254,16 +269,21 @@ fn run(
                 nav.halt();
                 TickOutcome::Running
             }
-            None => nav.tick(robot).map_err(|source| DriveError::Navigator {
-                episode: episode.clone(),
-                source: Box::new(source),
-            })?,
+            None => nav
+                .tick(&mut robot)
+                .map_err(|source| DriveError::Navigator {
+                    episode: episode.clone(),
+                    source: Box::new(source),
+                })?,
         };
+        robot.after_tick(&nav);
         let now = clock.now();
-        publish_status(robot, &nav, &episode, ticks, now, hold);
+        publish_status(robot.inner_mut(), &nav, &episode, ticks, now, hold);
         if now >= next_costmap {
             next_costmap = now + costmap_every;
-            robot.publish_costmap(nav.pilot().costmap(), Time::from_secs_f64(wall_s()));
+            robot
+                .inner_mut()
+                .publish_costmap(nav.pilot().costmap(), Time::from_secs_f64(wall_s()));
         }
         if outcome == TickOutcome::Stopped {
             break End::Stopped;
@@ -274,9 +294,9 @@ fn run(
         {
             break End::Duration;
         }
-        robot.pump_until(next_tick, stop);
+        robot.inner_mut().pump_until(next_tick, stop);
     };
-    robot.publish_zero();
+    robot.inner_mut().publish_zero();
     let stats = nav.stats();
     let summary = DriveSummary {
         episode_id: episode.clone(),
@@ -285,8 +305,9 @@ fn run(
         actions: stats.actions,
         rollbacks: stats.rollbacks,
         held,
-        inputs: robot.counts(),
+        inputs: robot.inner().counts(),
     };
+    robot.finish()?;
     // The link may still have a step in flight; the server refuses to finish until it is done.
     drop(nav);
     finish(&client, &episode, end, clock);
