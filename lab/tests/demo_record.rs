@@ -2,27 +2,12 @@
 //! alarm, read back with the PyPI `mcap` reader (`record/tests/read_mcap.py`; `scripts/test.sh`
 //! installs it).
 
-use std::path::Path;
 use std::process::Command;
 
-use serde_json::Value;
+use navheads_record::pypi::read_back;
 
 const BIN: &str = env!("CARGO_BIN_EXE_navheads-lab");
 
-fn read_back(file: &Path) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../record/tests/read_mcap.py");
-    let out = Command::new("python3")
-        .arg(script)
-        .arg(file)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "the mcap reader failed (`pip install mcap`; scripts/test.sh does): {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
-}
 
 #[test]
 fn the_demo_records_every_channel_and_the_reader_counts_what_it_printed() {

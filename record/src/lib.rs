@@ -26,6 +26,8 @@ use base64::Engine;
 use navheads_api::{Action, Anomaly, AnomalyState, Checkpoint, Pose, StepResponse};
 use serde::Serialize;
 
+#[cfg(feature = "pypi-check")]
+pub mod pypi;
 pub mod schemas;
 
 /// Why a recording failed.

@@ -4,27 +4,12 @@
 
 mod common;
 
-use std::path::Path;
 use std::process::Command;
 
 use common::{TestServer, test_config};
-use serde_json::{Value, json};
+use navheads_record::pypi::read_back;
+use serde_json::json;
 
-/// What the PyPI reader finds in `file`.
-fn read_back(file: &Path) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../record/tests/read_mcap.py");
-    let out = Command::new("python3")
-        .arg(script)
-        .arg(file)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "the mcap reader failed (`pip install mcap`; scripts/test.sh does): {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap()
-}
 
 #[test]
 fn a_logged_episode_exports_to_mcap_that_the_python_reader_reads() {

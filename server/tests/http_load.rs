@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::sync::Barrier;
 use std::time::Duration;
 
-use common::{TestServer, code, frame_b64, test_config};
+use common::{TestServer, code, test_config};
 use navheads_server::ServeConfig;
 use serde_json::json;
 
