@@ -14,8 +14,11 @@
 # - cudarc 0.19.10 knows CUDA up to 13.4, so CUDARC_CUDA_VERSION pins 13.4 (the API the bindings
 #   use); candle's kernels are compiled for CUDA_COMPUTE_CAP (default 90, the H100/H200).
 #
-# It takes long (candle's .cu kernels through nvcc, a few hundred MB of wheels), which is why CI
-# (scripts/test.sh) does not run it.
+# It takes long: 19 min 41 s here for the release build from an empty target dir (candle's .cu
+# kernels through nvcc, the whole dependency tree a second time, ~1 GB of wheels), with other builds
+# sharing the 2 cores. That does not fit the few minutes CI can spare per run beside the tests, so
+# scripts/test.sh does not call it. Its result: both binaries link, NEEDED libcuda.so.1,
+# libcublas.so.13, libcurand.so.10, libcudart.so.13, and run on the CPU (`--device cpu`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
