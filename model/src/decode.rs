@@ -3,9 +3,10 @@
 //! Constrained decoding walks a trie over the answers' token ids: at each node only the live children
 //! are candidates, the highest logit among them wins, and the answer is complete at a leaf. NaVILA's
 //! trie branches at only a few nodes ("The" / "I", move / turn / stop, left / right, the number), so
-//! the walk jumps forward: a node with one live child needs no logits, the forced prefix "The next
-//! action is" rides in the prefill, and the tokens decided since the last pass go through the model
-//! together, so a forward pass runs only where the trie branches. The KV cache makes that pass the
+//! the walk jumps forward: a node with one live child needs no logits, a forced prefix before the
+//! first branch rides in the prefill ("The next action is" once the stop sentence is banned), and
+//! the tokens decided since the last pass go through the model together, so a forward pass runs
+//! only where the trie branches. The KV cache makes that pass the
 //! same causal computation as feeding the tokens one by one.
 
 pub use navheads_api::Decoding;
@@ -102,7 +103,7 @@ pub(crate) struct Walk {
 /// Greedy decoding after the prompt. `forward(tokens)` runs tokens through the model after those it
 /// was given before and returns one row of logits per new position; its first call is the prefill,
 /// which also returns the row of the prompt's last position (so `tokens.len() + 1` rows): with
-/// jump-forward decoding the forced prefix of the answers ("The next action is") rides in it.
+/// jump-forward decoding a forced prefix before the trie's first branch rides in it.
 ///
 /// Logits stay the model's own: the row that predicts token i always comes from the position of
 /// token i − 1 in the same causal sequence, so the answer is the token-by-token one. A token's
