@@ -8,7 +8,6 @@ use navheads_record::pypi::read_back;
 
 const BIN: &str = env!("CARGO_BIN_EXE_navheads-lab");
 
-
 #[test]
 fn the_demo_records_every_channel_and_the_reader_counts_what_it_printed() {
     let out = tempfile::tempdir().unwrap();

@@ -5,11 +5,11 @@ use clap::{Parser, Subcommand};
 mod device_args;
 #[cfg(test)]
 mod docs_tables;
+#[cfg(feature = "study")]
+mod export_mcap;
 mod make_tiny;
 mod probe;
 mod serve_cmd;
-#[cfg(feature = "study")]
-mod export_mcap;
 #[cfg(feature = "study")]
 mod study;
 

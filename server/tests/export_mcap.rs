@@ -10,7 +10,6 @@ use common::{TestServer, test_config};
 use navheads_record::pypi::read_back;
 use serde_json::json;
 
-
 #[test]
 fn a_logged_episode_exports_to_mcap_that_the_python_reader_reads() {
     let logs = tempfile::tempdir().unwrap();

@@ -66,7 +66,11 @@ fn the_dashboard_follows_an_episode_in_chromium_and_shows_a_wrong_key_error() {
         std::thread::sleep(Duration::from_millis(100));
     };
     assert!(status.success(), "the browser test failed: {status}");
-    for name in ["dashboard.png", "dashboard-narrow.png", "dashboard-wrong-key.png"] {
+    for name in [
+        "dashboard.png",
+        "dashboard-narrow.png",
+        "dashboard-wrong-key.png",
+    ] {
         let bytes = std::fs::read(shots.join(name)).unwrap();
         assert!(bytes.starts_with(b"\x89PNG"), "{name} is a PNG");
     }
