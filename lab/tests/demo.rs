@@ -1,13 +1,16 @@
-//! `navheads-robot demo` end to end, as a user runs it: an in-process server on the embedded tiny
-//! model, a forced anomaly, the rollback, the printed steps and the files it writes.
+//! `navheads-lab demo` end to end, as a user runs it: an in-process server on the embedded tiny
+//! model, a forced anomaly, the rollback, the printed steps, the files it writes and its `--record` file.
 
 use std::process::Command;
+
+use navheads_record::pypi::read_back;
 
 const BIN: &str = env!("CARGO_BIN_EXE_navheads-lab");
 
 #[test]
 fn demo_rolls_back_on_a_forced_anomaly_and_writes_its_figures() {
     let out = tempfile::tempdir().unwrap();
+    let mcap = out.path().join("episode.mcap");
     let run = Command::new(BIN)
         .args([
             "demo",
@@ -18,6 +21,8 @@ fn demo_rolls_back_on_a_forced_anomaly_and_writes_its_figures() {
             "--out",
         ])
         .arg(out.path())
+        .arg("--record")
+        .arg(&mcap)
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&run.stdout);
@@ -54,6 +59,66 @@ fn demo_rolls_back_on_a_forced_anomaly_and_writes_its_figures() {
         .unwrap()
         .collect();
     assert_eq!(logs.len(), 1);
+    recording_holds_the_episode(&mcap, &stdout);
+}
+
+/// `--record`: the same episode read back with the PyPI `mcap` reader (`record/tests/read_mcap.py`;
+/// `scripts/test.sh` installs it): five answers, two alarms, one rollback.
+fn recording_holds_the_episode(mcap: &std::path::Path, stdout: &str) {
+    let read = read_back(mcap);
+    let count = |topic: &str| {
+        read["channels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["topic"] == topic)
+            .unwrap_or_else(|| panic!("no channel {topic}: {read:#}"))
+    };
+    for (topic, schema) in [
+        ("/navheads/pose", "foxglove.PoseInFrame"),
+        ("/navheads/camera", "foxglove.CompressedImage"),
+        ("/navheads/costmap", "foxglove.Grid"),
+        ("/navheads/action", "navheads.Action"),
+        ("/navheads/detector", "navheads.Detector"),
+        ("/navheads/anomaly", "navheads.Anomaly"),
+        ("/navheads/rollback", "navheads.Rollback"),
+    ] {
+        let c = count(topic);
+        assert_eq!(
+            (c["schema"].as_str(), c["schema_title"].as_str()),
+            (Some(schema), Some(schema))
+        );
+        assert_eq!(
+            (
+                c["message_encoding"].as_str(),
+                c["schema_encoding"].as_str()
+            ),
+            (Some("json"), Some("jsonschema"))
+        );
+    }
+    let n = |topic: &str| count(topic)["count"].as_u64().unwrap();
+    assert_eq!(n("/navheads/camera"), 5, "one frame per VLA request");
+    assert_eq!(n("/navheads/action"), 5);
+    assert_eq!(n("/navheads/detector"), 5);
+    assert_eq!(n("/navheads/anomaly"), 2);
+    assert_eq!(n("/navheads/rollback"), 1);
+    assert!(n("/navheads/costmap") >= 1);
+    // What the demo said it recorded is what the reader found.
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("recorded "))
+        .unwrap_or_else(|| panic!("{stdout}"));
+    for c in read["channels"].as_array().unwrap() {
+        let said = format!("{} {}", c["topic"].as_str().unwrap(), c["count"]);
+        assert!(line.contains(&said), "{said} not in {line}");
+    }
+    assert_eq!(read["log_time_ordered"], true);
+    let first = &read["first_message"];
+    assert_eq!(first["/navheads/camera"]["format"], "png");
+    assert_eq!(first["/navheads/costmap"]["column_count"], 128);
+    assert_eq!(first["/navheads/costmap"]["cell_size"]["x"], 0.05);
+    assert_eq!(first["/navheads/rollback"]["to_step"], 0);
+    assert_eq!(first["/navheads/pose"]["frame_id"], "odom");
 }
 
 /// Item 4 of issue 14: with the shipped actor, a rollback drives at most 1.5× the path it undoes
