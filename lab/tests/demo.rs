@@ -1,5 +1,6 @@
 //! `navheads-lab demo` end to end, as a user runs it: an in-process server on the embedded tiny
-//! model, a forced anomaly, the rollback, the printed steps, the files it writes and its `--record` file.
+//! model, a forced anomaly, the rollback, the printed steps, the files it writes and its
+//! `--record` file.
 
 use std::process::Command;
 

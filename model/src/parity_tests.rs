@@ -82,6 +82,27 @@ fn precision_of(dtype: DType) -> crate::navila::Precision {
 }
 
 /// The fixture's prompt layout, its 8 encoded frames and the spliced input embeddings.
+/// The fixture's step with its tapped heads, decoded freely (up to 32 tokens) as transformers did.
+fn free_step(
+    f: &Fixture,
+    layout: &crate::prompt::PromptLayout,
+    frames: &[crate::navila::FrameFeatures],
+) -> crate::navila::StepOutput {
+    f.model
+        .run(
+            layout,
+            (0..8).map(Some).collect(),
+            frames,
+            &StepOptions {
+                taps: f.expected.tap_heads.clone(),
+                decoding: Decoding::Free,
+                max_new_tokens: 32,
+                ..StepOptions::default()
+            },
+        )
+        .unwrap()
+}
+
 fn spliced(
     f: &Fixture,
 ) -> (
@@ -210,20 +231,7 @@ fn prompt_ids_and_spans_match_navila_rule() {
 fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
     let f = fixture();
     let (layout, frames, embeddings) = spliced(&f);
-    let out = f
-        .model
-        .run(
-            &layout,
-            (0..8).map(Some).collect(),
-            &frames,
-            &StepOptions {
-                taps: f.expected.tap_heads.clone(),
-                decoding: Decoding::Free,
-                max_new_tokens: 32,
-                ..StepOptions::default()
-            },
-        )
-        .unwrap();
+    let out = free_step(&f, &layout, &frames);
     assert_eq!(out.generated_token_ids, f.expected.generated_token_ids);
     let a = &out.attention;
     let taps = Tensor::from_vec(
@@ -396,20 +404,7 @@ fn reduced_precision_agrees_with_f32_within_stated_tolerances() {
             tol.projector,
             0.0,
         );
-        let out = f
-            .model
-            .run(
-                &layout,
-                (0..8).map(Some).collect(),
-                &frames,
-                &StepOptions {
-                    taps: f.expected.tap_heads.clone(),
-                    decoding: Decoding::Free,
-                    max_new_tokens: 32,
-                    ..StepOptions::default()
-                },
-            )
-            .unwrap();
+        let out = free_step(&f, &layout, &frames);
         let a = &out.attention;
         let taps = Tensor::from_vec(
             a.values.clone(),
