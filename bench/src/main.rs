@@ -44,6 +44,10 @@ enum Command {
     Server(server::ServerArgs),
 }
 
+/// Timings are taken with the allocator `navheads serve` ships with.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Overhead(args) => overhead::run(args),

@@ -71,18 +71,21 @@ fn row_sum(row: &[f32]) -> f32 {
 fn softmax_rows(data: &mut [f32], width: usize) {
     let rows_per_task = (16_384 / width.max(1)).max(1);
     data.par_chunks_mut(width * rows_per_task).for_each(|rows| {
-        for row in rows.chunks_mut(width) {
-            // A fully masked row (max = −∞) comes out NaN, as from candle's kernel.
-            let max = row_max(row);
-            for v in row.iter_mut() {
-                *v = exp(*v - max);
-            }
-            let inv = 1.0 / row_sum(row);
-            for v in row.iter_mut() {
-                *v *= inv;
-            }
-        }
+        rows.chunks_mut(width).for_each(softmax_in_place);
     });
+}
+
+/// In place: `row` becomes its softmax. A fully masked row (max = −∞) comes out NaN, as from
+/// candle's kernel.
+pub(crate) fn softmax_in_place(row: &mut [f32]) {
+    let max = row_max(row);
+    for v in row.iter_mut() {
+        *v = exp(*v - max);
+    }
+    let inv = 1.0 / row_sum(row);
+    for v in row.iter_mut() {
+        *v *= inv;
+    }
 }
 
 /// `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`, with tanh(u) = 1 − 2/(e^{2u} + 1).

@@ -11,6 +11,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::RmsNorm;
 use candle_nn::kv_cache::KvCache;
 
+use crate::attention::{CpuAttention, TapRequest};
 use crate::linear::Linear;
 
 use crate::checkpoint::Weights;
@@ -56,43 +57,79 @@ impl Attention {
         })
     }
 
-    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`, attended in the given query chunks. Returns
-    /// the layer output and, for the heads this layer has in `taps`, their `[frames, tokens]` matrices.
+    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`. Returns the layer output and, for the heads
+    /// this layer has in `taps`, their `[frames, tokens]` matrices.
     fn forward(
         &self,
         x: &Tensor,
         rope: (&Tensor, &Tensor),
-        chunks: &[QueryChunk],
         cache: &mut KvCache,
         taps: Option<(&TapPlan, usize)>,
     ) -> Result<(Tensor, Vec<(usize, Tensor)>)> {
         let (_, l, _) = x.dims3()?;
         let (hq, hkv, hd) = (self.heads, self.kv_heads, self.head_dim);
-        let heads_first = |t: Tensor, n: usize| -> Result<Tensor> {
-            Ok(t.reshape((1, l, n, hd))?.transpose(1, 2)?.contiguous()?)
-        };
-        let q = heads_first(self.q_proj.forward(x)?, hq)?;
-        let k = heads_first(self.k_proj.forward(x)?, hkv)?;
-        let v = heads_first(self.v_proj.forward(x)?, hkv)?;
-        let q = candle_nn::rotary_emb::rope(&q, rope.0, rope.1)?;
-        let k = candle_nn::rotary_emb::rope(&k, rope.0, rope.1)?;
-        let (k, v) = cache.append(&k, &v)?;
-        let pos = k.dim(2)? - l;
-        let k32 = k.to_dtype(DType::F32)?.contiguous()?;
-        let v32 = v.to_dtype(DType::F32)?.contiguous()?;
+        // Token-major `[1, L, heads, head_dim]`: what the projections write, what the cache stores.
+        let q = self.q_proj.forward(x)?.reshape((1, l, hq, hd))?;
+        let k = self.k_proj.forward(x)?.reshape((1, l, hkv, hd))?;
+        let v = self.v_proj.forward(x)?.reshape((1, l, hkv, hd))?;
+        let q = candle_nn::rotary_emb::rope_thd(&q, rope.0, rope.1)?;
+        let k = candle_nn::rotary_emb::rope_thd(&k, rope.0, rope.1)?;
+        let (k, v) = cache.append(&k.contiguous()?, &v.contiguous()?)?;
+        let pos = k.dim(1)? - l;
         let scale = 1.0 / (hd as f64).sqrt();
+        let (out, tapped) =
+            if x.device().is_cpu() {
+                let f32 = |t: &Tensor| t.to_dtype(DType::F32);
+                let wanted = taps
+                    .map(|(plan, layer)| (plan, plan.heads_in(layer)))
+                    .filter(|(_, heads)| !heads.is_empty());
+                let request = wanted.map(|(plan, heads)| TapRequest {
+                    heads,
+                    query: plan.query().clone(),
+                    frames: plan.frame_spans(),
+                });
+                let (out, pieces, spent) = CpuAttention::new(scale as f32, Some(pos), request)
+                    .run(&f32(&q)?, &f32(&k)?, &f32(&v)?)?;
+                let tapped = match wanted {
+                    Some((plan, _)) => plan.take_pieces(pieces, spent)?,
+                    None => Vec::new(),
+                };
+                (out, tapped)
+            } else {
+                self.eager(&q, &k, &v, pos, scale, taps)?
+            };
+        Ok((self.o_proj.forward(&out.to_dtype(x.dtype())?)?, tapped))
+    }
+
+    /// HF's eager attention in candle ops (any device): heads-first copies, scores for a chunk of
+    /// query rows at a time with an additive causal mask, softmax, the taps from those
+    /// probabilities, P·V. Returns `[1, L, heads · head_dim]` in f32.
+    fn eager(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        pos: usize,
+        scale: f64,
+        taps: Option<(&TapPlan, usize)>,
+    ) -> Result<(Tensor, Vec<(usize, Tensor)>)> {
+        let (hq, hkv, hd) = (self.heads, self.kv_heads, self.head_dim);
+        let l = q.dim(1)?;
+        let heads_first = |t: &Tensor| -> Result<Tensor> {
+            Ok(t.transpose(1, 2)?.to_dtype(DType::F32)?.contiguous()?)
+        };
+        let (q, k32, v32) = (heads_first(q)?, heads_first(k)?, heads_first(v)?);
         // GQA without copying K/V: query head h = g·n_rep + r reads kv head g, so grouping the query
         // heads by kv head turns the product into one batched matmul per kv head.
         let n_rep = hq / hkv;
-        let mut outputs = Vec::with_capacity(chunks.len());
+        let mut outputs = Vec::new();
         let mut tapped = Vec::new();
-        for chunk in chunks {
+        for chunk in query_chunks(l, pos, q.device())? {
             let (start, c) = (chunk.rows.start, chunk.rows.len());
             // Causality: this chunk's queries see keys up to its last position only.
             let keys = pos + chunk.rows.end;
             let qc = q
                 .narrow(2, start, c)?
-                .to_dtype(DType::F32)?
                 .contiguous()?
                 .reshape((1, hkv, n_rep * c, hd))?;
             let kc = k32.narrow(2, 0, keys)?;
@@ -119,10 +156,9 @@ impl Attention {
             );
         }
         let out = Tensor::cat(&outputs, 2)?
-            .to_dtype(x.dtype())?
             .transpose(1, 2)?
             .reshape((1, l, hq * hd))?;
-        Ok((self.o_proj.forward(&out)?, tapped))
+        Ok((out, tapped))
     }
 }
 
@@ -282,7 +318,7 @@ impl Llama {
         let (cos, sin) = rope_tables(&self.dims, capacity, self.device())?;
         Ok(DecodeState {
             caches: (0..self.dims.layers)
-                .map(|_| KvCache::new(2, capacity))
+                .map(|_| KvCache::new(1, capacity))
                 .collect(),
             cos: cos.to_dtype(self.dtype)?,
             sin: sin.to_dtype(self.dtype)?,
@@ -309,7 +345,6 @@ impl Llama {
         }
         let cos = state.cos.narrow(0, state.pos, l)?;
         let sin = state.sin.narrow(0, state.pos, l)?;
-        let chunks = query_chunks(l, state.pos, self.device())?;
         let mut tapped: Vec<(usize, Tensor)> = Vec::new();
         let mut x = x.to_dtype(self.dtype)?;
         for (i, block) in self.layers.iter().enumerate() {
@@ -318,7 +353,6 @@ impl Llama {
             let (h, t) = block.self_attn.forward(
                 &h,
                 (&cos, &sin),
-                &chunks,
                 &mut state.caches[i],
                 taps.map(|p| (p, i)),
             )?;
@@ -419,6 +453,7 @@ fn rope_tables(dims: &LlamaDims, capacity: usize, device: &Device) -> Result<(Te
 mod tests {
     use super::*;
     use crate::config::Llama3Scaling;
+    use std::time::Duration;
 
     fn dims(llama3: Option<Llama3Scaling>) -> LlamaDims {
         LlamaDims {
@@ -452,6 +487,71 @@ mod tests {
         let last = plain.len() - 1;
         assert!((scaled[last] - plain[last] / 8.0).abs() < 1e-12);
         assert!(scaled.iter().zip(&plain).all(|(s, p)| s <= p));
+    }
+
+    /// The eager path (what non-CPU devices run) and the fused CPU path give the same output and
+    /// taps, on a prefill whose 600 rows span two eager chunks and ten fused blocks.
+    #[test]
+    fn eager_and_fused_attention_agree_with_taps() {
+        let dev = Device::Cpu;
+        let (pos, l, hq, hkv, hd) = (30, 600, 4, 2, 16);
+        let zero = |o, i| Linear::new(Tensor::zeros((o, i), DType::F32, &dev).unwrap(), None);
+        let attn = Attention {
+            q_proj: zero(hq * hd, 8),
+            k_proj: zero(hkv * hd, 8),
+            v_proj: zero(hkv * hd, 8),
+            o_proj: zero(8, hq * hd),
+            heads: hq,
+            kv_heads: hkv,
+            head_dim: hd,
+        };
+        let q = Tensor::randn(0f32, 1.0, (1, l, hq, hd), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (1, pos + l, hkv, hd), &dev).unwrap();
+        let v = Tensor::randn(0f32, 1.0, (1, pos + l, hkv, hd), &dev).unwrap();
+        let frames = [0..20, 40..100];
+        let plan =
+            TapPlan::new(&[(0, 3), (0, 1)], (1, hq), 480..560, &frames, pos + l, &dev).unwrap();
+        let scale = 0.25;
+        let (eager, eager_taps) = attn
+            .eager(&q, &k, &v, pos, scale, Some((&plan, 0)))
+            .unwrap();
+        let request = TapRequest {
+            heads: plan.heads_in(0),
+            query: plan.query().clone(),
+            frames: plan.frame_spans(),
+        };
+        let (fused, pieces, _) = CpuAttention::new(scale as f32, Some(pos), Some(request))
+            .run(&q, &k, &v)
+            .unwrap();
+        let fused_taps = plan.take_pieces(pieces, Duration::ZERO).unwrap();
+        let diff = |a: &Tensor, b: &Tensor| {
+            (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        assert!(diff(&eager, &fused) < 1e-5);
+        // Eager taps come in one piece per chunk (rows 480..512, 512..560); join them per head.
+        let mut joined = Vec::new();
+        for slot in 0..2 {
+            let parts: Vec<&Tensor> = eager_taps
+                .iter()
+                .filter(|(s, _)| *s == slot)
+                .map(|(_, t)| t)
+                .collect();
+            joined.push(Tensor::cat(&parts, 1).unwrap());
+        }
+        assert_eq!(fused_taps.len(), 2);
+        for (slot, matrix) in &fused_taps {
+            assert_eq!(matrix.dims(), &[2, 80]);
+            assert!(diff(matrix, &joined[*slot]) < 1e-6);
+        }
     }
 
     #[test]

@@ -5,6 +5,7 @@
 use candle_core::{DType, Module, Tensor};
 use candle_nn::LayerNorm;
 
+use crate::attention::CpuAttention;
 use crate::linear::{Linear, matmul_dtype};
 
 use crate::checkpoint::Weights;
@@ -34,6 +35,20 @@ impl Attention {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.device().is_cpu() {
+            // Token-major views of the projections, attended in place (`crate::attention`).
+            let (b, n, _) = x.dims3()?;
+            let heads = |t: Tensor| -> Result<Tensor> {
+                Ok(t.to_dtype(DType::F32)?
+                    .reshape((b, n, self.heads, self.head_dim))?)
+            };
+            let q = heads(self.q_proj.forward(x)?)?;
+            let k = heads(self.k_proj.forward(x)?)?;
+            let v = heads(self.v_proj.forward(x)?)?;
+            let scale = (self.head_dim as f32).powf(-0.5);
+            let (out, _, _) = CpuAttention::new(scale, None, None).run(&q, &k, &v)?;
+            return Ok(self.out_proj.forward(&out.to_dtype(x.dtype())?)?);
+        }
         let (b, n, c) = x.dims3()?;
         let dt = matmul_dtype(x);
         let split = |t: Tensor| -> Result<Tensor> {

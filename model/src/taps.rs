@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 
+use crate::attention::TapPieces;
 use crate::error::{ModelError, Result};
 
 /// The tapped matrices of one forward pass.
@@ -52,6 +53,7 @@ pub struct TapPlan {
     /// Per layer: (head, position in `heads`).
     per_layer: Vec<Vec<(usize, usize)>>,
     query: Range<usize>,
+    frame_spans: Vec<Range<usize>>,
     /// `[keys, frames]`: 1/len(span) at each frame's key positions, zero elsewhere.
     pool: Tensor,
     frames: usize,
@@ -102,6 +104,7 @@ impl TapPlan {
             heads: heads.to_vec(),
             per_layer,
             query,
+            frame_spans: frame_spans.to_vec(),
             pool: Tensor::from_vec(pool, (keys, frames), device)?,
             frames,
             spent: Cell::new(started.elapsed()),
@@ -123,6 +126,48 @@ impl TapPlan {
     /// The query span (instruction tokens) in the expanded sequence.
     pub fn query(&self) -> &Range<usize> {
         &self.query
+    }
+
+    /// This layer's tapped heads as (head, position in the request).
+    pub(crate) fn heads_in(&self, layer: usize) -> &[(usize, usize)] {
+        self.per_layer.get(layer).map_or(&[], Vec::as_slice)
+    }
+
+    /// Each frame's key positions.
+    pub(crate) fn frame_spans(&self) -> &[Range<usize>] {
+        &self.frame_spans
+    }
+
+    /// Joins the pieces the fused CPU attention pooled (slot, absolute query positions, `[frames,
+    /// covered]`) into one `[frames, covered]` matrix per slot, as [`Self::reduce_layer`] returns
+    /// them, and books the pooling time.
+    pub(crate) fn take_pieces(
+        &self,
+        mut pieces: TapPieces,
+        spent: Duration,
+    ) -> Result<Vec<(usize, Tensor)>> {
+        self.spent.set(self.spent.get() + spent);
+        self.timed(|| {
+            pieces.sort_by_key(|(slot, covered, _)| (*slot, covered.start));
+            let device = self.pool.device();
+            pieces
+                .chunk_by(|a, b| a.0 == b.0)
+                .map(|parts| {
+                    let slot = parts[0].0;
+                    let (lo, hi) = (parts[0].1.start, parts[parts.len() - 1].1.end);
+                    let n = hi - lo;
+                    let mut matrix = vec![0f32; self.frames * n];
+                    for (_, covered, values) in parts {
+                        let w = covered.len();
+                        for f in 0..self.frames {
+                            matrix[f * n + covered.start - lo..][..w]
+                                .copy_from_slice(&values[f * w..][..w]);
+                        }
+                    }
+                    Ok((slot, Tensor::from_vec(matrix, (self.frames, n), device)?))
+                })
+                .collect()
+        })
     }
 
     /// `probs`: `[1, heads, n, keys]` f32 softmax probabilities of `layer` for the query span's rows

@@ -42,6 +42,10 @@ enum Command {
     },
 }
 
+/// See the workspace `Cargo.toml`: freed model buffers stay mapped for the next step.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
