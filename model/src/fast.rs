@@ -7,6 +7,10 @@
 //! (Cody–Waite range reduction, a degree-6 polynomial, relative error below 3e-7 over the range the
 //! softmax and GELU use) that the compiler turns into SIMD, with rows spread over threads. Other
 //! dtypes and devices use candle's own kernels.
+//!
+//! The crate is built for baseline x86-64 (SSE2, 4 lanes) so one binary runs anywhere; the loops are
+//! therefore compiled a second and third time with AVX-512 and AVX2+FMA enabled and chosen at run
+//! time (`simd` below), as gemm does for its kernels.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -37,9 +41,11 @@ fn exp(x: f32) -> f32 {
     if x <= -87.3 { 0.0 } else { y }
 }
 
-/// Eight independent lanes, so the loops vectorise without reassociating a float reduction.
-const LANES: usize = 8;
+/// Sixteen independent lanes (one AVX-512 register), so the loops vectorise without reassociating
+/// a float reduction.
+const LANES: usize = 16;
 
+#[inline(always)]
 fn row_max(row: &[f32]) -> f32 {
     let mut m = [f32::NEG_INFINITY; LANES];
     let chunks = row.chunks_exact(LANES);
@@ -55,6 +61,7 @@ fn row_max(row: &[f32]) -> f32 {
         .fold(f32::NEG_INFINITY, f32::max)
 }
 
+#[inline(always)]
 fn row_sum(row: &[f32]) -> f32 {
     let mut s = [0f32; LANES];
     let chunks = row.chunks_exact(LANES);
@@ -78,6 +85,11 @@ fn softmax_rows(data: &mut [f32], width: usize) {
 /// In place: `row` becomes its softmax. A fully masked row (max = −∞) comes out NaN, as from
 /// candle's kernel.
 pub(crate) fn softmax_in_place(row: &mut [f32]) {
+    simd::softmax(row)
+}
+
+#[inline(always)]
+fn softmax_portable(row: &mut [f32]) {
     let max = row_max(row);
     for v in row.iter_mut() {
         *v = exp(*v - max);
@@ -90,15 +102,57 @@ pub(crate) fn softmax_in_place(row: &mut [f32]) {
 
 /// `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`, with tanh(u) = 1 − 2/(e^{2u} + 1).
 fn gelu_tanh_slice(data: &mut [f32]) {
+    data.par_chunks_mut(16_384).for_each(simd::gelu_tanh);
+}
+
+#[inline(always)]
+fn gelu_tanh_portable(chunk: &mut [f32]) {
     const C: f32 = 0.797_884_6; // √(2/π)
-    data.par_chunks_mut(16_384).for_each(|chunk| {
-        for v in chunk.iter_mut() {
-            let x = *v;
-            let u = (C * (x + 0.044_715 * x * x * x)).clamp(-10.0, 10.0);
-            let tanh = 1.0 - 2.0 / (exp(2.0 * u) + 1.0);
-            *v = 0.5 * x * (1.0 + tanh);
+    for v in chunk.iter_mut() {
+        let x = *v;
+        let u = (C * (x + 0.044_715 * x * x * x)).clamp(-10.0, 10.0);
+        let tanh = 1.0 - 2.0 / (exp(2.0 * u) + 1.0);
+        *v = 0.5 * x * (1.0 + tanh);
+    }
+}
+
+/// Defines `fn $name(args)` that runs `$portable(args)` compiled for the widest vector unit the CPU
+/// has: AVX-512F, else AVX2 with FMA, else the baseline. `$portable` must be `#[inline(always)]` (as
+/// must what it calls) so each copy is compiled with those features.
+macro_rules! simd_dispatch {
+    ($vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) => $portable:path) => {
+        $vis fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn avx512($($arg: $ty),*) {
+                    $portable($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn avx2($($arg: $ty),*) {
+                    $portable($($arg),*)
+                }
+                // The detection macro caches its answer: one atomic load per call.
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has AVX-512F, checked just above.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: the CPU has AVX2 and FMA, checked just above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $portable($($arg),*)
         }
-    });
+    };
+}
+pub(crate) use simd_dispatch;
+
+mod simd {
+    super::simd_dispatch!(pub(super) fn softmax(row: &mut [f32]) => super::softmax_portable);
+    super::simd_dispatch!(pub(super) fn gelu_tanh(chunk: &mut [f32]) => super::gelu_tanh_portable);
 }
 
 /// A contiguous f32 CPU tensor's values, copied for an op to work on in place.

@@ -1,11 +1,18 @@
-//! `y = x Wᵀ + b` over the last dimension, with the weights kept in the model's precision.
+//! `y = x Wᵀ + b (+ residual)` over the last dimension, with the weights kept in the model's
+//! precision.
 //!
-//! candle's CPU matmul (the `gemm` crate) has kernels for f16, f32 and f64 but none for bf16, so on
+//! On the CPU in f32 the product is one call into gemm (the kernels candle uses) writing into a
+//! buffer that already holds the bias, and the residual when there is one, so neither needs a pass
+//! and a buffer of its own; for a handful of rows (decoding) the weights are streamed once through a
+//! dot product per output instead, since that shape is bound by reading W and gemm reaches half the
+//! bandwidth there. candle's CPU matmul has kernels for f16, f32 and f64 but none for bf16, so on
 //! the CPU a bf16 layer widens its input and weight to f32 for the product and rounds the result back
 //! to bf16: the weights stay stored in bf16 (half the memory of f32, what lets an 8B-shaped model fit
-//! a 24 GiB machine) and the arithmetic is f32, as a bf16 GPU kernel accumulates it.
+//! a 24 GiB machine) and the arithmetic is f32, as a bf16 GPU kernel accumulates it. Other devices
+//! use candle's matmul.
 
-use candle_core::{DType, Module, Tensor};
+use candle_core::{CpuStorage, DType, Device, Module, Storage, Tensor};
+use rayon::prelude::*;
 
 #[derive(Debug, Clone)]
 pub(crate) struct Linear {
@@ -29,8 +36,160 @@ pub(crate) fn matmul_dtype(t: &Tensor) -> DType {
     }
 }
 
+impl Linear {
+    /// `x Wᵀ + b + residual`, the residual shaped like the output (a block's skip connection).
+    pub fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> candle_core::Result<Tensor> {
+        match self.cpu_f32(x, Some(residual))? {
+            Some(y) => Ok(y),
+            None => self.forward(x)? + residual,
+        }
+    }
+
+    /// The fused CPU f32 product, or `None` where it does not apply.
+    fn cpu_f32(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let all_f32 = [Some(x), Some(&self.weight), self.bias.as_ref(), residual]
+            .into_iter()
+            .flatten()
+            .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
+        if !all_f32 {
+            return Ok(None);
+        }
+        let (n, k) = self.weight.dims2()?;
+        let dims = x.dims().to_vec();
+        if dims.last() != Some(&k) {
+            candle_core::bail!("linear: input {dims:?} does not end in the weight's {k} inputs");
+        }
+        let m: usize = dims[..dims.len() - 1].iter().product();
+        let mut out_dims = dims.clone();
+        *out_dims.last_mut().expect("checked above") = n;
+        // The output starts as residual + bias (or zeros), and the product is added to it.
+        let mut y = match residual {
+            Some(r) => {
+                if r.dims() != out_dims {
+                    candle_core::bail!(
+                        "linear: residual {:?} is not the output's {out_dims:?}",
+                        r.dims()
+                    );
+                }
+                r.contiguous()?.flatten_all()?.to_vec1::<f32>()?
+            }
+            None => vec![0f32; m * n],
+        };
+        if let Some(b) = &self.bias {
+            let b = b.to_vec1::<f32>()?;
+            y.par_chunks_mut(n)
+                .for_each(|row| row.iter_mut().zip(&b).for_each(|(y, b)| *y += b));
+        }
+        let x = x.contiguous()?;
+        with_f32(&x, |xs| {
+            with_f32(&self.weight.contiguous()?, |w| {
+                if m <= FEW_ROWS {
+                    few_rows(xs, w, k, &mut y);
+                } else {
+                    // SAFETY: `xs` is `[m, k]`, `w` is `[n, k]` and `y` is `[m, n]`, all row-major
+                    // and contiguous; the product reads W as Wᵀ through its strides.
+                    unsafe {
+                        gemm::gemm(
+                            m,
+                            n,
+                            k,
+                            y.as_mut_ptr(),
+                            1,
+                            n as isize,
+                            true,
+                            xs.as_ptr(),
+                            1,
+                            k as isize,
+                            w.as_ptr(),
+                            k as isize,
+                            1,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::Rayon(rayon::current_num_threads()),
+                        );
+                    }
+                }
+                Ok(())
+            })
+        })?;
+        Ok(Some(Tensor::from_vec(y, out_dims, &Device::Cpu)?))
+    }
+}
+
+/// Up to this many rows the weights are streamed through dot products instead of gemm.
+const FEW_ROWS: usize = 4;
+
+/// The contiguous f32 values of a CPU tensor, lent to `f`.
+fn with_f32<T>(
+    t: &Tensor,
+    f: impl FnOnce(&[f32]) -> candle_core::Result<T>,
+) -> candle_core::Result<T> {
+    let (storage, layout) = t.storage_and_layout();
+    match (&*storage, layout.contiguous_offsets()) {
+        (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) => f(&data[start..end]),
+        _ => candle_core::bail!("linear: a contiguous f32 CPU tensor was expected"),
+    }
+}
+
+/// `y[r] += W · x[r]` for the few rows of `xs`, reading each weight row once for all of them.
+fn few_rows(xs: &[f32], w: &[f32], k: usize, y: &mut [f32]) {
+    let m = xs.len() / k;
+    let n = w.len() / k;
+    // Outputs per task: 256 weight rows (384 KB at k = 384) are worth a hand-off between threads.
+    const OUTPUTS: usize = 256;
+    let mut transposed = vec![0f32; n * m];
+    transposed
+        .par_chunks_mut(OUTPUTS * m)
+        .enumerate()
+        .for_each(|(c, out)| dot_rows(&w[c * OUTPUTS * k..], k, xs, out));
+    for (j, outs) in transposed.chunks_exact(m).enumerate() {
+        for (r, v) in outs.iter().enumerate() {
+            y[r * n + j] += v;
+        }
+    }
+}
+
+crate::fast::simd_dispatch!(fn dot_rows(w: &[f32], k: usize, xs: &[f32], out: &mut [f32]) => dot_rows_portable);
+
+/// `out[j·m + r] = W[j] · x[r]` for the `out.len() / m` weight rows at the start of `w`.
+#[inline(always)]
+fn dot_rows_portable(w: &[f32], k: usize, xs: &[f32], out: &mut [f32]) {
+    const LANES: usize = 16;
+    let m = xs.len() / k;
+    for (j, outs) in out.chunks_exact_mut(m).enumerate() {
+        let row = &w[j * k..(j + 1) * k];
+        for (r, o) in outs.iter_mut().enumerate() {
+            let x = &xs[r * k..(r + 1) * k];
+            let mut acc = [0f32; LANES];
+            let (rc, xc) = (row.chunks_exact(LANES), x.chunks_exact(LANES));
+            let tail: f32 = rc
+                .remainder()
+                .iter()
+                .zip(xc.remainder())
+                .map(|(a, b)| a * b)
+                .sum();
+            for (a, b) in rc.zip(xc) {
+                for i in 0..LANES {
+                    acc[i] += a[i] * b[i];
+                }
+            }
+            *o = acc.iter().sum::<f32>() + tail;
+        }
+    }
+}
+
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        if let Some(y) = self.cpu_f32(x, None)? {
+            return Ok(y);
+        }
         let dims = x.dims().to_vec();
         let (&k, lead) = dims
             .split_last()
@@ -64,6 +223,50 @@ impl Module for Linear {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    /// The fused CPU paths (gemm with bias and residual in the output, dot products for few rows)
+    /// against candle's matmul and adds.
+    #[test]
+    fn fused_cpu_products_match_candles_matmul() {
+        let dev = Device::Cpu;
+        let (n, k) = (300, 70);
+        let w = Tensor::randn(0f32, 1.0, (n, k), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+        let layer = Linear::new(w.clone(), Some(b.clone()));
+        let plain = Linear::new(w.clone(), None);
+        for rows in [1, 3, 4, 5, 130] {
+            let x = Tensor::randn(0f32, 1.0, (2, rows, k), &dev).unwrap();
+            let r = Tensor::randn(0f32, 1.0, (2, rows, n), &dev).unwrap();
+            let want = x
+                .broadcast_matmul(&w.t().unwrap())
+                .unwrap()
+                .broadcast_add(&b)
+                .unwrap();
+            let max_diff = |a: &Tensor, b: &Tensor| {
+                (a - b)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .max(0)
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            };
+            let got = layer.forward(&x).unwrap();
+            assert_eq!(got.dims(), &[2, rows, n]);
+            assert!(max_diff(&got, &want) < 1e-4, "{rows} rows");
+            let got = layer.forward_residual(&x, &r).unwrap();
+            assert!(max_diff(&got, &(&want + &r).unwrap()) < 1e-4, "{rows} rows");
+            let want_plain = want.broadcast_sub(&b).unwrap();
+            assert!(max_diff(&plain.forward(&x).unwrap(), &want_plain) < 1e-4);
+        }
+        // A residual of the wrong shape is an error, not a panic.
+        let x = Tensor::zeros((3, k), DType::F32, &dev).unwrap();
+        let r = Tensor::zeros((3, n + 1), DType::F32, &dev).unwrap();
+        assert!(layer.forward_residual(&x, &r).is_err());
+    }
 
     #[test]
     fn bf16_on_the_cpu_matches_f32_to_bf16_rounding() {

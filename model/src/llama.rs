@@ -57,11 +57,12 @@ impl Attention {
         })
     }
 
-    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`. Returns the layer output and, for the heads
-    /// this layer has in `taps`, their `[frames, tokens]` matrices.
+    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`. Returns `residual` plus the layer output
+    /// and, for the heads this layer has in `taps`, their `[frames, tokens]` matrices.
     fn forward(
         &self,
         x: &Tensor,
+        residual: &Tensor,
         rope: (&Tensor, &Tensor),
         cache: &mut KvCache,
         taps: Option<(&TapPlan, usize)>,
@@ -98,7 +99,11 @@ impl Attention {
             } else {
                 self.eager(&q, &k, &v, pos, scale, taps)?
             };
-        Ok((self.o_proj.forward(&out.to_dtype(x.dtype())?)?, tapped))
+        Ok((
+            self.o_proj
+                .forward_residual(&out.to_dtype(x.dtype())?, residual)?,
+            tapped,
+        ))
     }
 
     /// HF's eager attention in candle ops (any device): heads-first copies, scores for a chunk of
@@ -196,11 +201,12 @@ struct Mlp {
 }
 
 impl Mlp {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// `residual + mlp(x)`.
+    fn forward(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
         let gate = self.gate_proj.forward(x)?.silu()?;
         Ok(self
             .down_proj
-            .forward(&(gate * self.up_proj.forward(x)?)?)?)
+            .forward_residual(&(gate * self.up_proj.forward(x)?)?, residual)?)
     }
 }
 
@@ -348,20 +354,18 @@ impl Llama {
         let mut tapped: Vec<(usize, Tensor)> = Vec::new();
         let mut x = x.to_dtype(self.dtype)?;
         for (i, block) in self.layers.iter().enumerate() {
-            let residual = &x;
             let h = block.input_layernorm.forward(&x)?;
-            let (h, t) = block.self_attn.forward(
+            let (x1, t) = block.self_attn.forward(
                 &h,
+                &x,
                 (&cos, &sin),
                 &mut state.caches[i],
                 taps.map(|p| (p, i)),
             )?;
             tapped.extend(t);
-            let x1 = (residual + h)?;
-            let h = block
+            x = block
                 .mlp
-                .forward(&block.post_attention_layernorm.forward(&x1)?)?;
-            x = (x1 + h)?;
+                .forward(&block.post_attention_layernorm.forward(&x1)?, &x1)?;
         }
         state.pos += l;
         // Pieces of one head arrive chunk by chunk, in row order; a stable sort keeps that order.

@@ -34,7 +34,8 @@ impl Attention {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// `residual + attention(x)`.
+    fn forward(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
         if x.device().is_cpu() {
             // Token-major views of the projections, attended in place (`crate::attention`).
             let (b, n, _) = x.dims3()?;
@@ -47,7 +48,9 @@ impl Attention {
             let v = heads(self.v_proj.forward(x)?)?;
             let scale = (self.head_dim as f32).powf(-0.5);
             let (out, _, _) = CpuAttention::new(scale, None, None).run(&q, &k, &v)?;
-            return Ok(self.out_proj.forward(&out.to_dtype(x.dtype())?)?);
+            return Ok(self
+                .out_proj
+                .forward_residual(&out.to_dtype(x.dtype())?, residual)?);
         }
         let (b, n, c) = x.dims3()?;
         let dt = matmul_dtype(x);
@@ -68,7 +71,7 @@ impl Attention {
             .to_dtype(x.dtype())?
             .transpose(1, 2)?
             .reshape((b, n, c))?;
-        Ok(self.out_proj.forward(&out)?)
+        Ok(self.out_proj.forward_residual(&out, residual)?)
     }
 }
 
@@ -79,14 +82,15 @@ struct Mlp {
 }
 
 impl Mlp {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// `residual + mlp(x)`.
+    fn forward(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
         let h = self.fc1.forward(x)?;
         let h = if self.exact_gelu {
             h.gelu_erf()?
         } else {
             crate::fast::gelu_tanh(&h)?
         };
-        Ok(self.fc2.forward(&h)?)
+        Ok(self.fc2.forward_residual(&h, residual)?)
     }
 }
 
@@ -114,8 +118,8 @@ impl EncoderLayer {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = (x + self.self_attn.forward(&self.layer_norm1.forward(x)?)?)?;
-        Ok((&x + self.mlp.forward(&self.layer_norm2.forward(&x)?)?)?)
+        let x = self.self_attn.forward(&self.layer_norm1.forward(x)?, x)?;
+        self.mlp.forward(&self.layer_norm2.forward(&x)?, &x)
     }
 }
 
