@@ -21,8 +21,13 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 use gemm::{Parallelism, gemm};
 use rayon::prelude::*;
 
-/// Query rows per task: the score block is `ROWS × keys` f32 (440 KB at 1,718 keys), inside L2.
-const ROWS: usize = 64;
+/// Query rows per task: at most 256, and fewer where the `rows × keys` f32 score block would pass
+/// 1 MiB (half of a core's L2 here).
+fn block_rows(keys: usize) -> usize {
+    (SCORE_BUDGET / keys.max(1)).clamp(16, 256) / 16 * 16
+}
+
+const SCORE_BUDGET: usize = (1 << 20) / std::mem::size_of::<f32>();
 
 /// Heads whose instruction-to-frame attention is pooled during the pass.
 pub(crate) struct TapRequest<'a> {
@@ -168,14 +173,15 @@ impl CustomOp3 for CpuAttention<'_> {
         let n_rep = hq / hkv;
         let mut out = vec![0f32; b * t * hq * d];
         let out_ptr = OutPtr(out.as_mut_ptr());
-        let blocks = t.div_ceil(ROWS);
+        let block = block_rows(s);
+        let blocks = t.div_ceil(block);
         let tasks: Vec<(usize, usize, usize)> = (0..b)
             .flat_map(|bi| (0..hq).flat_map(move |h| (0..blocks).map(move |blk| (bi, h, blk))))
             .collect();
         let pieces: Vec<(usize, Range<usize>, Vec<f32>, Duration)> = tasks
             .into_par_iter()
             .flat_map_iter(|(bi, h, blk)| {
-                let rows = blk * ROWS..((blk + 1) * ROWS).min(t);
+                let rows = blk * block..((blk + 1) * block).min(t);
                 let g = h / n_rep;
                 SCORES.with_borrow_mut(|scores| {
                     // Keys this block sees: all, or up to its last query's position.
@@ -210,22 +216,29 @@ impl CustomOp3 for CpuAttention<'_> {
                             Parallelism::None,
                         );
                     }
-                    for (i, row) in scores.chunks_exact_mut(width).enumerate() {
-                        let visible = match self.causal_from {
-                            Some(from) => from + rows.start + i + 1,
-                            None => width,
-                        };
-                        crate::fast::softmax_in_place(&mut row[..visible]);
-                        row[visible..].fill(0.0);
-                    }
-                    let tapped = self.pool(h, rows.clone(), scores, width);
+                    // Exponentials only; each row's 1/Σ is applied to its 64 outputs after P·V
+                    // (and to the few tapped rows) instead of to its `keys` probabilities.
+                    let inv_sums: Vec<f32> = scores
+                        .chunks_exact_mut(width)
+                        .enumerate()
+                        .map(|(i, row)| {
+                            let visible = match self.causal_from {
+                                Some(from) => from + rows.start + i + 1,
+                                None => width,
+                            };
+                            row[visible..].fill(0.0);
+                            1.0 / crate::fast::exp_shifted_in_place(&mut row[..visible])
+                        })
+                        .collect();
+                    let tapped = self.pool(h, rows.clone(), scores, &inv_sums, width);
+                    let out_block = out_ptr.add((bi * t + rows.start) * hq * d + h * d);
                     // SAFETY: as above; this task alone writes rows `rows` of head `h` in batch `bi`.
                     unsafe {
                         gemm(
                             m,
                             d,
                             width,
-                            out_ptr.add((bi * t + rows.start) * hq * d + h * d),
+                            out_block,
                             1,
                             (hq * d) as isize,
                             false,
@@ -243,6 +256,12 @@ impl CustomOp3 for CpuAttention<'_> {
                             Parallelism::None,
                         );
                     }
+                    for (i, inv) in inv_sums.iter().enumerate() {
+                        // SAFETY: row i of this task's output block, `d` values, written above.
+                        let out =
+                            unsafe { std::slice::from_raw_parts_mut(out_block.add(i * hq * d), d) };
+                        out.iter_mut().for_each(|o| *o *= inv);
+                    }
                     tapped
                 })
             })
@@ -259,13 +278,15 @@ impl CustomOp3 for CpuAttention<'_> {
 }
 
 impl CpuAttention<'_> {
-    /// The tapped pieces of head `h` in the block `rows` (`[m, width]` probabilities): for each slot,
-    /// the query positions the block covers and their `[frames, covered]` frame means.
+    /// The tapped pieces of head `h` in the block `rows` (`[m, width]` exponentials, each row's
+    /// probabilities once times its `inv_sums` entry): for each slot, the query positions the block
+    /// covers and their `[frames, covered]` frame means.
     fn pool(
         &self,
         h: usize,
         rows: Range<usize>,
-        probs: &[f32],
+        exps: &[f32],
+        inv_sums: &[f32],
         width: usize,
     ) -> Vec<(usize, Range<usize>, Vec<f32>, Duration)> {
         let Some(taps) = &self.taps else {
@@ -285,13 +306,14 @@ impl CpuAttention<'_> {
                 let n = hi - lo;
                 let mut values = vec![0f32; taps.frames.len() * n];
                 for (j, pos) in (lo..hi).enumerate() {
-                    let row = &probs[(pos - from - rows.start) * width..][..width];
+                    let i = pos - from - rows.start;
+                    let row = &exps[i * width..][..width];
                     for (f, span) in taps.frames.iter().enumerate() {
                         // Frames precede the instruction, so their keys are all visible; a span
                         // past the row would only be zeros.
                         let keys = span.start.min(width)..span.end.min(width);
                         let sum: f32 = row[keys].iter().sum();
-                        values[f * n + j] = sum / span.len() as f32;
+                        values[f * n + j] = sum * inv_sums[i] / span.len() as f32;
                     }
                 }
                 (slot, lo..hi, values, started.elapsed())
@@ -366,15 +388,16 @@ mod tests {
     #[test]
     fn bidirectional_attention_matches_the_definition_over_several_blocks() {
         let dev = Device::Cpu;
-        // 2 frames of 150 tokens (3 row blocks, the last partial), 3 heads of 16.
-        let x = || Tensor::randn(0f32, 1.0, (2, 150, 3, 16), &dev).unwrap();
+        // 2 frames of 600 tokens (two row blocks, the second partial), 3 heads of 16.
+        assert!(block_rows(600) < 600);
+        let x = || Tensor::randn(0f32, 1.0, (2, 600, 3, 16), &dev).unwrap();
         let (q, k, v) = (x(), x(), x());
         let scale = 0.25;
         let (out, pieces, _) = CpuAttention::new(scale as f32, None, None)
             .run(&q, &k, &v)
             .unwrap();
         assert!(pieces.is_empty());
-        assert_eq!(out.dims(), &[2, 150, 48]);
+        assert_eq!(out.dims(), &[2, 600, 48]);
         let got: Vec<f32> = out.flatten_all().unwrap().to_vec1().unwrap();
         let (want, _) = naive(&q, &k, &v, scale, None);
         assert!(max_diff(&got, &want) < 2e-6, "{}", max_diff(&got, &want));
@@ -383,9 +406,9 @@ mod tests {
     #[test]
     fn causal_gqa_attention_on_strided_views_with_taps_matches_the_definition() {
         let dev = Device::Cpu;
-        // A cache of 40 earlier positions plus 100 new queries; 4 query heads over 2 kv heads. The
-        // queries are a view into a wider fused buffer (row stride 96, not 64).
-        let (from, t, s) = (40, 100, 140);
+        // A cache of 40 earlier positions plus 1,200 new queries; 4 query heads over 2 kv heads.
+        // The queries are a view into a wider fused buffer (row stride 96, not 64).
+        let (from, t, s) = (40, 1200, 1240);
         let fused = Tensor::randn(0f32, 1.0, (1, t, 6, 16), &dev).unwrap();
         let q = fused.narrow(2, 1, 4).unwrap();
         assert!(!q.is_contiguous());
@@ -393,10 +416,13 @@ mod tests {
         let v = Tensor::randn(0f32, 1.0, (1, s, 2, 16), &dev).unwrap();
         let frames = [3..13, 20..35];
         let heads = [(3, 1), (0, 0)];
-        // The instruction spans positions 90..130: the queries' rows 50..90, across two blocks.
+        // The instruction spans positions 1,000..1,100: rows 960..1,060, across two blocks.
+        let block = block_rows(s);
+        let cut = from + (960 / block + 1) * block;
+        assert!((1000..1100).contains(&cut));
         let request = TapRequest {
             heads: &heads,
-            query: 90..130,
+            query: 1000..1100,
             frames: &frames,
         };
         let scale = 0.25;
@@ -407,12 +433,17 @@ mod tests {
         let (want, probs) = naive(&q.contiguous().unwrap(), &k, &v, scale, Some(from));
         assert!(max_diff(&got, &want) < 2e-6, "{}", max_diff(&got, &want));
         pieces.sort_by_key(|(slot, covered, _)| (*slot, covered.start));
-        // Rows 50..64 and 64..90 of each tapped head, in two pieces per head.
+        // Two pieces per tapped head, split where the blocks meet.
         let covered: Vec<(usize, Range<usize>)> =
             pieces.iter().map(|(s, c, _)| (*s, c.clone())).collect();
         assert_eq!(
             covered,
-            vec![(0, 90..104), (0, 104..130), (1, 90..104), (1, 104..130)]
+            vec![
+                (0, 1000..cut),
+                (0, cut..1100),
+                (1, 1000..cut),
+                (1, cut..1100)
+            ]
         );
         for (slot, covered, values) in &pieces {
             let head = heads.iter().find(|(_, s)| s == slot).unwrap().0;

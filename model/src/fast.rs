@@ -88,6 +88,31 @@ pub(crate) fn softmax_in_place(row: &mut [f32]) {
     simd::softmax(row)
 }
 
+/// In place: each value x of `row` becomes e^(x − max(row)); returns their sum. The softmax is
+/// this divided by the sum, which a caller can apply later to fewer values.
+pub(crate) fn exp_shifted_in_place(row: &mut [f32]) -> f32 {
+    simd::exp_shifted(row)
+}
+
+#[inline(always)]
+fn exp_shifted_portable(row: &mut [f32]) -> f32 {
+    let max = row_max(row);
+    let mut s = [0f32; LANES];
+    let mut chunks = row.chunks_exact_mut(LANES);
+    for c in &mut chunks {
+        for i in 0..LANES {
+            c[i] = exp(c[i] - max);
+            s[i] += c[i];
+        }
+    }
+    let mut sum = 0.0;
+    for v in chunks.into_remainder() {
+        *v = exp(*v - max);
+        sum += *v;
+    }
+    s.iter().sum::<f32>() + sum
+}
+
 #[inline(always)]
 fn softmax_portable(row: &mut [f32]) {
     let max = row_max(row);
@@ -101,8 +126,23 @@ fn softmax_portable(row: &mut [f32]) {
 }
 
 /// `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`, with tanh(u) = 1 − 2/(e^{2u} + 1).
-fn gelu_tanh_slice(data: &mut [f32]) {
+pub(crate) fn gelu_tanh_in_place(data: &mut [f32]) {
     data.par_chunks_mut(16_384).for_each(simd::gelu_tanh);
+}
+
+/// In place: `gate[i] = silu(gate[i]) · up[i]`, LLaMA's SwiGLU.
+pub(crate) fn silu_mul_in_place(gate: &mut [f32], up: &[f32]) {
+    gate.par_chunks_mut(16_384)
+        .zip(up.par_chunks(16_384))
+        .for_each(|(g, u)| simd::silu_mul(g, u));
+}
+
+#[inline(always)]
+fn silu_mul_portable(gate: &mut [f32], up: &[f32]) {
+    for (g, u) in gate.iter_mut().zip(up) {
+        // x·σ(x) = x / (1 + e^−x); e^−x saturates at e^88 for very negative x, giving −0.
+        *g = *g / (1.0 + exp(-*g)) * u;
+    }
 }
 
 #[inline(always)]
@@ -120,16 +160,16 @@ fn gelu_tanh_portable(chunk: &mut [f32]) {
 /// has: AVX-512F, else AVX2 with FMA, else the baseline. `$portable` must be `#[inline(always)]` (as
 /// must what it calls) so each copy is compiled with those features.
 macro_rules! simd_dispatch {
-    ($vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) => $portable:path) => {
-        $vis fn $name($($arg: $ty),*) {
+    ($vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? => $portable:path) => {
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f")]
-                fn avx512($($arg: $ty),*) {
+                fn avx512($($arg: $ty),*) $(-> $ret)? {
                     $portable($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
-                fn avx2($($arg: $ty),*) {
+                fn avx2($($arg: $ty),*) $(-> $ret)? {
                     $portable($($arg),*)
                 }
                 // The detection macro caches its answer: one atomic load per call.
@@ -153,6 +193,8 @@ pub(crate) use simd_dispatch;
 mod simd {
     super::simd_dispatch!(pub(super) fn softmax(row: &mut [f32]) => super::softmax_portable);
     super::simd_dispatch!(pub(super) fn gelu_tanh(chunk: &mut [f32]) => super::gelu_tanh_portable);
+    super::simd_dispatch!(pub(super) fn silu_mul(gate: &mut [f32], up: &[f32]) => super::silu_mul_portable);
+    super::simd_dispatch!(pub(super) fn exp_shifted(row: &mut [f32]) -> f32 => super::exp_shifted_portable);
 }
 
 /// A contiguous f32 CPU tensor's values, copied for an op to work on in place.
@@ -197,7 +239,7 @@ impl CustomOp1 for GeluTanh {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let mut data = owned_f32(storage, layout)
             .ok_or_else(|| candle_core::Error::Msg("gelu: contiguous f32 expected".into()))?;
-        gelu_tanh_slice(&mut data);
+        gelu_tanh_in_place(&mut data);
         Ok((CpuStorage::F32(data), layout.shape().clone()))
     }
 }
@@ -268,6 +310,25 @@ mod tests {
             5e-7,
         );
         close(&gelu_tanh(&x).unwrap(), &x.gelu().unwrap(), 2e-6);
+        let up = Tensor::randn(0f32, 1.0, (7, 300), &dev).unwrap();
+        let mut gate: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        silu_mul_in_place(
+            &mut gate,
+            &up.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        close(
+            &Tensor::from_vec(gate, (7, 300), &dev).unwrap(),
+            &(x.silu().unwrap() * &up).unwrap(),
+            2e-6,
+        );
+        let mut row: Vec<f32> = x.get(0).unwrap().to_vec1().unwrap();
+        let sum = exp_shifted_in_place(&mut row);
+        let p: Vec<f32> = row.iter().map(|e| e / sum).collect();
+        close(
+            &Tensor::new(p, &dev).unwrap(),
+            &candle_nn::ops::softmax_last_dim(&x.get(0).unwrap()).unwrap(),
+            5e-7,
+        );
         // A masked key (−∞) gets exactly 0.
         let m = Tensor::new(&[[0f32, f32::NEG_INFINITY, 1.0]], &dev).unwrap();
         let p: Vec<Vec<f32>> = softmax_last_dim(&m).unwrap().to_vec2().unwrap();

@@ -37,6 +37,17 @@ pub(crate) fn matmul_dtype(t: &Tensor) -> DType {
 }
 
 impl Linear {
+    /// One layer whose outputs are those of `parts` side by side (fused Q, K, V projections: one
+    /// product reads the input once).
+    pub fn concat(parts: &[Linear]) -> candle_core::Result<Self> {
+        let weights: Vec<&Tensor> = parts.iter().map(|p| &p.weight).collect();
+        let biases: Option<Vec<&Tensor>> = parts.iter().map(|p| p.bias.as_ref()).collect();
+        Ok(Self {
+            weight: Tensor::cat(&weights, 0)?,
+            bias: biases.map(|b| Tensor::cat(&b, 0)).transpose()?,
+        })
+    }
+
     /// `x Wᵀ + b + residual`, the residual shaped like the output (a block's skip connection).
     pub fn forward_residual(&self, x: &Tensor, residual: &Tensor) -> candle_core::Result<Tensor> {
         match self.cpu_f32(x, Some(residual))? {
@@ -45,12 +56,44 @@ impl Linear {
         }
     }
 
-    /// The fused CPU f32 product, or `None` where it does not apply.
+    /// `gelu_tanh(x Wᵀ + b)`, the activation applied in place on the CPU.
+    pub fn forward_gelu_tanh(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match self.cpu_product(x, None)? {
+            Some((mut y, dims)) => {
+                crate::fast::gelu_tanh_in_place(&mut y);
+                Tensor::from_vec(y, dims, &Device::Cpu)
+            }
+            None => crate::fast::gelu_tanh(&self.forward(x)?),
+        }
+    }
+
+    /// SwiGLU with `self` as the gate: `silu(x W_gᵀ) · (x W_uᵀ)`, in place on the CPU.
+    pub fn forward_swiglu(&self, up: &Linear, x: &Tensor) -> candle_core::Result<Tensor> {
+        match (self.cpu_product(x, None)?, up.cpu_product(x, None)?) {
+            (Some((mut gate, dims)), Some((up, _))) => {
+                crate::fast::silu_mul_in_place(&mut gate, &up);
+                Tensor::from_vec(gate, dims, &Device::Cpu)
+            }
+            _ => self.forward(x)?.silu()? * up.forward(x)?,
+        }
+    }
+
     fn cpu_f32(
         &self,
         x: &Tensor,
         residual: Option<&Tensor>,
     ) -> candle_core::Result<Option<Tensor>> {
+        self.cpu_product(x, residual)?
+            .map(|(y, dims)| Tensor::from_vec(y, dims, &Device::Cpu))
+            .transpose()
+    }
+
+    /// The fused CPU f32 product as values and dimensions, or `None` where it does not apply.
+    pub(crate) fn cpu_product(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+    ) -> candle_core::Result<Option<(Vec<f32>, Vec<usize>)>> {
         let all_f32 = [Some(x), Some(&self.weight), self.bias.as_ref(), residual]
             .into_iter()
             .flatten()
@@ -119,7 +162,7 @@ impl Linear {
                 Ok(())
             })
         })?;
-        Ok(Some(Tensor::from_vec(y, out_dims, &Device::Cpu)?))
+        Ok(Some((y, out_dims)))
     }
 }
 
@@ -127,7 +170,7 @@ impl Linear {
 const FEW_ROWS: usize = 4;
 
 /// The contiguous f32 values of a CPU tensor, lent to `f`.
-fn with_f32<T>(
+pub(crate) fn with_f32<T>(
     t: &Tensor,
     f: impl FnOnce(&[f32]) -> candle_core::Result<T>,
 ) -> candle_core::Result<T> {

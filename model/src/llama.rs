@@ -10,9 +10,10 @@ use std::ops::Range;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::RmsNorm;
 use candle_nn::kv_cache::KvCache;
+use rayon::prelude::*;
 
 use crate::attention::{CpuAttention, TapRequest};
-use crate::linear::Linear;
+use crate::linear::{Linear, with_f32};
 
 use crate::checkpoint::Weights;
 use crate::config::{LlamaConfig, Rope};
@@ -34,9 +35,8 @@ pub struct LlamaDims {
 }
 
 struct Attention {
-    q_proj: Linear,
-    k_proj: Linear,
-    v_proj: Linear,
+    /// Q, K and V side by side: `[(heads + 2 · kv_heads) · head_dim, hidden]`.
+    qkv_proj: Linear,
     o_proj: Linear,
     heads: usize,
     kv_heads: usize,
@@ -46,10 +46,13 @@ struct Attention {
 impl Attention {
     fn load(w: &Weights, d: &LlamaDims) -> Result<Self> {
         let (q_out, kv_out) = (d.heads * d.head_dim, d.kv_heads * d.head_dim);
+        let part = |name: &str, out: usize| w.pp(name).linear(d.hidden, out, false);
         Ok(Self {
-            q_proj: w.pp("q_proj").linear(d.hidden, q_out, false)?,
-            k_proj: w.pp("k_proj").linear(d.hidden, kv_out, false)?,
-            v_proj: w.pp("v_proj").linear(d.hidden, kv_out, false)?,
+            qkv_proj: Linear::concat(&[
+                part("q_proj", q_out)?,
+                part("k_proj", kv_out)?,
+                part("v_proj", kv_out)?,
+            ])?,
             o_proj: w.pp("o_proj").linear(q_out, d.hidden, false)?,
             heads: d.heads,
             kv_heads: d.kv_heads,
@@ -69,13 +72,39 @@ impl Attention {
     ) -> Result<(Tensor, Vec<(usize, Tensor)>)> {
         let (_, l, _) = x.dims3()?;
         let (hq, hkv, hd) = (self.heads, self.kv_heads, self.head_dim);
-        // Token-major `[1, L, heads, head_dim]`: what the projections write, what the cache stores.
-        let q = self.q_proj.forward(x)?.reshape((1, l, hq, hd))?;
-        let k = self.k_proj.forward(x)?.reshape((1, l, hkv, hd))?;
-        let v = self.v_proj.forward(x)?.reshape((1, l, hkv, hd))?;
-        let q = candle_nn::rotary_emb::rope_thd(&q, rope.0, rope.1)?;
-        let k = candle_nn::rotary_emb::rope_thd(&k, rope.0, rope.1)?;
-        let (k, v) = cache.append(&k.contiguous()?, &v.contiguous()?)?;
+        // Token-major `[1, L, heads, head_dim]` views of one product: what the cache stores.
+        let qkv = match self.qkv_proj.cpu_product(x, None)? {
+            Some((mut values, _)) => {
+                // Q and K rotated where the product wrote them.
+                with_f32(rope.0, |cos| {
+                    with_f32(rope.1, |sin| {
+                        rotate_in_place(&mut values, (hq + 2 * hkv) * hd, hq + hkv, cos, sin);
+                        Ok(())
+                    })
+                })?;
+                Tensor::from_vec(values, (1, l, hq + 2 * hkv, hd), x.device())?
+            }
+            None => {
+                let qkv = self
+                    .qkv_proj
+                    .forward(x)?
+                    .reshape((1, l, hq + 2 * hkv, hd))?;
+                let rotate =
+                    |t: Tensor| candle_nn::rotary_emb::rope_thd(&t.contiguous()?, rope.0, rope.1);
+                Tensor::cat(
+                    &[
+                        rotate(qkv.narrow(2, 0, hq)?)?,
+                        rotate(qkv.narrow(2, hq, hkv)?)?,
+                        qkv.narrow(2, hq + hkv, hkv)?,
+                    ],
+                    2,
+                )?
+            }
+        };
+        let q = qkv.narrow(2, 0, hq)?;
+        let k = qkv.narrow(2, hq, hkv)?.contiguous()?;
+        let v = qkv.narrow(2, hq + hkv, hkv)?.contiguous()?;
+        let (k, v) = cache.append(&k, &v)?;
         let pos = k.dim(1)? - l;
         let scale = 1.0 / (hd as f64).sqrt();
         let (out, tapped) =
@@ -203,10 +232,8 @@ struct Mlp {
 impl Mlp {
     /// `residual + mlp(x)`.
     fn forward(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        let gate = self.gate_proj.forward(x)?.silu()?;
-        Ok(self
-            .down_proj
-            .forward_residual(&(gate * self.up_proj.forward(x)?)?, residual)?)
+        let h = self.gate_proj.forward_swiglu(&self.up_proj, x)?;
+        Ok(self.down_proj.forward_residual(&h, residual)?)
     }
 }
 
@@ -434,6 +461,33 @@ pub fn inv_freq(dims: &LlamaDims) -> Vec<f32> {
     freqs
 }
 
+/// RoPE in place on token-major rows of `width` values (one position each, in order): the first
+/// `heads` heads of each row, of `cos.len() / rows` · 2 values each, are rotated by their row's
+/// `[d/2]` cos and sin, as HF's `q·cos + rotate_half(q)·sin` does.
+fn rotate_in_place(values: &mut [f32], width: usize, heads: usize, cos: &[f32], sin: &[f32]) {
+    let rows = values.len() / width;
+    let half = cos.len() / rows.max(1);
+    values
+        .par_chunks_mut(width)
+        .zip(cos.par_chunks(half).zip(sin.par_chunks(half)))
+        .for_each(|(row, (c, s))| rotate_row(&mut row[..heads * 2 * half], c, s));
+}
+
+crate::fast::simd_dispatch!(fn rotate_row(heads: &mut [f32], cos: &[f32], sin: &[f32]) => rotate_row_portable);
+
+#[inline(always)]
+fn rotate_row_portable(heads: &mut [f32], cos: &[f32], sin: &[f32]) {
+    let half = cos.len();
+    for head in heads.chunks_exact_mut(2 * half) {
+        let (x1, x2) = head.split_at_mut(half);
+        for i in 0..half {
+            let (a, b) = (x1[i], x2[i]);
+            x1[i] = a * cos[i] - b * sin[i];
+            x2[i] = b * cos[i] + a * sin[i];
+        }
+    }
+}
+
 /// `[capacity, d/2]` cos and sin tables in f32.
 fn rope_tables(dims: &LlamaDims, capacity: usize, device: &Device) -> Result<(Tensor, Tensor)> {
     let freqs = inv_freq(dims);
@@ -501,9 +555,7 @@ mod tests {
         let (pos, l, hq, hkv, hd) = (30, 600, 4, 2, 16);
         let zero = |o, i| Linear::new(Tensor::zeros((o, i), DType::F32, &dev).unwrap(), None);
         let attn = Attention {
-            q_proj: zero(hq * hd, 8),
-            k_proj: zero(hkv * hd, 8),
-            v_proj: zero(hkv * hd, 8),
+            qkv_proj: zero((hq + 2 * hkv) * hd, 8),
             o_proj: zero(8, hq * hd),
             heads: hq,
             kv_heads: hkv,
@@ -555,6 +607,34 @@ mod tests {
         for (slot, matrix) in &fused_taps {
             assert_eq!(matrix.dims(), &[2, 80]);
             assert!(diff(matrix, &joined[*slot]) < 1e-6);
+        }
+    }
+
+    #[test]
+    fn rotation_in_place_matches_candles_rope() {
+        let dev = Device::Cpu;
+        let (l, heads, hd) = (5, 3, 8);
+        let x = Tensor::randn(0f32, 1.0, (1, l, heads, hd), &dev).unwrap();
+        let cos = Tensor::randn(0f32, 1.0, (l, hd / 2), &dev).unwrap();
+        let sin = Tensor::randn(0f32, 1.0, (l, hd / 2), &dev).unwrap();
+        let want = candle_nn::rotary_emb::rope_thd(&x, &cos, &sin).unwrap();
+        let mut values: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        let (c, s): (Vec<f32>, Vec<f32>) = (
+            cos.flatten_all().unwrap().to_vec1().unwrap(),
+            sin.flatten_all().unwrap().to_vec1().unwrap(),
+        );
+        // Rotate the first two heads of each row; the third (a V head) stays as it was.
+        rotate_in_place(&mut values, heads * hd, 2, &c, &s);
+        let want: Vec<Vec<Vec<f32>>> = want.squeeze(0).unwrap().to_vec3().unwrap();
+        let orig: Vec<Vec<Vec<f32>>> = x.squeeze(0).unwrap().to_vec3().unwrap();
+        for t in 0..l {
+            for h in 0..heads {
+                for i in 0..hd {
+                    let got = values[(t * heads + h) * hd + i];
+                    let expected = if h < 2 { want[t][h][i] } else { orig[t][h][i] };
+                    assert!((got - expected).abs() < 1e-6, "t {t} head {h} dim {i}");
+                }
+            }
         }
     }
 

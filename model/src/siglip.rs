@@ -13,9 +13,8 @@ use crate::config::SiglipVisionConfig;
 use crate::error::Result;
 
 struct Attention {
-    q_proj: Linear,
-    k_proj: Linear,
-    v_proj: Linear,
+    /// Q, K and V side by side: `[3 · hidden, hidden]`.
+    qkv_proj: Linear,
     out_proj: Linear,
     heads: usize,
     head_dim: usize,
@@ -24,10 +23,9 @@ struct Attention {
 impl Attention {
     fn load(w: &Weights, cfg: &SiglipVisionConfig) -> Result<Self> {
         let h = cfg.hidden_size;
+        let part = |name: &str| w.pp(name).linear(h, h, true);
         Ok(Self {
-            q_proj: w.pp("q_proj").linear(h, h, true)?,
-            k_proj: w.pp("k_proj").linear(h, h, true)?,
-            v_proj: w.pp("v_proj").linear(h, h, true)?,
+            qkv_proj: Linear::concat(&[part("q_proj")?, part("k_proj")?, part("v_proj")?])?,
             out_proj: w.pp("out_proj").linear(h, h, true)?,
             heads: cfg.num_attention_heads,
             head_dim: h / cfg.num_attention_heads,
@@ -36,33 +34,28 @@ impl Attention {
 
     /// `residual + attention(x)`.
     fn forward(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        // `[B, N, 3, heads, head_dim]`: Q, K and V are views of one product's output.
+        let qkv = self
+            .qkv_proj
+            .forward(x)?
+            .reshape((b, n, 3, self.heads, self.head_dim))?;
+        let part = |i: usize| -> Result<Tensor> { Ok(qkv.narrow(2, i, 1)?.squeeze(2)?) };
         if x.device().is_cpu() {
-            // Token-major views of the projections, attended in place (`crate::attention`).
-            let (b, n, _) = x.dims3()?;
-            let heads = |t: Tensor| -> Result<Tensor> {
-                Ok(t.to_dtype(DType::F32)?
-                    .reshape((b, n, self.heads, self.head_dim))?)
-            };
-            let q = heads(self.q_proj.forward(x)?)?;
-            let k = heads(self.k_proj.forward(x)?)?;
-            let v = heads(self.v_proj.forward(x)?)?;
+            // Attended in place, without copies (`crate::attention`).
+            let f32 = |i: usize| -> Result<Tensor> { Ok(part(i)?.to_dtype(DType::F32)?) };
             let scale = (self.head_dim as f32).powf(-0.5);
-            let (out, _, _) = CpuAttention::new(scale, None, None).run(&q, &k, &v)?;
+            let (out, _, _) =
+                CpuAttention::new(scale, None, None).run(&f32(0)?, &f32(1)?, &f32(2)?)?;
             return Ok(self
                 .out_proj
                 .forward_residual(&out.to_dtype(x.dtype())?, residual)?);
         }
-        let (b, n, c) = x.dims3()?;
         let dt = matmul_dtype(x);
-        let split = |t: Tensor| -> Result<Tensor> {
-            Ok(t.reshape((b, n, self.heads, self.head_dim))?
-                .transpose(1, 2)?
-                .to_dtype(dt)?
-                .contiguous()?)
+        let split = |i: usize| -> Result<Tensor> {
+            Ok(part(i)?.transpose(1, 2)?.to_dtype(dt)?.contiguous()?)
         };
-        let q = split(self.q_proj.forward(x)?)?;
-        let k = split(self.k_proj.forward(x)?)?;
-        let v = split(self.v_proj.forward(x)?)?;
+        let (q, k, v) = (split(0)?, split(1)?, split(2)?);
         let scale = (self.head_dim as f64).powf(-0.5);
         let scores = (q.matmul(&k.t()?)? * scale)?;
         let probs = crate::fast::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(dt)?;
@@ -84,11 +77,10 @@ struct Mlp {
 impl Mlp {
     /// `residual + mlp(x)`.
     fn forward(&self, x: &Tensor, residual: &Tensor) -> Result<Tensor> {
-        let h = self.fc1.forward(x)?;
         let h = if self.exact_gelu {
-            h.gelu_erf()?
+            self.fc1.forward(x)?.gelu_erf()?
         } else {
-            crate::fast::gelu_tanh(&h)?
+            self.fc1.forward_gelu_tanh(x)?
         };
         Ok(self.fc2.forward_residual(&h, residual)?)
     }
