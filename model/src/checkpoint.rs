@@ -188,8 +188,8 @@ impl Weights {
         Ok(crate::linear::Linear::new(weight, bias))
     }
 
-    pub fn layer_norm(&self, dim: usize, eps: f64) -> Result<candle_nn::LayerNorm> {
-        Ok(candle_nn::LayerNorm::new(
+    pub fn layer_norm(&self, dim: usize, eps: f64) -> Result<crate::norm::Norm> {
+        Ok(crate::norm::Norm::layer_norm(
             self.get(dim, "weight")?,
             self.get(dim, "bias")?,
             eps,

@@ -61,6 +61,26 @@ fn row_max(row: &[f32]) -> f32 {
         .fold(f32::NEG_INFINITY, f32::max)
 }
 
+/// Σ x over lanes (a vectorisable order), for callers' own `#[inline(always)]` loops.
+#[inline(always)]
+pub(crate) fn lane_sum(row: &[f32]) -> f32 {
+    row_sum(row)
+}
+
+/// Σ x² over lanes.
+#[inline(always)]
+pub(crate) fn lane_sum_squares(row: &[f32]) -> f32 {
+    let mut s = [0f32; LANES];
+    let chunks = row.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for i in 0..LANES {
+            s[i] += c[i] * c[i];
+        }
+    }
+    s.iter().sum::<f32>() + tail.iter().map(|x| x * x).sum::<f32>()
+}
+
 #[inline(always)]
 fn row_sum(row: &[f32]) -> f32 {
     let mut s = [0f32; LANES];

@@ -17,6 +17,7 @@ mod image;
 mod linear;
 mod llama;
 mod navila;
+mod norm;
 mod projector;
 mod prompt;
 mod siglip;

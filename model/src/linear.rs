@@ -109,30 +109,40 @@ impl Linear {
         let m: usize = dims[..dims.len() - 1].iter().product();
         let mut out_dims = dims.clone();
         *out_dims.last_mut().expect("checked above") = n;
-        // The output starts as residual + bias (or zeros), and the product is added to it.
-        let mut y = match residual {
-            Some(r) => {
+        // The output starts as residual + bias, bias, or nothing at all (the product then writes
+        // every value without reading), and the product is added to it.
+        let bias = self.bias.as_ref().map(|b| b.to_vec1::<f32>()).transpose()?;
+        let mut read_dst = true;
+        let mut y = match (residual, &bias) {
+            (Some(r), bias) => {
                 if r.dims() != out_dims {
                     candle_core::bail!(
                         "linear: residual {:?} is not the output's {out_dims:?}",
                         r.dims()
                     );
                 }
-                r.contiguous()?.flatten_all()?.to_vec1::<f32>()?
+                let mut y = r.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+                if let Some(b) = bias {
+                    y.par_chunks_mut(n)
+                        .for_each(|row| row.iter_mut().zip(b).for_each(|(y, b)| *y += b));
+                }
+                y
             }
-            None => vec![0f32; m * n],
+            (None, Some(b)) => rows_of(m, b),
+            (None, None) if m > FEW_ROWS && k > 0 => {
+                read_dst = false;
+                Vec::with_capacity(m * n)
+            }
+            (None, None) => vec![0f32; m * n],
         };
-        if let Some(b) = &self.bias {
-            let b = b.to_vec1::<f32>()?;
-            y.par_chunks_mut(n)
-                .for_each(|row| row.iter_mut().zip(&b).for_each(|(y, b)| *y += b));
-        }
         let x = x.contiguous()?;
         with_f32(&x, |xs| {
             with_f32(&self.weight.contiguous()?, |w| {
                 if m <= FEW_ROWS {
                     few_rows(xs, w, k, &mut y);
                 } else {
+                    // The buffer's start whether its values are set or only reserved.
+                    let dst = y.as_mut_ptr();
                     // SAFETY: `xs` is `[m, k]`, `w` is `[n, k]` and `y` is `[m, n]`, all row-major
                     // and contiguous; the product reads W as Wᵀ through its strides.
                     unsafe {
@@ -140,10 +150,10 @@ impl Linear {
                             m,
                             n,
                             k,
-                            y.as_mut_ptr(),
+                            dst,
                             1,
                             n as isize,
-                            true,
+                            read_dst,
                             xs.as_ptr(),
                             1,
                             k as isize,
@@ -158,12 +168,32 @@ impl Linear {
                             gemm::Parallelism::Rayon(rayon::current_num_threads()),
                         );
                     }
+                    if !read_dst {
+                        // SAFETY: with k > 0 the product has written all m·n values.
+                        unsafe { y.set_len(m * n) };
+                    }
                 }
                 Ok(())
             })
         })?;
         Ok(Some((y, out_dims)))
     }
+}
+
+/// `m` copies of `row`, written once (no zeroing first).
+fn rows_of(m: usize, row: &[f32]) -> Vec<f32> {
+    let n = row.len();
+    let mut y = Vec::with_capacity(m * n);
+    y.spare_capacity_mut()
+        .par_chunks_mut(n.max(1))
+        .for_each(|out| {
+            for (o, v) in out.iter_mut().zip(row) {
+                o.write(*v);
+            }
+        });
+    // SAFETY: each of the m chunks of n values was written just above.
+    unsafe { y.set_len(m * n) };
+    y
 }
 
 /// Up to this many rows the weights are streamed through dot products instead of gemm.

@@ -8,12 +8,12 @@
 use std::ops::Range;
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::RmsNorm;
 use candle_nn::kv_cache::KvCache;
 use rayon::prelude::*;
 
 use crate::attention::{CpuAttention, TapRequest};
 use crate::linear::{Linear, with_f32};
+use crate::norm::Norm;
 
 use crate::checkpoint::Weights;
 use crate::config::{LlamaConfig, Rope};
@@ -238,16 +238,16 @@ impl Mlp {
 }
 
 struct Block {
-    input_layernorm: RmsNorm,
+    input_layernorm: Norm,
     self_attn: Attention,
-    post_attention_layernorm: RmsNorm,
+    post_attention_layernorm: Norm,
     mlp: Mlp,
 }
 
 impl Block {
     fn load(w: &Weights, d: &LlamaDims) -> Result<Self> {
-        let norm = |name: &str| -> Result<RmsNorm> {
-            Ok(RmsNorm::new(
+        let norm = |name: &str| -> Result<Norm> {
+            Ok(Norm::rms_norm(
                 w.pp(name).get(d.hidden, "weight")?,
                 d.rms_norm_eps,
             ))
@@ -278,7 +278,7 @@ pub struct DecodeState {
 pub struct Llama {
     embed_tokens: Tensor,
     layers: Vec<Block>,
-    norm: RmsNorm,
+    norm: Norm,
     lm_head: Linear,
     dims: LlamaDims,
     dtype: DType,
@@ -310,7 +310,7 @@ impl Llama {
         let layers = (0..dims.layers)
             .map(|i| Block::load(&w.pp(format!("model.layers.{i}")), &dims))
             .collect::<Result<_>>()?;
-        let norm = RmsNorm::new(w.pp("model.norm").get(hidden, "weight")?, cfg.rms_norm_eps);
+        let norm = Norm::rms_norm(w.pp("model.norm").get(hidden, "weight")?, cfg.rms_norm_eps);
         let lm_head = if cfg.tie_word_embeddings {
             Linear::new(embed_tokens.clone(), None)
         } else {

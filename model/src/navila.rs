@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use image::RgbImage;
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::action::{ANSWERS, Action, ParseError, parse_action};
@@ -403,8 +404,9 @@ impl Navila {
         if images.is_empty() {
             return Ok(Vec::new());
         }
+        // Frames are resized side by side: the resize itself runs on one thread.
         let pixels = images
-            .iter()
+            .par_iter()
             .map(|image| self.pixels(image))
             .collect::<Result<Vec<_>>>()?;
         let hidden = self.vision_hidden(&Tensor::cat(&pixels, 0)?)?;

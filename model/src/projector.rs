@@ -2,8 +2,8 @@
 //! zero-pad the patch grid to even sides, merge 2×2 neighbourhoods into one token in the copy's
 //! column-major token order, then LayerNorm → Linear → GELU (exact erf) → Linear.
 
+use crate::norm::Norm;
 use candle_core::{Module, Tensor};
-use candle_nn::LayerNorm;
 
 use crate::linear::Linear;
 
@@ -11,7 +11,7 @@ use crate::checkpoint::Weights;
 use crate::error::Result;
 
 pub struct Projector {
-    norm: LayerNorm,
+    norm: Norm,
     fc1: Linear,
     fc2: Linear,
 }

@@ -2,8 +2,8 @@
 //! patch embedding, learned position embedding, pre-LN encoder blocks. Neither the post-layernorm
 //! nor the attention-pool head is loaded: VILA never runs them (`docs/conventions.md#vision-tower-and-the-selected-layer`).
 
+use crate::norm::Norm;
 use candle_core::{DType, Module, Tensor};
-use candle_nn::LayerNorm;
 
 use crate::attention::CpuAttention;
 use crate::linear::{Linear, matmul_dtype};
@@ -87,9 +87,9 @@ impl Mlp {
 }
 
 struct EncoderLayer {
-    layer_norm1: LayerNorm,
+    layer_norm1: Norm,
     self_attn: Attention,
-    layer_norm2: LayerNorm,
+    layer_norm2: Norm,
     mlp: Mlp,
 }
 
