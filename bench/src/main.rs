@@ -46,9 +46,10 @@ enum Command {
 
 /// Timings are taken with the allocator `navheads serve` ships with.
 #[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static GLOBAL: navheads_model::allocator::Allocator = navheads_model::allocator::Allocator;
 
 fn main() -> Result<()> {
+    navheads_model::allocator::keep_freed_pages();
     match Cli::parse().command {
         Command::Overhead(args) => overhead::run(args),
         Command::Step(args) => step::run(args),

@@ -6,6 +6,7 @@
 //! each new frame once, [`Navila::step`] over the frame history with [`StepOptions`] (taps, decoding).
 
 mod action;
+pub mod allocator;
 mod attention;
 mod checkpoint;
 mod config;

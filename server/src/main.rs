@@ -42,11 +42,12 @@ enum Command {
     },
 }
 
-/// See the workspace `Cargo.toml`: freed model buffers stay mapped for the next step.
+/// `navheads_model::allocator`: freed model buffers stay mapped for the next step.
 #[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static GLOBAL: navheads_model::allocator::Allocator = navheads_model::allocator::Allocator;
 
 fn main() -> anyhow::Result<()> {
+    navheads_model::allocator::keep_freed_pages();
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(args) => serve_cmd::run(args),
