@@ -60,8 +60,9 @@ impl Attention {
         })
     }
 
-    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`. Returns `residual` plus the layer output
-    /// and, for the heads this layer has in `taps`, their `[frames, tokens]` matrices.
+    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`, all of which enter the cache. Returns, for
+    /// the rows `from..L` only, `residual` plus the layer output, and, for the heads this layer has
+    /// in `taps`, their `[frames, tokens]` matrices (from those rows).
     fn forward(
         &self,
         x: &Tensor,
@@ -69,6 +70,7 @@ impl Attention {
         rope: (&Tensor, &Tensor),
         cache: &mut KvCache,
         taps: Option<(&TapPlan, usize)>,
+        from: usize,
     ) -> Result<(Tensor, Vec<(usize, Tensor)>)> {
         let (_, l, _) = x.dims3()?;
         let (hq, hkv, hd) = (self.heads, self.kv_heads, self.head_dim);
@@ -101,11 +103,13 @@ impl Attention {
                 )?
             }
         };
-        let q = qkv.narrow(2, 0, hq)?;
+        let q = qkv.narrow(2, 0, hq)?.narrow(1, from, l - from)?;
         let k = qkv.narrow(2, hq, hkv)?.contiguous()?;
         let v = qkv.narrow(2, hq + hkv, hkv)?.contiguous()?;
         let (k, v) = cache.append(&k, &v)?;
-        let pos = k.dim(1)? - l;
+        // Position of the first query row attended.
+        let pos = k.dim(1)? - l + from;
+        let residual = residual.narrow(1, from, l - from)?;
         let scale = 1.0 / (hd as f64).sqrt();
         let (out, tapped) =
             if x.device().is_cpu() {
@@ -130,7 +134,7 @@ impl Attention {
             };
         Ok((
             self.o_proj
-                .forward_residual(&out.to_dtype(x.dtype())?, residual)?,
+                .forward_residual(&out.to_dtype(x.dtype())?, &residual)?,
             tapped,
         ))
     }
@@ -361,14 +365,25 @@ impl Llama {
     }
 
     /// Runs `[1, L, hidden]` embeddings through the decoder from the state's position and returns the
-    /// final-normed hidden states `[1, L, hidden]` plus the tapped matrices (in the plan's order).
+    /// final-normed hidden states of the last `keep` positions `[1, keep, hidden]` (1 ≤ keep ≤ L)
+    /// plus the tapped matrices (in the plan's order).
+    ///
+    /// Every position enters the KV cache, but the last layer's attention and MLP run only for the
+    /// rows whose output is used: the last `keep`, and the instruction's if that layer is tapped
+    /// (transformers runs all of them and drops the rest at `lm_head`).
     pub fn forward(
         &self,
         x: &Tensor,
         state: &mut DecodeState,
         taps: Option<&TapPlan>,
+        keep: usize,
     ) -> Result<(Tensor, Vec<Tensor>)> {
         let (_, l, _) = x.dims3()?;
+        if keep == 0 || keep > l {
+            return Err(ModelError::InvalidRequest(format!(
+                "{keep} output positions asked of a {l}-position pass"
+            )));
+        }
         if state.pos + l > state.capacity {
             return Err(ModelError::InvalidRequest(format!(
                 "sequence of {} positions exceeds the decode capacity {}",
@@ -379,6 +394,15 @@ impl Llama {
         let cos = state.cos.narrow(0, state.pos, l)?;
         let sin = state.sin.narrow(0, state.pos, l)?;
         let mut tapped: Vec<(usize, Tensor)> = Vec::new();
+        let last = self.layers.len().saturating_sub(1);
+        // The last layer's first needed row: the kept tail, or earlier for its tapped queries.
+        let tail = l - keep;
+        let last_from = match taps {
+            Some(plan) if !plan.heads_in(last).is_empty() => {
+                tail.min(plan.query().start.saturating_sub(state.pos))
+            }
+            _ => tail,
+        };
         let mut x = x.to_dtype(self.dtype)?;
         for (i, block) in self.layers.iter().enumerate() {
             let h = block.input_layernorm.forward(&x)?;
@@ -388,6 +412,7 @@ impl Llama {
                 (&cos, &sin),
                 &mut state.caches[i],
                 taps.map(|p| (p, i)),
+                if i == last { last_from } else { 0 },
             )?;
             tapped.extend(t);
             x = block
@@ -404,7 +429,8 @@ impl Llama {
                 Tensor::cat(&parts, 1)
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
-        Ok((self.norm.forward(&x)?, matrices))
+        let kept = x.narrow(1, x.dim(1)? - keep, keep)?;
+        Ok((self.norm.forward(&kept)?, matrices))
     }
 
     /// f32 logits `[n, vocab]` of `[n, hidden]` final hidden states.
@@ -412,7 +438,7 @@ impl Llama {
         Ok(self.lm_head.forward(hidden)?.to_dtype(DType::F32)?)
     }
 
-    /// f32 logits of the last position of a `[1, L, hidden]` output (the parity tests' decode loop).
+    /// f32 logits of the last position of a `[1, n, hidden]` output (the parity tests' decode loop).
     #[cfg(test)]
     pub fn last_logits(&self, hidden: &Tensor) -> Result<Tensor> {
         let l = hidden.dim(1)?;

@@ -540,7 +540,7 @@ impl Navila {
             |tokens| {
                 if attention.is_some() {
                     let x = self.llm.embed(tokens)?.unsqueeze(0)?;
-                    let (h, _) = self.llm.forward(&x, &mut state, None)?;
+                    let (h, _) = self.llm.forward(&x, &mut state, None, tokens.len())?;
                     return self.logit_rows(&h, tokens.len());
                 }
                 // The prefill: the prompt, then whatever answer tokens the walk already knows.
@@ -561,7 +561,9 @@ impl Navila {
                         self.device(),
                     )?)
                 };
-                let (h, tapped) = self.llm.forward(&x, &mut state, plan.as_ref())?;
+                let (h, tapped) =
+                    self.llm
+                        .forward(&x, &mut state, plan.as_ref(), tokens.len() + 1)?;
                 let rows = self.logit_rows(&h, tokens.len() + 1)?;
                 attention = Some(match &plan {
                     Some(plan) => {

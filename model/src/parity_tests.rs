@@ -240,23 +240,21 @@ fn prefill_logits_taps_and_greedy_tokens_match_transformers() {
         &Device::Cpu,
     )
     .unwrap();
-    // The instruction span [1947, 2080) straddles the attention chunk boundary at 2048, so this also
-    // checks that a head's pieces from two chunks are joined in order.
+    // Layer 1 is both tapped and the last, so its attention runs only from the instruction's first
+    // row (1947) on; the span [1947, 2080) also crosses a query block, so a head's pieces from two
+    // blocks are joined in order.
     assert_close("taps", &taps, &f.tensors["taps"], 1e-6, 1e-4);
 
     // Prefill logits at the last 8 positions, then decode logits step by step through the KV cache.
     let llm = f.model.llm();
     let mut state = llm.new_state(layout.expanded_len + 40).unwrap();
-    let (hidden, _) = llm.forward(&embeddings, &mut state, None).unwrap();
-    let l = hidden.dim(1).unwrap();
-    let tail = llm
-        .logits(&hidden.narrow(1, l - 8, 8).unwrap().squeeze(0).unwrap())
-        .unwrap();
+    let (hidden, _) = llm.forward(&embeddings, &mut state, None, 8).unwrap();
+    let tail = llm.logits(&hidden.squeeze(0).unwrap()).unwrap();
     assert_close("logits_tail", &tail, &f.tensors["logits_tail"], 1e-4, 1e-4);
     let mut rows = vec![llm.last_logits(&hidden).unwrap()];
     for &id in &f.expected.generated_token_ids[..f.expected.generated_token_ids.len() - 1] {
         let x = llm.embed(&[id]).unwrap().unsqueeze(0).unwrap();
-        let (h, _) = llm.forward(&x, &mut state, None).unwrap();
+        let (h, _) = llm.forward(&x, &mut state, None, 1).unwrap();
         rows.push(llm.last_logits(&h).unwrap());
     }
     let decode = Tensor::stack(&rows, 0).unwrap();
@@ -289,7 +287,7 @@ fn llama3_rope_scaling_matches_transformers() {
         .collect();
     let embeddings = f.model.splice_for_test(&layout, &frames).unwrap();
     let mut state = llm.new_state(layout.expanded_len).unwrap();
-    let (hidden, _) = llm.forward(&embeddings, &mut state, None).unwrap();
+    let (hidden, _) = llm.forward(&embeddings, &mut state, None, 1).unwrap();
     assert_close(
         "logits_last_rope_scaled",
         &llm.last_logits(&hidden).unwrap(),
@@ -416,11 +414,8 @@ fn reduced_precision_agrees_with_f32_within_stated_tolerances() {
         // Teacher-forced on the reference tokens, so one flipped near-tie does not derail the rest.
         let llm = f.model.llm();
         let mut state = llm.new_state(layout.expanded_len + 40).unwrap();
-        let (hidden, _) = llm.forward(&embeddings, &mut state, None).unwrap();
-        let l = hidden.dim(1).unwrap();
-        let tail = llm
-            .logits(&hidden.narrow(1, l - 8, 8).unwrap().squeeze(0).unwrap())
-            .unwrap();
+        let (hidden, _) = llm.forward(&embeddings, &mut state, None, 8).unwrap();
+        let tail = llm.logits(&hidden.squeeze(0).unwrap()).unwrap();
         assert_close(
             &name("logits_tail"),
             &tail,
@@ -440,7 +435,7 @@ fn reduced_precision_agrees_with_f32_within_stated_tolerances() {
             }
             if i + 1 < tokens.len() {
                 let x = llm.embed(&[want]).unwrap().unsqueeze(0).unwrap();
-                let (h, _) = llm.forward(&x, &mut state, None).unwrap();
+                let (h, _) = llm.forward(&x, &mut state, None, 1).unwrap();
                 logits = llm.last_logits(&h).unwrap();
             }
         }
