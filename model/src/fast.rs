@@ -15,9 +15,16 @@
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
+/// `a·b + c`, fused where the copy being compiled has FMA (a single rounding, and half the
+/// instructions); the baseline copy would call libm's `fmaf` instead, so it multiplies and adds.
+#[inline(always)]
+pub(crate) fn mul_add<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA { a.mul_add(b, c) } else { a * b + c }
+}
+
 /// e^x for x ≤ 88 (larger overflows to +∞ as expf does); below −87.3, 0.
 #[inline(always)]
-fn exp(x: f32) -> f32 {
+fn exp<const FMA: bool>(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     // ln 2 split in a part with few mantissa bits and the rest (Cody–Waite), so n·LN2_HI is exact.
     const LN2_HI: f32 = 0.693_359_4;
@@ -26,14 +33,14 @@ fn exp(x: f32) -> f32 {
     // Round to nearest by adding 1.5·2²³: the integer then sits in the low mantissa bits of `t`,
     // read back with integer operations (a float-to-int cast would not vectorise: Rust's saturates).
     const SHIFT: f32 = 12_582_912.0;
-    let t = x * LOG2E + SHIFT;
+    let t = mul_add::<FMA>(x, LOG2E, SHIFT);
     let n = t - SHIFT;
-    let r = x - n * LN2_HI - n * LN2_LO;
+    let r = mul_add::<FMA>(-n, LN2_LO, mul_add::<FMA>(-n, LN2_HI, x));
     // Taylor coefficients to r⁶/6!: |r| ≤ ln2/2, so the truncation error is below 1.5e-7 relative.
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let mut p = 1.0 / 720.0;
+    for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = mul_add::<FMA>(p, r, c);
+    }
     // 2^n through the exponent bits; n ∈ [−126, 127] after the clamp.
     let n_int = t.to_bits().wrapping_sub(SHIFT.to_bits()) as i32;
     let scale = f32::from_bits((n_int.wrapping_add(127) as u32) << 23);
@@ -115,29 +122,29 @@ pub(crate) fn exp_shifted_in_place(row: &mut [f32]) -> f32 {
 }
 
 #[inline(always)]
-fn exp_shifted_portable(row: &mut [f32]) -> f32 {
+fn exp_shifted_portable<const FMA: bool>(row: &mut [f32]) -> f32 {
     let max = row_max(row);
     let mut s = [0f32; LANES];
     let mut chunks = row.chunks_exact_mut(LANES);
     for c in &mut chunks {
         for i in 0..LANES {
-            c[i] = exp(c[i] - max);
+            c[i] = exp::<FMA>(c[i] - max);
             s[i] += c[i];
         }
     }
     let mut sum = 0.0;
     for v in chunks.into_remainder() {
-        *v = exp(*v - max);
+        *v = exp::<FMA>(*v - max);
         sum += *v;
     }
     s.iter().sum::<f32>() + sum
 }
 
 #[inline(always)]
-fn softmax_portable(row: &mut [f32]) {
+fn softmax_portable<const FMA: bool>(row: &mut [f32]) {
     let max = row_max(row);
     for v in row.iter_mut() {
-        *v = exp(*v - max);
+        *v = exp::<FMA>(*v - max);
     }
     let inv = 1.0 / row_sum(row);
     for v in row.iter_mut() {
@@ -158,39 +165,40 @@ pub(crate) fn silu_mul_in_place(gate: &mut [f32], up: &[f32]) {
 }
 
 #[inline(always)]
-fn silu_mul_portable(gate: &mut [f32], up: &[f32]) {
+fn silu_mul_portable<const FMA: bool>(gate: &mut [f32], up: &[f32]) {
     for (g, u) in gate.iter_mut().zip(up) {
         // x·σ(x) = x / (1 + e^−x); e^−x saturates at e^88 for very negative x, giving −0.
-        *g = *g / (1.0 + exp(-*g)) * u;
+        *g = *g / (1.0 + exp::<FMA>(-*g)) * u;
     }
 }
 
 #[inline(always)]
-fn gelu_tanh_portable(chunk: &mut [f32]) {
+fn gelu_tanh_portable<const FMA: bool>(chunk: &mut [f32]) {
     const C: f32 = 0.797_884_6; // √(2/π)
     for v in chunk.iter_mut() {
         let x = *v;
         let u = (C * (x + 0.044_715 * x * x * x)).clamp(-10.0, 10.0);
-        let tanh = 1.0 - 2.0 / (exp(2.0 * u) + 1.0);
+        let tanh = 1.0 - 2.0 / (exp::<FMA>(2.0 * u) + 1.0);
         *v = 0.5 * x * (1.0 + tanh);
     }
 }
 
 /// Defines `fn $name(args)` that runs `$portable(args)` compiled for the widest vector unit the CPU
-/// has: AVX-512F, else AVX2 with FMA, else the baseline. `$portable` must be `#[inline(always)]` (as
-/// must what it calls) so each copy is compiled with those features.
+/// has: AVX-512F, else AVX2 with FMA (`$portable::<true>` in both), else the baseline
+/// (`$portable::<false>`). `$portable` must be `#[inline(always)]` (as must what it calls) so each
+/// copy is compiled with those features, and generic over `const FMA: bool` for [`mul_add`].
 macro_rules! simd_dispatch {
-    ($vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? => $portable:path) => {
+    ($vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? => $($portable:ident)::+) => {
         $vis fn $name($($arg: $ty),*) $(-> $ret)? {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f")]
                 fn avx512($($arg: $ty),*) $(-> $ret)? {
-                    $portable($($arg),*)
+                    $($portable)::+::<true>($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
                 fn avx2($($arg: $ty),*) $(-> $ret)? {
-                    $portable($($arg),*)
+                    $($portable)::+::<true>($($arg),*)
                 }
                 // The detection macro caches its answer: one atomic load per call.
                 if std::arch::is_x86_feature_detected!("avx512f") {
@@ -204,7 +212,7 @@ macro_rules! simd_dispatch {
                     return unsafe { avx2($($arg),*) };
                 }
             }
-            $portable($($arg),*)
+            $($portable)::+::<false>($($arg),*)
         }
     };
 }
@@ -297,14 +305,15 @@ mod tests {
         for i in -870_000..=880_000 {
             let x = i as f32 * 1e-4;
             let want = f64::from(x).exp();
-            let got = f64::from(exp(x));
-            if want > 1e-37 {
-                worst = worst.max((got - want).abs() / want);
+            for got in [exp::<true>(x), exp::<false>(x)] {
+                if want > 1e-37 {
+                    worst = worst.max((f64::from(got) - want).abs() / want);
+                }
             }
         }
         assert!(worst < 3e-7, "worst relative error {worst}");
-        assert_eq!(exp(-100.0), 0.0);
-        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp::<true>(-100.0), 0.0);
+        assert_eq!(exp::<false>(f32::NEG_INFINITY), 0.0);
     }
 
     #[test]

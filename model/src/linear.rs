@@ -233,7 +233,7 @@ crate::fast::simd_dispatch!(fn dot_rows(w: &[f32], k: usize, xs: &[f32], out: &m
 
 /// `out[j·m + r] = W[j] · x[r]` for the `out.len() / m` weight rows at the start of `w`.
 #[inline(always)]
-fn dot_rows_portable(w: &[f32], k: usize, xs: &[f32], out: &mut [f32]) {
+fn dot_rows_portable<const FMA: bool>(w: &[f32], k: usize, xs: &[f32], out: &mut [f32]) {
     const LANES: usize = 16;
     let m = xs.len() / k;
     for (j, outs) in out.chunks_exact_mut(m).enumerate() {
@@ -250,7 +250,7 @@ fn dot_rows_portable(w: &[f32], k: usize, xs: &[f32], out: &mut [f32]) {
                 .sum();
             for (a, b) in rc.zip(xc) {
                 for i in 0..LANES {
-                    acc[i] += a[i] * b[i];
+                    acc[i] = crate::fast::mul_add::<FMA>(a[i], b[i], acc[i]);
                 }
             }
             *o = acc.iter().sum::<f32>() + tail;

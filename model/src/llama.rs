@@ -502,7 +502,7 @@ fn rotate_in_place(values: &mut [f32], width: usize, heads: usize, cos: &[f32], 
 crate::fast::simd_dispatch!(fn rotate_row(heads: &mut [f32], cos: &[f32], sin: &[f32]) => rotate_row_portable);
 
 #[inline(always)]
-fn rotate_row_portable(heads: &mut [f32], cos: &[f32], sin: &[f32]) {
+fn rotate_row_portable<const FMA: bool>(heads: &mut [f32], cos: &[f32], sin: &[f32]) {
     let half = cos.len();
     for head in heads.chunks_exact_mut(2 * half) {
         let (x1, x2) = head.split_at_mut(half);

@@ -87,7 +87,7 @@ crate::fast::simd_dispatch!(fn normalise(
 
 /// One row: `y = (x − mean) / √(var + ε) · w + b`, or `x / √(mean(x²) + ε) · w`.
 #[inline(always)]
-fn normalise_portable(
+fn normalise_portable<const FMA: bool>(
     x: &[f32],
     weight: &[f32],
     bias: &[f32],
