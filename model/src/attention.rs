@@ -48,6 +48,9 @@ pub(crate) struct CpuAttention<'a> {
     /// Absolute position of the first query row when causal (row `i` sees keys `0..=from + i`).
     causal_from: Option<usize>,
     taps: Option<TapRequest<'a>>,
+    /// Query rows before this one are attended by the tapped heads only (the caller uses the other
+    /// heads' output from here on; theirs above stays zero).
+    untapped_from: usize,
     tapped: Mutex<(TapPieces, Duration)>,
 }
 
@@ -57,8 +60,16 @@ impl<'a> CpuAttention<'a> {
             scale,
             causal_from,
             taps,
+            untapped_from: 0,
             tapped: Mutex::new((Vec::new(), Duration::ZERO)),
         }
+    }
+
+    /// Attend the rows before `row` with the tapped heads only: a tapped last layer needs the
+    /// instruction's rows of its tapped heads but the output of the last rows alone.
+    pub fn untapped_from(mut self, row: usize) -> Self {
+        self.untapped_from = row;
+        self
     }
 
     /// `q`: `[B, T, Hq, D]`, `k`, `v`: `[B, S, Hkv, D]` (last dimension contiguous, any other
@@ -174,14 +185,28 @@ impl CustomOp3 for CpuAttention<'_> {
         let mut out = vec![0f32; b * t * hq * d];
         let out_ptr = OutPtr(out.as_mut_ptr());
         let block = block_rows(s);
-        let blocks = t.div_ceil(block);
-        let tasks: Vec<(usize, usize, usize)> = (0..b)
-            .flat_map(|bi| (0..hq).flat_map(move |h| (0..blocks).map(move |blk| (bi, h, blk))))
+        let tapped_head = |h: usize| {
+            self.taps
+                .as_ref()
+                .is_some_and(|taps| taps.heads.iter().any(|&(head, _)| head == h))
+        };
+        let tasks: Vec<(usize, usize, Range<usize>)> = (0..b)
+            .flat_map(|bi| {
+                (0..hq).flat_map(move |h| {
+                    let start = if tapped_head(h) {
+                        0
+                    } else {
+                        self.untapped_from.min(t)
+                    };
+                    (start..t)
+                        .step_by(block)
+                        .map(move |r| (bi, h, r..(r + block).min(t)))
+                })
+            })
             .collect();
         let pieces: Vec<(usize, Range<usize>, Vec<f32>, Duration)> = tasks
             .into_par_iter()
-            .flat_map_iter(|(bi, h, blk)| {
-                let rows = blk * block..((blk + 1) * block).min(t);
+            .flat_map_iter(|(bi, h, rows)| {
                 let g = h / n_rep;
                 SCORES.with_borrow_mut(|scores| {
                     // Keys this block sees: all, or up to its last query's position.
@@ -432,6 +457,26 @@ mod tests {
         let got: Vec<f32> = out.flatten_all().unwrap().to_vec1().unwrap();
         let (want, probs) = naive(&q.contiguous().unwrap(), &k, &v, scale, Some(from));
         assert!(max_diff(&got, &want) < 2e-6, "{}", max_diff(&got, &want));
+        // Untapped heads from row 700 only: the same output there, zeros above; tapped heads whole.
+        let request = TapRequest {
+            heads: &heads,
+            query: 1000..1100,
+            frames: &frames,
+        };
+        let (part, _, _) = CpuAttention::new(scale as f32, Some(from), Some(request))
+            .untapped_from(700)
+            .run(&q, &k, &v)
+            .unwrap();
+        let part: Vec<f32> = part.flatten_all().unwrap().to_vec1().unwrap();
+        for (i, (p, g)) in part.iter().zip(&got).enumerate() {
+            let (row, head) = (i / 64, i % 64 / 16);
+            if head == 0 || head == 3 || row >= 700 {
+                // Other block edges, so gemm may round differently.
+                assert!((p - g).abs() < 1e-6, "row {row} head {head}");
+            } else {
+                assert_eq!(*p, 0.0, "row {row} head {head}");
+            }
+        }
         pieces.sort_by_key(|(slot, covered, _)| (*slot, covered.start));
         // Two pieces per tapped head, split where the blocks meet.
         let covered: Vec<(usize, Range<usize>)> =

@@ -60,9 +60,10 @@ impl Attention {
         })
     }
 
-    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`, all of which enter the cache. Returns, for
-    /// the rows `from..L` only, `residual` plus the layer output, and, for the heads this layer has
-    /// in `taps`, their `[frames, tokens]` matrices (from those rows).
+    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`, all of which enter the cache. The rows
+    /// `attend..L` are attended (the taps come from them); returns, for the rows `output..L` only
+    /// (`attend ≤ output`), `residual` plus the layer output, and, for the heads this layer has in
+    /// `taps`, their `[frames, tokens]` matrices.
     fn forward(
         &self,
         x: &Tensor,
@@ -70,7 +71,7 @@ impl Attention {
         rope: (&Tensor, &Tensor),
         cache: &mut KvCache,
         taps: Option<(&TapPlan, usize)>,
-        from: usize,
+        (attend, output): (usize, usize),
     ) -> Result<(Tensor, Vec<(usize, Tensor)>)> {
         let (_, l, _) = x.dims3()?;
         let (hq, hkv, hd) = (self.heads, self.kv_heads, self.head_dim);
@@ -103,35 +104,36 @@ impl Attention {
                 )?
             }
         };
-        let q = qkv.narrow(2, 0, hq)?.narrow(1, from, l - from)?;
+        let q = qkv.narrow(2, 0, hq)?.narrow(1, attend, l - attend)?;
         let k = qkv.narrow(2, hq, hkv)?.contiguous()?;
         let v = qkv.narrow(2, hq + hkv, hkv)?.contiguous()?;
         let (k, v) = cache.append(&k, &v)?;
         // Position of the first query row attended.
-        let pos = k.dim(1)? - l + from;
-        let residual = residual.narrow(1, from, l - from)?;
+        let pos = k.dim(1)? - l + attend;
+        let residual = residual.narrow(1, output, l - output)?;
         let scale = 1.0 / (hd as f64).sqrt();
-        let (out, tapped) =
-            if x.device().is_cpu() {
-                let f32 = |t: &Tensor| t.to_dtype(DType::F32);
-                let wanted = taps
-                    .map(|(plan, layer)| (plan, plan.heads_in(layer)))
-                    .filter(|(_, heads)| !heads.is_empty());
-                let request = wanted.map(|(plan, heads)| TapRequest {
-                    heads,
-                    query: plan.query().clone(),
-                    frames: plan.frame_spans(),
-                });
-                let (out, pieces, spent) = CpuAttention::new(scale as f32, Some(pos), request)
-                    .run(&f32(&q)?, &f32(&k)?, &f32(&v)?)?;
-                let tapped = match wanted {
-                    Some((plan, _)) => plan.take_pieces(pieces, spent)?,
-                    None => Vec::new(),
-                };
-                (out, tapped)
-            } else {
-                self.eager(&q, &k, &v, pos, scale, taps)?
+        let (out, tapped) = if x.device().is_cpu() {
+            let f32 = |t: &Tensor| t.to_dtype(DType::F32);
+            let wanted = taps
+                .map(|(plan, layer)| (plan, plan.heads_in(layer)))
+                .filter(|(_, heads)| !heads.is_empty());
+            let request = wanted.map(|(plan, heads)| TapRequest {
+                heads,
+                query: plan.query().clone(),
+                frames: plan.frame_spans(),
+            });
+            let (out, pieces, spent) = CpuAttention::new(scale as f32, Some(pos), request)
+                .untapped_from(output - attend)
+                .run(&f32(&q)?, &f32(&k)?, &f32(&v)?)?;
+            let tapped = match wanted {
+                Some((plan, _)) => plan.take_pieces(pieces, spent)?,
+                None => Vec::new(),
             };
+            (out, tapped)
+        } else {
+            self.eager(&q, &k, &v, pos, scale, taps)?
+        };
+        let out = out.narrow(1, output - attend, l - output)?;
         Ok((
             self.o_proj
                 .forward_residual(&out.to_dtype(x.dtype())?, &residual)?,
@@ -368,9 +370,10 @@ impl Llama {
     /// final-normed hidden states of the last `keep` positions `[1, keep, hidden]` (1 ≤ keep ≤ L)
     /// plus the tapped matrices (in the plan's order).
     ///
-    /// Every position enters the KV cache, but the last layer's attention and MLP run only for the
-    /// rows whose output is used: the last `keep`, and the instruction's if that layer is tapped
-    /// (transformers runs all of them and drops the rest at `lm_head`).
+    /// Every position enters the KV cache, but the last layer's attention runs only for the rows
+    /// whose output is used, the last `keep` (and from the instruction's first row on if that layer
+    /// is tapped), and its output projection and MLP only for the last `keep` (transformers runs all
+    /// of them and drops the rest at `lm_head`).
     pub fn forward(
         &self,
         x: &Tensor,
@@ -395,7 +398,7 @@ impl Llama {
         let sin = state.sin.narrow(0, state.pos, l)?;
         let mut tapped: Vec<(usize, Tensor)> = Vec::new();
         let last = self.layers.len().saturating_sub(1);
-        // The last layer's first needed row: the kept tail, or earlier for its tapped queries.
+        // The last layer's first attended row: the kept tail's, or earlier for its tapped queries.
         let tail = l - keep;
         let last_from = match taps {
             Some(plan) if !plan.heads_in(last).is_empty() => {
@@ -412,7 +415,7 @@ impl Llama {
                 (&cos, &sin),
                 &mut state.caches[i],
                 taps.map(|p| (p, i)),
-                if i == last { last_from } else { 0 },
+                if i == last { (last_from, tail) } else { (0, 0) },
             )?;
             tapped.extend(t);
             x = block
