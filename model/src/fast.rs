@@ -174,12 +174,34 @@ fn silu_mul_portable<const FMA: bool>(gate: &mut [f32], up: &[f32]) {
 
 #[inline(always)]
 fn gelu_tanh_portable<const FMA: bool>(chunk: &mut [f32]) {
-    const C: f32 = 0.797_884_6; // √(2/π)
     for v in chunk.iter_mut() {
-        let x = *v;
-        let u = (C * (x + 0.044_715 * x * x * x)).clamp(-10.0, 10.0);
-        let tanh = 1.0 - 2.0 / (exp::<FMA>(2.0 * u) + 1.0);
-        *v = 0.5 * x * (1.0 + tanh);
+        *v = gelu_tanh_one::<FMA>(*v);
+    }
+}
+
+#[inline(always)]
+fn gelu_tanh_one<const FMA: bool>(x: f32) -> f32 {
+    const C: f32 = 0.797_884_6; // √(2/π)
+    let u = (C * (x + 0.044_715 * x * x * x)).clamp(-10.0, 10.0);
+    let tanh = 1.0 - 2.0 / (exp::<FMA>(2.0 * u) + 1.0);
+    0.5 * x * (1.0 + tanh)
+}
+
+/// In place on rows of `bias.len()` values: `v = gelu_tanh(v + bias[j])`, the bias of the product
+/// the GELU follows added in the same pass.
+pub(crate) fn add_gelu_tanh_in_place(data: &mut [f32], bias: &[f32]) {
+    let n = bias.len().max(1);
+    data.par_chunks_mut(n * (16_384 / n).max(1))
+        .for_each(|rows| {
+            rows.chunks_mut(n)
+                .for_each(|row| simd::add_gelu_tanh(row, bias))
+        });
+}
+
+#[inline(always)]
+fn add_gelu_tanh_portable<const FMA: bool>(row: &mut [f32], bias: &[f32]) {
+    for (v, b) in row.iter_mut().zip(bias) {
+        *v = gelu_tanh_one::<FMA>(*v + b);
     }
 }
 
@@ -221,6 +243,7 @@ pub(crate) use simd_dispatch;
 mod simd {
     super::simd_dispatch!(pub(super) fn softmax(row: &mut [f32]) => super::softmax_portable);
     super::simd_dispatch!(pub(super) fn gelu_tanh(chunk: &mut [f32]) => super::gelu_tanh_portable);
+    super::simd_dispatch!(pub(super) fn add_gelu_tanh(row: &mut [f32], bias: &[f32]) => super::add_gelu_tanh_portable);
     super::simd_dispatch!(pub(super) fn silu_mul(gate: &mut [f32], up: &[f32]) => super::silu_mul_portable);
     super::simd_dispatch!(pub(super) fn exp_shifted(row: &mut [f32]) -> f32 => super::exp_shifted_portable);
 }
@@ -339,6 +362,14 @@ mod tests {
             5e-7,
         );
         close(&gelu_tanh(&x).unwrap(), &x.gelu().unwrap(), 2e-6);
+        let b = Tensor::randn(0f32, 1.0, 300, &dev).unwrap();
+        let mut v: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        add_gelu_tanh_in_place(&mut v, &b.to_vec1::<f32>().unwrap());
+        close(
+            &Tensor::from_vec(v, (7, 300), &dev).unwrap(),
+            &x.broadcast_add(&b).unwrap().gelu().unwrap(),
+            2e-6,
+        );
         let up = Tensor::randn(0f32, 1.0, (7, 300), &dev).unwrap();
         let mut gate: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
         silu_mul_in_place(

@@ -58,9 +58,13 @@ impl Linear {
 
     /// `gelu_tanh(x Wᵀ + b)`, the activation applied in place on the CPU.
     pub fn forward_gelu_tanh(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        match self.cpu_product(x, None)? {
+        // The bias joins the GELU's pass instead of being written into the output first.
+        match self.product(x, None, false)? {
             Some((mut y, dims)) => {
-                crate::fast::gelu_tanh_in_place(&mut y);
+                match &self.bias {
+                    Some(b) => crate::fast::add_gelu_tanh_in_place(&mut y, &b.to_vec1::<f32>()?),
+                    None => crate::fast::gelu_tanh_in_place(&mut y),
+                }
                 Tensor::from_vec(y, dims, &Device::Cpu)
             }
             None => crate::fast::gelu_tanh(&self.forward(x)?),
@@ -94,6 +98,16 @@ impl Linear {
         x: &Tensor,
         residual: Option<&Tensor>,
     ) -> candle_core::Result<Option<(Vec<f32>, Vec<usize>)>> {
+        self.product(x, residual, true)
+    }
+
+    /// [`Self::cpu_product`], leaving the bias out when `with_bias` is false (the caller adds it).
+    fn product(
+        &self,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        with_bias: bool,
+    ) -> candle_core::Result<Option<(Vec<f32>, Vec<usize>)>> {
         let all_f32 = [Some(x), Some(&self.weight), self.bias.as_ref(), residual]
             .into_iter()
             .flatten()
@@ -111,7 +125,10 @@ impl Linear {
         *out_dims.last_mut().expect("checked above") = n;
         // The output starts as residual + bias, bias, or nothing at all (the product then writes
         // every value without reading), and the product is added to it.
-        let bias = self.bias.as_ref().map(|b| b.to_vec1::<f32>()).transpose()?;
+        let bias = match &self.bias {
+            Some(b) if with_bias => Some(b.to_vec1::<f32>()?),
+            _ => None,
+        };
         let mut read_dst = true;
         let mut y = match (residual, &bias) {
             (Some(r), bias) => {
@@ -121,12 +138,7 @@ impl Linear {
                         r.dims()
                     );
                 }
-                let mut y = r.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-                if let Some(b) = bias {
-                    y.par_chunks_mut(n)
-                        .for_each(|row| row.iter_mut().zip(b).for_each(|(y, b)| *y += b));
-                }
-                y
+                with_f32(&r.contiguous()?, |r| Ok(rows_plus(r, n, bias.as_deref())))?
             }
             (None, Some(b)) => rows_of(m, b),
             (None, None) if m > FEW_ROWS && k > 0 => {
@@ -193,6 +205,36 @@ fn rows_of(m: usize, row: &[f32]) -> Vec<f32> {
         });
     // SAFETY: each of the m chunks of n values was written just above.
     unsafe { y.set_len(m * n) };
+    y
+}
+
+/// `rows` (of `n` values each) plus `bias` on every row, written once into a new buffer by all
+/// threads (the residual of a product, copied; `to_vec` would copy on one thread).
+fn rows_plus(rows: &[f32], n: usize, bias: Option<&[f32]>) -> Vec<f32> {
+    let n = n.max(1);
+    let per_task = n * (16_384 / n).max(1);
+    let mut y = Vec::with_capacity(rows.len());
+    y.spare_capacity_mut()[..rows.len()]
+        .par_chunks_mut(per_task)
+        .zip(rows.par_chunks(per_task))
+        .for_each(|(out, rows)| {
+            for (out, row) in out.chunks_mut(n).zip(rows.chunks(n)) {
+                match bias {
+                    Some(b) => {
+                        for ((o, r), b) in out.iter_mut().zip(row).zip(b) {
+                            o.write(r + b);
+                        }
+                    }
+                    None => {
+                        for (o, r) in out.iter_mut().zip(row) {
+                            o.write(*r);
+                        }
+                    }
+                }
+            }
+        });
+    // SAFETY: every one of the `rows.len()` values was written just above.
+    unsafe { y.set_len(rows.len()) };
     y
 }
 
