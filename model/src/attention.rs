@@ -182,7 +182,15 @@ impl CustomOp3 for CpuAttention<'_> {
             );
         }
         let n_rep = hq / hkv;
-        let mut out = vec![0f32; b * t * hq * d];
+        // Every value is written by its task unless rows are skipped (or there is nothing to
+        // attend), so the buffer is zeroed only then.
+        let len = b * t * hq * d;
+        let zeroed = self.untapped_from > 0 || s == 0;
+        let mut out = if zeroed {
+            vec![0f32; len]
+        } else {
+            Vec::with_capacity(len)
+        };
         let out_ptr = OutPtr(out.as_mut_ptr());
         let block = block_rows(s);
         let tapped_head = |h: usize| {
@@ -297,6 +305,10 @@ impl CustomOp3 for CpuAttention<'_> {
                 tapped.1 += spent;
                 tapped.0.push((slot, covered, values));
             }
+        }
+        if !zeroed {
+            // SAFETY: the tasks covered every (batch, head, row) and each wrote its `d` values.
+            unsafe { out.set_len(len) };
         }
         Ok((CpuStorage::F32(out), Shape::from((b, t, hq * d))))
     }

@@ -74,18 +74,19 @@ pub(crate) fn lane_sum(row: &[f32]) -> f32 {
     row_sum(row)
 }
 
-/// Σ x² over lanes.
+/// Σ (x − mean)² over lanes.
 #[inline(always)]
-pub(crate) fn lane_sum_squares(row: &[f32]) -> f32 {
+pub(crate) fn lane_sum_squares_about(row: &[f32], mean: f32) -> f32 {
     let mut s = [0f32; LANES];
     let chunks = row.chunks_exact(LANES);
     let tail = chunks.remainder();
     for c in chunks {
         for i in 0..LANES {
-            s[i] += c[i] * c[i];
+            let d = c[i] - mean;
+            s[i] += d * d;
         }
     }
-    s.iter().sum::<f32>() + tail.iter().map(|x| x * x).sum::<f32>()
+    s.iter().sum::<f32>() + tail.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>()
 }
 
 #[inline(always)]

@@ -5,6 +5,8 @@
 //! about 2 % of the `small` step. Both compute in f32 as HF does: LayerNorm from the mean and the
 //! mean squared deviation, RMSNorm from the mean square. Elsewhere candle's kernels run.
 
+use std::mem::MaybeUninit;
+
 use candle_core::{DType, Device, Module, Tensor};
 use rayon::prelude::*;
 
@@ -52,13 +54,17 @@ impl Norm {
             Some(b) => b.to_vec1::<f32>()?,
             None => Vec::new(),
         };
-        let mut out = vec![0f32; x.elem_count()];
+        let len = x.elem_count();
+        let mut out = Vec::with_capacity(len);
         with_f32(&x.contiguous()?, |xs| {
-            xs.par_chunks(n)
-                .zip(out.par_chunks_mut(n))
-                .for_each(|(x, y)| normalise(x, &weight, &bias, self.remove_mean, self.eps, y));
+            out.spare_capacity_mut()[..len]
+                .par_chunks_mut(n)
+                .zip(xs.par_chunks(n))
+                .for_each(|(y, x)| normalise(x, &weight, &bias, self.remove_mean, self.eps, y));
             Ok(())
         })?;
+        // SAFETY: `normalise` wrote every value of every row.
+        unsafe { out.set_len(len) };
         Ok(Some(Tensor::from_vec(out, x.dims(), &Device::Cpu)?))
     }
 }
@@ -82,10 +88,11 @@ crate::fast::simd_dispatch!(fn normalise(
     bias: &[f32],
     remove_mean: bool,
     eps: f32,
-    y: &mut [f32],
+    y: &mut [MaybeUninit<f32>],
 ) => normalise_portable);
 
-/// One row: `y = (x − mean) / √(var + ε) · w + b`, or `x / √(mean(x²) + ε) · w`.
+/// One row: `y = (x − mean) / √(var + ε) · w + b`, or `x / √(mean(x²) + ε) · w`, with `y`
+/// written once (it is a fresh buffer) and `x` read three times while it is in cache.
 #[inline(always)]
 fn normalise_portable<const FMA: bool>(
     x: &[f32],
@@ -93,7 +100,7 @@ fn normalise_portable<const FMA: bool>(
     bias: &[f32],
     remove_mean: bool,
     eps: f32,
-    y: &mut [f32],
+    y: &mut [MaybeUninit<f32>],
 ) {
     let n = x.len() as f32;
     let mean = if remove_mean {
@@ -101,17 +108,14 @@ fn normalise_portable<const FMA: bool>(
     } else {
         0.0
     };
-    for (y, x) in y.iter_mut().zip(x) {
-        *y = x - mean;
-    }
-    let inv = 1.0 / (crate::fast::lane_sum_squares(y) / n + eps).sqrt();
+    let inv = 1.0 / (crate::fast::lane_sum_squares_about(x, mean) / n + eps).sqrt();
     if bias.is_empty() {
-        for (y, w) in y.iter_mut().zip(weight) {
-            *y *= inv * w;
+        for ((y, x), w) in y.iter_mut().zip(x).zip(weight) {
+            y.write((x - mean) * inv * w);
         }
     } else {
-        for ((y, w), b) in y.iter_mut().zip(weight).zip(bias) {
-            *y = *y * inv * w + b;
+        for (((y, x), w), b) in y.iter_mut().zip(x).zip(weight).zip(bias) {
+            y.write((x - mean) * inv * w + b);
         }
     }
 }
