@@ -345,16 +345,7 @@ mod tests {
         let dev = Device::Cpu;
         let x = Tensor::randn(0f32, 3.0, (7, 300), &dev).unwrap();
         let close = |a: &Tensor, b: &Tensor, tol: f32| {
-            let d = (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let d = crate::testing::max_abs_diff(a, b);
             assert!(d <= tol, "max difference {d}");
         };
         close(

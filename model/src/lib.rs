@@ -27,6 +27,8 @@ mod tiny;
 
 #[cfg(test)]
 mod parity_tests;
+#[cfg(test)]
+mod testing;
 
 pub use action::{ANSWERS, Action, ParseError, parse_action};
 pub use checkpoint::{ModelSource, component_files};

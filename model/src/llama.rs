@@ -609,18 +609,7 @@ mod tests {
             .run(&q, &k, &v)
             .unwrap();
         let fused_taps = plan.take_pieces(pieces, Duration::ZERO).unwrap();
-        let diff = |a: &Tensor, b: &Tensor| {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
+        let diff = crate::testing::max_abs_diff;
         assert!(diff(&eager, &fused) < 1e-5);
         // Eager taps come in one piece per chunk (rows 480..512, 512..560); join them per head.
         let mut joined = Vec::new();

@@ -54,13 +54,19 @@ impl Norm {
             Some(b) => b.to_vec1::<f32>()?,
             None => Vec::new(),
         };
+        let row = Row {
+            weight: &weight,
+            bias: &bias,
+            remove_mean: self.remove_mean,
+            eps: self.eps,
+        };
         let len = x.elem_count();
         let mut out = Vec::with_capacity(len);
         with_f32(&x.contiguous()?, |xs| {
             out.spare_capacity_mut()[..len]
                 .par_chunks_mut(n)
                 .zip(xs.par_chunks(n))
-                .for_each(|(y, x)| normalise(x, &weight, &bias, self.remove_mean, self.eps, y));
+                .for_each(|(y, x)| normalise(x, &row, y));
             Ok(())
         })?;
         // SAFETY: `normalise` wrote every value of every row.
@@ -82,26 +88,27 @@ impl Module for Norm {
     }
 }
 
-crate::fast::simd_dispatch!(fn normalise(
-    x: &[f32],
-    weight: &[f32],
-    bias: &[f32],
+/// What one row is normalised with.
+struct Row<'a> {
+    weight: &'a [f32],
+    /// Empty for RMSNorm.
+    bias: &'a [f32],
     remove_mean: bool,
     eps: f32,
-    y: &mut [MaybeUninit<f32>],
-) => normalise_portable);
+}
+
+crate::fast::simd_dispatch!(fn normalise(x: &[f32], p: &Row, y: &mut [MaybeUninit<f32>]) => normalise_portable);
 
 /// One row: `y = (x − mean) / √(var + ε) · w + b`, or `x / √(mean(x²) + ε) · w`, with `y`
 /// written once (it is a fresh buffer) and `x` read three times while it is in cache.
 #[inline(always)]
-fn normalise_portable<const FMA: bool>(
-    x: &[f32],
-    weight: &[f32],
-    bias: &[f32],
-    remove_mean: bool,
-    eps: f32,
-    y: &mut [MaybeUninit<f32>],
-) {
+fn normalise_portable<const FMA: bool>(x: &[f32], p: &Row, y: &mut [MaybeUninit<f32>]) {
+    let Row {
+        weight,
+        bias,
+        remove_mean,
+        eps,
+    } = *p;
     let n = x.len() as f32;
     let mean = if remove_mean {
         crate::fast::lane_sum(x) / n
@@ -130,18 +137,7 @@ mod tests {
         let x = Tensor::randn(1f32, 3.0, (2, 5, 300), &dev).unwrap();
         let w = Tensor::randn(0f32, 1.0, 300, &dev).unwrap();
         let b = Tensor::randn(0f32, 1.0, 300, &dev).unwrap();
-        let diff = |a: Tensor, b: Tensor| {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
+        let diff = |a: Tensor, b: Tensor| crate::testing::max_abs_diff(&a, &b);
         let ln = Norm::layer_norm(w.clone(), b.clone(), 1e-6);
         let want = candle_nn::ops::layer_norm(&x, &w, &b, 1e-6).unwrap();
         assert!(diff(ln.forward(&x).unwrap(), want) < 1e-5);

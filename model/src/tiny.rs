@@ -719,16 +719,7 @@ mod tests {
                 let want = s.tensor(9).unwrap().to_dtype(dtype).unwrap();
                 let got = &read[&s.name];
                 assert_eq!((got.dtype(), got.dims()), (dtype, want.dims()));
-                let diff = (got.to_dtype(DType::F32).unwrap() - want.to_dtype(DType::F32).unwrap())
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .max(0)
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
+                let diff = crate::testing::max_abs_diff(got, &want);
                 assert_eq!(diff, 0.0, "{dtype:?} {}", s.name);
             }
         }

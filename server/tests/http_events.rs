@@ -330,7 +330,8 @@ fn a_listener_that_does_not_read_never_holds_a_step_back_and_is_resynchronised()
     let posting = started.elapsed();
     gate_tx.send(()).unwrap();
 
-    // What the listener gets: the start of the stream, then a resync and the whole journal again.
+    // What the listener gets: the start of the stream, then a resync and the whole journal again
+    // (again a resync if it falls behind during that replay too: each one starts over).
     stream.expect("episode");
     let mut missed = None;
     let mut last_frame_x = -1.0;
@@ -339,9 +340,9 @@ fn a_listener_that_does_not_read_never_holds_a_step_back_and_is_resynchronised()
             panic!("the stream ended")
         };
         match event {
-            EpisodeEvent::Resync(r) if missed.is_none() => {
+            EpisodeEvent::Resync(r) => {
                 assert!(r.missed > 0);
-                missed = Some(r.missed);
+                missed.get_or_insert(r.missed);
                 stream.expect("episode");
                 last_frame_x = -1.0;
             }
