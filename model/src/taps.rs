@@ -2,9 +2,11 @@
 //! softmax probabilities of the normal prefill pass.
 //!
 //! For a tapped head the probabilities of the instruction queries (normalised over the whole causal
-//! row, in f32) are pooled over each frame's keys with one small matmul against a pooling matrix:
-//! `A[k][j] = mean over frame k's keys of p(query j → key)`. Layers without tapped heads, and passes
-//! without taps, do no extra work at all.
+//! row, in f32) are pooled over each frame's keys: `A[k][j] = mean over frame k's keys of p(query j
+//! → key)`. On the CPU the attention kernel does that as it goes (`crate::attention`) and the plan
+//! joins its pieces ([`TapPlan::take_pieces`]); elsewhere one small matmul against a pooling matrix
+//! does it ([`TapPlan::reduce_layer`]). Layers without tapped heads, and passes without taps, do no
+//! extra work at all.
 
 use std::cell::Cell;
 use std::ops::Range;
