@@ -182,10 +182,14 @@ impl CustomOp3 for CpuAttention<'_> {
             );
         }
         let n_rep = hq / hkv;
-        // Every value is written by its task unless rows are skipped (or there is nothing to
-        // attend), so the buffer is zeroed only then.
         let len = b * t * hq * d;
-        let zeroed = self.untapped_from > 0 || s == 0;
+        if s == 0 {
+            // No keys: nothing to attend (only a bidirectional call can get here).
+            return Ok((CpuStorage::F32(vec![0.0; len]), Shape::from((b, t, hq * d))));
+        }
+        // Every value is written by its task unless rows are skipped, so the buffer is zeroed
+        // only then.
+        let zeroed = self.untapped_from > 0;
         let mut out = if zeroed {
             vec![0f32; len]
         } else {
@@ -529,6 +533,12 @@ mod tests {
                 .run(&q, &k, &k)
                 .is_err()
         );
+        // No keys at all: zeros, not a panic.
+        let none = Tensor::zeros((1, 0, 2, 8), candle_core::DType::F32, &dev).unwrap();
+        let out = CpuAttention::new(1.0, None, None)
+            .run(&q, &none, &none)
+            .unwrap();
+        assert_eq!(out.0.dims(), &[1, 4, 16]);
         let k16 = k.to_dtype(candle_core::DType::F16).unwrap();
         assert!(
             CpuAttention::new(1.0, None, None)

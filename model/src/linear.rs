@@ -123,6 +123,9 @@ impl Linear {
         let m: usize = dims[..dims.len() - 1].iter().product();
         let mut out_dims = dims.clone();
         *out_dims.last_mut().expect("checked above") = n;
+        if m == 0 {
+            return Ok(Some((Vec::new(), out_dims)));
+        }
         // The output starts as residual + bias, bias, or nothing at all (the product then writes
         // every value without reading), and the product is added to it.
         let bias = match &self.bias {
@@ -366,6 +369,9 @@ mod tests {
             let want_plain = want.broadcast_sub(&b).unwrap();
             assert!(max_diff(&plain.forward(&x).unwrap(), &want_plain) < 1e-4);
         }
+        // No rows: an empty output.
+        let empty = Tensor::zeros((0, k), DType::F32, &dev).unwrap();
+        assert_eq!(layer.forward(&empty).unwrap().dims(), &[0, n]);
         // A residual of the wrong shape is an error, not a panic.
         let x = Tensor::zeros((3, k), DType::F32, &dev).unwrap();
         let r = Tensor::zeros((3, n + 1), DType::F32, &dev).unwrap();

@@ -49,6 +49,9 @@ impl Norm {
         if x.dims().last() != Some(&n) {
             candle_core::bail!("norm: input {:?} does not end in {n} values", x.dims());
         }
+        if n == 0 {
+            return Ok(Some(x.clone()));
+        }
         let weight = self.weight.to_vec1::<f32>()?;
         let bias = match &self.bias {
             Some(b) => b.to_vec1::<f32>()?,
