@@ -8,8 +8,8 @@ use std::time::Instant;
 use anyhow::Result;
 use base64::Engine;
 use navheads_api::{
-    Action, ActionKind, Anomaly, Attention, CreateEpisodeResponse, DetectorConfig, Pose,
-    StepResponse, TimingMs,
+    Action, ActionKind, Anomaly, CreateEpisodeResponse, DetectorConfig, Pose, StepResponse,
+    TimingMs,
 };
 use navheads_heads::FrameInstructionMatrix;
 use navheads_model::StepOutput;
@@ -72,16 +72,7 @@ impl EventsProbe {
     ) -> f64 {
         let image = self.image.clone();
         let started = Instant::now();
-        let (frames, tokens) = matrices.first().map_or((0, 0), |m| (m.frames, m.tokens));
-        let attention = Attention {
-            heads: heads.iter().map(|&(l, h)| [l, h]).collect(),
-            frames,
-            tokens,
-            values: matrices
-                .iter()
-                .map(|m| m.rows().map(<[f32]>::to_vec).collect())
-                .collect(),
-        };
+        let attention = navheads_server::episode::wire_attention(heads, matrices);
         let answer = StepResponse {
             step,
             frames: 8,

@@ -257,11 +257,15 @@ fn owned_f32(storage: &CpuStorage, layout: &Layout) -> Option<Vec<f32>> {
     }
 }
 
-struct Softmax;
+/// An op that rewrites a copy of a contiguous f32 tensor in place: `apply(values, last_dim)`.
+struct InPlace {
+    name: &'static str,
+    apply: fn(&mut [f32], usize),
+}
 
-impl CustomOp1 for Softmax {
+impl CustomOp1 for InPlace {
     fn name(&self) -> &'static str {
-        "navheads-softmax-last-dim"
+        self.name
     }
 
     fn cpu_fwd(
@@ -269,32 +273,23 @@ impl CustomOp1 for Softmax {
         storage: &CpuStorage,
         layout: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let mut data = owned_f32(storage, layout)
-            .ok_or_else(|| candle_core::Error::Msg("softmax: contiguous f32 expected".into()))?;
-        let width = *layout.dims().last().unwrap_or(&1);
-        softmax_rows(&mut data, width);
+        let mut data = owned_f32(storage, layout).ok_or_else(|| {
+            candle_core::Error::Msg(format!("{}: contiguous f32 expected", self.name))
+        })?;
+        (self.apply)(&mut data, *layout.dims().last().unwrap_or(&1));
         Ok((CpuStorage::F32(data), layout.shape().clone()))
     }
 }
 
-struct GeluTanh;
+const SOFTMAX: InPlace = InPlace {
+    name: "navheads-softmax-last-dim",
+    apply: softmax_rows,
+};
 
-impl CustomOp1 for GeluTanh {
-    fn name(&self) -> &'static str {
-        "navheads-gelu-tanh"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &CpuStorage,
-        layout: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let mut data = owned_f32(storage, layout)
-            .ok_or_else(|| candle_core::Error::Msg("gelu: contiguous f32 expected".into()))?;
-        gelu_tanh_in_place(&mut data);
-        Ok((CpuStorage::F32(data), layout.shape().clone()))
-    }
-}
+const GELU_TANH: InPlace = InPlace {
+    name: "navheads-gelu-tanh",
+    apply: |data, _| gelu_tanh_in_place(data),
+};
 
 fn vectorised(x: &Tensor) -> bool {
     x.dtype() == DType::F32 && x.device().is_cpu()
@@ -303,7 +298,7 @@ fn vectorised(x: &Tensor) -> bool {
 /// Softmax over the last dimension.
 pub(crate) fn softmax_last_dim(x: &Tensor) -> candle_core::Result<Tensor> {
     if vectorised(x) {
-        x.contiguous()?.apply_op1_no_bwd(&Softmax)
+        x.contiguous()?.apply_op1_no_bwd(&SOFTMAX)
     } else {
         candle_nn::ops::softmax_last_dim(x)
     }
@@ -312,7 +307,7 @@ pub(crate) fn softmax_last_dim(x: &Tensor) -> candle_core::Result<Tensor> {
 /// GELU, tanh approximation (`gelu_pytorch_tanh`).
 pub(crate) fn gelu_tanh(x: &Tensor) -> candle_core::Result<Tensor> {
     if vectorised(x) {
-        x.contiguous()?.apply_op1_no_bwd(&GeluTanh)
+        x.contiguous()?.apply_op1_no_bwd(&GELU_TANH)
     } else {
         x.gelu()
     }

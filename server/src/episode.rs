@@ -615,7 +615,8 @@ fn wire_action(out: &StepOutput) -> Action {
     }
 }
 
-fn wire_attention(heads: &[HeadId], matrices: &[FrameInstructionMatrix]) -> Attention {
+/// The detector heads' matrices as a step answer and its live event carry them.
+pub fn wire_attention(heads: &[HeadId], matrices: &[FrameInstructionMatrix]) -> Attention {
     let (frames, tokens) = matrices.first().map_or((0, 0), |m| (m.frames, m.tokens));
     Attention {
         heads: heads.iter().map(|(l, h)| [*l, *h]).collect(),

@@ -523,8 +523,12 @@ mod tests {
     use crate::api::{Action, ActionKind, Anomaly, AnomalyState, DetectorConfig, TimingMs};
 
     fn hub() -> Arc<EventHub> {
+        hub_of("ep-1")
+    }
+
+    fn hub_of(id: &str) -> Arc<EventHub> {
         EventHub::new(&CreateEpisodeResponse {
-            episode_id: "ep-1".into(),
+            episode_id: id.into(),
             instruction: "go".into(),
             detector: DetectorConfig::default(),
             record_heads: Default::default(),
@@ -667,17 +671,7 @@ mod tests {
     #[test]
     fn the_registry_keeps_the_held_episodes_and_the_latest_removed_ones() {
         let registry = EventRegistry::default();
-        let make = |n: usize| {
-            EventHub::new(&CreateEpisodeResponse {
-                episode_id: format!("ep-{n}"),
-                instruction: "go".into(),
-                detector: DetectorConfig::default(),
-                record_heads: Default::default(),
-                ban_after_rollback: true,
-                max_frames: 500,
-                log_error: None,
-            })
-        };
+        let make = |n: usize| hub_of(&format!("ep-{n}"));
         // Episodes 0 and 1 stay held; every other one is gone as soon as it is registered.
         let held = |id: &str| id == "ep-0" || id == "ep-1";
         for n in 0..(RECENT_REMOVED + 5) {

@@ -556,7 +556,18 @@ def array_f32(values):
     return a
 
 
+def only_loopback():
+    """Whether this process sees no network interface but `lo` (a private namespace). Read from
+    /proc/self/net, which follows the process's namespace (/sys/class/net follows sysfs's mount)."""
+    with open("/proc/self/net/dev") as f:
+        names = [line.split(":")[0].strip() for line in f.readlines()[2:]]
+    return names == ["lo"]
+
+
 def main():
+    if not only_loopback():
+        sys.exit("peer.py: DDS discovery multicasts; run it through scripts/ros2-peer.sh, which gives it "
+                 "a network namespace of its own (this one has interfaces besides lo)")
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--robot-pid", type=int, required=True)
     p.add_argument("--server-pid", type=int, required=True)
