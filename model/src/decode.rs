@@ -100,7 +100,8 @@ pub(crate) struct Walk {
     pub max_new_tokens: usize,
 }
 
-/// Greedy decoding after the prompt. `forward(tokens)` runs tokens through the model after those it
+/// Greedy decoding after the prompt, the walk driven by a closure (the tests' fake models).
+/// `forward(tokens)` runs tokens through the model after those it
 /// was given before and returns one row of logits per new position; its first call is the prefill,
 /// which also returns the row of the prompt's last position (so `tokens.len() + 1` rows): with
 /// jump-forward decoding a forced prefix before the trie's first branch rides in it.
@@ -110,6 +111,7 @@ pub(crate) struct Walk {
 /// probability is known when its row was computed; `wanted` marks the tokens whose probability the
 /// caller needs (the first wanted one, else the first token, always gets one, at the cost of one
 /// more pass when it sits in a forced tail that the walk never had to run).
+#[cfg(test)]
 pub(crate) fn generate(
     walk: Walk,
     trie: &AnswerTrie,
@@ -118,90 +120,155 @@ pub(crate) fn generate(
     wanted: impl Fn(u32) -> bool,
     mut forward: impl FnMut(&[u32]) -> Result<Vec<Vec<f32>>>,
 ) -> Result<Generated> {
-    let mut ids: Vec<u32> = Vec::new();
-    // rows[i] predicts ids[i]; invariant once the prefill ran: rows.len() == fed + 1.
-    let mut rows: Vec<Vec<f32>> = Vec::new();
-    let mut fed = 0;
-    // Runs ids[fed..upto] through the model (the prefill on the first call), so rows[upto] exists.
-    let mut feed = |ids: &[u32], rows: &mut Vec<Vec<f32>>, upto: usize| -> Result<()> {
-        let new = forward(&ids[fed..upto])?;
-        let expected = upto - fed + usize::from(rows.is_empty());
-        if new.len() != expected {
-            return Err(ModelError::InvalidRequest(format!(
-                "the model returned {} logit rows for {expected} positions",
-                new.len()
-            )));
+    let mut walker = Walker::new(walk, banned.to_vec(), stop_ids.to_vec());
+    loop {
+        match walker.next(trie, &wanted)? {
+            Next::Pass(tokens) => walker.give(forward(&tokens)?)?,
+            Next::Done(generated) => return Ok(generated),
         }
-        rows.extend(new);
-        fed = upto;
-        Ok(())
-    };
-    match walk.decoding {
-        Decoding::Free => {
-            while ids.len() < walk.max_new_tokens {
-                let i = ids.len();
-                feed(&ids, &mut rows, i)?;
-                let id = argmax_of(&rows[i], 0..rows[i].len() as u32)
-                    .ok_or_else(|| ModelError::InvalidRequest("empty logits".into()))?;
-                ids.push(id);
-                if stop_ids.contains(&id) {
-                    break;
+    }
+}
+
+/// What a [`Walker`] needs next.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) enum Next {
+    /// Run these tokens through the model after those it already ran (none before the prefill) and
+    /// [`Walker::give`] the logit rows back.
+    Pass(Vec<u32>),
+    /// The walk is complete.
+    Done(Generated),
+}
+
+/// [`generate`] as a state machine the caller drives, so several sequences can walk side by side
+/// and share each forward pass (`crate::Navila::step_batch`). Every call to [`Walker::next`] replays
+/// the walk from the first token over the rows received so far: the walk is a pure function of
+/// those rows, so the replay decides exactly what the uninterrupted walk decided, and an answer is at
+/// most a few dozen tokens.
+#[derive(Debug)]
+pub(crate) struct Walker {
+    walk: Walk,
+    banned: Vec<bool>,
+    stop_ids: Vec<u32>,
+    /// rows[i] predicts the walk's token i; once the prefill ran, `rows.len() == fed + 1`.
+    rows: Vec<Vec<f32>>,
+    /// Answer tokens the model has run.
+    fed: usize,
+    /// While a pass is out: the answer tokens the model will have run once its rows arrive.
+    pending: Option<usize>,
+}
+
+impl Walker {
+    pub fn new(walk: Walk, banned: Vec<bool>, stop_ids: Vec<u32>) -> Self {
+        Self {
+            walk,
+            banned,
+            stop_ids,
+            rows: Vec::new(),
+            fed: 0,
+            pending: None,
+        }
+    }
+
+    /// The next pass the walk needs, or its result.
+    pub fn next(&mut self, trie: &AnswerTrie, wanted: &dyn Fn(u32) -> bool) -> Result<Next> {
+        if self.pending.is_some() {
+            return Err(ModelError::InvalidRequest(
+                "the decoding walk asked for a pass whose logits never came".into(),
+            ));
+        }
+        let mut ids: Vec<u32> = Vec::new();
+        match self.walk.decoding {
+            Decoding::Free => {
+                while ids.len() < self.walk.max_new_tokens {
+                    let i = ids.len();
+                    if self.rows.len() <= i {
+                        return Ok(self.ask(&ids, i));
+                    }
+                    let row = &self.rows[i];
+                    let id = argmax_of(row, 0..row.len() as u32)
+                        .ok_or_else(|| ModelError::InvalidRequest("empty logits".into()))?;
+                    ids.push(id);
+                    if self.stop_ids.contains(&id) {
+                        break;
+                    }
+                }
+            }
+            Decoding::Constrained => {
+                if self.banned.len() != trie.answers {
+                    return Err(ModelError::InvalidRequest(
+                        "ban list does not match the answers".into(),
+                    ));
+                }
+                let alive = trie.alive(&self.banned);
+                if !alive[0] {
+                    return Err(ModelError::InvalidRequest(
+                        "every answer is banned: constrained decoding has nothing left to produce"
+                            .into(),
+                    ));
+                }
+                let mut at = 0;
+                loop {
+                    let live: Vec<(u32, usize)> = trie.nodes[at]
+                        .children
+                        .iter()
+                        .copied()
+                        .filter(|&(_, c)| alive[c])
+                        .collect();
+                    let chosen = match live.as_slice() {
+                        [] => break,
+                        [only] if self.walk.jump_forward => *only,
+                        _ => {
+                            let i = ids.len();
+                            if self.rows.len() <= i {
+                                return Ok(self.ask(&ids, i));
+                            }
+                            let id = argmax_of(&self.rows[i], live.iter().map(|&(t, _)| t))
+                                .ok_or_else(|| ModelError::InvalidRequest("empty logits".into()))?;
+                            *live
+                                .iter()
+                                .find(|&&(t, _)| t == id)
+                                .expect("chosen among these")
+                        }
+                    };
+                    ids.push(chosen.0);
+                    at = chosen.1;
                 }
             }
         }
-        Decoding::Constrained => {
-            if banned.len() != trie.answers {
-                return Err(ModelError::InvalidRequest(
-                    "ban list does not match the answers".into(),
-                ));
-            }
-            let alive = trie.alive(banned);
-            if !alive[0] {
-                return Err(ModelError::InvalidRequest(
-                    "every answer is banned: constrained decoding has nothing left to produce"
-                        .into(),
-                ));
-            }
-            let mut at = 0;
-            loop {
-                let live: Vec<(u32, usize)> = trie.nodes[at]
-                    .children
-                    .iter()
-                    .copied()
-                    .filter(|&(_, c)| alive[c])
-                    .collect();
-                let chosen = match live.as_slice() {
-                    [] => break,
-                    [only] if walk.jump_forward => *only,
-                    _ => {
-                        let i = ids.len();
-                        if rows.len() <= i {
-                            feed(&ids, &mut rows, i)?;
-                        }
-                        let id = argmax_of(&rows[i], live.iter().map(|&(t, _)| t))
-                            .ok_or_else(|| ModelError::InvalidRequest("empty logits".into()))?;
-                        *live
-                            .iter()
-                            .find(|&&(t, _)| t == id)
-                            .expect("chosen among these")
-                    }
-                };
-                ids.push(chosen.0);
-                at = chosen.1;
-            }
+        // The prefill always runs (it carries the taps), and the wanted probability is always known.
+        let target = ids.iter().position(|&id| wanted(id)).unwrap_or(0);
+        if self.rows.len() <= target {
+            return Ok(self.ask(&ids, target));
         }
+        let probs = ids
+            .iter()
+            .enumerate()
+            .map(|(i, &id)| self.rows.get(i).map(|row| softmax_prob(row, id)))
+            .collect();
+        Ok(Next::Done(Generated { ids, probs }))
     }
-    // The prefill always runs (it carries the taps), and the wanted probability is always known.
-    let target = ids.iter().position(|&id| wanted(id)).unwrap_or(0);
-    if rows.len() <= target {
-        feed(&ids, &mut rows, target)?;
+
+    fn ask(&mut self, ids: &[u32], upto: usize) -> Next {
+        self.pending = Some(upto);
+        Next::Pass(ids[self.fed..upto].to_vec())
     }
-    let probs = ids
-        .iter()
-        .enumerate()
-        .map(|(i, &id)| rows.get(i).map(|row| softmax_prob(row, id)))
-        .collect();
-    Ok(Generated { ids, probs })
+
+    /// The logit rows of the pass the last [`Walker::next`] asked for.
+    pub fn give(&mut self, rows: Vec<Vec<f32>>) -> Result<()> {
+        let upto = self.pending.take().ok_or_else(|| {
+            ModelError::InvalidRequest("logits given to a decoding walk that asked for none".into())
+        })?;
+        let expected = upto - self.fed + usize::from(self.rows.is_empty());
+        if rows.len() != expected {
+            return Err(ModelError::InvalidRequest(format!(
+                "the model returned {} logit rows for {expected} positions",
+                rows.len()
+            )));
+        }
+        self.rows.extend(rows);
+        self.fed = upto;
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -41,7 +41,7 @@ pub use llama::LlamaDims;
 pub use navheads_api::ActionKind;
 pub use navila::{
     DeviceChoice, FrameFeatures, LoadOptions, ModelSummary, Navila, Precision, StepOptions,
-    StepOutput, StepTiming,
+    StepOutput, StepRequest, StepTiming,
 };
 pub use prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, prompt_text, select_frames};
 pub use taps::{TapPlan, TappedAttention};

@@ -60,83 +60,110 @@ impl Attention {
         })
     }
 
-    /// `x`: `[1, L, hidden]` at positions `pos..pos+L`, all of which enter the cache. The rows
-    /// `attend..L` are attended (the taps come from them); returns, for the rows `output..L` only
-    /// (`attend ≤ output`), `residual` plus the layer output, and, for the heads this layer has in
-    /// `taps`, their `[frames, tokens]` matrices.
+    /// `x`: the rows of several sequences packed one after another, `[1, ΣL, hidden]`, sequence
+    /// `s` at positions `pos_s..pos_s+L_s` of its own cache; all of them enter their cache. No row
+    /// attends another sequence's keys. Per sequence, the rows `attend..L` are attended (the taps
+    /// come from them), and for the rows `output..L` only (`attend ≤ output`) the result holds
+    /// `residual` plus the layer output, packed in the same order; beside it, each sequence's tapped
+    /// heads of this layer as `[frames, tokens]` pieces.
     fn forward(
         &self,
         x: &Tensor,
         residual: &Tensor,
-        rope: (&Tensor, &Tensor),
-        cache: &mut KvCache,
-        taps: Option<(&TapPlan, usize)>,
-        (attend, output): (usize, usize),
-    ) -> Result<(Tensor, Vec<(usize, Tensor)>)> {
-        let (_, l, _) = x.dims3()?;
+        segments: &mut [AttentionSegment<'_>],
+    ) -> Result<(Tensor, Vec<Vec<(usize, Tensor)>>)> {
+        let (_, total, _) = x.dims3()?;
         let (hq, hkv, hd) = (self.heads, self.kv_heads, self.head_dim);
-        // Token-major `[1, L, heads, head_dim]` views of one product: what the cache stores.
+        let width = (hq + 2 * hkv) * hd;
+        // Token-major `[1, ΣL, heads, head_dim]` views of one product: what the caches store.
         let qkv = match self.qkv_proj.cpu_product(x, None)? {
             Some((mut values, _)) => {
-                // Q and K rotated where the product wrote them.
-                with_f32(rope.0, |cos| {
-                    with_f32(rope.1, |sin| {
-                        rotate_in_place(&mut values, (hq + 2 * hkv) * hd, hq + hkv, cos, sin);
-                        Ok(())
-                    })
-                })?;
-                Tensor::from_vec(values, (1, l, hq + 2 * hkv, hd), x.device())?
+                // Q and K rotated where the product wrote them, each sequence at its own positions.
+                let mut rest = values.as_mut_slice();
+                for seg in segments.iter() {
+                    let (mine, tail) = rest.split_at_mut(seg.rows * width);
+                    with_f32(seg.cos, |cos| {
+                        with_f32(seg.sin, |sin| {
+                            rotate_in_place(mine, width, hq + hkv, cos, sin);
+                            Ok(())
+                        })
+                    })?;
+                    rest = tail;
+                }
+                Tensor::from_vec(values, (1, total, hq + 2 * hkv, hd), x.device())?
             }
             None => {
                 let qkv = self
                     .qkv_proj
                     .forward(x)?
-                    .reshape((1, l, hq + 2 * hkv, hd))?;
-                let rotate =
-                    |t: Tensor| candle_nn::rotary_emb::rope_thd(&t.contiguous()?, rope.0, rope.1);
-                Tensor::cat(
-                    &[
-                        rotate(qkv.narrow(2, 0, hq)?)?,
-                        rotate(qkv.narrow(2, hq, hkv)?)?,
-                        qkv.narrow(2, hq + hkv, hkv)?,
-                    ],
-                    2,
-                )?
+                    .reshape((1, total, hq + 2 * hkv, hd))?;
+                let mut rotated = Vec::with_capacity(segments.len());
+                let mut offset = 0;
+                for seg in segments.iter() {
+                    let part = qkv.narrow(1, offset, seg.rows)?;
+                    let rotate = |t: Tensor| {
+                        candle_nn::rotary_emb::rope_thd(&t.contiguous()?, seg.cos, seg.sin)
+                    };
+                    rotated.push(Tensor::cat(
+                        &[
+                            rotate(part.narrow(2, 0, hq)?)?,
+                            rotate(part.narrow(2, hq, hkv)?)?,
+                            part.narrow(2, hq + hkv, hkv)?,
+                        ],
+                        2,
+                    )?);
+                    offset += seg.rows;
+                }
+                cat_rows(rotated)?
             }
         };
-        let q = qkv.narrow(2, 0, hq)?.narrow(1, attend, l - attend)?;
-        let k = qkv.narrow(2, hq, hkv)?.contiguous()?;
-        let v = qkv.narrow(2, hq + hkv, hkv)?.contiguous()?;
-        let (k, v) = cache.append(&k, &v)?;
-        // Position of the first query row attended.
-        let pos = k.dim(1)? - l + attend;
-        let residual = residual.narrow(1, output, l - output)?;
         let scale = 1.0 / (hd as f64).sqrt();
-        let (out, tapped) = if x.device().is_cpu() {
-            let f32 = |t: &Tensor| t.to_dtype(DType::F32);
-            let wanted = taps
-                .map(|(plan, layer)| (plan, plan.heads_in(layer)))
-                .filter(|(_, heads)| !heads.is_empty());
-            let request = wanted.map(|(plan, heads)| TapRequest {
-                heads,
-                query: plan.query().clone(),
-                frames: plan.frame_spans(),
-            });
-            let (out, pieces, spent) = CpuAttention::new(scale as f32, Some(pos), request)
-                .untapped_from(output - attend)
-                .run(&f32(&q)?, &f32(&k)?, &f32(&v)?)?;
-            let tapped = match wanted {
-                Some((plan, _)) => plan.take_pieces(pieces, spent)?,
-                None => Vec::new(),
+        let mut outputs = Vec::with_capacity(segments.len());
+        let mut residuals = Vec::with_capacity(segments.len());
+        let mut tapped = Vec::with_capacity(segments.len());
+        let mut offset = 0;
+        for seg in segments.iter_mut() {
+            let (l, (attend, output)) = (seg.rows, seg.rows_used);
+            let qkv = qkv.narrow(1, offset, l)?;
+            let q = qkv.narrow(2, 0, hq)?.narrow(1, attend, l - attend)?;
+            let k = qkv.narrow(2, hq, hkv)?.contiguous()?;
+            let v = qkv.narrow(2, hq + hkv, hkv)?.contiguous()?;
+            let (k, v) = seg.cache.append(&k, &v)?;
+            // Position of the first query row attended.
+            let pos = k.dim(1)? - l + attend;
+            residuals.push(residual.narrow(1, offset + output, l - output)?);
+            let (out, taps) = if x.device().is_cpu() {
+                let f32 = |t: &Tensor| t.to_dtype(DType::F32);
+                let wanted = seg
+                    .taps
+                    .map(|(plan, layer)| (plan, plan.heads_in(layer)))
+                    .filter(|(_, heads)| !heads.is_empty());
+                let request = wanted.map(|(plan, heads)| TapRequest {
+                    heads,
+                    query: plan.query().clone(),
+                    frames: plan.frame_spans(),
+                });
+                let (out, pieces, spent) = CpuAttention::new(scale as f32, Some(pos), request)
+                    .untapped_from(output - attend)
+                    .run(&f32(&q)?, &f32(&k)?, &f32(&v)?)?;
+                let taps = match wanted {
+                    Some((plan, _)) => plan.take_pieces(pieces, spent)?,
+                    None => Vec::new(),
+                };
+                (out, taps)
+            } else {
+                self.eager(&q, &k, &v, pos, scale, seg.taps)?
             };
-            (out, tapped)
-        } else {
-            self.eager(&q, &k, &v, pos, scale, taps)?
-        };
-        let out = out.narrow(1, output - attend, l - output)?;
+            outputs.push(
+                out.narrow(1, output - attend, l - output)?
+                    .to_dtype(x.dtype())?,
+            );
+            tapped.push(taps);
+            offset += l;
+        }
         Ok((
             self.o_proj
-                .forward_residual(&out.to_dtype(x.dtype())?, &residual)?,
+                .forward_residual(&cat_rows(outputs)?, &cat_rows(residuals)?)?,
             tapped,
         ))
     }
@@ -272,6 +299,36 @@ impl Block {
     }
 }
 
+/// One sequence's share of a packed attention pass.
+struct AttentionSegment<'a> {
+    /// Its rows in the packed input.
+    rows: usize,
+    /// RoPE tables of those rows' positions.
+    cos: &'a Tensor,
+    sin: &'a Tensor,
+    cache: &'a mut KvCache,
+    taps: Option<(&'a TapPlan, usize)>,
+    /// (attend, output): the first row attended and the first row whose output is returned.
+    rows_used: (usize, usize),
+}
+
+/// One sequence of [`Llama::forward_batch`]: `[1, L, hidden]` input embeddings, its state, its taps
+/// and how many final positions to return.
+pub struct Pass<'a> {
+    pub x: Tensor,
+    pub state: &'a mut DecodeState,
+    pub taps: Option<&'a TapPlan>,
+    pub keep: usize,
+}
+
+/// Tensors of `[1, rows, …]` joined along the rows; one tensor is returned as it is.
+fn cat_rows(mut parts: Vec<Tensor>) -> candle_core::Result<Tensor> {
+    if parts.len() == 1 {
+        return Ok(parts.pop().expect("one part"));
+    }
+    Tensor::cat(&parts, 1)
+}
+
 /// Per-sequence state: one preallocated K/V buffer per layer and the position reached.
 pub struct DecodeState {
     caches: Vec<KvCache>,
@@ -373,7 +430,9 @@ impl Llama {
     /// Every position enters the KV cache, but the last layer's attention runs only for the rows
     /// whose output is used, the last `keep` (and from the instruction's first row on if that layer
     /// is tapped), and its output projection and MLP only for the last `keep` (transformers runs all
-    /// of them and drops the rest at `lm_head`).
+    /// of them and drops the rest at `lm_head`). The model runs every pass through
+    /// [`Llama::forward_batch`]; this one-sequence form is the parity tests'.
+    #[cfg(test)]
     pub fn forward(
         &self,
         x: &Tensor,
@@ -381,59 +440,108 @@ impl Llama {
         taps: Option<&TapPlan>,
         keep: usize,
     ) -> Result<(Tensor, Vec<Tensor>)> {
-        let (_, l, _) = x.dims3()?;
-        if keep == 0 || keep > l {
-            return Err(ModelError::InvalidRequest(format!(
-                "{keep} output positions asked of a {l}-position pass"
-            )));
-        }
-        if state.pos + l > state.capacity {
-            return Err(ModelError::InvalidRequest(format!(
-                "sequence of {} positions exceeds the decode capacity {}",
-                state.pos + l,
-                state.capacity
-            )));
-        }
-        let cos = state.cos.narrow(0, state.pos, l)?;
-        let sin = state.sin.narrow(0, state.pos, l)?;
-        let mut tapped: Vec<(usize, Tensor)> = Vec::new();
+        let mut out = self.forward_batch(&mut [Pass {
+            x: x.clone(),
+            state,
+            taps,
+            keep,
+        }])?;
+        Ok(out.pop().expect("one output per pass"))
+    }
+
+    /// [`Llama::forward`] for several sequences at once, each with its own state, taps and kept
+    /// tail: their rows are packed into one input, so every projection and MLP runs once over all of
+    /// them, while attention stays within each sequence (its own keys, positions and causal mask).
+    /// Each sequence gets what [`Llama::forward`] gives it alone, to the rounding of the products'
+    /// larger row counts.
+    pub fn forward_batch(&self, passes: &mut [Pass<'_>]) -> Result<Vec<(Tensor, Vec<Tensor>)>> {
         let last = self.layers.len().saturating_sub(1);
-        // The last layer's first attended row: the kept tail's, or earlier for its tapped queries.
-        let tail = l - keep;
-        let last_from = match taps {
-            Some(plan) if !plan.heads_in(last).is_empty() => {
-                tail.min(plan.query().start.saturating_sub(state.pos))
+        let mut ropes = Vec::with_capacity(passes.len());
+        // Per pass: its rows in the packed input, and the last layer's first attended row.
+        let mut rows = Vec::with_capacity(passes.len());
+        let mut last_rows = Vec::with_capacity(passes.len());
+        for pass in passes.iter() {
+            let (_, l, _) = pass.x.dims3()?;
+            let (keep, state) = (pass.keep, &*pass.state);
+            if keep == 0 || keep > l {
+                return Err(ModelError::InvalidRequest(format!(
+                    "{keep} output positions asked of a {l}-position pass"
+                )));
             }
-            _ => tail,
-        };
-        let mut x = x.to_dtype(self.dtype)?;
+            if state.pos + l > state.capacity {
+                return Err(ModelError::InvalidRequest(format!(
+                    "sequence of {} positions exceeds the decode capacity {}",
+                    state.pos + l,
+                    state.capacity
+                )));
+            }
+            ropes.push((
+                state.cos.narrow(0, state.pos, l)?,
+                state.sin.narrow(0, state.pos, l)?,
+            ));
+            let tail = l - keep;
+            let last_from = match pass.taps {
+                Some(plan) if !plan.heads_in(last).is_empty() => {
+                    tail.min(plan.query().start.saturating_sub(state.pos))
+                }
+                _ => tail,
+            };
+            rows.push(l);
+            last_rows.push((last_from, tail));
+        }
+        let inputs = passes
+            .iter()
+            .map(|p| p.x.to_dtype(self.dtype))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let mut x = cat_rows(inputs)?;
+        let mut tapped: Vec<Vec<(usize, Tensor)>> = vec![Vec::new(); passes.len()];
         for (i, block) in self.layers.iter().enumerate() {
             let h = block.input_layernorm.forward(&x)?;
-            let (x1, t) = block.self_attn.forward(
-                &h,
-                &x,
-                (&cos, &sin),
-                &mut state.caches[i],
-                taps.map(|p| (p, i)),
-                if i == last { (last_from, tail) } else { (0, 0) },
-            )?;
-            tapped.extend(t);
+            let mut segments: Vec<AttentionSegment<'_>> = passes
+                .iter_mut()
+                .zip(&ropes)
+                .enumerate()
+                .map(|(s, (pass, (cos, sin)))| AttentionSegment {
+                    rows: rows[s],
+                    cos,
+                    sin,
+                    cache: &mut pass.state.caches[i],
+                    taps: pass.taps.map(|p| (p, i)),
+                    rows_used: if i == last { last_rows[s] } else { (0, 0) },
+                })
+                .collect();
+            let (x1, t) = block.self_attn.forward(&h, &x, &mut segments)?;
+            drop(segments);
+            for (mine, t) in tapped.iter_mut().zip(t) {
+                mine.extend(t);
+            }
+            if i == last {
+                for (r, (_, output)) in rows.iter_mut().zip(&last_rows) {
+                    *r -= output;
+                }
+            }
             x = block
                 .mlp
                 .forward(&block.post_attention_layernorm.forward(&x1)?, &x1)?;
         }
-        state.pos += l;
-        // Pieces of one head arrive chunk by chunk, in row order; a stable sort keeps that order.
-        tapped.sort_by_key(|(order, _)| *order);
-        let matrices = tapped
-            .chunk_by(|a, b| a.0 == b.0)
-            .map(|pieces| {
-                let parts: Vec<&Tensor> = pieces.iter().map(|(_, t)| t).collect();
-                Tensor::cat(&parts, 1)
-            })
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let kept = x.narrow(1, x.dim(1)? - keep, keep)?;
-        Ok((self.norm.forward(&kept)?, matrices))
+        let mut outputs = Vec::with_capacity(passes.len());
+        let mut offset = 0;
+        for ((pass, mut tapped), r) in passes.iter_mut().zip(tapped).zip(rows) {
+            pass.state.pos += pass.x.dim(1)?;
+            // Pieces of one head arrive chunk by chunk, in row order; a stable sort keeps that order.
+            tapped.sort_by_key(|(order, _)| *order);
+            let matrices = tapped
+                .chunk_by(|a, b| a.0 == b.0)
+                .map(|pieces| {
+                    let parts: Vec<&Tensor> = pieces.iter().map(|(_, t)| t).collect();
+                    Tensor::cat(&parts, 1)
+                })
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let kept = x.narrow(1, offset + r - pass.keep, pass.keep)?;
+            outputs.push((self.norm.forward(&kept)?, matrices));
+            offset += r;
+        }
+        Ok(outputs)
     }
 
     /// f32 logits `[n, vocab]` of `[n, hidden]` final hidden states.

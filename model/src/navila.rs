@@ -14,10 +14,10 @@ use serde::Serialize;
 use crate::action::{ANSWERS, Action, ParseError, parse_action};
 use crate::checkpoint::{ModelSource, Weights};
 use crate::config::NavilaConfig;
-use crate::decode::{AnswerTrie, Decoding, Walk, generate};
+use crate::decode::{AnswerTrie, Decoding, Generated, Next, Walk, Walker};
 use crate::error::{ModelError, Result};
 use crate::hub::HubSettings;
-use crate::llama::{Llama, LlamaDims};
+use crate::llama::{DecodeState, Llama, LlamaDims, Pass};
 use crate::projector::Projector;
 use crate::prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, select_frames};
 use crate::siglip::VisionTower;
@@ -477,6 +477,39 @@ impl Navila {
         history: &[FrameFeatures],
         opts: &StepOptions,
     ) -> Result<StepOutput> {
+        let request = StepRequest {
+            instruction,
+            history,
+            options: opts,
+        };
+        let mut out = self.step_batch(&[request]);
+        out.pop().expect("one output per request")
+    }
+
+    /// Several VLA steps, of different episodes, as one computation: their prefills go through
+    /// the LLM packed into one pass (projections and MLPs over all rows, attention within each
+    /// episode), then their decoding walks advance side by side, each pass carrying every walk that
+    /// still needs logits, each with its own answer trie, bans and jump-forward. Each step's output
+    /// is what [`Navila::step`] gives it alone (to the rounding of larger products), and a request
+    /// that fails (bad options, an instruction too long) fails alone, in its own slot.
+    pub fn step_batch(&self, requests: &[StepRequest<'_>]) -> Vec<Result<StepOutput>> {
+        let runs = requests
+            .iter()
+            .map(|r| {
+                let (layout, frame_indices, frames) = self.prepare(r.instruction, r.history)?;
+                StepRun::new(self, layout, frame_indices, frames, r.options)
+            })
+            .collect();
+        self.drive(runs)
+    }
+
+    /// The layout, the selected frame slots and their features (NaVILA's black frame where the
+    /// history is short) of a step.
+    fn prepare(
+        &self,
+        instruction: &str,
+        history: &[FrameFeatures],
+    ) -> Result<(PromptLayout, Vec<Option<usize>>, Vec<FrameFeatures>)> {
         if history.is_empty() {
             return Err(ModelError::InvalidRequest(
                 "a step needs at least the current frame".into(),
@@ -491,10 +524,11 @@ impl Navila {
                 None => self.black_frame(),
             })
             .collect::<Result<Vec<_>>>()?;
-        self.run(&layout, frame_indices, &frames, opts)
+        Ok((layout, frame_indices, frames))
     }
 
     /// The step on exactly the frames given (one per placeholder), already selected.
+    #[cfg(test)]
     pub(crate) fn run(
         &self,
         layout: &PromptLayout,
@@ -502,118 +536,115 @@ impl Navila {
         frames: &[FrameFeatures],
         opts: &StepOptions,
     ) -> Result<StepOutput> {
-        let banned: Vec<bool> = ANSWERS
-            .iter()
-            .map(|a| opts.banned_answers.iter().any(|b| b == a))
-            .collect();
-        if let Some(unknown) = opts
-            .banned_answers
-            .iter()
-            .find(|b| !ANSWERS.contains(&b.as_str()))
-        {
-            return Err(ModelError::InvalidRequest(format!(
-                "banned answer {unknown:?} is not one of NaVILA's answers"
-            )));
-        }
-        let started = Instant::now();
-        let embeddings = self.splice(layout, frames)?;
-        let len = layout.expanded_len;
-        let budget = match opts.decoding {
-            Decoding::Free => opts.max_new_tokens,
-            Decoding::Constrained => 64,
-        };
-        let mut state = self.llm.new_state(len + budget + 1)?;
-        let mut attention = None;
-        let mut prefill_ms = 0.0;
-        let mut taps_ms = 0.0;
-        let walk = Walk {
-            decoding: opts.decoding,
-            jump_forward: opts.jump_forward,
-            max_new_tokens: opts.max_new_tokens,
-        };
-        let generated = generate(
-            walk,
-            &self.answers,
-            &banned,
-            self.tokenizer.stop_ids(),
-            |id| self.action_word_ids.contains(&id),
-            |tokens| {
-                if attention.is_some() {
-                    let x = self.llm.embed(tokens)?.unsqueeze(0)?;
-                    let (h, _) = self.llm.forward(&x, &mut state, None, tokens.len())?;
-                    return self.logit_rows(&h, tokens.len());
-                }
-                // The prefill: the prompt, then whatever answer tokens the walk already knows.
-                let x = if tokens.is_empty() {
-                    embeddings.clone()
-                } else {
-                    Tensor::cat(&[&embeddings, &self.llm.embed(tokens)?.unsqueeze(0)?], 1)?
-                };
-                let plan = if opts.taps.is_empty() {
-                    None
-                } else {
-                    Some(TapPlan::new(
-                        &opts.taps,
-                        (self.llm.dims().layers, self.llm.dims().heads),
-                        layout.instruction_span.clone(),
-                        &layout.frame_spans,
-                        len + tokens.len(),
-                        self.device(),
-                    )?)
-                };
-                let (h, tapped) =
-                    self.llm
-                        .forward(&x, &mut state, plan.as_ref(), tokens.len() + 1)?;
-                let rows = self.logit_rows(&h, tokens.len() + 1)?;
-                attention = Some(match &plan {
-                    Some(plan) => {
-                        let tapped = plan.collect(tapped)?;
-                        taps_ms = plan.time_spent().as_secs_f64() * 1e3;
-                        tapped
-                    }
-                    None => TappedAttention::empty(
-                        layout.frame_spans.len(),
-                        layout.instruction_span.len(),
-                    ),
-                });
-                prefill_ms = started.elapsed().as_secs_f64() * 1e3;
-                Ok(rows)
-            },
-        )?;
-        let attention = attention.expect("generate always runs the prefill");
-        let decode_ms = started.elapsed().as_secs_f64() * 1e3 - prefill_ms;
-        let text = self.tokenizer.decode(&generated.ids)?.trim().to_string();
-        let action_prob = self.action_prob(&generated.ids, &generated.probs)?;
-        Ok(StepOutput {
-            prompt_token_ids: layout.token_ids.clone(),
-            frame_indices,
-            frame_spans: layout
-                .frame_spans
-                .iter()
-                .map(|s| (s.start, s.end))
-                .collect(),
-            instruction_span: (layout.instruction_span.start, layout.instruction_span.end),
-            sequence_len: layout.expanded_len,
-            generated_token_ids: generated.ids,
-            action: parse_action(&text),
-            text,
-            action_prob,
-            attention,
-            timing: StepTiming {
-                prefill_ms,
-                decode_ms,
-                taps_ms,
-            },
-        })
+        let run = StepRun::new(self, layout.clone(), frame_indices, frames.to_vec(), opts);
+        self.drive(vec![run]).pop().expect("one output per run")
     }
 
-    /// f32 logits of the last `n` positions of a `[1, L, hidden]` output, one row each.
-    fn logit_rows(&self, hidden: &Tensor, n: usize) -> Result<Vec<Vec<f32>>> {
-        let l = hidden.dim(1)?;
-        Ok(self
-            .llm
-            .logits(&hidden.narrow(1, l - n, n)?.squeeze(0)?)?
-            .to_vec2()?)
+    /// Advances every run until its walk is done, one packed forward pass per round over the runs
+    /// that need logits. A round that fails as a whole (a device error) is retried one run at a
+    /// time from the start, so only a run that fails alone ends in an error.
+    fn drive(&self, runs: Vec<Result<StepRun>>) -> Vec<Result<StepOutput>> {
+        let wanted = |id: u32| self.action_word_ids.contains(&id);
+        let mut done: Vec<Option<Result<StepOutput>>> = Vec::with_capacity(runs.len());
+        let mut live: Vec<Option<StepRun>> = Vec::with_capacity(runs.len());
+        for run in runs {
+            match run {
+                Ok(run) => {
+                    live.push(Some(run));
+                    done.push(None);
+                }
+                Err(e) => {
+                    live.push(None);
+                    done.push(Some(Err(e)));
+                }
+            }
+        }
+        loop {
+            let mut inputs = Vec::new();
+            for (i, slot) in live.iter_mut().enumerate() {
+                let Some(run) = slot else { continue };
+                match run.next_pass(self, &wanted) {
+                    Ok(Some(input)) => inputs.push((i, input)),
+                    Ok(None) => done[i] = slot.take().map(|run| run.finish(self)),
+                    Err(e) => {
+                        *slot = None;
+                        done[i] = Some(Err(e));
+                    }
+                }
+            }
+            if inputs.is_empty() {
+                break;
+            }
+            match self.forward_round(&mut live, &inputs) {
+                Ok(outputs) => {
+                    for ((i, _), (rows, tapped)) in inputs.iter().zip(outputs) {
+                        if let Some(run) = &mut live[*i]
+                            && let Err(e) = run.give(rows, tapped)
+                        {
+                            live[*i] = None;
+                            done[*i] = Some(Err(e));
+                        }
+                    }
+                }
+                Err(e) if inputs.len() == 1 => {
+                    live[inputs[0].0] = None;
+                    done[inputs[0].0] = Some(Err(e));
+                }
+                Err(_) => {
+                    for (i, _) in &inputs {
+                        if let Some(run) = live[*i].take() {
+                            done[*i] = self.drive(vec![run.restart(self)]).pop();
+                        }
+                    }
+                }
+            }
+        }
+        done.into_iter()
+            .map(|out| {
+                out.unwrap_or_else(|| {
+                    Err(ModelError::InvalidRequest(
+                        "a batched step ended without an output".into(),
+                    ))
+                })
+            })
+            .collect()
+    }
+
+    /// One packed pass over the runs named in `inputs` (in ascending order); per run, its new
+    /// logit rows and its taps.
+    fn forward_round(
+        &self,
+        live: &mut [Option<StepRun>],
+        inputs: &[(usize, PassInput)],
+    ) -> Result<Vec<(Vec<Vec<f32>>, Vec<Tensor>)>> {
+        let mut wanted = inputs.iter().map(|(i, _)| *i).peekable();
+        let mut chosen: Vec<&mut StepRun> = Vec::with_capacity(inputs.len());
+        for (i, slot) in live.iter_mut().enumerate() {
+            if wanted.peek() == Some(&i) {
+                wanted.next();
+                chosen.extend(slot.as_mut());
+            }
+        }
+        let mut passes: Vec<Pass<'_>> = chosen
+            .into_iter()
+            .zip(inputs)
+            .map(|(run, (_, input))| Pass {
+                x: input.x.clone(),
+                state: &mut run.state,
+                taps: run.plan.as_ref(),
+                keep: input.keep,
+            })
+            .collect();
+        let outputs = self.llm.forward_batch(&mut passes)?;
+        // One lm_head product over every run's kept rows.
+        let (hidden, tapped): (Vec<Tensor>, Vec<Vec<Tensor>>) = outputs.into_iter().unzip();
+        let all = Tensor::cat(&hidden, 1)?.squeeze(0)?;
+        let mut rows = self.llm.logits(&all)?.to_vec2::<f32>()?.into_iter();
+        Ok(inputs
+            .iter()
+            .zip(tapped)
+            .map(|((_, input), t)| (rows.by_ref().take(input.keep).collect(), t))
+            .collect())
     }
 
     fn action_prob(&self, ids: &[u32], probs: &[Option<f32>]) -> Result<f32> {
@@ -643,6 +674,202 @@ impl Navila {
         frames: &[FrameFeatures],
     ) -> Result<Tensor> {
         self.splice(layout, frames)
+    }
+}
+
+/// One step of a batch: the instruction, the frame history (oldest first, the current frame
+/// last) and the step's options.
+#[derive(Debug, Clone, Copy)]
+pub struct StepRequest<'a> {
+    pub instruction: &'a str,
+    pub history: &'a [FrameFeatures],
+    pub options: &'a StepOptions,
+}
+
+/// The input of one run's next forward pass.
+struct PassInput {
+    /// `[1, n, hidden]` embeddings.
+    x: Tensor,
+    /// Final positions whose logits the walk needs.
+    keep: usize,
+}
+
+/// One step in progress: its prompt, its KV cache, its taps and its decoding walk.
+struct StepRun {
+    layout: PromptLayout,
+    frame_indices: Vec<Option<usize>>,
+    frames: Vec<FrameFeatures>,
+    options: StepOptions,
+    embeddings: Tensor,
+    state: DecodeState,
+    /// The taps of the prefill, built with it.
+    plan: Option<TapPlan>,
+    /// Set by the prefill.
+    attention: Option<TappedAttention>,
+    walker: Walker,
+    generated: Option<Generated>,
+    started: Instant,
+    prefill_ms: f64,
+    taps_ms: f64,
+}
+
+impl StepRun {
+    fn new(
+        model: &Navila,
+        layout: PromptLayout,
+        frame_indices: Vec<Option<usize>>,
+        frames: Vec<FrameFeatures>,
+        options: &StepOptions,
+    ) -> Result<Self> {
+        if let Some(unknown) = options
+            .banned_answers
+            .iter()
+            .find(|b| !ANSWERS.contains(&b.as_str()))
+        {
+            return Err(ModelError::InvalidRequest(format!(
+                "banned answer {unknown:?} is not one of NaVILA's answers"
+            )));
+        }
+        let banned: Vec<bool> = ANSWERS
+            .iter()
+            .map(|a| options.banned_answers.iter().any(|b| b == a))
+            .collect();
+        let started = Instant::now();
+        let embeddings = model.splice(&layout, &frames)?;
+        let budget = match options.decoding {
+            Decoding::Free => options.max_new_tokens,
+            Decoding::Constrained => 64,
+        };
+        let state = model.llm.new_state(layout.expanded_len + budget + 1)?;
+        let walk = Walk {
+            decoding: options.decoding,
+            jump_forward: options.jump_forward,
+            max_new_tokens: options.max_new_tokens,
+        };
+        Ok(Self {
+            walker: Walker::new(walk, banned, model.tokenizer.stop_ids().to_vec()),
+            layout,
+            frame_indices,
+            frames,
+            options: options.clone(),
+            embeddings,
+            state,
+            plan: None,
+            attention: None,
+            generated: None,
+            started,
+            prefill_ms: 0.0,
+            taps_ms: 0.0,
+        })
+    }
+
+    /// The same step from its beginning (a fresh cache and walk).
+    fn restart(&self, model: &Navila) -> Result<Self> {
+        Self::new(
+            model,
+            self.layout.clone(),
+            self.frame_indices.clone(),
+            self.frames.clone(),
+            &self.options,
+        )
+    }
+
+    /// The next pass the walk needs, or `None` once the answer is complete.
+    fn next_pass(
+        &mut self,
+        model: &Navila,
+        wanted: &dyn Fn(u32) -> bool,
+    ) -> Result<Option<PassInput>> {
+        let tokens = match self.walker.next(&model.answers, wanted)? {
+            Next::Done(generated) => {
+                self.generated = Some(generated);
+                return Ok(None);
+            }
+            Next::Pass(tokens) => tokens,
+        };
+        if self.attention.is_some() {
+            let x = model.llm.embed(&tokens)?.unsqueeze(0)?;
+            return Ok(Some(PassInput {
+                x,
+                keep: tokens.len(),
+            }));
+        }
+        // The prefill: the prompt, then whatever answer tokens the walk already knows.
+        let x = if tokens.is_empty() {
+            self.embeddings.clone()
+        } else {
+            Tensor::cat(
+                &[&self.embeddings, &model.llm.embed(&tokens)?.unsqueeze(0)?],
+                1,
+            )?
+        };
+        if !self.options.taps.is_empty() {
+            let dims = model.llm.dims();
+            self.plan = Some(TapPlan::new(
+                &self.options.taps,
+                (dims.layers, dims.heads),
+                self.layout.instruction_span.clone(),
+                &self.layout.frame_spans,
+                self.layout.expanded_len + tokens.len(),
+                model.device(),
+            )?);
+        }
+        Ok(Some(PassInput {
+            x,
+            keep: tokens.len() + 1,
+        }))
+    }
+
+    /// The logit rows and taps of the pass [`StepRun::next_pass`] asked for.
+    fn give(&mut self, rows: Vec<Vec<f32>>, tapped: Vec<Tensor>) -> Result<()> {
+        if self.attention.is_none() {
+            self.attention = Some(match &self.plan {
+                Some(plan) => {
+                    let tapped = plan.collect(tapped)?;
+                    self.taps_ms = plan.time_spent().as_secs_f64() * 1e3;
+                    tapped
+                }
+                None => TappedAttention::empty(
+                    self.layout.frame_spans.len(),
+                    self.layout.instruction_span.len(),
+                ),
+            });
+            self.prefill_ms = self.started.elapsed().as_secs_f64() * 1e3;
+        }
+        self.walker.give(rows)
+    }
+
+    fn finish(self, model: &Navila) -> Result<StepOutput> {
+        let (Some(generated), Some(attention)) = (self.generated, self.attention) else {
+            return Err(ModelError::InvalidRequest(
+                "a step finished before its prefill and walk completed".into(),
+            ));
+        };
+        let decode_ms = self.started.elapsed().as_secs_f64() * 1e3 - self.prefill_ms;
+        let text = model.tokenizer.decode(&generated.ids)?.trim().to_string();
+        let action_prob = model.action_prob(&generated.ids, &generated.probs)?;
+        let layout = self.layout;
+        Ok(StepOutput {
+            frame_indices: self.frame_indices,
+            frame_spans: layout
+                .frame_spans
+                .iter()
+                .map(|s| (s.start, s.end))
+                .collect(),
+            instruction_span: (layout.instruction_span.start, layout.instruction_span.end),
+            sequence_len: layout.expanded_len,
+            prompt_token_ids: layout.token_ids,
+            generated_token_ids: generated.ids,
+            action: parse_action(&text),
+            text,
+            action_prob,
+            attention,
+            timing: StepTiming {
+                prefill_ms: self.prefill_ms,
+                decode_ms,
+                taps_ms: self.taps_ms,
+            },
+        })
     }
 }
 
