@@ -71,7 +71,7 @@ impl Attention {
         x: &Tensor,
         residual: &Tensor,
         segments: &mut [AttentionSegment<'_>],
-    ) -> Result<(Tensor, Vec<Vec<(usize, Tensor)>>)> {
+    ) -> Result<(Tensor, Vec<LayerTaps>)> {
         let (_, total, _) = x.dims3()?;
         let (hq, hkv, hd) = (self.heads, self.kv_heads, self.head_dim);
         let width = (hq + 2 * hkv) * hd;
@@ -298,6 +298,9 @@ impl Block {
         })
     }
 }
+
+/// One sequence's tapped pieces of a layer: (position in the request, `[frames, tokens]` piece).
+type LayerTaps = Vec<(usize, Tensor)>;
 
 /// One sequence's share of a packed attention pass.
 struct AttentionSegment<'a> {

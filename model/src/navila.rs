@@ -616,7 +616,7 @@ impl Navila {
         &self,
         live: &mut [Option<StepRun>],
         inputs: &[(usize, PassInput)],
-    ) -> Result<Vec<(Vec<Vec<f32>>, Vec<Tensor>)>> {
+    ) -> Result<Vec<PassOutput>> {
         let mut wanted = inputs.iter().map(|(i, _)| *i).peekable();
         let mut chosen: Vec<&mut StepRun> = Vec::with_capacity(inputs.len());
         for (i, slot) in live.iter_mut().enumerate() {
@@ -693,6 +693,9 @@ struct PassInput {
     /// Final positions whose logits the walk needs.
     keep: usize,
 }
+
+/// What one run's pass produced: its new logit rows and its tapped matrices.
+type PassOutput = (Vec<Vec<f32>>, Vec<Tensor>);
 
 /// One step in progress: its prompt, its KV cache, its taps and its decoding walk.
 struct StepRun {
