@@ -14,12 +14,13 @@ pub fn head_key(head: HeadId) -> String {
 
 /// Parses `"l,h"` (spaces allowed around the numbers).
 pub fn parse_head_key(key: &str) -> Result<HeadId, HeadsError> {
-    let bad = || HeadsError::Data(format!("head key {key:?} is not \"layer,head\""));
-    let (l, h) = key.split_once(',').ok_or_else(bad)?;
-    Ok((
-        l.trim().parse().map_err(|_| bad())?,
-        h.trim().parse().map_err(|_| bad())?,
-    ))
+    split_pair(key, ',').ok_or_else(|| HeadsError::HeadKey { key: key.into() })
+}
+
+/// `"a<sep>b"` as two integers, spaces allowed around them.
+fn split_pair(text: &str, sep: char) -> Option<HeadId> {
+    let (l, h) = text.split_once(sep)?;
+    Some((l.trim().parse().ok()?, h.trim().parse().ok()?))
 }
 
 /// Parses the command-line list form `"21:12,16:1,14:1"` (LAYER:HEAD pairs, 0-based); empty
@@ -28,13 +29,10 @@ pub fn parse_head_list(text: &str) -> Result<Vec<HeadId>, HeadsError> {
     text.split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|pair| {
-            let bad = || HeadsError::Data(format!("head {pair:?} is not LAYER:HEAD (e.g. 21:12)"));
-            let (l, h) = pair.split_once(':').ok_or_else(bad)?;
-            Ok((
-                l.trim().parse().map_err(|_| bad())?,
-                h.trim().parse().map_err(|_| bad())?,
-            ))
+        .map(|entry| {
+            split_pair(entry, ':').ok_or_else(|| HeadsError::HeadList {
+                entry: entry.into(),
+            })
         })
         .collect()
 }
@@ -140,9 +138,9 @@ impl BestConfigFile {
         for h in self.heads {
             heads.push(match h {
                 HeadSpec::Pair(l, h) => (l, h),
-                HeadSpec::Key(k) => {
-                    parse_head_key(&k).map_err(|e| HeadsError::config("heads", e.to_string()))?
-                }
+                HeadSpec::Key(k) => split_pair(&k, ',').ok_or_else(|| {
+                    HeadsError::config("heads", format!("head key {k:?} is not \"layer,head\""))
+                })?,
             });
         }
         if let Some(k) = self.k {

@@ -1,12 +1,14 @@
-//! The online path-deviation detector (Eq. 5, §3.4; `docs/method.md#the-detector`) and its safe checkpoint.
+//! The online path-deviation detector (Eq. 5, §3.4; `docs/method.md#the-detector`), its safe
+//! checkpoint, and the patience rule it raises its alarm by: [`AlarmRule`], the one definition
+//! the study's scoring steps too.
 
 use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
 use crate::{
-    Anomaly, AnomalyState, DetectorConfig, FrameInstructionMatrix, HeadsError, Pose,
-    config::head_key, entropy::e_system,
+    Anomaly, AnomalyState, DetectorConfig, Direction, FrameInstructionMatrix, HeadsError, Pose,
+    entropy::e_system,
 };
 
 /// ε of Eq. 5, added to the rolling mean (`docs/method.md#relative-entropy-r_t`).
@@ -16,6 +18,69 @@ pub const R_T_EPS: f64 = 1e-6;
 #[inline]
 pub fn relative_entropy(e_t: f64, window_mean: f64) -> f64 {
     e_t / (window_mean + R_T_EPS)
+}
+
+/// The patience rule (§3.4): an alarm when P consecutive scored steps lie on the suspicious side of
+/// τ. The online [`Detector`] steps it with R_t; the study's scoring (`navheads-study`'s
+/// `evaluate`) steps it with R_t or a baseline's score, and its one-pass sweep form is tested
+/// equal to it on every step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AlarmRule {
+    /// τ.
+    pub threshold: f64,
+    /// Which side of τ is suspicious.
+    pub direction: Direction,
+    /// P: consecutive suspicious scored steps that raise the alarm (0 acts as 1).
+    pub patience: usize,
+}
+
+/// What the patience rule says about one step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RuleStep {
+    /// Consecutive suspicious scored steps up to this one (an unscored step keeps the count).
+    pub consecutive: usize,
+    /// The step is scored and the count is at least P.
+    pub alarmed: bool,
+    /// The step is scored and its count is exactly P: the alarm fires here.
+    pub fired: bool,
+}
+
+impl AlarmRule {
+    /// The suspicious count after a step with `score` (R_t), given the count before it: one more
+    /// when the score lies on the suspicious side of τ, 0 when it does not. A step without a score
+    /// (`None`: the detector's warm-up, a step the study has no signal for) leaves it as it is.
+    #[inline]
+    pub fn count(&self, consecutive: usize, score: Option<f64>) -> usize {
+        match score {
+            None => consecutive,
+            Some(r) if self.direction.holds(r, self.threshold) => consecutive + 1,
+            Some(_) => 0,
+        }
+    }
+
+    /// One step of the rule: the new count (see [`AlarmRule::count`]) and whether the step is
+    /// alarmed and fires. A step without a score is neither.
+    #[inline]
+    pub fn step(&self, consecutive: usize, score: Option<f64>) -> RuleStep {
+        let consecutive = self.count(consecutive, score);
+        let p = self.patience.max(1);
+        let scored = score.is_some();
+        RuleStep {
+            consecutive,
+            alarmed: scored && consecutive >= p,
+            fired: scored && consecutive == p,
+        }
+    }
+}
+
+impl From<&DetectorConfig> for AlarmRule {
+    fn from(cfg: &DetectorConfig) -> Self {
+        AlarmRule {
+            threshold: cfg.threshold,
+            direction: cfg.direction,
+            patience: cfg.patience,
+        }
+    }
 }
 
 /// C_safe (§3.4): where a rollback returns to. `A` is whatever the caller attaches on each step
@@ -32,7 +97,7 @@ pub struct SafeCheckpoint<A = ()> {
     pub attachment: A,
 }
 
-/// Eq. 5 with patience, one VLA step at a time, plus the safe checkpoint.
+/// Eq. 5 with the patience rule ([`AlarmRule`]), one VLA step at a time, plus the safe checkpoint.
 ///
 /// The checkpoint moves forward on every step that ends normal with `consecutive == 0`, warm-up
 /// steps included, so after an alarm it points just before the run of suspicious steps began.
@@ -85,8 +150,9 @@ impl<A: Clone> Detector<A> {
             ));
         }
         for (m, head) in matrices.iter().zip(&self.cfg.heads) {
-            m.validate().map_err(|e| {
-                HeadsError::shape(format!("head {}", head_key(*head)), e.to_string())
+            m.validate().map_err(|e| HeadsError::Head {
+                head: *head,
+                source: Box::new(e),
             })?;
         }
         let e_t = matrices.iter().map(e_system).sum::<f64>() / matrices.len() as f64;
@@ -113,19 +179,13 @@ impl<A: Clone> Detector<A> {
             let mean = self.buffer.iter().sum::<f64>() / self.buffer.len() as f64;
             relative_entropy(e_t, mean)
         });
-        if let Some(r) = r_t {
-            self.consecutive = if self.cfg.direction.holds(r, self.cfg.threshold) {
-                self.consecutive + 1
-            } else {
-                0
-            };
-        }
+        let verdict = AlarmRule::from(&self.cfg).step(self.consecutive, r_t);
+        self.consecutive = verdict.consecutive;
         self.buffer.push_back(e_t);
         while self.buffer.len() > self.cfg.window {
             self.buffer.pop_front();
         }
         self.last_step = Some(step);
-        let anomalous = self.consecutive >= self.cfg.patience;
         if self.consecutive == 0 {
             self.checkpoint = Some(SafeCheckpoint {
                 step,
@@ -135,12 +195,12 @@ impl<A: Clone> Detector<A> {
             });
         }
         Ok(Anomaly {
-            state: if anomalous {
+            state: if verdict.alarmed {
                 AnomalyState::Anomaly
             } else {
                 AnomalyState::Normal
             },
-            fired: self.consecutive == self.cfg.patience,
+            fired: verdict.fired,
             r_t,
             e_t,
             consecutive: self.consecutive,
@@ -173,5 +233,97 @@ impl<A: Clone> Detector<A> {
         self.last_step = Some(checkpoint.step);
         self.checkpoint = Some(checkpoint.clone());
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_patience_rule_by_hand_in_both_directions() {
+        let above = AlarmRule {
+            threshold: 1.0,
+            direction: Direction::Above,
+            patience: 2,
+        };
+        let below = AlarmRule {
+            direction: Direction::Below,
+            ..above
+        };
+        // Scores 1.5, none, 1.5, 1.0 (τ itself is not suspicious), 0.5, 0.5, 1.5.
+        let scores = [
+            Some(1.5),
+            None,
+            Some(1.5),
+            Some(1.0),
+            Some(0.5),
+            Some(0.5),
+            Some(1.5),
+        ];
+        let run = |rule: AlarmRule| {
+            let mut c = 0;
+            scores
+                .iter()
+                .map(|s| {
+                    let v = rule.step(c, *s);
+                    c = v.consecutive;
+                    (v.consecutive, v.alarmed, v.fired)
+                })
+                .collect::<Vec<_>>()
+        };
+        let (f, t) = (false, true);
+        assert_eq!(
+            run(above),
+            [
+                (1, f, f),
+                (1, f, f),
+                (2, t, t),
+                (0, f, f),
+                (0, f, f),
+                (0, f, f),
+                (1, f, f)
+            ]
+        );
+        assert_eq!(
+            run(below),
+            [
+                (0, f, f),
+                (0, f, f),
+                (0, f, f),
+                (0, f, f),
+                (1, f, f),
+                (2, t, t),
+                (0, f, f)
+            ]
+        );
+        // An unscored step keeps a count at P but is neither alarmed nor fires; P = 0 acts as 1.
+        assert_eq!(
+            above.step(2, None),
+            RuleStep {
+                consecutive: 2,
+                alarmed: false,
+                fired: false
+            }
+        );
+        let zero = AlarmRule {
+            patience: 0,
+            ..above
+        };
+        assert_eq!(
+            (zero.step(0, Some(2.0)), zero.step(0, Some(0.0))),
+            (
+                RuleStep {
+                    consecutive: 1,
+                    alarmed: true,
+                    fired: true
+                },
+                RuleStep {
+                    consecutive: 0,
+                    alarmed: false,
+                    fired: false
+                }
+            )
+        );
     }
 }

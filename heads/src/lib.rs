@@ -12,11 +12,11 @@
 //! | [`entropy`] | normalised entropy, `e_system`, current-frame `s_peak` |
 //! | [`stats`] | Cohen's d (Eq. 4) |
 //! | [`config`] | head keys and lists, detector config files (the type is [`DetectorConfig`]) |
-//! | [`detector`] | [`Detector`]: R_t (Eq. 5), patience, [`SafeCheckpoint`] |
+//! | [`detector`] | [`Detector`]: R_t (Eq. 5), the patience rule [`AlarmRule`], [`SafeCheckpoint`] |
 //! | [`log`] | episode logs: our JSONL, the paper's JSONL, safetensors sidecar |
 //!
 //! The vocabulary shared with the wire ([`ActionKind`], [`Pose`], [`DetectorConfig`],
-//! [`Direction`], [`Anomaly`]) is `navheads-api`'s, re-exported here.
+//! [`Direction`], [`Anomaly`], [`RecordHeads`]) is `navheads-api`'s, re-exported here.
 
 pub mod config;
 pub mod detector;
@@ -27,10 +27,11 @@ pub mod matrix;
 pub mod scores;
 pub mod stats;
 
-pub use detector::{Detector, SafeCheckpoint};
+pub use detector::{AlarmRule, Detector, RuleStep, SafeCheckpoint};
 pub use entropy::HeadMetrics;
 pub use error::HeadsError;
 pub use matrix::FrameInstructionMatrix;
 pub use navheads_api::{
     ActionKind, Anomaly, AnomalyState, DetectorConfig, Direction, FieldError, HeadId, Pose,
+    RecordHeads,
 };

@@ -11,10 +11,9 @@ use flate2::Compression;
 use flate2::write::GzEncoder;
 use navheads_heads::config::head_key;
 use navheads_heads::log::{
-    EpisodeHeader, EpisodeSummary, LogRecord, ReadOptions, RecordHeads, RollbackRecord, StepRecord,
-    read_logs,
+    EpisodeHeader, EpisodeSummary, LogRecord, ReadOptions, RollbackRecord, StepRecord, read_logs,
 };
-use navheads_heads::{ActionKind, FrameInstructionMatrix, HeadsError, Pose};
+use navheads_heads::{ActionKind, FrameInstructionMatrix, HeadsError, Pose, RecordHeads};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -7,9 +7,11 @@ use std::io::Write;
 use navheads_heads::config::head_key;
 use navheads_heads::log::{
     EpisodeHeader, EpisodeLogWriter, EpisodeSummary, LogFormat, LogRecord, ReadOptions,
-    RecordHeads, RollbackRecord, SidecarWriter, StepRecord, read_logs, read_sidecar,
+    RollbackRecord, SidecarWriter, StepRecord, read_logs, read_sidecar,
 };
-use navheads_heads::{ActionKind, FrameInstructionMatrix, HeadMetrics, Pose};
+use navheads_heads::{
+    ActionKind, FrameInstructionMatrix, HeadMetrics, HeadsError, Pose, RecordHeads,
+};
 
 fn header(id: &str, sidecar: Option<&str>) -> LogRecord {
     LogRecord::Header(EpisodeHeader {
@@ -179,6 +181,94 @@ fn malformed_logs_are_errors_with_a_line_number() {
             .unwrap()
             .is_err()
     );
+}
+
+#[test]
+fn errors_inside_a_record_keep_their_typed_cause() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.jsonl");
+    let line = |r: &LogRecord| serde_json::to_string(r).unwrap() + "\n";
+    let bad_key = line(&step("a", 0, 0.0, true)).replace("\"3,4\"", "\"3;4\"");
+    std::fs::write(&path, line(&header("a", None)) + &bad_key).unwrap();
+    let err = read_logs(std::slice::from_ref(&path), None, ReadOptions::default())
+        .unwrap()
+        .find_map(Result::err)
+        .unwrap();
+    assert!(
+        err.to_string()
+            .starts_with(&format!("{}:2: ", path.display())),
+        "{err}"
+    );
+    match &err {
+        HeadsError::Record {
+            line: 2, source, ..
+        } => {
+            assert!(
+                matches!(&**source, HeadsError::HeadKey { key } if key == "3;4"),
+                "{source:?}"
+            )
+        }
+        other => panic!("{other:?}"),
+    }
+    let cause = std::error::Error::source(&err).unwrap();
+    assert_eq!(cause.to_string(), r#"head key "3;4" is not "layer,head""#);
+
+    // An episode whose sidecar is gone: the header's line, the episode, and the I/O error.
+    let mut header = header("b", Some("gone.safetensors"));
+    if let LogRecord::Header(h) = &mut header {
+        h.heads = vec![(1, 2)];
+    }
+    std::fs::write(&path, line(&header) + &line(&step("b", 0, 0.0, false))).unwrap();
+    let err = read_logs(std::slice::from_ref(&path), None, ReadOptions::default())
+        .unwrap()
+        .find_map(Result::err)
+        .unwrap();
+    match &err {
+        HeadsError::Episode {
+            line: 1,
+            episode,
+            source,
+            ..
+        } => {
+            assert_eq!(episode, "b");
+            assert!(
+                matches!(&**source, HeadsError::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound),
+                "{source:?}"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+/// `record_heads` is the wire's `RecordHeads`, spelled in the log as it always was.
+#[test]
+fn record_heads_keeps_its_log_spelling() {
+    for (value, text) in [
+        (RecordHeads::Selected, "selected"),
+        (RecordHeads::All, "all"),
+    ] {
+        let line = format!(
+            r#"{{"type":"header","episode_id":"a","instruction":"go","heads":[[1,2]],"record_heads":"{text}"}}"#
+        );
+        let record = LogRecord::Header(EpisodeHeader {
+            episode_id: "a".into(),
+            source_episode_id: None,
+            instruction: "go".into(),
+            detector: None,
+            heads: vec![(1, 2)],
+            record_heads: value,
+            sidecar: None,
+            model: None,
+        });
+        assert_eq!(serde_json::to_string(&record).unwrap(), line);
+        assert_eq!(serde_json::from_str::<LogRecord>(&line).unwrap(), record);
+    }
+    // Absent, as in logs written before the field existed: `selected`.
+    let old = r#"{"type":"header","episode_id":"a","instruction":"go","heads":[]}"#;
+    match serde_json::from_str::<LogRecord>(old).unwrap() {
+        LogRecord::Header(h) => assert_eq!(h.record_heads, RecordHeads::Selected),
+        other => panic!("{other:?}"),
+    }
 }
 
 #[test]

@@ -6,7 +6,7 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Instant;
 
-use navheads_heads::log::{EpisodeHeader, RecordHeads as LogRecordHeads, StepRecord};
+use navheads_heads::log::{EpisodeHeader, StepRecord};
 use navheads_heads::{Detector, DetectorConfig, FrameInstructionMatrix, HeadId, HeadsError};
 use navheads_model::{ANSWERS, Decoding as ModelDecoding, FrameFeatures, StepOptions, StepOutput};
 
@@ -110,15 +110,9 @@ impl Episode {
         let log_path = log_dir.map(|dir| logs::jsonl_path(dir, &id));
         let log = match log_dir {
             Some(dir) => {
-                let (heads, sidecar, log_heads) = match record_heads {
-                    RecordHeads::Selected => {
-                        (detector.heads.clone(), None, LogRecordHeads::Selected)
-                    }
-                    RecordHeads::All => (
-                        all_heads.clone(),
-                        Some(all_heads.as_slice()),
-                        LogRecordHeads::All,
-                    ),
+                let (heads, sidecar) = match record_heads {
+                    RecordHeads::Selected => (detector.heads.clone(), None),
+                    RecordHeads::All => (all_heads.clone(), Some(all_heads.as_slice())),
                 };
                 let header = EpisodeHeader {
                     episode_id: id.clone(),
@@ -126,7 +120,7 @@ impl Episode {
                     instruction: instruction.clone(),
                     detector: Some(detector.clone()),
                     heads,
-                    record_heads: log_heads,
+                    record_heads,
                     sidecar: None,
                     model: Some(model_name.to_string()),
                 };

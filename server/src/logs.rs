@@ -133,8 +133,8 @@ pub fn summary(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use navheads_heads::log::{ReadOptions, RecordHeads, read_logs, read_sidecar};
-    use navheads_heads::{ActionKind, Pose};
+    use navheads_heads::log::{ReadOptions, read_logs, read_sidecar};
+    use navheads_heads::{ActionKind, Pose, RecordHeads};
 
     fn header(id: &str, heads: Vec<HeadId>, record_heads: RecordHeads) -> EpisodeHeader {
         EpisodeHeader {

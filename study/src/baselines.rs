@@ -2,8 +2,8 @@
 //! Each runs over the labelled steps of an episode only, in order, and alarms on score > 0.5 with
 //! patience 1 ([`BASELINE_RULE`]). Positions are 3-D, after each step's action.
 
-use crate::evaluate::AlarmRule;
 use crate::labels::distance;
+use navheads_heads::AlarmRule;
 use navheads_heads::{ActionKind, Direction};
 
 /// Steps in the stagnation window (`compare_from_gt.py`: W = 5).

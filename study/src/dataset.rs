@@ -1,13 +1,11 @@
 //! The study's working set: the labelled steps of every episode joined with their logged data, and
 //! the detection signals computed from it (E_t over the first K heads, R_t over a window W).
 
-use std::collections::BTreeSet;
-
-use crate::evaluate::{AlarmRule, DetectionMetrics, Scratch, Tally, score_episode_patiences};
+use crate::evaluate::{DetectionMetrics, Scratch, Tally, score_episode_patiences};
 use crate::labels::{EpisodeCategory, GtLabel, Labels};
 use navheads_heads::detector::relative_entropy;
 use navheads_heads::log::LoggedEpisode;
-use navheads_heads::{ActionKind, Direction, HeadId};
+use navheads_heads::{ActionKind, AlarmRule, Direction, HeadId};
 
 /// One episode's labelled steps, in order.
 #[derive(Debug, Clone, PartialEq)]
@@ -47,11 +45,6 @@ impl StudySet {
             heads,
             episodes: Vec::new(),
         }
-    }
-
-    /// The reader options that load exactly the heads this set needs.
-    pub fn head_filter(&self) -> BTreeSet<HeadId> {
-        self.heads.iter().copied().collect()
     }
 
     /// Joins one logged episode with its labels; episodes without labelled steps are skipped.

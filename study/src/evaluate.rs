@@ -1,4 +1,5 @@
-//! Scoring a detector against ground truth (`docs/conventions.md#step-level-scoring`): the alarm rule with patience, episode-level
+//! Scoring a detector against ground truth (`docs/conventions.md#step-level-scoring`): the patience
+//! rule ([`AlarmRule`], `navheads-heads`' one definition) over whole episodes, episode-level
 //! EDR / FER / Gap / latency, and step-level precision / recall / F1 in both of the paper's scorings.
 //!
 //! All inputs are the *labelled* steps of an episode in order (unlabelled steps never enter).
@@ -12,18 +13,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use navheads_heads::Direction;
-
-/// Threshold, direction and patience: the alarm rule every detector here shares.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct AlarmRule {
-    /// τ.
-    pub threshold: f64,
-    /// Which side of τ is suspicious.
-    pub direction: Direction,
-    /// P: consecutive suspicious scored steps that raise the alarm.
-    pub patience: usize,
-}
+use navheads_heads::{AlarmRule, Direction};
 
 /// Step confusion counts: `tt` = anomaly step alarmed, `tf` = anomaly not alarmed,
 /// `ft` = normal alarmed, `ff` = normal not alarmed.
@@ -91,9 +81,9 @@ pub struct EpisodeOutcome {
     pub latched: Confusion,
 }
 
-/// Runs the alarm rule over one episode. `anomaly[i]` is the label of labelled step i and
-/// `scores[i]` its detector score, NaN where there is none (warm-up); a NaN step leaves the
-/// suspicious count as it is and is never alarmed. Patience 0 acts as 1.
+/// Runs the patience rule ([`AlarmRule::step`]) over one episode. `anomaly[i]` is the label of
+/// labelled step i and `scores[i]` its detector score, NaN where there is none (warm-up); a NaN
+/// step leaves the suspicious count as it is and is never alarmed. Patience 0 acts as 1.
 pub fn score_episode(anomaly: &[bool], scores: &[f64], rule: AlarmRule) -> EpisodeOutcome {
     let mut out = None;
     score_episode_patiences(
@@ -119,9 +109,10 @@ pub struct Scratch {
     prefix: Vec<usize>,
 }
 
-/// [`score_episode`] for several patience values at once: the suspicious counts do not depend on
-/// P, so one pass serves them all (the sweep's inner loop). Calls `each(j, outcome)` for
-/// `patiences[j]`.
+/// [`score_episode`] for several patience values at once: the suspicious counts
+/// ([`AlarmRule::count`]) do not depend on P, so one pass serves them all (the sweep's inner loop).
+/// Calls `each(j, outcome)` for `patiences[j]`. `study/tests/detector.rs` holds this form equal to
+/// [`AlarmRule::step`] on every step, for every P and both directions.
 pub fn score_episode_patiences(
     anomaly: &[bool],
     scores: &[f64],
@@ -146,18 +137,20 @@ pub fn score_episode_patiences(
     first.resize(cap + 1, None);
     prefix.clear();
     prefix.push(0);
+    let rule = AlarmRule {
+        threshold,
+        direction,
+        patience: cap,
+    };
     let mut consec = 0usize;
     for i in 0..n {
         let a = anomaly[i];
-        // Level 0 = not alarmed for any P ≥ 1 (NaN steps and counts of 0).
-        let level = if scores[i].is_nan() {
+        let score = (!scores[i].is_nan()).then_some(scores[i]);
+        consec = rule.count(consec, score);
+        // Level 0 = not alarmed for any P ≥ 1 (unscored steps and counts of 0).
+        let level = if score.is_none() {
             0
         } else {
-            consec = if direction.holds(scores[i], threshold) {
-                consec + 1
-            } else {
-                0
-            };
             if consec <= cap && first[consec].is_none() {
                 first[consec] = Some(i);
             }
@@ -353,20 +346,15 @@ mod tests {
         assert_eq!(o.fire, Some(2));
     }
 
-    /// The rule written out step by step, as `compare_from_gt.py` runs it.
+    /// The rule stepped one step at a time, and the outcome counted the way `compare_from_gt.py`
+    /// counts it.
     fn naive(anomaly: &[bool], scores: &[f64], rule: AlarmRule) -> EpisodeOutcome {
         let (mut consec, mut fire) = (0, None);
         let mut alarms = vec![false; anomaly.len()];
         for (i, s) in scores.iter().enumerate() {
-            if s.is_nan() {
-                continue;
-            }
-            consec = if rule.direction.holds(*s, rule.threshold) {
-                consec + 1
-            } else {
-                0
-            };
-            if consec >= rule.patience {
+            let verdict = rule.step(consec, (!s.is_nan()).then_some(*s));
+            consec = verdict.consecutive;
+            if verdict.alarmed {
                 alarms[i] = true;
                 fire.get_or_insert(i);
             }

@@ -7,7 +7,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use navheads_heads::{ActionKind, HeadsError};
+use crate::error::StudyError;
+use navheads_heads::ActionKind;
 
 /// P_gt of the labeler: consecutive deviated (or, in 𝒜, on-track) steps that switch state (`docs/conventions.md#phase-labeler-details`).
 pub const LABEL_PATIENCE: usize = 3;
@@ -34,12 +35,12 @@ impl Default for LabelerConfig {
 
 impl LabelerConfig {
     /// `patience` ≥ 1, `dist_delta_threshold` finite.
-    pub fn validate(&self) -> Result<(), HeadsError> {
+    pub fn validate(&self) -> Result<(), StudyError> {
         if self.patience == 0 {
-            return Err(HeadsError::config("patience", "must be at least 1 step"));
+            return Err(StudyError::config("patience", "must be at least 1 step"));
         }
         if !self.dist_delta_threshold.is_finite() {
-            return Err(HeadsError::config("dist_delta_threshold", "must be finite"));
+            return Err(StudyError::config("dist_delta_threshold", "must be finite"));
         }
         Ok(())
     }
@@ -161,10 +162,10 @@ pub fn label_episode(
     reference_path: &[[f64; 3]],
     steps: &[(ActionKind, [f64; 3])],
     cfg: &LabelerConfig,
-) -> Result<EpisodeLabels, HeadsError> {
+) -> Result<EpisodeLabels, StudyError> {
     cfg.validate()?;
     if reference_path.is_empty() {
-        return Err(HeadsError::Data("reference path is empty".into()));
+        return Err(StudyError::Data("reference path is empty".into()));
     }
     let progress = track_progress(reference_path, steps, cfg.dist_delta_threshold);
     let mut labels = vec![GtLabel::Unlabelled; steps.len()];
@@ -273,19 +274,19 @@ pub struct LabelRow {
 }
 
 /// Writes label rows as JSONL.
-pub fn write_label_rows(path: impl AsRef<Path>, rows: &[LabelRow]) -> Result<(), HeadsError> {
+pub fn write_label_rows(path: impl AsRef<Path>, rows: &[LabelRow]) -> Result<(), StudyError> {
     let path = path.as_ref();
-    let file = std::fs::File::create(path).map_err(|e| HeadsError::io(path, e))?;
+    let file = std::fs::File::create(path).map_err(|e| StudyError::io(path, e))?;
     let mut w = std::io::BufWriter::new(file);
     for row in rows {
-        let line = serde_json::to_string(row).map_err(|source| HeadsError::Json {
+        let line = serde_json::to_string(row).map_err(|source| StudyError::Json {
             path: path.into(),
             line: 0,
             source,
         })?;
-        writeln!(w, "{line}").map_err(|e| HeadsError::io(path, e))?;
+        writeln!(w, "{line}").map_err(|e| StudyError::io(path, e))?;
     }
-    w.flush().map_err(|e| HeadsError::io(path, e))
+    w.flush().map_err(|e| StudyError::io(path, e))
 }
 
 /// The labelled steps of a `labels.jsonl`: what head selection, the sweep and the comparison join on.
@@ -297,16 +298,16 @@ pub struct Labels {
 
 impl Labels {
     /// Reads `labels.jsonl` (rows with `gt_label` −1 are kept out).
-    pub fn read(path: impl AsRef<Path>) -> Result<Self, HeadsError> {
+    pub fn read(path: impl AsRef<Path>) -> Result<Self, StudyError> {
         let path = path.as_ref();
-        let file = std::fs::File::open(path).map_err(|e| HeadsError::io(path, e))?;
+        let file = std::fs::File::open(path).map_err(|e| StudyError::io(path, e))?;
         let mut labels = Labels::default();
         for (i, line) in BufReader::new(file).lines().enumerate() {
-            let line = line.map_err(|e| HeadsError::io(path, e))?;
+            let line = line.map_err(|e| StudyError::io(path, e))?;
             if line.trim().is_empty() {
                 continue;
             }
-            let row: LabelRow = serde_json::from_str(&line).map_err(|source| HeadsError::Json {
+            let row: LabelRow = serde_json::from_str(&line).map_err(|source| StudyError::Json {
                 path: path.into(),
                 line: i + 1,
                 source,
@@ -341,10 +342,5 @@ impl Labels {
     /// The category of an episode.
     pub fn category(&self, episode_id: &str) -> Option<EpisodeCategory> {
         self.categories.get(episode_id).copied()
-    }
-
-    /// Number of labelled steps.
-    pub fn labelled_steps(&self) -> usize {
-        self.steps.values().map(HashMap::len).sum()
     }
 }

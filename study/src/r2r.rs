@@ -6,7 +6,8 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-use navheads_heads::{ActionKind, HeadsError};
+use crate::error::StudyError;
+use navheads_heads::ActionKind;
 
 /// One R2R episode, the fields the study uses. Coordinates are Habitat's (y up), metres.
 #[derive(Debug, Clone, PartialEq)]
@@ -37,17 +38,17 @@ pub struct GtPath {
 impl GtPath {
     /// The path as the labeler sees an agent: each action with the position after it. Errors when
     /// an action id is unknown or the forwards outnumber the locations.
-    pub fn trajectory(&self) -> Result<Vec<(ActionKind, [f64; 3])>, HeadsError> {
+    pub fn trajectory(&self) -> Result<Vec<(ActionKind, [f64; 3])>, StudyError> {
         let mut at = 0usize;
         let mut out = Vec::with_capacity(self.actions.len());
         for &id in &self.actions {
             let action = ActionKind::from_vlnce_id(id)
-                .ok_or_else(|| HeadsError::Data(format!("unknown VLN-CE action id {id}")))?;
+                .ok_or_else(|| StudyError::Data(format!("unknown VLN-CE action id {id}")))?;
             if action == ActionKind::Forward {
                 at += 1;
             }
             let pos = self.locations.get(at).ok_or_else(|| {
-                HeadsError::Data(format!(
+                StudyError::Data(format!(
                     "{} locations for {} forward steps",
                     self.locations.len(),
                     at
@@ -81,13 +82,13 @@ struct RawInstruction {
 }
 
 /// Reads an R2R episode file (`.json` or `.json.gz`).
-pub fn read_episodes(path: impl AsRef<Path>) -> Result<Vec<R2rEpisode>, HeadsError> {
+pub fn read_episodes(path: impl AsRef<Path>) -> Result<Vec<R2rEpisode>, StudyError> {
     let path = path.as_ref();
     let raw: RawFile = read_json(path)?;
     raw.episodes
         .into_iter()
         .map(|e| {
-            let episode_id = id_string(&e.episode_id).ok_or_else(|| HeadsError::Format {
+            let episode_id = id_string(&e.episode_id).ok_or_else(|| StudyError::Format {
                 path: path.into(),
                 line: 0,
                 message: format!(
@@ -107,7 +108,7 @@ pub fn read_episodes(path: impl AsRef<Path>) -> Result<Vec<R2rEpisode>, HeadsErr
 }
 
 /// Reads a `_gt` file (`.json` or `.json.gz`): episode id → teacher path.
-pub fn read_gt(path: impl AsRef<Path>) -> Result<HashMap<String, GtPath>, HeadsError> {
+pub fn read_gt(path: impl AsRef<Path>) -> Result<HashMap<String, GtPath>, StudyError> {
     read_json(path.as_ref())
 }
 
@@ -119,7 +120,7 @@ pub struct R2rIndex {
 
 impl R2rIndex {
     /// Reads and indexes every file.
-    pub fn read(paths: &[impl AsRef<Path>]) -> Result<Self, HeadsError> {
+    pub fn read(paths: &[impl AsRef<Path>]) -> Result<Self, StudyError> {
         let mut index = R2rIndex::default();
         for p in paths {
             index.extend(read_episodes(p)?);
@@ -157,12 +158,12 @@ fn id_string(v: &serde_json::Value) -> Option<String> {
     }
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, HeadsError> {
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, StudyError> {
     let mut bytes = Vec::new();
     navheads_heads::log::open_maybe_gz(path)?
         .read_to_end(&mut bytes)
-        .map_err(|e| HeadsError::io(path, e))?;
-    serde_json::from_slice(&bytes).map_err(|source| HeadsError::Json {
+        .map_err(|e| StudyError::io(path, e))?;
+    serde_json::from_slice(&bytes).map_err(|source| StudyError::Json {
         path: path.into(),
         line: 0,
         source,

@@ -10,13 +10,14 @@ use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::{StudySet, detect, r_t_series};
-use crate::evaluate::{AlarmRule, score_episode};
+use crate::error::{DrawError, StudyError};
+use crate::evaluate::score_episode;
 use crate::font::FONT_FAMILY;
 use crate::labels::EpisodeCategory;
 use crate::select::HeadRanking;
 use crate::sweep::{FER_BAND, SweepGrid, SweepRow, evaluate_setting, run_sweep};
 use navheads_heads::config::head_key;
-use navheads_heads::{DetectorConfig, HeadsError};
+use navheads_heads::{AlarmRule, DetectorConfig};
 
 /// τ values of the threshold ablation: 0.85 to 1.05 in steps of 0.005 (the paper's threshold ablation).
 const TAU_ABLATION: (f64, f64, f64) = (0.85, 1.05, 0.005);
@@ -42,17 +43,17 @@ pub fn report(
     config: &DetectorConfig,
     trace_episode: Option<&str>,
     out_dir: &Path,
-) -> Result<ReportFiles, HeadsError> {
+) -> Result<ReportFiles, StudyError> {
     config.validate()?;
     let k = config.heads.len();
     if set.heads != ranking.head_order() || set.heads.get(..k) != Some(&config.heads[..]) {
-        return Err(HeadsError::config(
+        return Err(StudyError::config(
             "heads",
             "the config's heads must be the first K heads of the ranking, and the study set built over the ranking",
         ));
     }
-    ensure_font()?;
-    std::fs::create_dir_all(out_dir).map_err(|e| HeadsError::io(out_dir, e))?;
+    crate::font::register_font()?;
+    std::fs::create_dir_all(out_dir).map_err(|e| StudyError::io(out_dir, e))?;
     let (w, p, tau) = (config.window, config.patience, config.threshold);
     let mut figures = Vec::new();
     let mut md = String::from("# navheads study report\n\n");
@@ -175,18 +176,14 @@ pub fn report(
     figures.push(path);
 
     // R_t trace of one episode.
-    let rule = AlarmRule {
-        threshold: tau,
-        direction: config.direction,
-        patience: p,
-    };
+    let rule = AlarmRule::from(config);
     let pick = trace_episode
         .map(|id| {
             set.episodes
                 .iter()
                 .position(|e| e.episode_id == id)
                 .ok_or_else(|| {
-                    HeadsError::Data(format!(
+                    StudyError::Data(format!(
                         "episode {id} has no labelled steps in the study set"
                     ))
                 })
@@ -232,7 +229,7 @@ pub fn report(
         let _ = writeln!(md, "![{name}]({name})");
     }
     let summary = out_dir.join("summary.md");
-    std::fs::write(&summary, md).map_err(|e| HeadsError::io(&summary, e))?;
+    std::fs::write(&summary, md).map_err(|e| StudyError::io(&summary, e))?;
     Ok(ReportFiles { figures, summary })
 }
 
@@ -258,37 +255,30 @@ fn ablation_table(name: &str, rows: &[SweepRow], x: impl Fn(&SweepRow) -> String
     s
 }
 
-fn ensure_font() -> Result<(), HeadsError> {
-    crate::font::register_font().map_err(|message| HeadsError::Plot {
-        path: PathBuf::new(),
-        message,
-    })
-}
-
-fn plot_err(path: &Path) -> impl Fn(String) -> HeadsError + '_ {
-    move |message| HeadsError::Plot {
-        path: path.into(),
-        message,
-    }
-}
-
 /// Draws into an RGB buffer and saves it as PNG with `image` (plotters' own encoder would pull in
 /// a second `image` version).
 fn render(
     path: &Path,
-    draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<(), String>,
-) -> Result<(), HeadsError> {
+    draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<(), DrawError>,
+) -> Result<(), StudyError> {
     let (w, h) = SIZE;
     let mut buf = vec![0u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         root.fill(&WHITE)
-            .map_err(|e| plot_err(path)(e.to_string()))?;
-        draw(&root).map_err(plot_err(path))?;
-        root.present().map_err(|e| plot_err(path)(e.to_string()))?;
+            .and_then(|()| draw(&root))
+            .and_then(|()| root.present())
+            .map_err(|source| StudyError::Draw {
+                path: path.into(),
+                source,
+            })?;
     }
-    image::save_buffer(path, &buf, w, h, image::ExtendedColorType::Rgb8)
-        .map_err(|e| plot_err(path)(e.to_string()))
+    image::save_buffer(path, &buf, w, h, image::ExtendedColorType::Rgb8).map_err(|source| {
+        StudyError::Save {
+            path: path.into(),
+            source,
+        }
+    })
 }
 
 fn bar_chart(
@@ -297,7 +287,7 @@ fn bar_chart(
     labels: &[String],
     values: &[f64],
     highlight: usize,
-) -> Result<(), HeadsError> {
+) -> Result<(), StudyError> {
     let top = values.iter().copied().fold(0.0, f64::max).max(1e-6) * 1.1;
     render(path, |root| {
         let mut chart = ChartBuilder::on(root)
@@ -305,8 +295,7 @@ fn bar_chart(
             .margin(12)
             .x_label_area_size(60)
             .y_label_area_size(60)
-            .build_cartesian_2d((0..labels.len().max(1)).into_segmented(), 0.0..top)
-            .map_err(|e| e.to_string())?;
+            .build_cartesian_2d((0..labels.len().max(1)).into_segmented(), 0.0..top)?;
         chart
             .configure_mesh()
             .disable_x_mesh()
@@ -318,26 +307,23 @@ fn bar_chart(
             .x_desc("head (layer,head)")
             .y_desc("Cohen's d")
             .label_style((FONT_FAMILY, 13))
-            .draw()
-            .map_err(|e| e.to_string())?;
-        chart
-            .draw_series(values.iter().enumerate().map(|(i, d)| {
-                let color = if i < highlight {
-                    RED.mix(1.0)
-                } else {
-                    BLUE.mix(0.6)
-                };
-                let mut bar = Rectangle::new(
-                    [
-                        (SegmentValue::Exact(i), 0.0),
-                        (SegmentValue::Exact(i + 1), *d),
-                    ],
-                    color.filled(),
-                );
-                bar.set_margin(0, 0, 6, 6);
-                bar
-            }))
-            .map_err(|e| e.to_string())?;
+            .draw()?;
+        chart.draw_series(values.iter().enumerate().map(|(i, d)| {
+            let color = if i < highlight {
+                RED.mix(1.0)
+            } else {
+                BLUE.mix(0.6)
+            };
+            let mut bar = Rectangle::new(
+                [
+                    (SegmentValue::Exact(i), 0.0),
+                    (SegmentValue::Exact(i + 1), *d),
+                ],
+                color.filled(),
+            );
+            bar.set_margin(0, 0, 6, 6);
+            bar
+        }))?;
         Ok(())
     })
 }
@@ -350,7 +336,7 @@ fn rates_chart(
     title: &str,
     x_desc: &str,
     rows: &[SweepRow],
-) -> Result<(), HeadsError> {
+) -> Result<(), StudyError> {
     let xs: Vec<f64> = rows
         .iter()
         .map(|r| match x_desc.chars().next() {
@@ -381,15 +367,13 @@ fn rates_chart(
             .margin(12)
             .x_label_area_size(45)
             .y_label_area_size(55)
-            .build_cartesian_2d(x0..x1, y0..1.0)
-            .map_err(|e| e.to_string())?;
+            .build_cartesian_2d(x0..x1, y0..1.0)?;
         chart
             .configure_mesh()
             .x_desc(x_desc)
             .y_desc("rate")
             .label_style((FONT_FAMILY, 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         let series: [Series; 3] = [
             ("EDR", BLUE, |r| r.metrics.edr),
             ("FER", RED, |r| r.metrics.fer),
@@ -398,23 +382,19 @@ fn rates_chart(
         for (name, color, f) in series {
             let pts: Vec<(f64, f64)> = xs.iter().zip(rows).map(|(x, r)| (*x, f(r))).collect();
             chart
-                .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
-                .map_err(|e| e.to_string())?
+                .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))?
                 .label(name)
                 .legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
                 });
-            chart
-                .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, color.filled())))
-                .map_err(|e| e.to_string())?;
+            chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, color.filled())))?;
         }
         chart
             .configure_series_labels()
             .label_font((FONT_FAMILY, 14))
             .background_style(WHITE.mix(0.85))
             .border_style(BLACK)
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
         Ok(())
     })
 }
@@ -426,7 +406,7 @@ fn trace_chart(
     anomaly: &[bool],
     tau: f64,
     fire: Option<usize>,
-) -> Result<(), HeadsError> {
+) -> Result<(), StudyError> {
     let finite: Vec<f64> = r_t.iter().copied().filter(|v| v.is_finite()).collect();
     let lo = finite.iter().copied().fold(tau, f64::min) - 0.05;
     let hi = finite.iter().copied().fold(tau, f64::max) + 0.05;
@@ -440,56 +420,44 @@ fn trace_chart(
             .margin(12)
             .x_label_area_size(45)
             .y_label_area_size(55)
-            .build_cartesian_2d(0.0..n - 1.0, lo..hi)
-            .map_err(|e| e.to_string())?;
+            .build_cartesian_2d(0.0..n - 1.0, lo..hi)?;
         chart
             .configure_mesh()
             .x_desc("labelled step")
             .y_desc("R_t")
             .label_style((FONT_FAMILY, 14))
-            .draw()
-            .map_err(|e| e.to_string())?;
-        chart
-            .draw_series(
-                anomaly
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, a)| **a)
-                    .map(|(i, _)| {
-                        Rectangle::new(
-                            [(i as f64 - 0.5, lo), (i as f64 + 0.5, hi)],
-                            RGBColor(255, 200, 120).mix(0.5).filled(),
-                        )
-                    }),
-            )
-            .map_err(|e| e.to_string())?;
+            .draw()?;
+        chart.draw_series(
+            anomaly
+                .iter()
+                .enumerate()
+                .filter(|(_, a)| **a)
+                .map(|(i, _)| {
+                    Rectangle::new(
+                        [(i as f64 - 0.5, lo), (i as f64 + 0.5, hi)],
+                        RGBColor(255, 200, 120).mix(0.5).filled(),
+                    )
+                }),
+        )?;
         let pts: Vec<(f64, f64)> = r_t
             .iter()
             .enumerate()
             .filter(|(_, v)| v.is_finite())
             .map(|(i, v)| (i as f64, *v))
             .collect();
-        chart
-            .draw_series(LineSeries::new(pts.clone(), BLUE.stroke_width(2)))
-            .map_err(|e| e.to_string())?;
-        chart
-            .draw_series(pts.into_iter().map(|p| Circle::new(p, 3, BLUE.filled())))
-            .map_err(|e| e.to_string())?;
-        chart
-            .draw_series(DashedLineSeries::new(
-                vec![(0.0, tau), (n - 1.0, tau)],
-                8,
-                6,
-                BLACK.stroke_width(1),
-            ))
-            .map_err(|e| e.to_string())?;
+        chart.draw_series(LineSeries::new(pts.clone(), BLUE.stroke_width(2)))?;
+        chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, BLUE.filled())))?;
+        chart.draw_series(DashedLineSeries::new(
+            vec![(0.0, tau), (n - 1.0, tau)],
+            8,
+            6,
+            BLACK.stroke_width(1),
+        ))?;
         if let Some(f) = fire {
-            chart
-                .draw_series(LineSeries::new(
-                    vec![(f as f64, lo), (f as f64, hi)],
-                    RED.stroke_width(3),
-                ))
-                .map_err(|e| e.to_string())?;
+            chart.draw_series(LineSeries::new(
+                vec![(f as f64, lo), (f as f64, hi)],
+                RED.stroke_width(3),
+            ))?;
         }
         Ok(())
     })

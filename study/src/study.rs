@@ -11,12 +11,13 @@ use crate::baselines::{
     BASELINE_RULE, action_failure_scores, stagnation_scores, uncertainty_scores,
 };
 use crate::dataset::{StudySet, detect, r_t_series};
-use crate::evaluate::{AlarmRule, DetectionMetrics};
+use crate::error::StudyError;
+use crate::evaluate::DetectionMetrics;
 use crate::labels::{EpisodeCategory, GtLabel, LabelRow, LabelerConfig, Labels, label_episode};
 use crate::r2r::R2rIndex;
 use crate::select::{HeadRanking, HtmpAccumulator, HtmpRanking, SelectionAccumulator};
 use navheads_heads::log::LoggedEpisode;
-use navheads_heads::{DetectorConfig, HeadId, HeadsError};
+use navheads_heads::{AlarmRule, DetectorConfig, HeadId, HeadsError};
 
 pub use crate::report::{ReportFiles, report};
 pub use crate::sweep::run_sweep as sweep;
@@ -47,7 +48,7 @@ pub fn label(
     r2r: &R2rIndex,
     logs: impl IntoIterator<Item = Result<LoggedEpisode, HeadsError>>,
     cfg: &LabelerConfig,
-) -> Result<LabelOutput, HeadsError> {
+) -> Result<LabelOutput, StudyError> {
     cfg.validate()?;
     let mut out = LabelOutput::default();
     for ep in logs {
@@ -60,8 +61,12 @@ pub fn label(
             continue;
         };
         let traj: Vec<_> = ep.steps.iter().map(|s| (s.action, s.position)).collect();
-        let labelled = label_episode(&reference.reference_path, &traj, cfg)
-            .map_err(|e| HeadsError::Data(format!("episode {}: {e}", ep.episode_id)))?;
+        let labelled = label_episode(&reference.reference_path, &traj, cfg).map_err(|e| {
+            StudyError::Episode {
+                episode: ep.episode_id.clone(),
+                source: Box::new(e),
+            }
+        })?;
         match labelled.category {
             EpisodeCategory::OnlyNormal => out.counts.only_normal += 1,
             EpisodeCategory::OnlyAnomaly => out.counts.only_anomaly += 1,
@@ -94,9 +99,9 @@ pub fn label(
 pub fn htmp(
     logs: impl IntoIterator<Item = Result<LoggedEpisode, HeadsError>>,
     top_ratio: f64,
-) -> Result<HtmpRanking, HeadsError> {
+) -> Result<HtmpRanking, StudyError> {
     if !(top_ratio > 0.0 && top_ratio <= 1.0) {
-        return Err(HeadsError::config(
+        return Err(StudyError::config(
             "top_ratio",
             format!("must be in (0, 1], got {top_ratio}"),
         ));
@@ -107,12 +112,12 @@ pub fn htmp(
     }
     let ranking = acc.finish(top_ratio);
     if ranking.episodes == 0 {
-        return Err(HeadsError::Data(
+        return Err(StudyError::Data(
             "no episode with SPL = 1 (needs summary records)".into(),
         ));
     }
     if ranking.ranking.is_empty() {
-        return Err(HeadsError::Data(
+        return Err(StudyError::Data(
             "no head passed the I_diag gates: the logs hold no matrices".into(),
         ));
     }
@@ -126,7 +131,7 @@ pub fn select(
     labels: &Labels,
     candidates: Option<&BTreeSet<HeadId>>,
     top: usize,
-) -> Result<HeadRanking, HeadsError> {
+) -> Result<HeadRanking, StudyError> {
     let mut acc = SelectionAccumulator::default();
     for ep in logs {
         let ep = ep?;
@@ -143,7 +148,7 @@ pub fn select(
     }
     let ranking = acc.finish(top);
     if ranking.ranking.is_empty() {
-        return Err(HeadsError::Data(
+        return Err(StudyError::Data(
             "no labelled step matched the logs (check episode ids and steps)".into(),
         ));
     }
@@ -156,13 +161,13 @@ pub fn study_set(
     logs: impl IntoIterator<Item = Result<LoggedEpisode, HeadsError>>,
     labels: &Labels,
     heads: &[HeadId],
-) -> Result<StudySet, HeadsError> {
+) -> Result<StudySet, StudyError> {
     let mut set = StudySet::new(heads.to_vec());
     for ep in logs {
         set.push(&ep?, labels);
     }
     if set.episodes.is_empty() {
-        return Err(HeadsError::Data(
+        return Err(StudyError::Data(
             "no labelled step matched the logs (check episode ids and steps)".into(),
         ));
     }
@@ -231,10 +236,10 @@ impl Comparison {
 
 /// Stage 5: ours (with `config`) and the three baselines on the same labelled steps. `set` must
 /// have been built over `config.heads` (its K = all its heads).
-pub fn compare(set: &StudySet, config: &DetectorConfig) -> Result<Comparison, HeadsError> {
+pub fn compare(set: &StudySet, config: &DetectorConfig) -> Result<Comparison, StudyError> {
     config.validate()?;
     if set.heads != config.heads {
-        return Err(HeadsError::config(
+        return Err(StudyError::config(
             "heads",
             "the study set must be built over the config's heads, in order",
         ));
@@ -259,11 +264,7 @@ pub fn compare(set: &StudySet, config: &DetectorConfig) -> Result<Comparison, He
         .iter()
         .map(|e| uncertainty_scores(&e.action_probs))
         .collect();
-    let ours_rule = AlarmRule {
-        threshold: config.threshold,
-        direction: config.direction,
-        patience: config.patience,
-    };
+    let ours_rule = AlarmRule::from(config);
     let methods: [(&str, &[Vec<f64>], AlarmRule); 4] = [
         ("Stagnation", &stagnation, BASELINE_RULE),
         ("Act.Failure", &failure, BASELINE_RULE),

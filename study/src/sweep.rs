@@ -7,8 +7,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::{StudySet, detect, detect_patiences, natural_threshold, r_t_series};
-use crate::evaluate::{AlarmRule, DetectionMetrics, StepMetrics};
-use navheads_heads::{DetectorConfig, Direction, HeadId, HeadsError};
+use crate::error::StudyError;
+use crate::evaluate::{DetectionMetrics, StepMetrics};
+use navheads_heads::{AlarmRule, DetectorConfig, Direction, HeadId};
 
 /// Fixed thresholds of the grid (`_T_ENT`, `docs/method.md#the-grid`); the natural threshold of each (K, W) joins them.
 pub const FIXED_THRESHOLDS: [f64; 8] = [0.85, 0.90, 0.93, 0.95, 0.97, 1.00, 1.02, 1.05];
@@ -46,14 +47,14 @@ impl Default for SweepGrid {
 
 impl SweepGrid {
     /// Every list non-empty, W/K/P ≥ 1, thresholds finite and > 0.
-    pub fn validate(&self) -> Result<(), HeadsError> {
+    pub fn validate(&self) -> Result<(), StudyError> {
         for (field, v) in [
             ("windows", &self.windows),
             ("ks", &self.ks),
             ("patiences", &self.patiences),
         ] {
             if v.is_empty() || v.contains(&0) {
-                return Err(HeadsError::config(
+                return Err(StudyError::config(
                     field,
                     "needs at least one value, all >= 1",
                 ));
@@ -62,7 +63,7 @@ impl SweepGrid {
         if self.thresholds.iter().any(|t| !t.is_finite() || *t <= 0.0)
             || (self.thresholds.is_empty() && !self.natural)
         {
-            return Err(HeadsError::config(
+            return Err(StudyError::config(
                 "thresholds",
                 "need finite values > 0 (or the natural threshold)",
             ));
@@ -174,9 +175,9 @@ pub struct SweepResult {
 
 impl SweepResult {
     /// Writes every row as CSV.
-    pub fn write_csv(&self, path: impl AsRef<Path>) -> Result<(), HeadsError> {
+    pub fn write_csv(&self, path: impl AsRef<Path>) -> Result<(), StudyError> {
         let path = path.as_ref();
-        let io = |e| HeadsError::io(path, e);
+        let io = |e| StudyError::io(path, e);
         let mut w = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
         writeln!(w, "W,K,P,tau,natural,direction,EDR,FER,Gap,latency_mean,precision,recall,f1,latched_precision,latched_recall,latched_f1,n_det,n_anom,n_fp,n_norm").map_err(io)?;
         for r in &self.rows {
@@ -202,10 +203,10 @@ pub fn run_sweep(
     set: &StudySet,
     grid: &SweepGrid,
     progress: &(dyn Fn(usize) + Sync),
-) -> Result<SweepResult, HeadsError> {
+) -> Result<SweepResult, StudyError> {
     grid.validate()?;
     if set.heads.is_empty() || set.episodes.is_empty() {
-        return Err(HeadsError::Data(
+        return Err(StudyError::Data(
             "the sweep needs at least one head and one labelled episode".into(),
         ));
     }
@@ -369,7 +370,7 @@ mod tests {
         .unwrap_err();
         assert!(matches!(
             err,
-            HeadsError::Config(navheads_heads::FieldError {
+            StudyError::Config(navheads_heads::FieldError {
                 field: "patiences",
                 ..
             })

@@ -17,12 +17,11 @@ use std::path::{Path, PathBuf};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::error::StudyError;
 use crate::r2r::R2rEpisode;
 use navheads_heads::config::head_key;
-use navheads_heads::log::{
-    EpisodeHeader, EpisodeLogWriter, EpisodeSummary, LogRecord, RecordHeads, StepRecord,
-};
-use navheads_heads::{ActionKind, FrameInstructionMatrix, HeadId, HeadMetrics, HeadsError, Pose};
+use navheads_heads::log::{EpisodeHeader, EpisodeLogWriter, EpisodeSummary, LogRecord, StepRecord};
+use navheads_heads::{ActionKind, FrameInstructionMatrix, HeadId, HeadMetrics, Pose, RecordHeads};
 
 /// Distance between waypoints, metres.
 const WAYPOINT_SPACING_M: f64 = 1.0;
@@ -111,7 +110,7 @@ pub struct SynthFiles {
 }
 
 /// Writes `episodes.json.gz` and `log.jsonl` into `dir`.
-pub fn write_study(cfg: &SynthConfig, dir: impl AsRef<Path>) -> Result<SynthFiles, HeadsError> {
+pub fn write_study(cfg: &SynthConfig, dir: impl AsRef<Path>) -> Result<SynthFiles, StudyError> {
     let dir = dir.as_ref();
     let files = SynthFiles {
         episodes: dir.join("episodes.json.gz"),
@@ -132,12 +131,17 @@ pub fn write_study(cfg: &SynthConfig, dir: impl AsRef<Path>) -> Result<SynthFile
         }));
     }
     let file =
-        std::fs::File::create(&files.episodes).map_err(|e| HeadsError::io(&files.episodes, e))?;
+        std::fs::File::create(&files.episodes).map_err(|e| StudyError::io(&files.episodes, e))?;
     let mut gz = flate2::write::GzEncoder::new(file, flate2::Compression::fast());
-    serde_json::to_writer(&mut gz, &serde_json::json!({ "episodes": r2r }))
-        .map_err(|e| HeadsError::io(&files.episodes, e.into()))?;
+    serde_json::to_writer(&mut gz, &serde_json::json!({ "episodes": r2r })).map_err(|source| {
+        StudyError::Json {
+            path: files.episodes.clone(),
+            line: 0,
+            source,
+        }
+    })?;
     gz.finish()
-        .map_err(|e| HeadsError::io(&files.episodes, e))?;
+        .map_err(|e| StudyError::io(&files.episodes, e))?;
     Ok(files)
 }
 

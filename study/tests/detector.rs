@@ -1,13 +1,14 @@
 //! The online detector (Eq. 5; `docs/method.md#the-detector`): hand-checked R_t, patience, firing, the safe checkpoint and
-//! restore, errors on bad input, and agreement with the offline sweep scoring.
+//! restore, errors on bad input; the patience rule ([`AlarmRule`]) against the sweep's one-pass
+//! scoring on every step, and the online detector against the offline R_t and scoring.
 
 use navheads_heads::detector::relative_entropy;
 use navheads_heads::{
-    AnomalyState, Detector, DetectorConfig, Direction, FieldError, FrameInstructionMatrix,
-    HeadsError, Pose,
+    AlarmRule, AnomalyState, Detector, DetectorConfig, Direction, FieldError,
+    FrameInstructionMatrix, HeadsError, Pose,
 };
 use navheads_study::dataset::r_t_series;
-use navheads_study::evaluate::{AlarmRule, score_episode};
+use navheads_study::evaluate::{Scratch, score_episode_patiences};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -184,41 +185,205 @@ fn never_fires_before_w_plus_p_steps() {
     }
 }
 
+/// What the sweep's one-pass scoring says about each step, for each of `patiences`: whether the
+/// step is alarmed, and the first step that fired so far. The one-pass form reports only counts and
+/// the first firing step of an episode, so step i is read off the episode cut after it: it is
+/// alarmed when that cut has one more alarmed step (instant scoring, `tt + ft`) than the cut
+/// before it.
+fn sweep_per_step(
+    anomaly: &[bool],
+    scores: &[f64],
+    threshold: f64,
+    direction: Direction,
+    patiences: &[usize],
+) -> Vec<Vec<(bool, Option<usize>)>> {
+    let mut scratch = Scratch::default();
+    let mut cut = |n: usize| {
+        let mut out = Vec::new();
+        score_episode_patiences(
+            &anomaly[..n],
+            &scores[..n],
+            threshold,
+            direction,
+            patiences,
+            &mut scratch,
+            |_, o| out.push((o.instant.tt + o.instant.ft, o.fire)),
+        );
+        out
+    };
+    let mut before = cut(0);
+    (1..=scores.len())
+        .map(|n| {
+            let now = cut(n);
+            let step = now
+                .iter()
+                .zip(&before)
+                .map(|(&(alarmed, fire), &(alarmed_before, _))| {
+                    assert!(alarmed - alarmed_before <= 1);
+                    (alarmed > alarmed_before, fire)
+                })
+                .collect();
+            before = now;
+            step
+        })
+        .collect()
+}
+
+fn random_direction(rng: &mut ChaCha8Rng) -> Direction {
+    if rng.random::<bool>() {
+        Direction::Above
+    } else {
+        Direction::Below
+    }
+}
+
 #[test]
-fn online_detector_matches_offline_scoring() {
+fn sweep_scoring_matches_the_rule_on_every_step_in_both_directions() {
+    let mut rng = ChaCha8Rng::seed_from_u64(19);
+    // P = 0 acts as 1; P up to past the episode length, so the count itself is read back.
+    let patiences: Vec<usize> = (0..=42).collect();
+    let mut seen = [[0usize; 2]; 2];
+    for case in 0..600 {
+        let direction = if case % 2 == 0 {
+            Direction::Above
+        } else {
+            Direction::Below
+        };
+        let n = rng.random_range(1..=40);
+        let warm_up = rng.random_range(0..=5);
+        let anomaly: Vec<bool> = (0..n).map(|_| rng.random::<f64>() < 0.4).collect();
+        // R_t around τ, NaN in the warm-up and on one step in ten.
+        let scores: Vec<f64> = (0..n)
+            .map(|i| {
+                if i < warm_up || rng.random::<f64>() < 0.1 {
+                    f64::NAN
+                } else {
+                    rng.random_range(0.8..1.2)
+                }
+            })
+            .collect();
+        let threshold = rng.random_range(0.9..1.1);
+        let sweep = sweep_per_step(&anomaly, &scores, threshold, direction, &patiences);
+        for (j, &patience) in patiences.iter().enumerate() {
+            let rule = AlarmRule {
+                threshold,
+                direction,
+                patience,
+            };
+            let (mut consecutive, mut first_fire) = (0, None);
+            for (i, s) in scores.iter().enumerate() {
+                let score = (!s.is_nan()).then_some(*s);
+                let want = rule.step(consecutive, score);
+                if want.fired {
+                    first_fire.get_or_insert(i);
+                }
+                let (alarmed, fire) = sweep[i][j];
+                assert_eq!(
+                    (alarmed, fire),
+                    (want.alarmed, first_fire),
+                    "case {case}, {direction:?}, P = {patience}, step {i}: score {s}, count {consecutive} -> {}",
+                    want.consecutive
+                );
+                // An unscored step keeps the count; a scored one sets it by τ alone.
+                match score {
+                    None => assert_eq!(want.consecutive, consecutive),
+                    Some(r) => assert_eq!(
+                        want.consecutive,
+                        if direction.holds(r, threshold) {
+                            consecutive + 1
+                        } else {
+                            0
+                        }
+                    ),
+                }
+                consecutive = want.consecutive;
+                seen[usize::from(direction == Direction::Below)][usize::from(want.alarmed)] += 1;
+            }
+        }
+        // On a scored step the count is the number of P ≥ 1 the step is alarmed for.
+        let mut consecutive = 0;
+        let rule = AlarmRule {
+            threshold,
+            direction,
+            patience: 1,
+        };
+        for (i, s) in scores.iter().enumerate() {
+            let score = (!s.is_nan()).then_some(*s);
+            consecutive = rule.count(consecutive, score);
+            let alarmed_for = sweep[i][1..].iter().filter(|(a, _)| *a).count();
+            assert_eq!(
+                alarmed_for,
+                if score.is_some() { consecutive } else { 0 },
+                "case {case}, step {i}"
+            );
+        }
+    }
+    // Both directions saw alarmed and quiet steps.
+    assert!(seen.iter().flatten().all(|&n| n > 1000), "{seen:?}");
+}
+
+#[test]
+fn online_detector_matches_offline_scoring_on_every_step() {
     let mut rng = ChaCha8Rng::seed_from_u64(4);
-    for _ in 0..200 {
+    let patiences: Vec<usize> = (1..=12).collect();
+    let mut fired = [0usize; 2];
+    for case in 0..300 {
         let (w, p) = (rng.random_range(1..=6), rng.random_range(1..=5));
-        let tau = rng.random_range(0.95..1.1);
+        let direction = random_direction(&mut rng);
+        let tau = rng.random_range(0.95..1.05);
+        // E_t with steps the study has no signal for (NaN): the offline R_t skips them and the
+        // online detector never sees them.
         let signal: Vec<f64> = (0..30)
-            .map(|t| 0.5 + 0.01 * t as f64 * rng.random::<f64>())
+            .map(|_| {
+                if rng.random::<f64>() < 0.1 {
+                    f64::NAN
+                } else {
+                    rng.random_range(0.4..0.6)
+                }
+            })
             .collect();
         let mut d: Detector = Detector::new(DetectorConfig {
             heads: vec![(0, 0)],
             window: w,
             patience: p,
             threshold: tau,
-            direction: Direction::Above,
+            direction,
         })
         .unwrap();
         let online: Vec<_> = signal
             .iter()
             .enumerate()
-            .map(|(t, e)| d.update_signal(t, Pose::default(), *e, ()).unwrap())
+            .map(|(t, e)| {
+                (!e.is_nan()).then(|| d.update_signal(t, Pose::default(), *e, ()).unwrap())
+            })
             .collect();
         let offline = r_t_series(&signal, w);
-        for (a, b) in online.iter().zip(&offline) {
-            assert_eq!(a.r_t.unwrap_or(f64::NAN).to_bits(), b.to_bits());
+        let anomaly = vec![false; signal.len()];
+        let sweep = sweep_per_step(&anomaly, &offline, tau, direction, &patiences);
+        let mut first_fire = None;
+        for (t, (dec, r)) in online.iter().zip(&offline).enumerate() {
+            let (alarmed, fire) = sweep[t][p - 1];
+            let alarmed_for = sweep[t].iter().filter(|(a, _)| *a).count();
+            let Some(dec) = dec else {
+                assert!(r.is_nan() && !alarmed, "case {case}, step {t}");
+                assert_eq!(fire, first_fire, "case {case}, step {t}");
+                continue;
+            };
+            let at = format!("case {case}, {direction:?}, W = {w}, P = {p}, step {t}");
+            assert_eq!(dec.r_t.unwrap_or(f64::NAN).to_bits(), r.to_bits(), "{at}");
+            assert_eq!(dec.state == AnomalyState::Anomaly, alarmed, "{at}");
+            if dec.fired {
+                first_fire.get_or_insert(t);
+                fired[usize::from(direction == Direction::Below)] += 1;
+            }
+            assert_eq!(fire, first_fire, "{at}");
+            let count = if dec.r_t.is_some() {
+                dec.consecutive
+            } else {
+                0
+            };
+            assert_eq!(alarmed_for, count.min(patiences.len()), "{at}");
         }
-        let outcome = score_episode(
-            &[false; 30],
-            &offline,
-            AlarmRule {
-                threshold: tau,
-                direction: Direction::Above,
-                patience: p,
-            },
-        );
-        assert_eq!(outcome.fire, online.iter().position(|dec| dec.fired));
     }
+    assert!(fired.iter().all(|&n| n > 50), "{fired:?}");
 }

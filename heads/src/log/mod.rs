@@ -15,9 +15,7 @@ pub use reader::{
     HeadObservation, LogFormat, LogItem, LogIter, LoggedEpisode, LoggedStep, ReadOptions,
     log_files, read_logs,
 };
-pub use records::{
-    EpisodeHeader, EpisodeSummary, LogRecord, RecordHeads, RollbackRecord, StepRecord,
-};
+pub use records::{EpisodeHeader, EpisodeSummary, LogRecord, RollbackRecord, StepRecord};
 pub use sidecar::{Sidecar, SidecarWriter, read_sidecar};
 pub use writer::EpisodeLogWriter;
 

@@ -97,7 +97,7 @@ pub fn log_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>, HeadsError> {
         }
     }
     if out.is_empty() {
-        return Err(HeadsError::Data("no log files found".into()));
+        return Err(HeadsError::NoLogFiles);
     }
     Ok(out)
 }
@@ -202,6 +202,15 @@ impl Lines {
             path: self.path.clone(),
             line,
             message: message.into(),
+        }
+    }
+
+    /// `source`, met in the record on `line`.
+    fn record_err(&self, line: usize, source: HeadsError) -> HeadsError {
+        HeadsError::Record {
+            path: self.path.clone(),
+            line,
+            source: Box::new(source),
         }
     }
 }
@@ -328,8 +337,7 @@ impl NavheadsFile {
                             .lines
                             .format_err(n, format!("step {} after step {}", s.step, last.step)));
                     }
-                    let raw = filter_step(s, opts)
-                        .map_err(|e| self.lines.format_err(n, e.to_string()))?;
+                    let raw = filter_step(s, opts).map_err(|e| self.lines.record_err(n, e))?;
                     ep.steps.push(raw);
                 }
                 LogRecord::Rollback(r) => {
@@ -373,10 +381,11 @@ impl NavheadsFile {
             line,
             mut steps,
         } = ep;
-        let at_header = |e: HeadsError| HeadsError::Format {
+        let at_header = |source: HeadsError| HeadsError::Episode {
             path: self.lines.path.clone(),
             line,
-            message: format!("episode {}: {e}", header.episode_id),
+            episode: header.episode_id.clone(),
+            source: Box::new(source),
         };
         if let Some(name) = &header.sidecar {
             // Only open the sidecar when a wanted head lacks data inline.
@@ -394,12 +403,7 @@ impl NavheadsFile {
                 fill_from_sidecar(&dir.join(name), &mut steps, opts).map_err(at_header)?;
             }
         }
-        let episode_id = header.episode_id.clone();
-        assemble(header, steps, summary, opts).map_err(|e| HeadsError::Format {
-            path: self.lines.path.clone(),
-            line,
-            message: format!("episode {episode_id}: {e}"),
-        })
+        Ok(assemble(header, steps, summary, opts))
     }
 }
 
@@ -409,7 +413,7 @@ fn assemble(
     steps: Vec<RawStep>,
     summary: Option<&super::EpisodeSummary>,
     opts: &ReadOptions,
-) -> Result<LoggedEpisode, HeadsError> {
+) -> LoggedEpisode {
     // The pose is logged before each action; the position after step t's action is the pose of
     // step t+1, and the summary's final pose (else the last pose) after the last one.
     let final_pos = summary
@@ -423,31 +427,14 @@ fn assemble(
         .into_iter()
         .zip(positions)
         .map(|(s, position)| finish_step(s, position, opts))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| HeadsError::Data(format!("episode {}: {e}", header.episode_id)))?;
-    Ok(LoggedEpisode {
+        .collect();
+    LoggedEpisode {
         episode_id: header.episode_id,
         source_episode_id: header.source_episode_id,
         instruction: Some(header.instruction),
         success: summary.map(|s| s.success),
         spl: summary.map(|s| s.spl),
         steps,
-    })
-}
-
-impl LoggedEpisode {
-    /// Builds an episode from records held in memory (as [`read_logs`] would, without a sidecar).
-    pub fn from_records(
-        header: super::EpisodeHeader,
-        steps: Vec<StepRecord>,
-        summary: Option<&super::EpisodeSummary>,
-        opts: &ReadOptions,
-    ) -> Result<Self, HeadsError> {
-        let raw = steps
-            .into_iter()
-            .map(|s| filter_step(s, opts))
-            .collect::<Result<Vec<_>, _>>()?;
-        assemble(header, raw, summary, opts)
     }
 }
 
@@ -506,11 +493,7 @@ fn fill_from_sidecar(
     Ok(())
 }
 
-fn finish_step(
-    s: RawStep,
-    position: [f64; 3],
-    opts: &ReadOptions,
-) -> Result<LoggedStep, HeadsError> {
+fn finish_step(s: RawStep, position: [f64; 3], opts: &ReadOptions) -> LoggedStep {
     let mut heads = BTreeMap::new();
     for (head, (metrics, matrix)) in s.heads {
         let metrics = match (metrics, &matrix) {
@@ -521,13 +504,13 @@ fn finish_step(
         let matrix = if opts.matrices { matrix } else { None };
         heads.insert(head, HeadObservation { metrics, matrix });
     }
-    Ok(LoggedStep {
+    LoggedStep {
         step: s.step,
         action: s.action,
         action_prob: s.action_prob,
         position,
         heads,
-    })
+    }
 }
 
 struct HivlaFile {
@@ -548,8 +531,7 @@ impl HivlaFile {
                 self.lines
                     .format_err(n, "episode_id is not a string or integer")
             })?;
-            let step =
-                hivla_step(row, opts).map_err(|e| self.lines.format_err(n, e.to_string()))?;
+            let step = hivla_step(row, opts).map_err(|e| self.lines.record_err(n, e))?;
             match &mut self.current {
                 Some((cur, steps)) if *cur == id => {
                     if let Some(last) = steps.last()

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::{
     ActionKind, Anomaly, DetectorConfig, FrameInstructionMatrix, HeadId, HeadMetrics, Pose,
+    RecordHeads,
 };
 
 /// One line of an episode log. Every record carries its `episode_id`, so several episodes may be
@@ -21,17 +22,6 @@ pub enum LogRecord {
     Rollback(RollbackRecord),
     /// Last record of an episode, written by `finish`.
     Summary(EpisodeSummary),
-}
-
-/// Which heads' data a run keeps.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum RecordHeads {
-    /// The detector's heads, matrices inline in each step record.
-    #[default]
-    Selected,
-    /// Every head: matrices in the safetensors sidecar, metrics inline.
-    All,
 }
 
 /// `{"type": "header", …}`.
@@ -50,7 +40,8 @@ pub struct EpisodeHeader {
     pub detector: Option<DetectorConfig>,
     /// The heads whose data this log holds, as [layer, head].
     pub heads: Vec<HeadId>,
-    /// `selected` or `all`.
+    /// Which heads' data the log holds: `selected` (the detector's, matrices inline in each step
+    /// record) or `all` (every head: matrices in the safetensors sidecar, metrics inline).
     #[serde(default)]
     pub record_heads: RecordHeads,
     /// File name of the episode's safetensors sidecar, relative to the log file's folder.

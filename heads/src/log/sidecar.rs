@@ -125,15 +125,16 @@ impl SidecarWriter {
             ("episode_id".to_string(), self.episode_id.clone()),
             ("heads".to_string(), heads_json),
         ]);
-        let sidecar_err = |message: String| HeadsError::Format {
+        let metadata =
+            Metadata::new(Some(meta), self.tensors).map_err(|source| HeadsError::Safetensors {
+                path: self.path.clone(),
+                source,
+            })?;
+        let mut header = serde_json::to_string(&metadata).map_err(|source| HeadsError::Json {
             path: self.path.clone(),
             line: 0,
-            message,
-        };
-        let metadata =
-            Metadata::new(Some(meta), self.tensors).map_err(|e| sidecar_err(e.to_string()))?;
-        let mut header =
-            serde_json::to_string(&metadata).map_err(|e| sidecar_err(e.to_string()))?;
+            source,
+        })?;
         // The format wants the data to start 8-byte aligned; pad the header with spaces.
         while header.len() % 8 != 0 {
             header.push(' ');
@@ -175,8 +176,12 @@ pub fn read_sidecar(path: impl AsRef<Path>) -> Result<Sidecar, HeadsError> {
     File::open(path)
         .and_then(|mut f| f.read_to_end(&mut bytes))
         .map_err(|e| HeadsError::io(path, e))?;
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
-    let (_, metadata) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+    let safetensors = |source| HeadsError::Safetensors {
+        path: path.into(),
+        source,
+    };
+    let st = SafeTensors::deserialize(&bytes).map_err(safetensors)?;
+    let (_, metadata) = SafeTensors::read_metadata(&bytes).map_err(safetensors)?;
     let meta = metadata.metadata().clone().unwrap_or_default();
     if meta.get("format").map(String::as_str) != Some(FORMAT) {
         return Err(bad(format!("not a {FORMAT} file")));
@@ -185,7 +190,11 @@ pub fn read_sidecar(path: impl AsRef<Path>) -> Result<Sidecar, HeadsError> {
         meta.get("heads")
             .ok_or_else(|| bad("no heads metadata".into()))?,
     )
-    .map_err(|e| bad(format!("heads metadata: {e}")))?;
+    .map_err(|source| HeadsError::Metadata {
+        path: path.into(),
+        key: "heads",
+        source,
+    })?;
     let mut names: Vec<&str> = st.names();
     names.sort_unstable();
     let mut steps = Vec::with_capacity(names.len());
@@ -194,7 +203,7 @@ pub fn read_sidecar(path: impl AsRef<Path>) -> Result<Sidecar, HeadsError> {
             .strip_prefix("step.")
             .and_then(|s| s.parse().ok())
             .ok_or_else(|| bad(format!("unexpected tensor {name}")))?;
-        let view = st.tensor(name).map_err(|e| bad(e.to_string()))?;
+        let view = st.tensor(name).map_err(safetensors)?;
         let shape = view.shape();
         if view.dtype() != Dtype::F32 || shape.len() != 3 || shape[0] != heads.len() {
             return Err(bad(format!(
@@ -214,7 +223,11 @@ pub fn read_sidecar(path: impl AsRef<Path>) -> Result<Sidecar, HeadsError> {
             .chunks_exact(per.max(1))
             .map(|c| FrameInstructionMatrix::new(frames, tokens, c.to_vec()))
             .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| bad(format!("{name}: {e}")))?;
+            .map_err(|source| HeadsError::Tensor {
+                path: path.into(),
+                tensor: name.into(),
+                source: Box::new(source),
+            })?;
         steps.push((step, matrices));
     }
     Ok(Sidecar {

@@ -56,8 +56,11 @@ impl EpisodeLogWriter {
     /// Appends one record as one line. On failure the partial line is cut off again (see the type's
     /// doc); the error is the write's.
     pub fn write(&mut self, record: &LogRecord) -> Result<(), HeadsError> {
-        let mut line =
-            serde_json::to_vec(record).map_err(|e| HeadsError::io(&self.path, e.into()))?;
+        let mut line = serde_json::to_vec(record).map_err(|source| HeadsError::Json {
+            path: self.path.clone(),
+            line: 0,
+            source,
+        })?;
         line.push(b'\n');
         match self.file.write_all(&line).and_then(|()| self.file.flush()) {
             Ok(()) => {

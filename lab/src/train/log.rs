@@ -125,7 +125,7 @@ pub fn plot(rows: &[LogRow], path: &Path) -> Result<(), PlotError> {
         path: path.to_path_buf(),
         message,
     };
-    navheads_study::font::register_font().map_err(err)?;
+    navheads_study::font::register_font().map_err(|e| err(e.to_string()))?;
     let (w, h) = (900u32, 520u32);
     let mut buf = vec![0u8; (w * h * 3) as usize];
     let pts: Vec<&LogRow> = rows.iter().filter(|r| r.mean_return.is_finite()).collect();
