@@ -24,7 +24,7 @@ pub struct StudyEpisode {
     pub actions: Vec<ActionKind>,
     /// The action's probability, if logged.
     pub action_probs: Vec<Option<f64>>,
-    /// `e_system` of each head of [`StudySet::heads`] per step, row-major [step][head]; NaN where
+    /// `e_system` of each head of [`StudySet::heads`] per step, row-major `[step][head]`; NaN where
     /// the log lacks the head.
     pub e_system: Vec<f64>,
 }

@@ -99,7 +99,7 @@ pub enum Selection {
 }
 
 /// `best_config.json`: `{K, W, P, tau, direction, heads, EDR, FER, Gap, precision, recall, f1, …}`.
-/// [`DetectorConfig::from_json_file`] reads it, so the server accepts it as its detector config.
+/// [`DetectorConfigFile::from_json_file`](navheads_heads::config::DetectorConfigFile::from_json_file) reads it, so the server accepts it as its detector config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BestConfig {
     #[serde(rename = "K")]
