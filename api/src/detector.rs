@@ -23,6 +23,7 @@ pub const PAPER_THRESHOLD: f64 = 0.95;
 /// Which side of τ counts as suspicious.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum Direction {
     /// R_t > τ: attention disperses relative to recent history (the paper's reading of Eq. 5).

@@ -16,7 +16,7 @@
 //! | [`episode`] | episode creation, finish, state and trace bodies |
 //! | [`events`] | the episode list and the Server-Sent Events of an episode's live view |
 //! | [`step`] | step and rollback bodies: the action, the [`Anomaly`] block, the [`Checkpoint`] |
-//! | [`service`] | health, readiness and model description |
+//! | [`service`] | the front door's index of routes, health, readiness and model description |
 //! | `schema` | (feature `openapi`) the OpenAPI schemas of the constrained fields, built from [`limits`] |
 //!
 //! Units: metres, radians (`yaw`), degrees only in `angle_deg` (NaVILA's own text unit),
@@ -46,7 +46,7 @@ pub use events::{
     CameraFrame, EpisodeEvent, EpisodeList, EpisodeSummary, FinishEvent, Resync, StepEvent,
 };
 pub use pose::Pose;
-pub use service::{HealthResponse, ModelResponse, ReadyResponse};
+pub use service::{HealthResponse, ModelResponse, ReadyResponse, RouteSummary, ServiceIndex};
 pub use step::{
     Anomaly, AnomalyState, Attention, Checkpoint, Decoding, RollbackResponse, StepRequest,
     StepResponse, TimingMs,

@@ -1,5 +1,7 @@
 //! Route paths of the contract, shared by the server's router and clients.
 
+/// The front door: a browser is sent to [`UI`], a JSON client gets the index of the routes.
+pub const INDEX: &str = "/";
 pub const HEALTHZ: &str = "/healthz";
 pub const READYZ: &str = "/readyz";
 pub const METRICS: &str = "/metrics";

@@ -1,8 +1,38 @@
-//! Liveness, readiness and the model description.
+//! The front door, liveness, readiness and the model description.
 
 use serde::{Deserialize, Serialize};
 
 use crate::DetectorConfig;
+
+/// `GET /` for a JSON client: what this server is and where everything is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ServiceIndex {
+    /// The API's title, as the OpenAPI document gives it.
+    pub name: String,
+    /// The contract's version, as the OpenAPI document gives it.
+    pub version: String,
+    /// The dashboard page, for a browser: `/ui`.
+    pub ui: String,
+    /// The OpenAPI document, every route's bodies and errors: `/openapi.json`.
+    pub openapi: String,
+    /// Every route of the document, then the dashboard.
+    pub routes: Vec<RouteSummary>,
+}
+
+/// One route of [`ServiceIndex`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct RouteSummary {
+    /// `GET`, `POST`, `DELETE`.
+    pub method: String,
+    /// The path, `{id}` where an episode id goes.
+    pub path: String,
+    /// What it does, in one line.
+    pub summary: String,
+    /// Whether it needs `Authorization: Bearer <key>` (only on a server run with `--api-key`).
+    pub auth: bool,
+}
 
 /// `GET /healthz`: the process is up (liveness only).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

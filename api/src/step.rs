@@ -7,6 +7,7 @@ use crate::{Action, FieldError, Pose};
 /// How the answer is decoded.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum Decoding {
     /// Only NaVILA's action sentences can be produced (default).

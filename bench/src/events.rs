@@ -1,19 +1,17 @@
 //! The live view's cost on the step path (`overhead --listeners N`): after each tapped step, what
 //! `post_step` does for the episode's event stream (build the step event with the detector heads'
 //! matrices and the posted frame, journal it, hand it to the listeners), timed inside the step,
-//! with N listener threads that take each event's JSON as the SSE handler does.
+//! with N listener threads, each reading the episode's `EventStream` and taking each event's JSON
+//! as the SSE handler does.
 
 use std::time::Instant;
 
 use anyhow::Result;
 use base64::Engine;
-use navheads_api::{
-    Action, ActionKind, Anomaly, CreateEpisodeResponse, DetectorConfig, Pose, StepResponse,
-    TimingMs,
-};
+use navheads_api::{Anomaly, CreateEpisodeResponse, DetectorConfig, Pose, StepResponse, TimingMs};
 use navheads_heads::FrameInstructionMatrix;
-use navheads_model::StepOutput;
-use navheads_server::events::EventHub;
+use navheads_model::{StepOutput, answer_action};
+use navheads_server::{EventHub, wire_attention};
 
 /// An episode hub with its listeners.
 pub struct EventsProbe {
@@ -41,16 +39,19 @@ impl EventsProbe {
         });
         let listeners = (0..listeners)
             .map(|_| {
-                let mut listener = hub.listen();
-                std::thread::spawn(move || {
-                    let mut bytes = 0u64;
-                    while let Some((_, json)) = listener.blocking_next() {
-                        bytes += json.len() as u64;
-                    }
-                    bytes
-                })
+                let mut stream = hub.stream();
+                let runtime = tokio::runtime::Builder::new_current_thread().build()?;
+                Ok(std::thread::spawn(move || {
+                    runtime.block_on(async move {
+                        let mut bytes = 0u64;
+                        while let Some(event) = stream.next().await {
+                            bytes += event.json().map_or(0, str::len) as u64;
+                        }
+                        bytes
+                    })
+                }))
             })
-            .collect();
+            .collect::<Result<_>>()?;
         let mut png = std::io::Cursor::new(Vec::new());
         frame.write_to(&mut png, image::ImageFormat::Png)?;
         Ok(EventsProbe {
@@ -72,17 +73,11 @@ impl EventsProbe {
     ) -> f64 {
         let image = self.image.clone();
         let started = Instant::now();
-        let attention = navheads_server::episode::wire_attention(heads, matrices);
+        let attention = wire_attention(heads, matrices);
         let answer = StepResponse {
             step,
             frames: 8,
-            action: Some(Action {
-                kind: out.action.as_ref().map_or(ActionKind::Forward, |a| a.kind),
-                distance_m: None,
-                angle_deg: None,
-                raw_text: out.text.clone(),
-                fallback: out.action.is_err(),
-            }),
+            action: Some(answer_action(&out.text)),
             anomaly: Some(anomaly),
             checkpoint: None,
             banned_answer: None,
@@ -94,9 +89,10 @@ impl EventsProbe {
         started.elapsed().as_secs_f64() * 1e3
     }
 
-    /// Ends the listeners; the bytes of JSON they took.
+    /// Ends the episode's stream (as the server does when it no longer holds the episode), then
+    /// the listeners; the bytes of JSON they took.
     pub fn finish(self) -> u64 {
-        drop(self.hub);
+        self.hub.removed();
         self.listeners
             .into_iter()
             .map(|l| l.join().unwrap_or(0))

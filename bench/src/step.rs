@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use clap::{Args, ValueEnum};
+use clap::Args;
 use navheads_model::{Decoding, ImageLimits, StepOptions, StepOutput, decode_image};
 use serde::Serialize;
 
@@ -30,8 +30,8 @@ pub struct StepArgs {
     heads: Option<String>,
     /// `constrained` (NaVILA's answers, jump-forward and token-by-token both timed) or `free`
     /// (greedy, `--max-new-tokens` unless a stop token comes first).
-    #[arg(long, value_enum, default_value_t = DecodingArg::Constrained)]
-    decoding: DecodingArg,
+    #[arg(long, value_enum, default_value_t = Decoding::Constrained)]
+    decoding: Decoding,
     /// Free decoding's budget.
     #[arg(long, default_value_t = 8)]
     max_new_tokens: usize,
@@ -40,12 +40,6 @@ pub struct StepArgs {
     runs: usize,
     #[arg(long)]
     json: bool,
-}
-
-#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum DecodingArg {
-    Constrained,
-    Free,
 }
 
 #[derive(Serialize)]
@@ -95,10 +89,7 @@ pub fn run(args: StepArgs) -> Result<()> {
         None => (0..8).map(frame).collect(),
     };
     let instruction = args.instruction.as_deref().unwrap_or(INSTRUCTION);
-    let decoding = match args.decoding {
-        DecodingArg::Constrained => Decoding::Constrained,
-        DecodingArg::Free => Decoding::Free,
-    };
+    let decoding = args.decoding;
     let options = |jump_forward| StepOptions {
         taps: heads.clone(),
         decoding,

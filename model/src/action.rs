@@ -1,23 +1,13 @@
 //! NaVILA's answer sentences and how its evaluation code turns text into an action
 //! (`docs/conventions.md#the-answer-set`, `docs/conventions.md#parsing-and-snapping`): the first class pattern that matches wins, in the order stop,
 //! forward, left, right; distances and angles default to one primitive and are snapped to the trained
-//! values when they are not a multiple of the primitive.
+//! values when they are not a multiple of the primitive. The action is the wire's
+//! [`navheads_api::Action`]; [`answer_action`] is the one rule from an answer to it.
 
 use std::sync::LazyLock;
 
-use navheads_api::{ActionKind, FORWARD_STEP_CM, FORWARD_STEP_M, TURN_STEP_DEG};
+use navheads_api::{Action, ActionKind, FORWARD_STEP_CM, FORWARD_STEP_M, TURN_STEP_DEG};
 use regex::Regex;
-use serde::{Deserialize, Serialize};
-
-/// A mid-level action: metres for `forward`, degrees for turns (as NaVILA's text has them).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct Action {
-    pub kind: ActionKind,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub distance_m: Option<f32>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub angle_deg: Option<f32>,
-}
 
 /// The ten answers NaVILA was trained to give (R2R annotation vocabulary; note the singular "degree").
 pub const ANSWERS: [&str; 10] = [
@@ -72,7 +62,7 @@ fn snap(value: u64, step: u32, trained: [u32; 3]) -> u32 {
         .expect("non-empty")
 }
 
-/// Parses an answer as NaVILA's evaluation loop does.
+/// Parses an answer as NaVILA's evaluation loop does; `raw_text` is the answer.
 pub fn parse_action(text: &str) -> Result<Action, ParseError> {
     let kind = CLASSES
         .iter()
@@ -81,76 +71,57 @@ pub fn parse_action(text: &str) -> Result<Action, ParseError> {
         .ok_or_else(|| ParseError { text: text.into() })?;
     let turn = |re: &Regex| {
         let deg = number(re, text).unwrap_or(u64::from(TURN_STEP_DEG));
-        snap(deg, TURN_STEP_DEG, [15, 30, 45]) as f32
+        f64::from(snap(deg, TURN_STEP_DEG, [15, 30, 45]))
     };
-    Ok(match kind {
-        ActionKind::Stop => Action {
-            kind,
-            distance_m: None,
-            angle_deg: None,
-        },
+    let (distance_m, angle_deg) = match kind {
+        ActionKind::Stop => (None, None),
         ActionKind::Forward => {
             let cm = number(&DISTANCE, text).unwrap_or(u64::from(FORWARD_STEP_CM));
-            Action {
-                kind,
-                distance_m: Some(snap(cm, FORWARD_STEP_CM, [25, 50, 75]) as f32 / 100.0),
-                angle_deg: None,
-            }
+            let cm = snap(cm, FORWARD_STEP_CM, [25, 50, 75]);
+            (Some(f64::from(cm) / 100.0), None)
         }
-        ActionKind::TurnLeft => Action {
-            kind,
-            distance_m: None,
-            angle_deg: Some(turn(&LEFT)),
-        },
-        ActionKind::TurnRight => Action {
-            kind,
-            distance_m: None,
-            angle_deg: Some(turn(&RIGHT)),
-        },
+        ActionKind::TurnLeft => (None, Some(turn(&LEFT))),
+        ActionKind::TurnRight => (None, Some(turn(&RIGHT))),
+    };
+    Ok(Action {
+        kind,
+        distance_m,
+        angle_deg,
+        raw_text: text.into(),
+        fallback: false,
     })
 }
 
-impl Action {
-    /// The forward distance in metres, one primitive when absent.
-    fn distance_or_primitive(&self) -> f32 {
-        self.distance_m.unwrap_or(FORWARD_STEP_M as f32)
-    }
+/// The action a step answers: [`parse_action`], or, for text that names no action, HiVLA's
+/// fallback of one forward primitive, marked `fallback`
+/// (`docs/conventions.md#parsing-an-answer`).
+pub fn answer_action(text: &str) -> Action {
+    parse_action(text).unwrap_or_else(|_| Action {
+        kind: ActionKind::Forward,
+        distance_m: Some(FORWARD_STEP_M),
+        angle_deg: None,
+        raw_text: text.into(),
+        fallback: true,
+    })
+}
 
-    /// The turn angle in degrees, one primitive when absent.
-    fn angle_or_primitive(&self) -> f32 {
-        self.angle_deg.unwrap_or(TURN_STEP_DEG as f32)
-    }
-
-    /// NaVILA's answer sentence for this action (the form constrained decoding produces).
-    pub fn sentence(&self) -> String {
-        match self.kind {
-            ActionKind::Stop => ANSWERS[9].to_string(),
-            ActionKind::Forward => format!(
-                "The next action is move forward {} cm.",
-                (self.distance_or_primitive() * 100.0).round() as i64
-            ),
-            ActionKind::TurnLeft => format!(
-                "The next action is turn left {} degree.",
-                self.angle_or_primitive().round() as i64
-            ),
-            ActionKind::TurnRight => format!(
-                "The next action is turn right {} degree.",
-                self.angle_or_primitive().round() as i64
-            ),
-        }
-    }
-
-    /// Number of VLN-CE primitives (25 cm / 15°) the action expands to; 1 for stop.
-    pub fn primitives(&self) -> u32 {
-        match self.kind {
-            ActionKind::Stop => 1,
-            ActionKind::Forward => {
-                ((self.distance_or_primitive() * 100.0).round() as u32 / FORWARD_STEP_CM).max(1)
-            }
-            ActionKind::TurnLeft | ActionKind::TurnRight => {
-                (self.angle_or_primitive().round() as u32 / TURN_STEP_DEG).max(1)
-            }
-        }
+/// NaVILA's answer sentence for `action` (the form constrained decoding produces); a missing
+/// distance or angle is one primitive.
+pub fn answer_sentence(action: &Action) -> String {
+    match action.kind {
+        ActionKind::Stop => ANSWERS[9].to_string(),
+        ActionKind::Forward => format!(
+            "The next action is move forward {} cm.",
+            (action.distance_or_primitive() * 100.0).round() as i64
+        ),
+        ActionKind::TurnLeft => format!(
+            "The next action is turn left {} degree.",
+            action.angle_or_primitive().round() as i64
+        ),
+        ActionKind::TurnRight => format!(
+            "The next action is turn right {} degree.",
+            action.angle_or_primitive().round() as i64
+        ),
     }
 }
 
@@ -162,7 +133,9 @@ mod tests {
     fn every_trained_answer_round_trips() {
         for answer in ANSWERS {
             let action = parse_action(answer).unwrap();
-            assert_eq!(action.sentence(), answer);
+            assert_eq!(answer_sentence(&action), answer);
+            assert_eq!((action.raw_text.as_str(), action.fallback), (answer, false));
+            assert_eq!(answer_action(answer), action);
         }
     }
 
@@ -178,18 +151,26 @@ mod tests {
         let a = parse_action("The next action is move forward 60 cm.").unwrap();
         assert_eq!(a.distance_m, Some(0.5));
         let a = parse_action("the next action IS MOVE FORWARD 100 cm.").unwrap();
-        assert_eq!((a.distance_m, a.primitives()), (Some(1.0), 4));
+        assert_eq!(a.distance_m, Some(1.0));
         let a = parse_action("The next action is move forward.").unwrap();
         assert_eq!(a.distance_m, Some(0.25));
         let a = parse_action("The next action is turn left 20 degree.").unwrap();
         assert_eq!(a.angle_deg, Some(15.0));
         let a = parse_action("The next action is turn right 40 degree.").unwrap();
-        assert_eq!(
-            (a.kind, a.angle_deg, a.primitives()),
-            (ActionKind::TurnRight, Some(45.0), 3)
-        );
+        assert_eq!((a.kind, a.angle_deg), (ActionKind::TurnRight, Some(45.0)));
         // "stopped" is not the word "stop".
         assert!(parse_action("I stopped and looked around").is_err());
         assert!(parse_action("").is_err());
+    }
+
+    #[test]
+    fn an_answer_that_names_no_action_is_one_forward_primitive() {
+        let a = answer_action("I stopped and looked around");
+        assert_eq!(
+            (a.kind, a.distance_m, a.angle_deg, a.fallback),
+            (ActionKind::Forward, Some(FORWARD_STEP_M), None, true)
+        );
+        assert_eq!(a.raw_text, "I stopped and looked around");
+        assert_eq!(answer_sentence(&a), ANSWERS[0]);
     }
 }

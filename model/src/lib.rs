@@ -30,7 +30,7 @@ mod parity_tests;
 #[cfg(test)]
 mod testing;
 
-pub use action::{ANSWERS, Action, ParseError, parse_action};
+pub use action::{ANSWERS, ParseError, answer_action, answer_sentence, parse_action};
 pub use checkpoint::{ModelSource, component_files};
 pub use config::{LlamaConfig, NavilaConfig, Rope, SiglipVisionConfig, TopConfig};
 pub use decode::Decoding;
@@ -38,7 +38,8 @@ pub use error::{ModelError, Result};
 pub use hub::{HubSettings, resolve as resolve_hub};
 pub use image::{ImageLimits, decode_image, resize_bicubic};
 pub use llama::LlamaDims;
-pub use navheads_api::ActionKind;
+/// The one action type, the wire's: what [`parse_action`] and [`StepOutput::action`] give.
+pub use navheads_api::{Action, ActionKind};
 pub use navila::{
     DeviceChoice, FrameFeatures, LoadOptions, ModelSummary, Navila, Precision, StepOptions,
     StepOutput, StepTiming,

@@ -8,10 +8,11 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use image::RgbImage;
+use navheads_api::Action;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::action::{ANSWERS, Action, ParseError, parse_action};
+use crate::action::{ANSWERS, ParseError, parse_action};
 use crate::checkpoint::{ModelSource, Weights};
 use crate::config::NavilaConfig;
 use crate::decode::{AnswerTrie, Decoding, Walk, generate};
@@ -210,6 +211,8 @@ pub struct StepOutput {
     pub sequence_len: usize,
     pub generated_token_ids: Vec<u32>,
     pub text: String,
+    /// `text` as [`parse_action`] reads it; [`crate::answer_action`] adds the fallback of an
+    /// answer that names no action.
     pub action: std::result::Result<Action, ParseError>,
     /// Full-softmax probability of the first generated token that carries the action word
     /// (forward/left/right/stop), else of the first token: HiVLA's `action_prob`.

@@ -139,6 +139,6 @@ fn constrained_decoding_with_the_real_tokenizer_always_parses() {
             "{}",
             out.text
         );
-        assert_eq!(action.sentence(), out.text);
+        assert_eq!(navheads_model::answer_sentence(&action), out.text);
     }
 }

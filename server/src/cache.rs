@@ -12,8 +12,17 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use navheads_model::FrameFeatures;
 use prometheus_client::metrics::gauge::Gauge;
 
-use crate::api::ErrorCode;
-use crate::error::ApiError;
+/// A frame that does not fit the budget.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "the frame cache holds {used} of its {limit} bytes; a frame needs {bytes} more \
+     (finish or delete idle episodes, or raise `--cache-mib`)"
+)]
+pub struct CacheFull {
+    pub used: usize,
+    pub limit: usize,
+    pub bytes: usize,
+}
 
 /// The shared budget: bytes and frames held by all episodes.
 #[derive(Debug)]
@@ -37,8 +46,8 @@ impl FrameCache {
         })
     }
 
-    /// Reserves room for one frame of `bytes`, or refuses with 429 `cache_full`.
-    pub fn reserve(self: &Arc<Self>, bytes: usize) -> Result<Reservation, ApiError> {
+    /// Reserves room for one frame of `bytes`, or refuses (429 `cache_full`).
+    pub fn reserve(self: &Arc<Self>, bytes: usize) -> Result<Reservation, CacheFull> {
         let granted = self
             .used
             .fetch_update(Ordering::AcqRel, Ordering::Acquire, |used| {
@@ -53,14 +62,11 @@ impl FrameCache {
                     bytes,
                 })
             }
-            Err(used) => Err(ApiError::new(
-                ErrorCode::CacheFull,
-                format!(
-                    "the frame cache holds {used} of its {} bytes; a frame needs {bytes} more \
-                     (finish or delete idle episodes, or raise `--cache-mib`)",
-                    self.limit
-                ),
-            )),
+            Err(used) => Err(CacheFull {
+                used,
+                limit: self.limit,
+                bytes,
+            }),
         }
     }
 
@@ -70,7 +76,8 @@ impl FrameCache {
     }
 
     /// Frames held now.
-    pub fn frames(&self) -> usize {
+    #[cfg(test)]
+    fn frames(&self) -> usize {
         self.frames.load(Ordering::Acquire)
     }
 
@@ -96,11 +103,6 @@ pub struct Reservation {
 }
 
 impl Reservation {
-    /// The reserved size.
-    pub fn bytes(&self) -> usize {
-        self.bytes
-    }
-
     /// Binds the encoded frame to this reservation.
     pub fn hold(self, features: FrameFeatures) -> CachedFrame {
         CachedFrame {
@@ -148,12 +150,22 @@ mod tests {
         assert_eq!((cache.used(), cache.frames()), (1000, 2));
         assert_eq!((bytes.get(), frames.get()), (1000, 2));
         let err = cache.reserve(1).unwrap_err();
-        assert_eq!(err.code, ErrorCode::CacheFull);
-        assert!(err.message.contains("1000"), "{}", err.message);
+        assert_eq!(
+            err,
+            CacheFull {
+                used: 1000,
+                limit: 1000,
+                bytes: 1
+            }
+        );
+        assert!(
+            err.to_string().contains("holds 1000 of its 1000 bytes"),
+            "{err}"
+        );
         drop(a);
         assert_eq!((cache.used(), cache.frames()), (600, 1));
         let c = cache.reserve(400).unwrap();
-        assert_eq!(c.bytes(), 400);
+        assert_eq!(c.bytes, 400);
         drop((b, c));
         assert_eq!(
             (cache.used(), cache.frames(), bytes.get(), frames.get()),

@@ -1,6 +1,7 @@
 //! One episode's state: its cached frame history, its detector and safe checkpoint, the step
 //! counter, the pending rollback ban, its trace and its log. HTTP-free: handlers call these methods
-//! while holding the episode's lock, so one episode's requests never interleave.
+//! while holding the episode's lock, so one episode's requests never interleave, and map an
+//! [`EpisodeError`] to its status in `crate::http::error`.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -8,21 +9,58 @@ use std::time::Instant;
 
 use navheads_heads::log::{EpisodeHeader, RecordHeads as LogRecordHeads, StepRecord};
 use navheads_heads::{Detector, DetectorConfig, FrameInstructionMatrix, HeadId, HeadsError};
-use navheads_model::{ANSWERS, Decoding as ModelDecoding, FrameFeatures, StepOptions, StepOutput};
+use navheads_model::{
+    ANSWERS, FrameFeatures, StepOptions, StepOutput, answer_action, answer_sentence,
+};
 
 use crate::api::{
-    self, Action, ActionKind, Anomaly, Attention, Checkpoint, Decoding, EpisodeResponse,
-    EpisodeStatus, ErrorCode, FinishRequest, FinishResponse, Pose, RecordHeads, RollbackResponse,
-    TraceEvent,
+    self, Action, Anomaly, Attention, Checkpoint, Decoding, EpisodeResponse, EpisodeStatus,
+    FinishRequest, FinishResponse, Pose, RecordHeads, RollbackResponse, TraceEvent,
 };
 use crate::cache::CachedFrame;
 use crate::config::TRACE_CAP;
-use crate::error::ApiError;
 use crate::logs::{self, EpisodeLog};
+use crate::validate::{ValidationError, field};
 
-/// HiVLA maps an answer that names no action to one forward primitive
-/// (`docs/conventions.md#parsing-an-answer`).
-const FALLBACK_FORWARD_M: f64 = api::FORWARD_STEP_M;
+/// Why an episode refused a request or could not finish a step.
+#[derive(Debug, thiserror::Error)]
+pub enum EpisodeError {
+    #[error("`detector`")]
+    InvalidDetector(#[source] HeadsError),
+    #[error("episode {0:?} is finished")]
+    Finished(String),
+    #[error(
+        "episode {id:?} holds {frames} frames, its limit (`--max-frames`); finish it, roll back, or start a new one"
+    )]
+    FrameLimit { id: String, frames: usize },
+    #[error(
+        "episode {0:?} records every head into an append-only sidecar; rollback would leave it inconsistent"
+    )]
+    RollbackNotSupported(String),
+    #[error("episode {0:?} has no safe checkpoint yet (no inference step has run)")]
+    NoCheckpoint(String),
+    #[error(transparent)]
+    Invalid(#[from] ValidationError),
+    #[error(
+        "the model returned {values} attention values for {heads} heads x {frames} frames x {tokens} tokens"
+    )]
+    AttentionShape {
+        values: usize,
+        heads: usize,
+        frames: usize,
+        tokens: usize,
+    },
+    #[error("tapped attention")]
+    TappedAttention(#[source] HeadsError),
+    #[error("the model returned no attention for head [{}, {}]", .0.0, .0.1)]
+    MissingHead(HeadId),
+    #[error("detector")]
+    Detector(#[source] HeadsError),
+    #[error("detector restore")]
+    Restore(#[source] HeadsError),
+    #[error("checkpoint vanished on restore")]
+    CheckpointVanished,
+}
 
 /// What the server attaches to each safe checkpoint: the history length and the answer given at
 /// that step, so a rollback can truncate the frames and ban that answer once.
@@ -90,13 +128,13 @@ pub struct Episode {
 impl Episode {
     /// A new episode; with `log_dir`, its log is created and the header written. A log that cannot
     /// be created does not stop the episode: it runs without one and reports why
-    /// ([`Episode::log_error`]), as it does when a later write fails.
+    /// (`log_error` in its answers), as it does when a later write fails.
     pub fn new(
         id: String,
         settings: EpisodeSettings,
         log_dir: Option<&std::path::Path>,
         model_name: &str,
-    ) -> Result<Self, ApiError> {
+    ) -> Result<Self, EpisodeError> {
         let EpisodeSettings {
             instruction,
             source_episode_id,
@@ -140,8 +178,7 @@ impl Episode {
             }
             None => None,
         };
-        let detector = Detector::new(detector)
-            .map_err(|e| ApiError::new(ErrorCode::InvalidDetector, format!("`detector`: {e}")))?;
+        let detector = Detector::new(detector).map_err(EpisodeError::InvalidDetector)?;
         Ok(Episode {
             id,
             instruction: instruction.into(),
@@ -167,15 +204,10 @@ impl Episode {
         })
     }
 
-    /// Why this episode's log stopped (or never started), if it did: the first failure, kept.
-    pub fn log_error(&self) -> Option<&str> {
-        self.log_error.as_deref()
-    }
-
     /// Runs one write on the log. The first failure ends the log: the writer has cut the file back
     /// to its last whole record, and writing on after a gap would give the study a log whose
     /// poses skip a step; so the log is closed as it stands, the episode goes on without one, and
-    /// the failure is kept for [`Episode::log_error`] and returned to be counted.
+    /// the failure is kept for the answers' `log_error` and returned to be counted.
     fn write_log(
         &mut self,
         write: impl FnOnce(&mut EpisodeLog) -> Result<(), HeadsError>,
@@ -190,10 +222,6 @@ impl Episode {
         self.log_error
             .get_or_insert_with(|| format!("episode log stopped: {error}"));
         Some(error)
-    }
-
-    pub fn id(&self) -> &str {
-        &self.id
     }
 
     pub fn instruction(&self) -> Arc<str> {
@@ -213,34 +241,23 @@ impl Episode {
         self.finished
     }
 
-    /// Frames in the history.
-    pub fn frames(&self) -> usize {
-        self.frames.len()
-    }
-
-    /// Whether one more frame may be posted: 409 once finished, 422 at the frame limit.
-    pub fn check_can_post(&self) -> Result<(), ApiError> {
-        if self.finished {
-            return Err(self.finished_error());
-        }
+    /// Whether one more frame may be posted: not once finished, nor at the frame limit.
+    pub fn check_can_post(&self) -> Result<(), EpisodeError> {
+        self.check_open()?;
         if self.frames.len() >= self.max_frames {
-            return Err(ApiError::new(
-                ErrorCode::FrameLimitExceeded,
-                format!(
-                    "episode {:?} holds {} frames, its limit (`--max-frames`); finish it, roll back, or start a new one",
-                    self.id,
-                    self.frames.len()
-                ),
-            ));
+            return Err(EpisodeError::FrameLimit {
+                id: self.id.clone(),
+                frames: self.frames.len(),
+            });
         }
         Ok(())
     }
 
-    fn finished_error(&self) -> ApiError {
-        ApiError::new(
-            ErrorCode::EpisodeFinished,
-            format!("episode {:?} is finished", self.id),
-        )
+    fn check_open(&self) -> Result<(), EpisodeError> {
+        if self.finished {
+            return Err(EpisodeError::Finished(self.id.clone()));
+        }
+        Ok(())
     }
 
     /// The cached features of the history, oldest first.
@@ -258,10 +275,7 @@ impl Episode {
         };
         StepOptions {
             taps,
-            decoding: match decoding {
-                Decoding::Constrained => ModelDecoding::Constrained,
-                Decoding::Free => ModelDecoding::Free,
-            },
+            decoding,
             banned_answers: match decoding {
                 Decoding::Constrained => self.pending_ban.iter().cloned().collect(),
                 Decoding::Free => Vec::new(),
@@ -301,14 +315,14 @@ impl Episode {
         out: &StepOutput,
         ban_enforced: bool,
         return_attention: bool,
-    ) -> Result<AppliedStep, ApiError> {
+    ) -> Result<AppliedStep, EpisodeError> {
         let step = self.next_step;
-        let action = wire_action(out);
+        let action = answer_action(&out.text);
         let answer = out
             .action
             .as_ref()
             .ok()
-            .map(|a| a.sentence())
+            .map(answer_sentence)
             .filter(|s| ANSWERS.contains(&s.as_str()));
         let tapped = tapped_matrices(out)?;
         let detector_matrices = self.detector_matrices(&out.attention.heads, &tapped)?;
@@ -320,7 +334,7 @@ impl Episode {
         let anomaly = self
             .detector
             .update(step, pose, &detector_matrices, attachment)
-            .map_err(|e| ApiError::internal(format!("detector: {e}")))?;
+            .map_err(EpisodeError::Detector)?;
         let detect_ms = detect_started.elapsed().as_secs_f64() * 1e3;
 
         let banned_answer = if ban_enforced {
@@ -371,7 +385,7 @@ impl Episode {
         &self,
         tapped_heads: &[(usize, usize)],
         tapped: &[FrameInstructionMatrix],
-    ) -> Result<Vec<FrameInstructionMatrix>, ApiError> {
+    ) -> Result<Vec<FrameInstructionMatrix>, EpisodeError> {
         self.detector
             .config()
             .heads
@@ -381,12 +395,7 @@ impl Episode {
                     .iter()
                     .position(|h| h == head)
                     .map(|i| tapped[i].clone())
-                    .ok_or_else(|| {
-                        ApiError::internal(format!(
-                            "the model returned no attention for head [{}, {}]",
-                            head.0, head.1
-                        ))
-                    })
+                    .ok_or(EpisodeError::MissingHead(*head))
             })
             .collect()
     }
@@ -433,31 +442,19 @@ impl Episode {
     /// Returns history, detector buffer and step counter to the safe checkpoint; unless the episode
     /// opted out, the checkpoint step's answer is banned for the next inference step. The second
     /// value is a log-write failure, if any.
-    pub fn rollback(&mut self) -> Result<(RollbackResponse, Option<String>), ApiError> {
-        if self.finished {
-            return Err(self.finished_error());
-        }
+    pub fn rollback(&mut self) -> Result<(RollbackResponse, Option<String>), EpisodeError> {
+        self.check_open()?;
         if self.record_heads == RecordHeads::All {
-            return Err(ApiError::new(
-                ErrorCode::RollbackNotSupported,
-                format!(
-                    "episode {:?} records every head into an append-only sidecar; rollback would leave it inconsistent",
-                    self.id
-                ),
-            ));
+            return Err(EpisodeError::RollbackNotSupported(self.id.clone()));
         }
-        let checkpoint = self.detector.checkpoint().cloned().ok_or_else(|| {
-            ApiError::new(
-                ErrorCode::NoCheckpoint,
-                format!(
-                    "episode {:?} has no safe checkpoint yet (no inference step has run)",
-                    self.id
-                ),
-            )
-        })?;
+        let checkpoint = self
+            .detector
+            .checkpoint()
+            .cloned()
+            .ok_or_else(|| EpisodeError::NoCheckpoint(self.id.clone()))?;
         self.detector
             .restore(&checkpoint)
-            .map_err(|e| ApiError::internal(format!("detector restore: {e}")))?;
+            .map_err(EpisodeError::Restore)?;
         self.frames.truncate(checkpoint.attachment.frames);
         self.next_step = checkpoint.step + 1;
         self.pending_ban = if self.ban_after_rollback {
@@ -467,9 +464,7 @@ impl Episode {
         };
         self.last_anomaly = None;
         self.rollbacks += 1;
-        let wire = self
-            .checkpoint()
-            .ok_or_else(|| ApiError::internal("checkpoint vanished on restore"))?;
+        let wire = self.checkpoint().ok_or(EpisodeError::CheckpointVanished)?;
         self.push_trace(TraceEvent::Rollback {
             checkpoint: wire.clone(),
         });
@@ -487,11 +482,9 @@ impl Episode {
     pub fn finish(
         &mut self,
         req: &FinishRequest,
-    ) -> Result<(FinishResponse, Option<String>), ApiError> {
-        if self.finished {
-            return Err(self.finished_error());
-        }
-        crate::validate::field(req.validate())?;
+    ) -> Result<(FinishResponse, Option<String>), EpisodeError> {
+        self.check_open()?;
+        field(req.validate())?;
         self.finished = true;
         self.frames.clear();
         self.pending_ban = None;
@@ -576,43 +569,23 @@ impl Episode {
 }
 
 /// The tapped matrices, one per requested head, as the detector's matrix type.
-fn tapped_matrices(out: &StepOutput) -> Result<Vec<FrameInstructionMatrix>, ApiError> {
+fn tapped_matrices(out: &StepOutput) -> Result<Vec<FrameInstructionMatrix>, EpisodeError> {
     let att = &out.attention;
     let per = att.frames * att.tokens;
     if att.values.len() != per * att.heads.len() {
-        return Err(ApiError::internal(format!(
-            "the model returned {} attention values for {} heads x {} frames x {} tokens",
-            att.values.len(),
-            att.heads.len(),
-            att.frames,
-            att.tokens
-        )));
+        return Err(EpisodeError::AttentionShape {
+            values: att.values.len(),
+            heads: att.heads.len(),
+            frames: att.frames,
+            tokens: att.tokens,
+        });
     }
     att.values
         .chunks_exact(per.max(1))
         .take(att.heads.len())
         .map(|values| FrameInstructionMatrix::new(att.frames, att.tokens, values.to_vec()))
         .collect::<Result<_, _>>()
-        .map_err(|e| ApiError::internal(format!("tapped attention: {e}")))
-}
-
-fn wire_action(out: &StepOutput) -> Action {
-    match &out.action {
-        Ok(a) => Action {
-            kind: a.kind,
-            distance_m: a.distance_m.map(f64::from),
-            angle_deg: a.angle_deg.map(f64::from),
-            raw_text: out.text.clone(),
-            fallback: false,
-        },
-        Err(_) => Action {
-            kind: ActionKind::Forward,
-            distance_m: Some(FALLBACK_FORWARD_M),
-            angle_deg: None,
-            raw_text: out.text.clone(),
-            fallback: true,
-        },
-    }
+        .map_err(EpisodeError::TappedAttention)
 }
 
 /// The detector heads' matrices as a step answer and its live event carry them.

@@ -1,5 +1,6 @@
-//! The live view of episodes: every episode's events in a journal, `GET /v1/episodes` (the list)
-//! and `GET /v1/episodes/{id}/events` (Server-Sent Events). Format: `docs/http-contract.md#live-events`.
+//! The live view of episodes: every episode's events in a journal and each listener's
+//! [`EventStream`], behind `GET /v1/episodes` (the list) and `GET /v1/episodes/{id}/events`
+//! (Server-Sent Events, `crate::http::live`). Format: `docs/http-contract.md#live-events`.
 //!
 //! How it stays off the step's path:
 //!
@@ -14,25 +15,17 @@
 //!   event and the whole journal again.
 
 use std::collections::VecDeque;
-use std::convert::Infallible;
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{SystemTime, UNIX_EPOCH};
 
-use axum::Json;
-use axum::extract::State;
-use axum::response::sse::{Event, KeepAlive, Sse};
-use axum::response::{IntoResponse, Response};
 use tokio::sync::{broadcast, watch};
 
 use crate::api::{
-    Attention, CameraFrame, CreateEpisodeResponse, EpisodeEvent, EpisodeList, EpisodeStatus,
-    EpisodeSummary, FinishEvent, FinishRequest, FinishResponse, Pose, Resync, RollbackResponse,
-    StepEvent, StepResponse, routes as paths,
+    Attention, CameraFrame, CreateEpisodeResponse, EpisodeEvent, EpisodeStatus, EpisodeSummary,
+    FinishEvent, FinishRequest, FinishResponse, Pose, Resync, RollbackResponse, StepEvent,
+    StepResponse,
 };
 use crate::config::TRACE_CAP;
-use crate::error::ApiError;
-use crate::extract::EpisodeId;
-use crate::server::AppState;
 
 /// Events one listener may fall behind before it is resynchronised. A step is one `step` and one
 /// `camera` event, so this is 32 steps: minutes of a real robot, and a listener that slow is
@@ -42,15 +35,10 @@ pub const LISTENER_BUFFER: usize = 64;
 pub const JOURNAL_CAP: usize = TRACE_CAP;
 /// Episodes the server no longer holds that the list and the stream still show.
 pub const RECENT_REMOVED: usize = 16;
-/// How often an open stream checks that the server still holds its episode (eviction and the
-/// store's drop of an old finished episode happen without a request to announce them).
-const REMOVAL_POLL: Duration = Duration::from_secs(1);
-/// SSE comment lines keep idle connections (and proxies in between) open.
-const KEEP_ALIVE: Duration = Duration::from_secs(15);
 
 /// An event once published: the wire value and its JSON, made by the first listener that sends it.
 #[derive(Debug)]
-struct Published {
+pub struct Published {
     event: EpisodeEvent,
     json: OnceLock<Result<String, String>>,
 }
@@ -63,13 +51,19 @@ impl Published {
         })
     }
 
-    fn sse(&self) -> Event {
-        let json = self
+    /// The event's name (the SSE `event:` line).
+    pub fn name(&self) -> &'static str {
+        self.event.name()
+    }
+
+    /// The event's data as JSON, serialised once for every listener; the error if it cannot be.
+    pub fn json(&self) -> Result<&str, &str> {
+        match self
             .json
-            .get_or_init(|| self.event.data_json().map_err(|e| e.to_string()));
-        match json {
-            Ok(data) => Event::default().event(self.event.name()).data(data),
-            Err(e) => Event::default().comment(format!("event not serialisable: {e}")),
+            .get_or_init(|| self.event.data_json().map_err(|e| e.to_string()))
+        {
+            Ok(data) => Ok(data),
+            Err(e) => Err(e),
         }
     }
 }
@@ -98,6 +92,56 @@ struct Subscription {
     replay: VecDeque<Arc<Published>>,
     rx: broadcast::Receiver<Arc<Published>>,
     ended: bool,
+}
+
+/// One listener's events: the episode so far, then each event as it is published, up to the one
+/// that ends the stream. A listener that falls more than [`LISTENER_BUFFER`] events behind gets a
+/// `resync` event and the episode so far again.
+pub struct EventStream {
+    hub: Arc<EventHub>,
+    rx: broadcast::Receiver<Arc<Published>>,
+    /// Sent before anything live: the replay of a new or resynchronised listener.
+    pending: VecDeque<Arc<Published>>,
+    /// Nothing follows what is pending.
+    done: bool,
+}
+
+impl EventStream {
+    /// The next event, waiting for it; `None` after the last. Cancel-safe: an event is taken only
+    /// when it is returned.
+    pub async fn next(&mut self) -> Option<Arc<Published>> {
+        loop {
+            if let Some(event) = self.pending.pop_front() {
+                return Some(event);
+            }
+            if self.done {
+                return None;
+            }
+            match self.rx.recv().await {
+                Ok(event) => {
+                    self.done = event.event.ends_stream();
+                    return Some(event);
+                }
+                Err(broadcast::error::RecvError::Lagged(missed)) => {
+                    let Subscription {
+                        mut replay,
+                        rx,
+                        ended,
+                    } = self.hub.subscribe();
+                    replay.push_front(Published::new(EpisodeEvent::Resync(Resync { missed })));
+                    self.pending = replay;
+                    self.rx = rx;
+                    self.done = ended;
+                }
+                Err(broadcast::error::RecvError::Closed) => return None,
+            }
+        }
+    }
+
+    /// The episode's hub.
+    pub fn hub(&self) -> &Arc<EventHub> {
+        &self.hub
+    }
 }
 
 fn now_unix_ms() -> u64 {
@@ -253,6 +297,17 @@ impl EventHub {
         self.journal().summary.removed
     }
 
+    /// A new listener's stream: the episode so far, then what follows.
+    pub fn stream(self: &Arc<Self>) -> EventStream {
+        let Subscription { replay, rx, ended } = self.subscribe();
+        EventStream {
+            hub: Arc::clone(self),
+            rx,
+            pending: replay,
+            done: ended,
+        }
+    }
+
     /// The stream so far (`episode`, the journal, the latest camera frame) and a receiver of what
     /// follows, taken under one lock so nothing is missed or sent twice.
     fn subscribe(&self) -> Subscription {
@@ -269,41 +324,6 @@ impl EventHub {
             replay,
             rx: self.tx.subscribe(),
             ended: j.ended,
-        }
-    }
-}
-
-/// A listener outside HTTP: what the SSE handler does with each event (receive it, take its JSON),
-/// for measuring the publishing side with someone listening (`navheads-bench overhead
-/// --listeners`).
-pub struct HubListener {
-    rx: broadcast::Receiver<Arc<Published>>,
-}
-
-impl HubListener {
-    /// The next event's name and JSON, waiting for it; `None` once the hub is gone. Events missed
-    /// by falling behind are skipped (the SSE handler resyncs instead).
-    pub fn blocking_next(&mut self) -> Option<(&'static str, String)> {
-        loop {
-            match self.rx.blocking_recv() {
-                Ok(event) => {
-                    let json = event
-                        .json
-                        .get_or_init(|| event.event.data_json().map_err(|e| e.to_string()));
-                    return Some((event.event.name(), json.clone().unwrap_or_default()));
-                }
-                Err(broadcast::error::RecvError::Lagged(_)) => continue,
-                Err(broadcast::error::RecvError::Closed) => return None,
-            }
-        }
-    }
-}
-
-impl EventHub {
-    /// A listener of what is published from now on.
-    pub fn listen(&self) -> HubListener {
-        HubListener {
-            rx: self.tx.subscribe(),
         }
     }
 }
@@ -390,7 +410,8 @@ impl EventRegistry {
         self.closing.send_replace(true);
     }
 
-    fn closing(&self) -> watch::Receiver<bool> {
+    /// Turns true when the server begins to drain.
+    pub fn closing(&self) -> watch::Receiver<bool> {
         self.closing.subscribe()
     }
 }
@@ -409,112 +430,6 @@ fn prune(hubs: &mut VecDeque<(String, Arc<EventHub>)>, held: impl Fn(&str) -> bo
         removed -= usize::from(drop);
         !drop
     });
-}
-
-/// The hub of an episode just created.
-pub fn opened(state: &AppState, created: &CreateEpisodeResponse) -> Arc<EventHub> {
-    state
-        .events
-        .register(EventHub::new(created), |id| state.episodes.get(id).is_ok())
-}
-
-type St = State<Arc<AppState>>;
-
-/// Live and recent episodes, newest first.
-#[utoipa::path(get, path = paths::EPISODES, tag = "episodes", responses((status = 200,
-    description = "every episode the server holds, then the latest it no longer holds", body = EpisodeList)))]
-pub async fn list_episodes(State(state): St) -> Json<EpisodeList> {
-    Json(EpisodeList {
-        episodes: state.events.list(|id| state.episodes.get(id).is_ok()),
-    })
-}
-
-/// The episode as it happens, as Server-Sent Events: first the episode so far, then each step,
-/// camera frame, rollback and the finish as they happen. Event names and their data are in
-/// `docs/http-contract.md`.
-#[utoipa::path(get, path = paths::EVENTS, tag = "episodes",
-    params(("id" = String, Path, description = "episode id")), responses((status = 200,
-    description = "`text/event-stream`: `episode` first, then the journal, then live events; `event:` names the data's type (`EpisodeEvent`)",
-    content_type = "text/event-stream", body = String)))]
-pub async fn episode_events(
-    State(state): St,
-    EpisodeId(id): EpisodeId,
-) -> Result<Response, ApiError> {
-    let hub = state
-        .events
-        .get(&id)
-        .ok_or_else(|| ApiError::episode_not_found(&id))?;
-    let Subscription { replay, rx, ended } = hub.subscribe();
-    let listener = Listener {
-        closing: state.events.closing(),
-        hub,
-        rx,
-        pending: replay,
-        done: ended,
-        poll: tokio::time::interval(REMOVAL_POLL),
-        state,
-        id,
-    };
-    let stream = futures_util::stream::unfold(listener, Listener::next);
-    Ok(Sse::new(stream)
-        .keep_alive(KeepAlive::new().interval(KEEP_ALIVE))
-        .into_response())
-}
-
-/// One open stream.
-struct Listener {
-    state: Arc<AppState>,
-    id: String,
-    hub: Arc<EventHub>,
-    rx: broadcast::Receiver<Arc<Published>>,
-    /// Sent before anything live: the replay of a new or resynchronised listener.
-    pending: VecDeque<Arc<Published>>,
-    /// Nothing follows what is pending.
-    done: bool,
-    closing: watch::Receiver<bool>,
-    poll: tokio::time::Interval,
-}
-
-impl Listener {
-    async fn next(mut self) -> Option<(Result<Event, Infallible>, Self)> {
-        loop {
-            if *self.closing.borrow() {
-                return None;
-            }
-            if let Some(event) = self.pending.pop_front() {
-                return Some((Ok(event.sse()), self));
-            }
-            if self.done {
-                return None;
-            }
-            tokio::select! {
-                changed = self.closing.changed() => {
-                    if changed.is_err() {
-                        return None;
-                    }
-                }
-                received = self.rx.recv() => match received {
-                    Ok(event) => {
-                        self.done = event.event.ends_stream();
-                        return Some((Ok(event.sse()), self));
-                    }
-                    Err(broadcast::error::RecvError::Lagged(missed)) => {
-                        let Subscription { mut replay, rx, ended } = self.hub.subscribe();
-                        replay.push_front(Published::new(EpisodeEvent::Resync(Resync { missed })));
-                        self.pending = replay;
-                        self.rx = rx;
-                        self.done = ended;
-                    }
-                    Err(broadcast::error::RecvError::Closed) => return None,
-                },
-                _ = self.poll.tick() => {
-                    if self.state.episodes.get(&self.id).is_err() {
-                        self.hub.removed();
-                    }
-                }
-            }
-        }
-    }
 }
 
 #[cfg(test)]
@@ -641,6 +556,33 @@ mod tests {
         }
         // The journal still holds every step for the resync.
         assert_eq!(hub.subscribe().replay.len(), 1 + LISTENER_BUFFER + 10);
+    }
+
+    #[tokio::test]
+    async fn a_stream_resyncs_when_it_falls_behind_and_ends_on_the_last_event() {
+        let hub = hub();
+        hub.step(Pose::default(), &answer(0, false), None, None);
+        let mut stream = hub.stream();
+        assert_eq!(stream.next().await.map(|e| e.name()), Some("episode"));
+        assert_eq!(stream.next().await.map(|e| e.name()), Some("step"));
+        let behind = LISTENER_BUFFER as u64 + 3;
+        for step in 1..=behind {
+            hub.step(Pose::default(), &answer(step, false), None, None);
+        }
+        let resync = stream.next().await.unwrap();
+        assert_eq!(
+            (resync.name(), resync.json()),
+            ("resync", Ok(r#"{"missed":3}"#))
+        );
+        hub.removed();
+        let mut names = Vec::new();
+        while let Some(event) = stream.next().await {
+            names.push(event.name());
+        }
+        // The episode so far again (its first step and the ones missed), then the end.
+        assert_eq!(names.len(), 1 + (1 + behind as usize) + 1, "{names:?}");
+        assert_eq!((names[0], names[names.len() - 1]), ("episode", "removed"));
+        assert!(stream.next().await.is_none());
     }
 
     #[test]

@@ -11,9 +11,9 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use navheads_heads::log::LogRecord;
+use navheads_model::answer_action;
 use navheads_record::{Recorder, Topic};
-
-use navheads_server::api::{Action, Pose};
+use navheads_server::api::Pose;
 
 /// What one export wrote.
 #[derive(Debug)]
@@ -63,16 +63,19 @@ pub fn export(log: &Path, out: &Path, step_s: f64) -> Result<Exported> {
             }
             LogRecord::Step(s) => {
                 recorder.pose(t, &s.pose)?;
-                let raw_text = s.raw_text.unwrap_or_default();
-                // The log keeps the action's kind and text; its distance or angle is in the text.
-                let parsed = navheads_model::parse_action(&raw_text).ok();
-                let action = Action {
-                    kind: s.action,
-                    distance_m: parsed.as_ref().and_then(|a| a.distance_m).map(f64::from),
-                    angle_deg: parsed.as_ref().and_then(|a| a.angle_deg).map(f64::from),
-                    fallback: parsed.as_ref().is_none_or(|a| a.kind != s.action),
-                    raw_text,
-                };
+                // The log keeps the action's kind and the answer; the server's action is the
+                // answer read by the one rule, whose kind the log must agree with.
+                let action = answer_action(s.raw_text.as_deref().unwrap_or_default());
+                if action.kind != s.action {
+                    bail!(
+                        "{} line {}: the logged action `{}` is not what its answer {:?} reads as (`{}`)",
+                        log.display(),
+                        n + 1,
+                        s.action.as_str(),
+                        action.raw_text,
+                        action.kind.as_str()
+                    );
+                }
                 recorder.action(t, s.step as u64, &action)?;
                 if let Some(anomaly) = &s.anomaly {
                     recorder.detector(t, s.step as u64, anomaly, threshold, None)?;

@@ -1,45 +1,52 @@
 //! navheads-server: the HTTP action API a robot talks to (`navheads serve`), per the contract in
 //! `docs/http-contract.md`.
 //!
+//! The door: [`ServeConfig`] (every knob), then [`serve`] on a listener or [`RunningServer::start`]
+//! on its own thread; [`api`] is the contract's wire types. [`EventHub`] and [`wire_attention`]
+//! are the live view without HTTP, for measuring what a step costs it (`navheads-bench overhead
+//! --listeners`).
+//!
+//! Inside, the layers stand apart: the domain (state, worker, episodes, cache, events, logs,
+//! validation) knows no HTTP and returns its own errors; `http` holds every route and maps each of
+//! those errors to its status in one place.
+//!
 //! | module | what |
 //! |---|---|
-//! | [`api`] | the wire types of the contract: `navheads-api`, re-exported |
-//! | [`config`] | [`ServeConfig`]: every knob, defaults, validation |
-//! | [`server`] | [`serve`], [`RunningServer`]: life cycle, readiness, drain on shutdown |
-//! | [`handlers`] | the routes and the OpenAPI document generated from them |
-//! | [`openapi`] | completes that document: each route's errors, security with `--api-key`, links, the model's bounds |
-//! | [`episode`] | one episode: frames, detector, checkpoint, rollback ban, trace, log |
-//! | [`store`] | the live episodes: ids, limit, per-episode locking, idle eviction |
-//! | [`events`] | the live view: each episode's event journal, the episode list, the SSE stream |
-//! | [`ui`] | the dashboard page at `/ui`, embedded in the binary |
-//! | [`worker`] | the inference worker thread (the only code that touches the model) |
-//! | [`cache`] | the frame-feature cache budget |
-//! | [`logs`] | episode logs (JSONL + safetensors sidecar) in the study's format |
-//! | [`validate`] | request validation: images, poses, instructions, detector configs |
-//! | [`extract`] | the JSON body and path extractors (body limit, 400 vs 422) |
-//! | [`error`] | [`ApiError`]: error code → status and the contract's error body |
-//! | [`auth`] | `--api-key` bearer check in constant time |
-//! | [`metrics`] | Prometheus metrics |
+//! | `config` | [`ServeConfig`]: every knob, defaults, validation |
+//! | `server` | [`serve`], [`RunningServer`]: life cycle, readiness, drain on shutdown |
+//! | `state` | what every request shares: worker, episodes, events, cache, metrics, readiness |
+//! | `http` | the router, the handlers, the extractors, the one error answer, the OpenAPI document, the dashboard page |
+//! | `episode` | one episode: frames, detector, checkpoint, rollback ban, trace, log |
+//! | `store` | the live episodes: ids, limit, per-episode locking, idle eviction |
+//! | `events` | the live view: each episode's event journal and its listeners' streams |
+//! | `worker` | the inference worker thread (the only code that touches the model) |
+//! | `cache` | the frame-feature cache budget |
+//! | `logs` | episode logs (JSONL + safetensors sidecar) in the study's format |
+//! | `validate` | request validation: images, poses, instructions, detector configs |
+//! | `auth` | `--api-key` bearer check in constant time |
+//! | `metrics` | Prometheus metrics |
+//! | `report` | an error's cause chain on one line, a caught panic's message |
 
-pub mod auth;
-pub mod cache;
-pub mod config;
-pub mod episode;
-pub mod error;
-pub mod events;
-pub mod extract;
-pub mod handlers;
-pub mod logs;
-pub mod metrics;
-pub mod openapi;
-pub mod server;
-pub mod store;
-pub mod ui;
-pub mod validate;
-pub mod worker;
+mod auth;
+mod cache;
+mod config;
+mod episode;
+mod events;
+mod http;
+mod logs;
+mod metrics;
+mod report;
+mod server;
+mod state;
+mod store;
+mod validate;
+mod worker;
 
 pub use navheads_api as api;
 
-pub use config::{ModelChoice, ServeConfig};
-pub use error::ApiError;
+pub use config::{ConfigError, ModelChoice, ServeConfig};
+pub use episode::wire_attention;
+pub use events::{EventHub, EventStream, Published};
 pub use server::{RunningServer, ServeError, serve};
+pub use validate::DetectorError;
+pub use worker::StartError;

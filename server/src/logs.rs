@@ -49,11 +49,6 @@ impl EpisodeLog {
         })
     }
 
-    /// The JSONL file.
-    pub fn path(&self) -> &Path {
-        self.jsonl.path()
-    }
-
     /// Appends one inference step. `matrices[i]` belongs to `heads[i]`: inline in the record when
     /// there is no sidecar, else streamed to the sidecar with only their metrics inline.
     pub fn step(

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use clap::{Args, ValueEnum};
+use clap::Args;
 use navheads_heads::config::parse_head_list;
 use navheads_model::{Decoding, ImageLimits, Navila, StepOptions, TinySpec, decode_image};
 
@@ -31,19 +31,13 @@ pub struct ProbeArgs {
     #[arg(long, default_value_t = 32)]
     max_new_tokens: usize,
     /// `constrained` only produces NaVILA's ten answers; `free` is plain greedy decoding.
-    #[arg(long, value_enum, default_value_t = DecodingArg::Constrained)]
-    decoding: DecodingArg,
+    #[arg(long, value_enum, default_value_t = Decoding::Constrained)]
+    decoding: Decoding,
     #[command(flatten)]
     device: DeviceArgs,
     /// Print the whole result as JSON.
     #[arg(long)]
     json: bool,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum DecodingArg {
-    Constrained,
-    Free,
 }
 
 pub fn run(args: ProbeArgs) -> Result<()> {
@@ -74,10 +68,7 @@ pub fn run(args: ProbeArgs) -> Result<()> {
     let vision_ms = ms(started);
     let opts = StepOptions {
         taps: args.heads.clone(),
-        decoding: match args.decoding {
-            DecodingArg::Constrained => Decoding::Constrained,
-            DecodingArg::Free => Decoding::Free,
-        },
+        decoding: args.decoding,
         max_new_tokens: args.max_new_tokens,
         ..StepOptions::default()
     };
@@ -144,4 +135,33 @@ pub fn run(args: ProbeArgs) -> Result<()> {
 
 fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Probe {
+        #[command(flatten)]
+        args: ProbeArgs,
+    }
+
+    fn decoding(flags: &[&str]) -> Result<Decoding, clap::Error> {
+        let base = ["probe", "--instruction", "go", "--images", "a.png"];
+        Probe::try_parse_from(base.iter().chain(flags)).map(|p| p.args.decoding)
+    }
+
+    #[test]
+    fn decoding_is_the_contract_type_with_the_flag_spellings() {
+        assert_eq!(decoding(&[]).unwrap(), Decoding::Constrained);
+        assert_eq!(decoding(&["--decoding", "free"]).unwrap(), Decoding::Free);
+        assert_eq!(
+            decoding(&["--decoding", "constrained"]).unwrap(),
+            Decoding::Constrained
+        );
+        assert!(decoding(&["--decoding", "greedy"]).is_err());
+    }
 }

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use clap::{Args, ValueEnum};
+use clap::Args;
 use navheads_heads::config::DetectorConfigFile;
 use navheads_heads::{DetectorConfig, Direction};
 use navheads_model::ImageLimits;
@@ -15,12 +15,6 @@ use navheads_server::{ModelChoice, ServeConfig};
 use navheads_heads::config::parse_head_list;
 
 use crate::device_args::DeviceArgs;
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum DirectionArg {
-    Above,
-    Below,
-}
 
 #[derive(Debug, Args)]
 pub struct ServeArgs {
@@ -51,7 +45,7 @@ pub struct ServeArgs {
     threshold: Option<f64>,
     /// Which side of τ is suspicious (default above).
     #[arg(long, value_enum)]
-    direction: Option<DirectionArg>,
+    direction: Option<Direction>,
     /// Write episode logs (JSONL, safetensors sidecars) into this folder.
     #[arg(long)]
     log_dir: Option<PathBuf>,
@@ -109,10 +103,7 @@ impl ServeArgs {
             window: self.window.unwrap_or(paper.window),
             patience: self.patience.unwrap_or(paper.patience),
             threshold: self.threshold.unwrap_or(paper.threshold),
-            direction: match self.direction {
-                Some(DirectionArg::Below) => Direction::Below,
-                Some(DirectionArg::Above) | None => Direction::Above,
-            },
+            direction: self.direction.unwrap_or_default(),
         };
         cfg.validate().context("detector flags")?;
         Ok(Some(cfg))
@@ -200,5 +191,35 @@ async fn shutdown_signal() {
     tokio::select! {
         () = ctrl_c => {}
         () = terminate => {}
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Serve {
+        #[command(flatten)]
+        args: ServeArgs,
+    }
+
+    fn detector(flags: &[&str]) -> anyhow::Result<Option<DetectorConfig>> {
+        let serve = Serve::try_parse_from(std::iter::once("serve").chain(flags.iter().copied()))?;
+        serve.args.detector()
+    }
+
+    #[test]
+    fn direction_is_the_contract_type_with_the_flag_spellings() {
+        let below = detector(&["--direction", "below"]).unwrap().unwrap();
+        assert_eq!(below.direction, Direction::Below);
+        let above = detector(&["--direction", "above"]).unwrap().unwrap();
+        assert_eq!(above.direction, Direction::Above);
+        let unset = detector(&["--window", "4"]).unwrap().unwrap();
+        assert_eq!((unset.direction, unset.window), (Direction::Above, 4));
+        assert!(detector(&["--direction", "sideways"]).is_err());
+        assert!(detector(&[]).unwrap().is_none());
     }
 }

@@ -1,46 +1,43 @@
-//! The server's shared state and life cycle: start the worker, serve HTTP at once (`/readyz` turns
-//! 200 when the model is warm), evict idle episodes, and on shutdown drain in-flight steps, stop the
-//! worker and close every episode log.
+//! The server's life cycle: start the worker, serve HTTP at once (`/readyz` turns 200 when the
+//! model is warm), evict idle episodes, and on shutdown drain in-flight steps, stop the worker and
+//! close every episode log.
 
 use std::future::Future;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 use std::time::Duration;
 
 use navheads_heads::DetectorConfig;
 use tokio::sync::oneshot;
 
-use crate::api::ErrorCode;
-use crate::auth::ApiKey;
-use crate::cache::FrameCache;
 use crate::config::{ConfigError, ModelChoice, ServeConfig};
-use crate::error::ApiError;
-use crate::events::EventRegistry;
-use crate::handlers::router;
+use crate::http::openapi::{complete, with_model_bounds};
+use crate::http::router;
 use crate::metrics::Metrics;
-use crate::store::EpisodeStore;
-use crate::validate::check_detector;
-use crate::worker::{ModelInfo, Worker, WorkerOptions, WorkerStatus};
+use crate::report::chain;
+use crate::state::{AppState, Ready};
+use crate::validate::{DetectorError, check_detector};
+use crate::worker::{ModelInfo, StartError, Worker, WorkerOptions, WorkerStatus};
 
 /// Why the server could not start or stopped with an error.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
     #[error(transparent)]
     Config(#[from] ConfigError),
-    #[error("{what}: {source}")]
+    #[error("{what}")]
     Io {
         what: String,
+        #[source]
         source: std::io::Error,
     },
-    #[error("the model failed to start: {0}")]
-    Model(String),
-    #[error("the server's detector does not fit the model: {0}")]
-    Detector(String),
+    #[error("the model failed to start")]
+    Model(#[source] Arc<StartError>),
+    #[error("the server's detector does not fit the model")]
+    Detector(#[source] DetectorError),
     #[error("the server thread panicked")]
     Panicked,
-    #[error("generating the OpenAPI document: {0}")]
-    Document(String),
+    #[error("generating the OpenAPI document")]
+    Document(#[source] serde_json::Error),
 }
 
 impl ServeError {
@@ -52,87 +49,14 @@ impl ServeError {
     }
 }
 
-/// Set once the model is warm.
-#[derive(Debug)]
-pub struct Ready {
-    pub model: Arc<ModelInfo>,
-    /// The server's detector, checked against the model.
-    pub detector: DetectorConfig,
-}
-
-/// Everything the handlers share.
-#[derive(Debug)]
-pub struct AppState {
-    pub config: ServeConfig,
-    pub worker: Arc<Worker>,
-    pub episodes: EpisodeStore,
-    pub cache: Arc<FrameCache>,
-    pub metrics: Arc<Metrics>,
-    pub api_key: Option<ApiKey>,
-    /// Every episode's live events (`GET /v1/episodes/{id}/events`), held apart from the episodes
-    /// so a listener never takes an episode's lock.
-    pub events: EventRegistry,
-    ready: OnceLock<Ready>,
-    /// The document as generated and completed for this server's configuration.
-    openapi: OnceLock<serde_json::Value>,
-    /// The same, with the loaded model's bounds: what `/openapi.json` serves once it is set.
-    openapi_with_model: OnceLock<String>,
-    draining: AtomicBool,
-}
-
-impl AppState {
-    /// The model and server detector, or 503 `not_ready` with the worker's reason.
-    pub fn ready(&self) -> Result<&Ready, ApiError> {
-        match self.ready.get() {
-            Some(ready) => Ok(ready),
-            None => Err(self.worker.ready().err().unwrap_or_else(|| {
-                ApiError::new(
-                    ErrorCode::NotReady,
-                    "the model is warm but the server detector is not set up yet",
-                )
-            })),
-        }
-    }
-
-    /// 503 `shutting_down` once draining has begun.
-    pub fn accepting(&self) -> Result<(), ApiError> {
-        if self.draining.load(Ordering::Acquire) {
-            Err(ApiError::new(
-                ErrorCode::ShuttingDown,
-                "the server is draining for shutdown",
-            ))
-        } else {
-            Ok(())
-        }
-    }
-
-    /// `/openapi.json`: with the model's head bounds once the model is loaded, before that without.
-    pub fn openapi_json(&self) -> String {
-        match self.openapi_with_model.get() {
-            Some(doc) => doc.clone(),
-            None => self
-                .openapi
-                .get()
-                .map(serde_json::Value::to_string)
-                .unwrap_or_default(),
-        }
-    }
-
-    /// A failed episode-log write: loud, counted, never fatal to the robot's step.
-    pub fn log_failed(&self, episode: &str, error: &str) {
-        self.metrics.log_errors.inc();
-        tracing::error!(episode = %episode, "episode log write failed: {error}");
-    }
-}
-
 /// The server's detector for this model: the configured one (it must fit), or the paper's default;
 /// on a model too small for the paper's heads, the paper's W, P, τ on the last layer's first heads.
 pub fn resolve_detector(
     configured: Option<&DetectorConfig>,
     model: &ModelInfo,
-) -> Result<DetectorConfig, String> {
+) -> Result<DetectorConfig, DetectorError> {
     if let Some(cfg) = configured {
-        check_detector(cfg, model.layers, model.heads).map_err(|e| e.message)?;
+        check_detector(cfg, model.layers, model.heads)?;
         return Ok(cfg.clone());
     }
     let paper = DetectorConfig::default();
@@ -142,7 +66,7 @@ pub fn resolve_detector(
     let last = model.layers.saturating_sub(1);
     let heads: Vec<_> = (0..model.heads.min(3)).map(|h| (last, h)).collect();
     let cfg = DetectorConfig { heads, ..paper };
-    check_detector(&cfg, model.layers, model.heads).map_err(|e| e.message)?;
+    check_detector(&cfg, model.layers, model.heads)?;
     tracing::warn!(
         "the paper's heads [21,12], [16,1], [14,1] do not exist in this {}x{} model; the default detector uses {:?}",
         model.layers,
@@ -178,34 +102,10 @@ pub async fn serve(
         metrics.queue_depth.clone(),
     )
     .map_err(|e| ServeError::io("starting the inference thread", e))?;
-    let state = Arc::new(AppState {
-        cache: FrameCache::new(
-            config.cache_bytes(),
-            metrics.cache_bytes.clone(),
-            metrics.cached_frames.clone(),
-        ),
-        episodes: EpisodeStore::new(
-            config.max_episodes,
-            config.episode_ttl,
-            metrics.active_episodes.clone(),
-            metrics.episodes_evicted.clone(),
-        ),
-        api_key: config.api_key.as_deref().map(ApiKey::new),
-        events: EventRegistry::default(),
-        worker,
-        metrics,
-        ready: OnceLock::new(),
-        openapi: OnceLock::new(),
-        openapi_with_model: OnceLock::new(),
-        draining: AtomicBool::new(false),
-        config,
-    });
+    let state = Arc::new(AppState::new(config, worker, metrics));
     let (app, openapi) = router(Arc::clone(&state));
-    let generated =
-        serde_json::to_value(&openapi).map_err(|e| ServeError::Document(e.to_string()))?;
-    let _ = state
-        .openapi
-        .set(crate::openapi::complete(generated, state.api_key.is_some()));
+    let generated = serde_json::to_value(&openapi).map_err(ServeError::Document)?;
+    state.set_openapi(complete(generated, state.api_key.is_some()));
 
     let (fatal_tx, fatal_rx) = oneshot::channel::<ServeError>();
     let readiness = tokio::spawn(watch_readiness(Arc::clone(&state), fatal_tx));
@@ -222,15 +122,13 @@ pub async fn serve(
         tokio::select! {
             () = shutdown => tracing::info!("shutdown requested: draining in-flight requests"),
             Ok(err) = fatal_rx => {
-                tracing::error!("{err}");
+                tracing::error!("{}", chain(&err));
                 if let Ok(mut slot) = fatal_slot.lock() {
                     *slot = Some(err);
                 }
             }
         }
-        draining_state.draining.store(true, Ordering::Release);
-        // Open event streams would hold the drain forever: the server waits for connections.
-        draining_state.events.close();
+        draining_state.drain();
     };
     let served = axum::serve(listener, app)
         .with_graceful_shutdown(stop)
@@ -269,15 +167,10 @@ async fn watch_readiness(state: Arc<AppState>, fatal: oneshot::Sender<ServeError
                     Ok(detector) => {
                         tracing::info!(heads = ?detector.heads, window = detector.window, patience = detector.patience,
                             threshold = detector.threshold, "ready: server detector set");
-                        if let Some(doc) = state.openapi.get() {
-                            let doc = crate::openapi::with_model_bounds(
-                                doc.clone(),
-                                model.layers,
-                                model.heads,
-                            );
-                            let _ = state.openapi_with_model.set(doc.to_string());
-                        }
-                        let _ = state.ready.set(Ready { model, detector });
+                        let bounded = state.openapi().map(|doc| {
+                            with_model_bounds(doc.clone(), model.layers, model.heads).to_string()
+                        });
+                        state.set_ready(Ready { model, detector }, bounded);
                         None
                     }
                     Err(e) => Some(ServeError::Detector(e)),
@@ -286,9 +179,7 @@ async fn watch_readiness(state: Arc<AppState>, fatal: oneshot::Sender<ServeError
             WorkerStatus::Failed(why) => break Some(ServeError::Model(why)),
             WorkerStatus::Starting => {
                 if status.changed().await.is_err() {
-                    break Some(ServeError::Model(
-                        "the inference thread ended during start-up".into(),
-                    ));
+                    break Some(ServeError::Model(Arc::new(StartError::ThreadEnded)));
                 }
             }
         }
@@ -392,7 +283,7 @@ impl RunningServer {
 impl Drop for RunningServer {
     fn drop(&mut self) {
         if let Err(e) = self.stop_and_join() {
-            tracing::error!("server stopped with an error: {e}");
+            tracing::error!("server stopped with an error: {}", chain(&e));
         }
     }
 }

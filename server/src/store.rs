@@ -14,11 +14,24 @@ use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{Mutex as AsyncMutex, OwnedMutexGuard};
 
-use crate::api::ErrorCode;
-use crate::episode::Episode;
-use crate::error::ApiError;
+use crate::episode::{Episode, EpisodeError};
 
 type Slot = Arc<AsyncMutex<Episode>>;
+
+/// Why the store did not hand out an episode.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("no episode {0:?} (never created, deleted, or evicted after its idle TTL)")]
+    NotFound(String),
+    #[error("episode {0:?} is still processing another request; steps of one episode run in order")]
+    Busy(String),
+    #[error(
+        "the server holds its limit of {0} live episodes (`--max-episodes`); finish or delete one"
+    )]
+    LimitExceeded(usize),
+    #[error(transparent)]
+    Episode(#[from] EpisodeError),
+}
 
 /// All episodes of the server.
 #[derive(Debug)]
@@ -80,11 +93,11 @@ impl EpisodeStore {
     }
 
     /// Creates an episode with a fresh id. When the store is full, idle episodes are evicted and
-    /// then the oldest finished one is dropped; if that frees nothing, 429 `episode_limit_exceeded`.
+    /// then the oldest finished one is dropped; if that frees nothing, [`StoreError::LimitExceeded`].
     pub fn create(
         &self,
-        build: impl FnOnce(String) -> Result<Episode, ApiError>,
-    ) -> Result<Slot, ApiError> {
+        build: impl FnOnce(String) -> Result<Episode, EpisodeError>,
+    ) -> Result<Slot, StoreError> {
         let mut map = self.map();
         if map.len() >= self.max {
             self.evict_locked(&mut map, Instant::now());
@@ -104,13 +117,7 @@ impl EpisodeStore {
             }
         }
         if map.len() >= self.max {
-            return Err(ApiError::new(
-                ErrorCode::EpisodeLimitExceeded,
-                format!(
-                    "the server holds its limit of {} live episodes (`--max-episodes`); finish or delete one",
-                    self.max
-                ),
-            ));
+            return Err(StoreError::LimitExceeded(self.max));
         }
         let id = self.ids.next();
         let slot = Arc::new(AsyncMutex::new(build(id.clone())?));
@@ -119,26 +126,31 @@ impl EpisodeStore {
         Ok(slot)
     }
 
-    /// The episode, or 404.
-    pub fn get(&self, id: &str) -> Result<Slot, ApiError> {
+    /// The episode.
+    pub fn get(&self, id: &str) -> Result<Slot, StoreError> {
         self.map()
             .get(id)
             .cloned()
-            .ok_or_else(|| ApiError::episode_not_found(id))
+            .ok_or_else(|| StoreError::NotFound(id.into()))
     }
 
-    /// The episode locked for a mutating request: 404 if unknown, 409 if another request holds it.
-    pub fn lock(&self, id: &str) -> Result<OwnedMutexGuard<Episode>, ApiError> {
+    /// Whether the store holds the episode.
+    pub fn holds(&self, id: &str) -> bool {
+        self.map().contains_key(id)
+    }
+
+    /// The episode locked for a mutating request: not found, or busy if another request holds it.
+    pub fn lock(&self, id: &str) -> Result<OwnedMutexGuard<Episode>, StoreError> {
         let slot = self.get(id)?;
         let mut guard = slot
             .try_lock_owned()
-            .map_err(|_| ApiError::episode_busy(id))?;
+            .map_err(|_| StoreError::Busy(id.into()))?;
         guard.touch();
         Ok(guard)
     }
 
-    /// Removes an episode (404 if unknown, 409 if busy) and closes it.
-    pub fn delete(&self, id: &str) -> Result<Option<String>, ApiError> {
+    /// Removes an episode (not found, or busy) and closes it.
+    pub fn delete(&self, id: &str) -> Result<Option<String>, StoreError> {
         let mut guard = self.lock(id)?;
         let mut map = self.map();
         map.remove(id);
@@ -183,15 +195,6 @@ impl EpisodeStore {
                 tracing::error!(episode = %id, "closing the log at shutdown: {e}");
             }
         }
-    }
-
-    /// Episodes held.
-    pub fn len(&self) -> usize {
-        self.map().len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
     }
 }
 

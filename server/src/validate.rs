@@ -1,33 +1,55 @@
 //! Request validation, before anything reaches the inference worker (TGI's `validation.rs` layer):
-//! images (base64, header, size, decode), poses, instructions and detector configs.
+//! images (base64, header, size, decode), poses, instructions and detector configs. Each refusal
+//! is a [`ValidationError`]; `crate::http::error` gives it its status.
 
 use base64::Engine;
 use image::RgbImage;
 use navheads_model::{ImageLimits, ModelError};
 
-use crate::api::{DetectorConfig, ErrorCode, FieldError};
-use crate::error::ApiError;
+use crate::api::{DetectorConfig, FieldError, HeadId};
+
+/// A request the contract refuses, naming the field at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum ValidationError {
+    #[error("`image` is not valid base64")]
+    Base64(#[source] base64::DecodeError),
+    /// Not a PNG or JPEG, over the size limit, or not decodable.
+    #[error("`image`")]
+    Image(#[source] ModelError),
+    #[error("`{}`: {}", .0.field, .0.message)]
+    Field(FieldError),
+    #[error(transparent)]
+    Detector(#[from] DetectorError),
+}
+
+/// A detector config that does not fit the model or breaks the contract's bounds.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DetectorError {
+    #[error(
+        "`detector.heads[{index}]`: [{}, {}] is not a head of this model ({layers} layers x {heads} heads)",
+        .head.0, .head.1
+    )]
+    NoSuchHead {
+        index: usize,
+        head: HeadId,
+        layers: usize,
+        heads: usize,
+    },
+    #[error("`detector.heads`: {listed} heads listed, the model has {total}")]
+    TooManyHeads { listed: usize, total: usize },
+    #[error("`detector.{}`: {}", .0.field, .0.message)]
+    Field(FieldError),
+}
 
 /// Decodes a step's `image`: base64 (an optional `data:image/…;base64,` prefix), then the header
 /// (format and dimensions, read before any pixel is decoded, so a decompression bomb costs nothing),
 /// then the full decode to RGB.
-pub fn decode_step_image(image: &str, limits: &ImageLimits) -> Result<RgbImage, ApiError> {
+pub fn decode_step_image(image: &str, limits: &ImageLimits) -> Result<RgbImage, ValidationError> {
     let payload = strip_data_url(image.trim());
     let bytes = base64::engine::general_purpose::STANDARD
         .decode(payload)
-        .map_err(|e| {
-            ApiError::new(
-                ErrorCode::BadBase64,
-                format!("`image` is not valid base64: {e}"),
-            )
-        })?;
-    navheads_model::decode_image(&bytes, limits).map_err(|e| {
-        let code = match e {
-            ModelError::ImageTooLarge { .. } => ErrorCode::ImageTooLarge,
-            _ => ErrorCode::InvalidImage,
-        };
-        ApiError::new(code, format!("`image`: {e}"))
-    })
+        .map_err(ValidationError::Base64)?;
+    navheads_model::decode_image(&bytes, limits).map_err(ValidationError::Image)
 }
 
 fn strip_data_url(image: &str) -> &str {
@@ -37,37 +59,40 @@ fn strip_data_url(image: &str) -> &str {
     }
 }
 
-/// A field-level check of the contract types (`navheads_api`'s `validate` methods) as the
-/// contract's 422 `invalid_field`, naming the field.
-pub fn field(result: Result<(), FieldError>) -> Result<(), ApiError> {
-    result.map_err(|e| ApiError::invalid_field(e.field, e.message))
+/// A field-level check of the contract types (`navheads_api`'s `validate` methods), naming the
+/// field.
+pub fn field(result: Result<(), FieldError>) -> Result<(), ValidationError> {
+    result.map_err(ValidationError::Field)
 }
 
 /// Every head inside the model, then the contract's own detector checks (at least one head, none
-/// twice, W and P in 1 ..= 1,000, τ finite and ≥ 0), as 422 `invalid_detector` naming the field.
-/// The model's bounds run first: they cap the number of heads, which bounds the quadratic
-/// duplicate check.
-pub fn check_detector(cfg: &DetectorConfig, layers: usize, heads: usize) -> Result<(), ApiError> {
-    let invalid = |message: String| ApiError::new(ErrorCode::InvalidDetector, message);
-    if let Some((i, (l, h))) = cfg
+/// twice, W and P in 1 ..= 1,000, τ finite and ≥ 0), naming the field. The model's bounds run
+/// first: they cap the number of heads, which bounds the quadratic duplicate check.
+pub fn check_detector(
+    cfg: &DetectorConfig,
+    layers: usize,
+    heads: usize,
+) -> Result<(), DetectorError> {
+    if let Some((index, &head)) = cfg
         .heads
         .iter()
         .enumerate()
         .find(|(_, (l, h))| *l >= layers || *h >= heads)
     {
-        return Err(invalid(format!(
-            "`detector.heads[{i}]`: [{l}, {h}] is not a head of this model ({layers} layers x {heads} heads)"
-        )));
+        return Err(DetectorError::NoSuchHead {
+            index,
+            head,
+            layers,
+            heads,
+        });
     }
     if cfg.heads.len() > layers * heads {
-        return Err(invalid(format!(
-            "`detector.heads`: {} heads listed, the model has {}",
-            cfg.heads.len(),
-            layers * heads
-        )));
+        return Err(DetectorError::TooManyHeads {
+            listed: cfg.heads.len(),
+            total: layers * heads,
+        });
     }
-    cfg.validate()
-        .map_err(|e| invalid(format!("`detector.{}`: {}", e.field, e.message)))
+    cfg.validate().map_err(DetectorError::Field)
 }
 
 #[cfg(test)]
@@ -135,6 +160,8 @@ pub(crate) mod tests {
 
     #[test]
     fn bad_images_get_their_codes() {
+        use crate::api::ErrorCode;
+        use crate::http::error::ApiError;
         let limits = ImageLimits::default();
         let b64 = |bytes: &[u8]| base64::engine::general_purpose::STANDARD.encode(bytes);
         let cases = [
@@ -153,18 +180,22 @@ pub(crate) mod tests {
             ),
         ];
         for (image, code) in cases {
-            let err = decode_step_image(&image, &limits).unwrap_err();
+            let err = ApiError::from(decode_step_image(&image, &limits).unwrap_err());
             assert_eq!(err.code, code, "{}", err.message);
         }
     }
 
     #[test]
     fn field_errors_become_invalid_field_naming_the_field() {
-        let err = field(Err(FieldError::new(
-            "pose.y",
-            "must be a finite number, got NaN",
-        )))
-        .unwrap_err();
+        use crate::api::ErrorCode;
+        use crate::http::error::ApiError;
+        let err = ApiError::from(
+            field(Err(FieldError::new(
+                "pose.y",
+                "must be a finite number, got NaN",
+            )))
+            .unwrap_err(),
+        );
         assert_eq!(err.code, ErrorCode::InvalidField);
         assert_eq!(err.message, "`pose.y`: must be a finite number, got NaN");
         assert!(field(Ok(())).is_ok());
@@ -177,8 +208,8 @@ pub(crate) mod tests {
         )
         .unwrap();
         assert!(check_detector(&cfg, 2, 4).is_ok());
-        let err = check_detector(&cfg, 2, 3).unwrap_err();
-        assert_eq!(err.code, ErrorCode::InvalidDetector);
+        let err = crate::http::error::ApiError::from(check_detector(&cfg, 2, 3).unwrap_err());
+        assert_eq!(err.code, crate::api::ErrorCode::InvalidDetector);
         assert!(
             err.message.contains("`detector.heads[0]`: [1, 3]"),
             "{}",
@@ -193,7 +224,7 @@ pub(crate) mod tests {
             4,
         )
         .unwrap_err();
-        assert!(err.message.contains("detector.window"), "{}", err.message);
+        assert!(err.to_string().contains("detector.window"), "{err}");
         let huge = DetectorConfig {
             window: usize::MAX,
             ..cfg.clone()
@@ -201,7 +232,7 @@ pub(crate) mod tests {
         assert!(
             check_detector(&huge, 2, 4)
                 .unwrap_err()
-                .message
+                .to_string()
                 .contains("1 to 1000")
         );
         let many = DetectorConfig {
@@ -211,7 +242,7 @@ pub(crate) mod tests {
         assert!(
             check_detector(&many, 2, 4)
                 .unwrap_err()
-                .message
+                .to_string()
                 .contains("9 heads listed")
         );
     }

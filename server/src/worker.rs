@@ -19,9 +19,46 @@ use navheads_model::{
 use prometheus_client::metrics::gauge::Gauge;
 use tokio::sync::{mpsc, oneshot, watch};
 
-use crate::api::ErrorCode;
 use crate::config::ModelChoice;
-use crate::error::ApiError;
+use crate::report::{Panic, chain};
+
+/// Why the model could not be served: kept for `/readyz` and for the server's exit.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    #[error(transparent)]
+    Load(ModelError),
+    #[error("warm-up forward pass")]
+    WarmUp(#[source] ModelError),
+    #[error("the model panicked while loading")]
+    Panicked(#[source] Panic),
+    #[error("the inference thread ended during start-up")]
+    ThreadEnded,
+}
+
+/// Why a job did not run or did not finish. `crate::http::error` gives each its HTTP status.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    #[error("the model is still loading or running its warm-up pass")]
+    Starting,
+    #[error("the model failed to start")]
+    Failed(#[source] Arc<StartError>),
+    #[error("the server is draining for shutdown")]
+    Draining,
+    #[error("the inference queue is full (`--queue`); retry after the current steps finish")]
+    QueueFull,
+    #[error("the inference worker has stopped")]
+    Stopped,
+    #[error("the request's deadline (`--deadline-ms`) passed before the worker answered")]
+    DeadlineExceeded,
+    #[error("worker handle poisoned")]
+    Poisoned,
+    #[error("the inference worker stopped before answering")]
+    NoAnswer,
+    #[error("the model failed on this step")]
+    Model(#[source] ModelError),
+    #[error("the model panicked on this step")]
+    Panicked(#[source] Panic),
+}
 
 /// What the server knows about the loaded model.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,14 +80,14 @@ pub struct ModelInfo {
 }
 
 /// Where the worker is in its life.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub enum WorkerStatus {
     /// Loading the model or running the warm-up pass.
     Starting,
     /// Warm and serving.
     Ready(Arc<ModelInfo>),
-    /// Loading or warm-up failed; the message says why.
-    Failed(String),
+    /// Loading or warm-up failed.
+    Failed(Arc<StartError>),
 }
 
 /// One unit of model work.
@@ -89,7 +126,7 @@ struct Envelope {
     job: Job,
     enqueued: Instant,
     deadline: Instant,
-    reply: oneshot::Sender<Result<JobOutput, ApiError>>,
+    reply: oneshot::Sender<Result<JobOutput, WorkerError>>,
 }
 
 /// The handle requests use to reach the worker thread.
@@ -135,33 +172,22 @@ impl Worker {
         ))
     }
 
-    /// The current status.
-    pub fn status(&self) -> WorkerStatus {
-        self.status.borrow().clone()
-    }
-
     /// A receiver that sees every status change.
     pub fn watch_status(&self) -> watch::Receiver<WorkerStatus> {
         self.status.clone()
     }
 
-    /// The model info once warm, else 503 `not_ready`.
-    pub fn ready(&self) -> Result<Arc<ModelInfo>, ApiError> {
+    /// The model info once warm, else why not.
+    pub fn ready(&self) -> Result<Arc<ModelInfo>, WorkerError> {
         match &*self.status.borrow() {
             WorkerStatus::Ready(info) => Ok(Arc::clone(info)),
-            WorkerStatus::Starting => Err(ApiError::new(
-                ErrorCode::NotReady,
-                "the model is still loading or running its warm-up pass",
-            )),
-            WorkerStatus::Failed(why) => Err(ApiError::new(
-                ErrorCode::NotReady,
-                format!("the model failed to start: {why}"),
-            )),
+            WorkerStatus::Starting => Err(WorkerError::Starting),
+            WorkerStatus::Failed(why) => Err(WorkerError::Failed(Arc::clone(why))),
         }
     }
 
     /// Queues `job` and waits for it until `deadline`.
-    pub async fn run(&self, job: Job, deadline: Instant) -> Result<JobOutput, ApiError> {
+    pub async fn run(&self, job: Job, deadline: Instant) -> Result<JobOutput, WorkerError> {
         let (reply, answer) = oneshot::channel();
         let envelope = Envelope {
             job,
@@ -170,35 +196,22 @@ impl Worker {
             reply,
         };
         {
-            let guard = self
-                .tx
-                .lock()
-                .map_err(|_| ApiError::internal("worker handle poisoned"))?;
+            let guard = self.tx.lock().map_err(|_| WorkerError::Poisoned)?;
             let Some(tx) = guard.as_ref() else {
-                return Err(ApiError::new(
-                    ErrorCode::ShuttingDown,
-                    "the server is draining for shutdown",
-                ));
+                return Err(WorkerError::Draining);
             };
             self.depth.inc();
             if let Err(e) = tx.try_send(envelope) {
                 self.depth.dec();
                 return Err(match e {
-                    mpsc::error::TrySendError::Full(_) => ApiError::new(
-                        ErrorCode::QueueFull,
-                        "the inference queue is full (`--queue`); retry after the current steps finish",
-                    ),
-                    mpsc::error::TrySendError::Closed(_) => {
-                        ApiError::new(ErrorCode::ShuttingDown, "the inference worker has stopped")
-                    }
+                    mpsc::error::TrySendError::Full(_) => WorkerError::QueueFull,
+                    mpsc::error::TrySendError::Closed(_) => WorkerError::Stopped,
                 });
             }
         }
         match tokio::time::timeout_at(deadline.into(), answer).await {
-            Err(_) => Err(deadline_error()),
-            Ok(Err(_)) => Err(ApiError::internal(
-                "the inference worker stopped before answering",
-            )),
+            Err(_) => Err(WorkerError::DeadlineExceeded),
+            Ok(Err(_)) => Err(WorkerError::NoAnswer),
             Ok(Ok(result)) => result,
         }
     }
@@ -211,13 +224,6 @@ impl Worker {
     }
 }
 
-fn deadline_error() -> ApiError {
-    ApiError::new(
-        ErrorCode::DeadlineExceeded,
-        "the request's deadline (`--deadline-ms`) passed before the worker answered",
-    )
-}
-
 fn run_thread(
     choice: ModelChoice,
     options: WorkerOptions,
@@ -227,7 +233,7 @@ fn run_thread(
 ) {
     let delay = options.delay;
     let started = catch_unwind(AssertUnwindSafe(|| start_model(&choice, &options.load)))
-        .unwrap_or_else(|_| Err("the model panicked while loading".to_string()));
+        .unwrap_or_else(|payload| Err(StartError::Panicked(Panic::from_payload(&*payload))));
     let model = match started {
         Ok((model, info)) => {
             tracing::info!(
@@ -238,8 +244,8 @@ fn run_thread(
             model
         }
         Err(why) => {
-            tracing::error!("model failed to start: {why}");
-            status.send_replace(WorkerStatus::Failed(why));
+            tracing::error!("model failed to start: {}", chain(&why));
+            status.send_replace(WorkerStatus::Failed(Arc::new(why)));
             return;
         }
     };
@@ -253,11 +259,11 @@ fn run_thread(
             continue;
         }
         if Instant::now() >= envelope.deadline {
-            let _ = envelope.reply.send(Err(deadline_error()));
+            let _ = envelope.reply.send(Err(WorkerError::DeadlineExceeded));
             continue;
         }
         let result = catch_unwind(AssertUnwindSafe(|| run_job(&model, envelope.job)))
-            .unwrap_or_else(|_| Err(ApiError::internal("the model panicked on this step")));
+            .unwrap_or_else(|payload| Err(WorkerError::Panicked(Panic::from_payload(&*payload))));
         let _ = envelope.reply.send(result.map(|mut out| {
             out.queue_ms = queue_ms;
             out
@@ -266,7 +272,10 @@ fn run_thread(
     tracing::info!("inference worker drained and stopped");
 }
 
-fn start_model(choice: &ModelChoice, load: &LoadOptions) -> Result<(Navila, ModelInfo), String> {
+fn start_model(
+    choice: &ModelChoice,
+    load: &LoadOptions,
+) -> Result<(Navila, ModelInfo), StartError> {
     let (model, source, embedded_tiny) = match choice {
         ModelChoice::EmbeddedTiny => (
             Navila::tiny_with(&TinySpec::default(), load),
@@ -275,9 +284,8 @@ fn start_model(choice: &ModelChoice, load: &LoadOptions) -> Result<(Navila, Mode
         ),
         ModelChoice::Load(source) => (Navila::load(source, load), source.clone(), false),
     };
-    let model = model.map_err(|e| e.to_string())?;
-    let info =
-        warm_up(&model, source, embedded_tiny).map_err(|e| format!("warm-up forward pass: {e}"))?;
+    let model = model.map_err(StartError::Load)?;
+    let info = warm_up(&model, source, embedded_tiny).map_err(StartError::WarmUp)?;
     Ok((model, info))
 }
 
@@ -310,12 +318,11 @@ fn warm_up(model: &Navila, source: String, embedded_tiny: bool) -> Result<ModelI
     })
 }
 
-fn run_job(model: &Navila, job: Job) -> Result<JobOutput, ApiError> {
-    let model_error = |e: ModelError| ApiError::internal(format!("model: {e}"));
+fn run_job(model: &Navila, job: Job) -> Result<JobOutput, WorkerError> {
     let encode = |image: &RgbImage| {
         let started = Instant::now();
-        let frame = model.encode_frame(image).map_err(model_error)?;
-        Ok::<_, ApiError>((frame, started.elapsed().as_secs_f64() * 1e3))
+        let frame = model.encode_frame(image).map_err(WorkerError::Model)?;
+        Ok::<_, WorkerError>((frame, started.elapsed().as_secs_f64() * 1e3))
     };
     match job {
         Job::Encode { image } => {
@@ -339,7 +346,7 @@ fn run_job(model: &Navila, job: Job) -> Result<JobOutput, ApiError> {
             history.push(frame.clone());
             let out = model
                 .step(&instruction, &history, &options)
-                .map_err(model_error)?;
+                .map_err(WorkerError::Model)?;
             let tokens = label_tokens.then(|| instruction_tokens(model, &out));
             Ok(JobOutput {
                 frame,

@@ -385,6 +385,7 @@ fn openapi_document_validates_and_lists_every_route() {
         })
         .collect();
     let expected: BTreeSet<(String, String)> = [
+        ("get", routes::INDEX),
         ("get", routes::HEALTHZ),
         ("get", routes::READYZ),
         ("get", routes::METRICS),
@@ -517,6 +518,105 @@ fn openapi_document_validates_and_lists_every_route() {
         schemas["StepRequest"]["properties"]["image"]["format"],
         "byte"
     );
+}
+
+#[test]
+fn the_front_door_sends_a_browser_to_the_dashboard_and_a_client_to_the_routes() {
+    let t = TestServer::start(ServeConfig {
+        api_key: Some("k".into()),
+        ..test_config()
+    });
+    let no_redirects = ureq::AgentBuilder::new().redirects(0).build();
+    let firefox = "text/html,application/xhtml+xml,application/xml;q=0.9,*/*;q=0.8";
+    let browser = no_redirects
+        .get(&t.url(routes::INDEX))
+        .set("Accept", firefox)
+        .call()
+        .unwrap();
+    assert_eq!(browser.status(), 303);
+    assert_eq!(browser.header("Location"), Some(routes::UI));
+    assert_eq!(browser.header("Vary"), Some("accept"));
+    let (status, page) = t.get_text(routes::UI);
+    assert_eq!(status, 200);
+    assert!(page.contains("<html"), "{page}");
+
+    for accept in [None, Some("application/json"), Some("*/*")] {
+        let mut req = no_redirects.get(&t.url(routes::INDEX));
+        if let Some(accept) = accept {
+            req = req.set("Accept", accept);
+        }
+        let answer = req.call().unwrap();
+        assert_eq!(answer.status(), 200, "{accept:?}");
+        assert_eq!(answer.content_type(), "application/json", "{accept:?}");
+        assert_eq!(answer.header("Vary"), Some("accept"));
+    }
+    let (status, index) = t
+        .raw("GET", routes::INDEX)
+        .call()
+        .map(|r| (r.status(), r.into_json::<Value>().unwrap()))
+        .unwrap();
+    assert_eq!(status, 200, "public, no key needed");
+    let index: navheads_server::api::ServiceIndex = parse(index);
+    assert_eq!(
+        (
+            index.ui.as_str(),
+            index.openapi.as_str(),
+            index.version.as_str()
+        ),
+        (routes::UI, routes::OPENAPI, "1")
+    );
+    assert_eq!(index.name, "navheads HTTP action API");
+
+    // The index is the document's operations, then the dashboard; it says which need the key.
+    let (_, doc) = t.get(routes::OPENAPI);
+    let mut documented: Vec<(String, String, bool)> = doc["paths"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .flat_map(|(path, ops)| {
+            ops.as_object().unwrap().iter().map(move |(method, op)| {
+                (
+                    method.to_uppercase(),
+                    path.clone(),
+                    op.get("security").is_some(),
+                )
+            })
+        })
+        .collect();
+    documented.push(("GET".into(), routes::UI.into(), false));
+    let listed: Vec<(String, String, bool)> = index
+        .routes
+        .iter()
+        .map(|r| (r.method.clone(), r.path.clone(), r.auth))
+        .collect();
+    assert_eq!(listed, documented);
+    for (method, path, auth) in [
+        ("GET", routes::UI, false),
+        ("GET", routes::OPENAPI, false),
+        ("GET", routes::METRICS, false),
+        ("GET", routes::MODEL, true),
+        ("POST", routes::STEPS, true),
+    ] {
+        let route = index
+            .routes
+            .iter()
+            .find(|r| r.method == method && r.path == path)
+            .unwrap_or_else(|| panic!("{method} {path} missing from the index"));
+        assert_eq!(route.auth, auth, "{method} {path}");
+        assert!(!route.summary.is_empty(), "{method} {path}");
+    }
+    // Every route it lists is served.
+    for route in &index.routes {
+        let concrete = routes::episode_path(&route.path, "no-such-episode");
+        let (status, _) = t.call(&route.method, &concrete);
+        assert!(
+            status != 404 || concrete.contains("no-such-episode"),
+            "{} {} is listed but not routed",
+            route.method,
+            route.path
+        );
+        assert_ne!(status, 405, "{} {}", route.method, route.path);
+    }
 }
 
 #[test]

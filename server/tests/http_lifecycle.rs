@@ -194,7 +194,7 @@ fn a_model_that_cannot_load_or_a_detector_that_does_not_fit_stops_the_server() {
         .wait()
         .unwrap_err();
     assert!(
-        matches!(&err, ServeError::Detector(m) if m.contains("[21, 12]")),
+        matches!(&err, ServeError::Detector(e) if e.to_string().contains("[21, 12]")),
         "{err}"
     );
 }

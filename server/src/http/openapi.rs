@@ -217,7 +217,7 @@ fn error_response(codes: &[ErrorCode]) -> Value {
             json!({"description": "`Bearer`", "schema": {"type": "string"}}),
         );
     }
-    if codes.iter().any(|c| crate::error::retry_after(*c)) {
+    if codes.iter().any(|c| super::error::retry_after(*c)) {
         headers.insert(
             "Retry-After".into(),
             json!({"description": "seconds to wait before retrying (for `queue_full`, `cache_full`, \

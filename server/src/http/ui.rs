@@ -11,9 +11,9 @@ use axum::routing::{Router, get};
 
 use crate::api::routes as paths;
 
-const PAGE: &str = include_str!("../ui/index.html");
-const SCRIPT: &str = include_str!("../ui/app.js");
-const STYLE: &str = include_str!("../ui/app.css");
+const PAGE: &str = include_str!("../../ui/index.html");
+const SCRIPT: &str = include_str!("../../ui/app.js");
+const STYLE: &str = include_str!("../../ui/app.css");
 
 /// The script and style sheet beside the page.
 pub const SCRIPT_PATH: &str = "/ui/app.js";

@@ -7,8 +7,8 @@ use axum::http::StatusCode;
 use axum::http::request::Parts;
 use serde::de::DeserializeOwned;
 
+use super::error::ApiError;
 use crate::api::ErrorCode;
-use crate::error::ApiError;
 
 /// A request body parsed as JSON whatever its content type (robots and `curl -d` send it without
 /// `application/json` often enough that refusing would help nobody).
