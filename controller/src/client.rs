@@ -115,6 +115,11 @@ impl PlannerClient {
         })
     }
 
+    /// The server's base URL, without a trailing slash.
+    pub fn base_url(&self) -> &str {
+        &self.base
+    }
+
     /// The whole-request limit (s).
     pub fn request_timeout_s(&self) -> f64 {
         self.request_timeout_s
@@ -228,6 +233,21 @@ pub fn wire_pose(pose: &Isometry3<f64>) -> api::Pose {
 /// The planar pose of a contract pose.
 pub fn planar_pose(pose: &api::Pose) -> Pose2 {
     pose2(pose.x, pose.y, pose.yaw)
+}
+
+/// A request for an episode on `instruction`, with the server's detector unless `detector` is
+/// given and the server's defaults for everything else.
+pub fn episode_request(
+    instruction: impl Into<String>,
+    detector: Option<api::DetectorConfig>,
+) -> CreateEpisodeRequest {
+    CreateEpisodeRequest {
+        instruction: instruction.into(),
+        detector,
+        record_heads: None,
+        ban_after_rollback: None,
+        source_episode_id: None,
+    }
 }
 
 /// A step request for `frame` taken at `pose` (PNG, base64).

@@ -16,11 +16,19 @@
 //! Talking to the planner:
 //! - [`client`]: the blocking HTTP client on `navheads_api` types.
 //! - [`watchdog`]: the worker-thread link with timeouts, backoff and stale-answer rejection.
-//! - [`navigator`]: the episode loop tying planner answers, motion and rollback together.
+//! - [`heartbeat`]: the server's `/healthz` pulse on its own thread.
+//! - [`navigator`]: one episode's tick, tying planner answers, motion and rollback together; the
+//!   one place a navigator is built.
 //! - [`recording`]: the episode as an MCAP file (`--record`), from a wrapper around the robot.
 //!
+//! One episode, start to end, for every robot:
+//! - [`runner`]: wait for the server, open the episode, the tick loop with its holds, finish,
+//!   the last zeros; `drive --ros2`, the demo and the end-to-end tests call it.
+//! - [`station`]: what a robot's surroundings add to the loop (stale inputs, the wait for the
+//!   next tick, status and costmap output); [`station::Simulated`] for a simulator.
+//!
 //! On a real robot: `ros2` (feature `ros2`, on by default), the `Robot` trait over ROS 2 topics
-//! and the episode loop of `navheads-robot drive --ros2`.
+//! as a station of the episode loop, which is `navheads-robot drive --ros2`.
 //!
 //! Support: [`clock`] (the injectable time of timeouts), [`geometry`] (planar poses on nalgebra), [`init`] (seeded weights), [`tensors`]
 //! (safetensors files without an ML framework), [`config`]
@@ -30,6 +38,7 @@ pub mod clock;
 pub mod config;
 pub mod costmap;
 pub mod geometry;
+pub mod heartbeat;
 pub mod init;
 pub mod kinematics;
 pub mod motion;
@@ -42,7 +51,9 @@ pub mod robot;
 pub mod rollback;
 #[cfg(feature = "ros2")]
 pub mod ros2;
+pub mod runner;
 pub mod smoother;
+pub mod station;
 pub mod tensors;
 pub mod watchdog;
 
@@ -51,13 +62,15 @@ pub use config::ConfigError;
 pub use costmap::{Costmap, CostmapConfig};
 pub use kinematics::Twist;
 pub use motion::{MotionCommand, MotionConfig};
-pub use navigator::{Navigator, TickOutcome};
+pub use navigator::{Navigator, NavigatorConfig, TickOutcome};
 pub use pilot::{Pilot, PilotConfig};
 #[cfg(feature = "candle")]
 pub use policy::{Actor, Critic};
-pub use policy::{CpuActor, NetworkWeights, Policy, PolicyConfig, PolicyError};
+pub use policy::{CpuActor, NetworkWeights, PURSUIT_GAIN, Policy, PolicyConfig, PolicyError};
 pub use recorder::{RecorderConfig, TrajectoryRecorder};
 pub use robot::{CameraFrame, Robot};
 pub use rollback::{Rollback, RollbackConfig, RollbackPath, RollbackPhase};
+pub use runner::{End, Runner};
 pub use smoother::{LimitMode, Smoother, SmootherConfig};
+pub use station::{IdlePace, Simulated, Station};
 pub use watchdog::{PlannerLink, WatchdogConfig};

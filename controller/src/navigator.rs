@@ -6,15 +6,64 @@
 use nalgebra::Point2;
 use navheads_api::StepResponse;
 
-use crate::client::{ClientError, motion_command, planar_pose};
-use crate::config::ConfigError;
+use crate::client::{ClientError, PlannerClient, motion_command, planar_pose};
+use crate::config::{Check, ConfigError};
 use crate::geometry::Pose2;
 use crate::motion::{Directive, Motion, MotionConfig, Outcome, Progress};
-use crate::pilot::{Pilot, PilotError};
-use crate::recorder::TrajectoryRecorder;
+use crate::pilot::{Pilot, PilotConfig, PilotError};
+use crate::policy::{NetworkWeights, Policy, PolicyConfig, PolicyError};
+use crate::recorder::{RecorderConfig, TrajectoryRecorder};
 use crate::robot::Robot;
-use crate::rollback::{Rollback, RollbackPhase, RollbackStep};
-use crate::watchdog::{CallKind, LinkEvent, LinkStats, PlannerLink};
+use crate::rollback::{Rollback, RollbackConfig, RollbackPhase, RollbackStep};
+use crate::watchdog::{CallKind, LinkEvent, LinkStats, PlannerLink, WatchdogConfig};
+
+/// Everything a navigator is built from besides the actor, the server and the episode: the
+/// runtime sections of a drive config file, each at its defaults unless set.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct NavigatorConfig {
+    /// Control period, costmap and smoother.
+    pub pilot: PilotConfig,
+    pub policy: PolicyConfig,
+    /// How actions become motion; the rollback drives with it too.
+    pub motion: MotionConfig,
+    pub rollback: RollbackConfig,
+    pub recorder: RecorderConfig,
+    pub watchdog: WatchdogConfig,
+}
+
+impl NavigatorConfig {
+    /// The defaults with the simulation's policy config ([`PolicyConfig::simulation`]), what the
+    /// pursuit actor and the trained actor in the simulator drive with.
+    pub fn simulation() -> Self {
+        Self {
+            policy: PolicyConfig::simulation(),
+            ..Self::default()
+        }
+    }
+
+    /// Validates every section; the error names the first bad field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        Check("PilotConfig").positive("dt_s", self.pilot.dt_s)?;
+        self.pilot.costmap.validate()?;
+        self.pilot.smoother.validate()?;
+        self.policy.validate()?;
+        self.motion.validate()?;
+        self.rollback.validate()?;
+        self.watchdog.validate()?;
+        // The recorder validates at construction only; build one to check.
+        TrajectoryRecorder::new(self.recorder.clone())?;
+        Ok(())
+    }
+}
+
+/// Why a navigator could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum BuildError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+}
 
 /// A failure that ends the episode.
 #[derive(Debug, thiserror::Error)]
@@ -99,6 +148,31 @@ impl Navigator {
             stats: NavigatorStats::default(),
             last_answer: None,
         })
+    }
+
+    /// The navigator of episode `episode` (already created on the server at `client`) driving
+    /// `actor` with `cfg`: the one place a pilot, a planner link, a rollback and a recorder are
+    /// put together.
+    pub fn build(
+        actor: &NetworkWeights,
+        cfg: &NavigatorConfig,
+        client: PlannerClient,
+        episode: impl Into<String>,
+    ) -> Result<Self, BuildError> {
+        let policy = Policy::new(actor, cfg.policy.clone())?;
+        Ok(Self::new(
+            Pilot::new(cfg.pilot.clone(), policy)?,
+            PlannerLink::new(client, cfg.watchdog.clone())?,
+            episode,
+            cfg.motion.clone(),
+            Rollback::new(cfg.rollback.clone(), cfg.motion.clone())?,
+            TrajectoryRecorder::new(cfg.recorder.clone())?,
+        )?)
+    }
+
+    /// The episode's id on the server.
+    pub fn episode(&self) -> &str {
+        &self.episode
     }
 
     /// Counters of the loop.

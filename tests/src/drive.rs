@@ -1,29 +1,30 @@
-//! The robot side of a test: a navigator whose pilot runs the pursuit actor (or the actor file
-//! named by `NAVHEADS_TEST_ACTOR`, to drive the same scenarios with a trained policy), ticked on
-//! simulated time (each tick advances the clock by the control period, however long it took), with
-//! every tick recorded.
+//! The robot side of a test: the episode runner of the robot runtime
+//! (`navheads_controller::runner`) on the simulated robot, driving the pursuit actor (or the actor
+//! file named by `NAVHEADS_TEST_ACTOR`, to drive the same scenarios with a trained policy), on
+//! simulated time (each tick advances a `ManualClock` by the control period, however long it
+//! took), with every tick recorded.
 
 use std::convert::Infallible;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
+use navheads_api::CreateEpisodeRequest;
+use navheads_controller::clock::{Clock, ManualClock};
 use navheads_controller::geometry::Pose2;
-use navheads_controller::motion::MotionConfig;
 use navheads_controller::navigator::{NavigatorError, NavigatorStats};
 use navheads_controller::policy::ACTION_DIM;
+use navheads_controller::recording::RecordingRobot;
+use navheads_controller::runner::RunOptions;
 use navheads_controller::watchdog::LinkStats;
 use navheads_controller::{
-    Navigator, NetworkWeights, Pilot, PilotConfig, PlannerLink, Policy, PolicyConfig,
-    RecorderConfig, Rollback, RollbackConfig, RollbackPhase, TickOutcome, TrajectoryRecorder,
-    Twist, WatchdogConfig,
+    IdlePace, NavigatorConfig, NetworkWeights, PURSUIT_GAIN, RollbackPhase, Runner, Simulated,
+    TickOutcome, Twist,
 };
 use navheads_sim::SimRobot;
 
 use crate::HarnessError;
 use crate::server::{WALL_LIMIT, client};
-
-/// Gain of the pursuit actor: a = tanh(40 · d / 20 m) = tanh(2 · d/m), so full speed from about a
-/// metre out and a gentle arrival inside the 0.10–0.15 m tolerances.
-pub const PURSUIT_GAIN: f32 = 40.0;
 
 /// Wall-clock pause of a tick that only holds (waiting for the server), so the loop does not
 /// starve the server's threads on a 2-core machine; simulated time is unaffected.
@@ -47,66 +48,103 @@ pub struct Sample {
 /// Names an actor safetensors file to drive with instead of the pursuit actor.
 pub const ACTOR_VAR: &str = "NAVHEADS_TEST_ACTOR";
 
-/// A navigator on the pursuit actor (or `$NAVHEADS_TEST_ACTOR`) for episode `episode` at `url`,
-/// every other config at its default.
-pub fn navigator(url: &str, episode: &str) -> Result<Navigator, HarnessError> {
-    let actor = match std::env::var_os(ACTOR_VAR) {
+/// The pursuit actor, or `$NAVHEADS_TEST_ACTOR`.
+pub fn actor() -> Result<NetworkWeights, HarnessError> {
+    Ok(match std::env::var_os(ACTOR_VAR) {
         Some(path) => NetworkWeights::load(std::path::Path::new(&path), "", ACTION_DIM)?,
         None => NetworkWeights::pursuit(PURSUIT_GAIN),
-    };
-    let policy = Policy::new(&actor, PolicyConfig::simulation())?;
-    Ok(Navigator::new(
-        Pilot::new(PilotConfig::default(), policy)?,
-        PlannerLink::new(client(url)?, WatchdogConfig::default())?,
-        episode,
-        MotionConfig::default(),
-        Rollback::new(RollbackConfig::default(), MotionConfig::default())?,
-        TrajectoryRecorder::new(RecorderConfig::default())?,
+    })
+}
+
+/// The runner of a new episode for `request` on the server at `url`: the test actor, every config
+/// at its simulation default, timed on `clock`.
+pub fn open(
+    url: &str,
+    request: &CreateEpisodeRequest,
+    clock: &ManualClock,
+) -> Result<Runner, HarnessError> {
+    Ok(Runner::open(
+        client(url)?,
+        request,
+        &actor()?,
+        &NavigatorConfig::simulation(),
+        Arc::new(clock.clone()),
+        RunOptions::default(),
     )?)
 }
 
-/// A navigator driving the simulated robot, with the simulated clock and the tick record.
+/// An episode's runner driving the simulated robot, with the simulated clock and the tick record.
 pub struct Drive {
-    pub nav: Navigator,
-    pub robot: SimRobot,
-    /// Simulated time (s).
-    pub clock_s: f64,
+    pub runner: Runner,
+    pub robot: RecordingRobot<Simulated<SimRobot>>,
+    pub clock: ManualClock,
     pub samples: Vec<Sample>,
+    never: AtomicBool,
 }
 
 impl Drive {
-    pub fn new(nav: Navigator, robot: SimRobot) -> Self {
-        Self {
-            nav,
-            robot,
-            clock_s: 0.0,
+    /// Opens an episode for `request` on the server at `url`, driving `sim`.
+    pub fn open(
+        url: &str,
+        request: &CreateEpisodeRequest,
+        sim: SimRobot,
+    ) -> Result<Self, HarnessError> {
+        let clock = ManualClock::new();
+        Ok(Self {
+            runner: open(url, request, &clock)?,
+            robot: RecordingRobot::unrecorded(Simulated::new(
+                sim,
+                clock.clone(),
+                IdlePace::Pause(HOLD_PAUSE),
+            )),
+            clock,
             samples: Vec::new(),
-        }
+            never: AtomicBool::new(false),
+        })
     }
 
-    /// Swaps in a navigator for another episode; the robot, clock and record carry on.
-    pub fn replace_navigator(&mut self, nav: Navigator) {
-        self.nav = nav;
+    /// The episode's id on the server.
+    pub fn episode_id(&self) -> &str {
+        &self.runner.episode().episode_id
     }
 
-    /// One control tick, recorded.
+    /// The simulated robot.
+    pub fn sim(&self) -> &SimRobot {
+        self.robot.inner().robot()
+    }
+
+    /// Simulated time (s).
+    pub fn clock_s(&self) -> f64 {
+        self.clock.now().as_secs_f64()
+    }
+
+    /// Opens another episode (on the same or another server) from where the robot stands; the
+    /// robot, clock and record carry on.
+    pub fn reopen(
+        &mut self,
+        url: &str,
+        request: &CreateEpisodeRequest,
+    ) -> Result<(), HarnessError> {
+        self.runner = open(url, request, &self.clock)?;
+        Ok(())
+    }
+
+    /// One control tick and the wait for the next, recorded.
     pub fn tick(&mut self) -> Result<Sample, NavigatorError<Infallible>> {
-        let held_before = self.nav.stats().held_ticks;
-        let outcome = self.nav.tick(&mut self.robot)?;
-        self.clock_s += self.nav.pilot().dt();
+        let tick = self.runner.tick(&mut self.robot)?;
+        self.runner
+            .wait_next_tick(&mut self.robot, &tick, &self.never);
+        let nav = self.runner.navigator();
         let sample = Sample {
-            t_s: self.clock_s,
-            pose: self.robot.pose(),
-            cmd: self.nav.pilot().last_command(),
-            phase: self.nav.rollback_phase(),
-            stats: self.nav.stats(),
-            link: self.nav.link_stats(),
-            outcome,
+            t_s: self.clock_s(),
+            pose: self.sim().pose(),
+            cmd: tick.cmd,
+            phase: nav.rollback_phase(),
+            stats: nav.stats(),
+            link: nav.link_stats(),
+            outcome: tick.outcome,
         };
         self.samples.push(sample);
-        if sample.stats.held_ticks > held_before && sample.cmd == Twist::ZERO {
-            std::thread::sleep(HOLD_PAUSE);
-        }
         Ok(sample)
     }
 
@@ -118,9 +156,7 @@ impl Drive {
     ) -> Result<Sample, HarnessError> {
         let started = Instant::now();
         loop {
-            let sample = self
-                .tick()
-                .map_err(|e| HarnessError::Navigator(e.to_string()))?;
+            let sample = self.tick()?;
             if done(&sample) {
                 return Ok(sample);
             }

@@ -3,10 +3,10 @@
 //!
 //! The helpers the tests share:
 //! - [`server`]: a server on a free loopback port, waited on until ready; the tiny model that
-//!   answers `stop`; episodes created with a detector.
+//!   answers `stop`; a detector that must fire.
 //! - [`world`]: the evaluation terrain and a start pose with a clear way ahead; the simulated robot.
-//! - [`drive`]: a navigator on the pursuit actor and a control loop on simulated time that records
-//!   every tick.
+//! - [`drive`]: the robot runtime's episode runner on the simulated robot, driving the pursuit
+//!   actor on simulated time, every tick recorded.
 
 pub mod drive;
 pub mod server;

@@ -4,11 +4,14 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use std::convert::Infallible;
+
+use navheads_api::{DetectorConfig, Direction, HeadId};
+use navheads_controller::navigator::NavigatorError;
+use navheads_controller::runner::OpenError;
 use navheads_controller::{ClientConfig, PlannerClient};
 use navheads_model::{TinySpec, make_tiny};
-use navheads_server::api::CreateEpisodeResponse;
 use navheads_server::{ModelChoice, RunningServer, ServeConfig};
-use serde_json::{Value, json};
 
 /// Longest a helper waits on the server (wall clock) before it fails the test instead of hanging;
 /// a bound, never a timing assertion.
@@ -33,10 +36,10 @@ pub enum HarnessError {
     Config(#[from] navheads_controller::ConfigError),
     #[error("policy: {0}")]
     Policy(#[from] navheads_controller::PolicyError),
-    #[error("request body: {0}")]
-    Body(#[from] serde_json::Error),
+    #[error("opening the episode: {0}")]
+    Open(#[from] OpenError),
     #[error("navigator: {0}")]
-    Navigator(String),
+    Navigator(#[from] NavigatorError<Infallible>),
     #[error("{what} did not happen within {limit:?} of wall time")]
     Timeout { what: String, limit: Duration },
 }
@@ -100,19 +103,12 @@ pub fn client(url: &str) -> Result<PlannerClient, HarnessError> {
 
 /// A detector that must fire: every R_t is above τ = 0, so the alarm fires on the first scored
 /// step after the warm-up of `window` steps (patience 1), on the server's own heads.
-pub fn firing_detector(heads: &[navheads_api::HeadId], window: usize) -> Value {
-    json!({"heads": heads, "window": window, "patience": 1, "threshold": 0.0, "direction": "above"})
-}
-
-/// Creates an episode; `detector` is the wire form of a detector spec (the server's when `None`).
-pub fn create_episode(
-    client: &PlannerClient,
-    instruction: &str,
-    detector: Option<Value>,
-) -> Result<CreateEpisodeResponse, HarnessError> {
-    let mut body = json!({"instruction": instruction});
-    if let Some(d) = detector {
-        body["detector"] = d;
+pub fn firing_detector(heads: &[HeadId], window: usize) -> DetectorConfig {
+    DetectorConfig {
+        heads: heads.to_vec(),
+        window,
+        patience: 1,
+        threshold: 0.0,
+        direction: Direction::Above,
     }
-    Ok(client.create_episode(&serde_json::from_value(body)?)?)
 }

@@ -2,15 +2,13 @@
 //! model answers, the navigator drives the simulated robot through the pilot, and the episode ends
 //! on the model's `stop`.
 
+use navheads_controller::client::episode_request;
 use navheads_controller::geometry::{wrap_angle, yaw};
 use navheads_controller::{TickOutcome, Twist};
 use navheads_heads::log::{ReadOptions, read_logs};
 use navheads_server::api::{ActionKind, FinishRequest, TraceEvent};
 use navheads_tests::Drive;
-use navheads_tests::drive::navigator;
-use navheads_tests::server::{
-    any_port, client, create_episode, loopback_config, serve, stopping_model,
-};
+use navheads_tests::server::{any_port, client, loopback_config, serve, stopping_model};
 use navheads_tests::world::{sim_robot, world};
 
 #[test]
@@ -20,14 +18,14 @@ fn an_episode_runs_to_stop() {
     let model = stopping_model(model_dir.path()).unwrap();
     let srv = serve(loopback_config(any_port(), model, Some(logs.path()))).unwrap();
     let api = client(&srv.url()).unwrap();
-    let created = create_episode(&api, "Walk forward along the clear way and stop.", None).unwrap();
-    let id = created.episode_id.clone();
-
     let (terrain, start) = world().unwrap();
-    let mut drive = Drive::new(
-        navigator(&srv.url(), &id).unwrap(),
+    let mut drive = Drive::open(
+        &srv.url(),
+        &episode_request("Walk forward along the clear way and stop.", None),
         sim_robot(terrain, start).unwrap(),
-    );
+    )
+    .unwrap();
+    let id = drive.episode_id().to_string();
     let last = drive
         .run_until("the episode's stop", |s| s.outcome == TickOutcome::Stopped)
         .unwrap();
@@ -66,7 +64,7 @@ fn an_episode_runs_to_stop() {
     );
     let turned = wrap_angle(yaw(&last.pose) - yaw(&start));
     assert!(turned.abs() < 0.05, "turned {turned} rad driving straight");
-    assert!(!drive.robot.collided());
+    assert!(!drive.sim().collided());
     assert_eq!(last.cmd, Twist::ZERO);
 
     let finished = api

@@ -4,15 +4,13 @@
 //! restored buffer.
 
 use navheads_controller::RollbackPhase;
+use navheads_controller::client::episode_request;
 use navheads_controller::geometry::{wrap_angle, yaw};
 use navheads_heads::detector::relative_entropy;
 use navheads_server::ModelChoice;
 use navheads_server::api::{Checkpoint, TraceEvent};
 use navheads_tests::Drive;
-use navheads_tests::drive::navigator;
-use navheads_tests::server::{
-    any_port, client, create_episode, firing_detector, loopback_config, serve,
-};
+use navheads_tests::server::{any_port, client, firing_detector, loopback_config, serve};
 use navheads_tests::world::{sim_robot, world};
 
 /// W of the forced detector: steps 0 and 1 fill the buffer, step 2 fires, the checkpoint is step 1.
@@ -27,26 +25,22 @@ fn a_forced_anomaly_rolls_back_to_the_checkpoint() {
     let srv = serve(loopback_config(any_port(), ModelChoice::EmbeddedTiny, None)).unwrap();
     let api = client(&srv.url()).unwrap();
     let server_heads = api
-        .create_episode(
-            &serde_json::from_value(serde_json::json!({"instruction": "probe"})).unwrap(),
-        )
+        .create_episode(&episode_request("probe", None))
         .unwrap()
         .detector
         .heads;
-    let created = create_episode(
-        &api,
-        "Walk forward along the clear way.",
-        Some(firing_detector(&server_heads, WINDOW)),
+    let (terrain, start) = world().unwrap();
+    let mut drive = Drive::open(
+        &srv.url(),
+        &episode_request(
+            "Walk forward along the clear way.",
+            Some(firing_detector(&server_heads, WINDOW)),
+        ),
+        sim_robot(terrain, start).unwrap(),
     )
     .unwrap();
-    assert_eq!(created.detector.threshold, 0.0);
-    let id = created.episode_id.clone();
-
-    let (terrain, start) = world().unwrap();
-    let mut drive = Drive::new(
-        navigator(&srv.url(), &id).unwrap(),
-        sim_robot(terrain, start).unwrap(),
-    );
+    assert_eq!(drive.runner.episode().detector.threshold, 0.0);
+    let id = drive.episode_id().to_string();
     // Until the server's rollback answer has been applied: Restoring, then Navigating again.
     let mut restoring = false;
     let restored = drive
@@ -56,7 +50,7 @@ fn a_forced_anomaly_rolls_back_to_the_checkpoint() {
         })
         .unwrap();
     assert_eq!(restored.stats.rollbacks, 1);
-    assert!(!drive.robot.collided());
+    assert!(!drive.sim().collided());
 
     let view = api.episode(&id).unwrap();
     let checkpoint: Checkpoint = view

@@ -2,8 +2,7 @@
 //! a = tanh(gain · s) on the encoded goal, whatever the costmap holds.
 
 use navheads_controller::costmap::GRID;
-use navheads_controller::{CpuActor, NetworkWeights, Policy, PolicyConfig};
-use navheads_tests::drive::PURSUIT_GAIN;
+use navheads_controller::{CpuActor, NetworkWeights, PURSUIT_GAIN, Policy, PolicyConfig};
 
 #[test]
 fn pursuit_actor_is_tanh_of_the_scaled_goal_and_ignores_the_costmap() {

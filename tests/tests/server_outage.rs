@@ -15,7 +15,7 @@
 use std::collections::BTreeSet;
 use std::path::Path;
 
-use navheads_controller::client::ClientError;
+use navheads_controller::client::{ClientError, episode_request};
 use navheads_controller::geometry::{Pose2, yaw};
 use navheads_controller::navigator::NavigatorError;
 use navheads_controller::{TickOutcome, Twist};
@@ -25,9 +25,8 @@ use navheads_study::labels::{LabelerConfig, Labels};
 use navheads_study::r2r::{R2rEpisode, R2rIndex};
 use navheads_study::study;
 use navheads_study::sweep::SweepGrid;
-use navheads_tests::drive::navigator;
 use navheads_tests::server::{
-    WALL_LIMIT, any_port, client, create_episode, loopback_config, serve, stopping_model,
+    WALL_LIMIT, any_port, client, loopback_config, serve, stopping_model,
 };
 use navheads_tests::world::{sim_robot, world};
 use navheads_tests::{Drive, Sample};
@@ -51,14 +50,14 @@ fn the_server_stops_mid_episode_and_the_robot_holds_then_resumes() {
     .unwrap();
     let addr = first.addr();
     let url = first.url();
-    let api = client(&url).unwrap();
-    let interrupted = create_episode(&api, INSTRUCTION, None).unwrap().episode_id;
-
     let (terrain, start) = world().unwrap();
-    let mut drive = Drive::new(
-        navigator(&url, &interrupted).unwrap(),
+    let mut drive = Drive::open(
+        &url,
+        &episode_request(INSTRUCTION, None),
         sim_robot(terrain, start).unwrap(),
-    );
+    )
+    .unwrap();
+    let interrupted = drive.episode_id().to_string();
     // The first answer is in and the robot is driving it: the server goes away now.
     let moving = drive
         .run_until("driving the first action", |s| {
@@ -98,7 +97,7 @@ fn the_server_stops_mid_episode_and_the_robot_holds_then_resumes() {
             Err(other) => panic!("the navigator failed otherwise: {other}"),
         }
         assert!(
-            drive.clock_s - t_asked < WALL_LIMIT.as_secs_f64() * 100.0,
+            drive.clock_s() - t_asked < WALL_LIMIT.as_secs_f64() * 100.0,
             "the robot never reached the new server"
         );
     };
@@ -111,14 +110,16 @@ fn the_server_stops_mid_episode_and_the_robot_holds_then_resumes() {
     assert!(finished_primitive < 0.25, "drove {finished_primitive} m");
 
     // Resume: a new episode on the new server, from where the robot stands, driven to `stop`.
-    let held_at = drive.robot.pose();
+    let held_at = drive.sim().pose();
     let api = client(&second.url()).unwrap();
-    let resumed = create_episode(&api, INSTRUCTION, None).unwrap().episode_id;
+    drive
+        .reopen(&second.url(), &episode_request(INSTRUCTION, None))
+        .unwrap();
+    let resumed = drive.episode_id().to_string();
     assert_ne!(
         resumed, interrupted,
         "the restarted server reissued an old id"
     );
-    drive.replace_navigator(navigator(&second.url(), &resumed).unwrap());
     let last = drive
         .run_until("the resumed episode's stop", |s| {
             s.outcome == TickOutcome::Stopped
@@ -136,7 +137,7 @@ fn the_server_stops_mid_episode_and_the_robot_holds_then_resumes() {
         .unwrap();
     assert!((first_pose.x - held_at.translation.x).abs() < 1e-9);
     assert!((first_pose.y - held_at.translation.y).abs() < 1e-9);
-    assert!(!drive.robot.collided());
+    assert!(!drive.sim().collided());
     api.finish(
         &resumed,
         &FinishRequest {

@@ -64,9 +64,6 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
-    if !args.ros2 {
-        bail!("drive needs --ros2");
-    }
     for (flag, v) in [
         ("--start-timeout-s", Some(args.start_timeout_s)),
         ("--max-duration-s", args.max_duration_s),

@@ -17,7 +17,7 @@ mod weights;
 #[cfg(feature = "candle")]
 pub use candle::{Actor, Critic, seed_varmap, seeded_parameters};
 pub use cpu::{CpuActor, FusionPrecision};
-pub use weights::{NetworkWeights, SHIPPED_ACTOR};
+pub use weights::{NetworkWeights, PURSUIT_GAIN, SHIPPED_ACTOR};
 
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};

@@ -9,6 +9,11 @@ use super::{ACTION_DIM, CNN_FEATURES, PolicyError, parameter_shapes};
 use crate::init::uniform_fan_in;
 use crate::tensors::TensorFile;
 
+/// Gain of the pursuit actor ([`NetworkWeights::pursuit`]) that the demo and the end-to-end tests
+/// drive with: a = tanh(40 · d / 20 m) = tanh(2 · d/m), so full speed from about a metre out and a
+/// gentle arrival inside the 0.10–0.15 m tolerances.
+pub const PURSUIT_GAIN: f32 = 40.0;
+
 /// The shipped actor (`controller/policy/actor.safetensors`, f16, 9.8 MB), embedded so an
 /// installed binary needs no file beside it. How it was trained: `lab/policy/README.md`.
 pub const SHIPPED_ACTOR: &[u8] = include_bytes!("../../policy/actor.safetensors");

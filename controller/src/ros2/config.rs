@@ -5,14 +5,17 @@
 //! `/points`, an RGB camera, driven through `/cmd_vel` (`controller/config/scout_mini.json`).
 
 use std::path::Path;
+use std::time::Duration;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use ros2_client::Name;
 use ros2_client::qos::{Durability, History, QosProfile, Reliability, WhenFull};
 use serde::{Deserialize, Serialize};
 
+use super::inputs::{Feed, Input, InputType};
 use crate::config::{Check, ConfigError};
 use crate::motion::MotionConfig;
+use crate::navigator::NavigatorConfig;
 use crate::pilot::PilotConfig;
 use crate::policy::PolicyConfig;
 use crate::recorder::RecorderConfig;
@@ -302,28 +305,26 @@ impl Ros2Config {
                 "must be a ROS node name (letters, digits, _) in an absolute namespace",
             ));
         }
-        let topics = [
-            ("odom_topic", Some(&self.odom_topic)),
-            ("points_topic", self.points_topic.as_ref()),
-            ("scan_topic", self.scan_topic.as_ref()),
-            ("camera_topic", Some(&self.camera_topic)),
-            ("cmd_vel_topic", Some(&self.cmd_vel_topic)),
-            ("costmap_topic", Some(&self.costmap_topic)),
-            ("status_topic", Some(&self.status_topic)),
-        ];
+        let inputs = self.inputs();
+        let topics = inputs
+            .iter()
+            .map(|input| (input.parameter, &input.topic))
+            .chain([
+                ("cmd_vel_topic", &self.cmd_vel_topic),
+                ("costmap_topic", &self.costmap_topic),
+                ("status_topic", &self.status_topic),
+            ]);
         for (parameter, topic) in topics {
-            if let Some(t) = topic
-                && Name::parse(t).is_err()
-            {
+            if Name::parse(topic).is_err() {
                 return Err(ConfigError::new(
                     c.0,
                     parameter,
-                    t,
+                    topic,
                     "must be a ROS topic name such as /odom",
                 ));
             }
         }
-        if self.points_topic.is_none() && self.scan_topic.is_none() {
+        if !inputs.iter().any(|input| input.kind.feed() == Feed::Points) {
             return Err(ConfigError::new(
                 c.0,
                 "points_topic",
@@ -369,6 +370,57 @@ impl Ros2Config {
             self.server_timeout_s,
         )?;
         Ok(())
+    }
+
+    /// The robot's inputs, one entry per sensor topic (`super::inputs`): the robot subscribes
+    /// to each, and the safety holds and the status counters iterate over them. A scan next to a
+    /// cloud is merged into the costmap but not watched; alone, it is watched as the points.
+    pub fn inputs(&self) -> Vec<Input> {
+        // Validation refuses a limit that is not a positive number; until then it is unwatched.
+        let secs = |s: f64| Duration::try_from_secs_f64(s).ok();
+        let mut inputs = vec![Input {
+            name: "odom",
+            parameter: "odom_topic",
+            topic: self.odom_topic.clone(),
+            kind: InputType::Odometry,
+            timeout: secs(self.odom_timeout_s),
+            mount: Isometry3::identity(),
+        }];
+        if let Some(topic) = &self.points_topic {
+            inputs.push(Input {
+                name: "points",
+                parameter: "points_topic",
+                topic: topic.clone(),
+                kind: InputType::PointCloud2,
+                timeout: secs(self.points_timeout_s),
+                mount: self.points_mount.isometry(),
+            });
+        }
+        if let Some(topic) = &self.scan_topic {
+            inputs.push(Input {
+                name: "scan",
+                parameter: "scan_topic",
+                topic: topic.clone(),
+                kind: InputType::LaserScan,
+                timeout: match self.points_topic {
+                    None => secs(self.points_timeout_s),
+                    Some(_) => None,
+                },
+                mount: self.scan_mount.isometry(),
+            });
+        }
+        inputs.push(Input {
+            name: "camera",
+            parameter: "camera_topic",
+            topic: self.camera_topic.clone(),
+            kind: match self.camera_format {
+                CameraFormat::Raw => InputType::Image,
+                CameraFormat::Compressed => InputType::CompressedImage,
+            },
+            timeout: secs(self.camera_timeout_s),
+            mount: Isometry3::identity(),
+        });
+        inputs
     }
 
     /// The domain to join: the configured one, else `ROS_DOMAIN_ID` (`env`), else 0. A
@@ -454,18 +506,22 @@ impl DriveConfig {
         Ok(cfg)
     }
 
+    /// The runtime sections, as the navigator is built from them.
+    pub fn navigator(&self) -> NavigatorConfig {
+        NavigatorConfig {
+            pilot: self.pilot.clone(),
+            policy: self.policy.clone(),
+            motion: self.motion.clone(),
+            rollback: self.rollback.clone(),
+            recorder: self.recorder.clone(),
+            watchdog: self.watchdog.clone(),
+        }
+    }
+
     /// Validates every section; the error names the first bad field.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.ros2.validate()?;
-        Check("PilotConfig").positive("dt_s", self.pilot.dt_s)?;
-        self.pilot.costmap.validate()?;
-        self.pilot.smoother.validate()?;
-        self.policy.validate()?;
-        self.motion.validate()?;
-        self.rollback.validate()?;
-        self.watchdog.validate()?;
-        // The recorder validates at construction only; build one to check.
-        crate::recorder::TrajectoryRecorder::new(self.recorder.clone())?;
+        self.navigator().validate()?;
         let control_hz = 1.0 / self.pilot.dt_s;
         if self.ros2.costmap_rate_hz > control_hz * (1.0 + 1e-9) {
             return Err(ConfigError::new(

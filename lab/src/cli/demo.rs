@@ -1,36 +1,45 @@
 //! `demo`: one simulated episode through the whole system. The simulator's camera frames go to the
 //! VLA server over HTTP, the policy drives the answers through the pilot, the detector watches, and
 //! when it fires the robot drives back to the checkpoint and the server restores its history.
-//! Prints one line per VLA step and writes the map with the trajectory and the R_t plot.
+//! The episode is the robot runtime's runner (`navheads_controller::runner`) on the simulator's
+//! station; the demo adds its limits, prints one line per VLA step and writes the map with the
+//! trajectory and the R_t plot.
 
 use std::f64::consts::PI;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+use navheads_api::limits::MAX_WINDOW_OR_PATIENCE;
 use navheads_api::{
-    Action, ActionKind, AnomalyState, CreateEpisodeRequest, ErrorCode, FinishRequest, TraceEvent,
+    Action, ActionKind, AnomalyState, CreateEpisodeResponse, DetectorConfig, Direction,
+    FinishRequest, FinishResponse, HeadId, ModelResponse, TraceEvent,
 };
-use navheads_controller::client::ClientError;
+use navheads_controller::client::episode_request;
+use navheads_controller::clock::ManualClock;
 use navheads_controller::geometry::{Pose2, pose2, wrap_angle, yaw};
-use navheads_controller::motion::MotionConfig;
 use navheads_controller::policy::ACTION_DIM;
-use navheads_controller::recording::{RecordingRobot, unix_now};
+use navheads_controller::recording::RecordingRobot;
+use navheads_controller::runner::{self, RunOptions, StartOptions, wait_for_start};
 use navheads_controller::{
-    ClientConfig, Navigator, NetworkWeights, Pilot, PilotConfig, PlannerClient, PlannerLink,
-    Policy, PolicyConfig, RecorderConfig, Rollback, RollbackConfig, RollbackPath, RollbackPhase,
-    TickOutcome, TrajectoryRecorder, Twist, WatchdogConfig,
+    ClientConfig, End, IdlePace, Navigator, NavigatorConfig, NetworkWeights, PURSUIT_GAIN,
+    PilotConfig, PlannerClient, PolicyConfig, RollbackConfig, RollbackPath, RollbackPhase, Runner,
+    Simulated, Twist,
 };
+use navheads_heads::Detector;
 use navheads_server::{ModelChoice, RunningServer, ServeConfig};
 use navheads_sim::{Camera, CameraConfig, Lidar, LidarConfig, SimRobot, Terrain, TerrainConfig};
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use serde_json::json;
 
-/// Gain of the pursuit stand-in: a = tanh(40 · d / 20 m), full speed from about a metre out.
-const PURSUIT_GAIN: f32 = 40.0;
 /// Longest wait for the server's first forward pass.
 const READY_TIMEOUT: Duration = Duration::from_secs(120);
+/// A server that has not answered at all after this long is not coming.
+const UNREACHABLE_AFTER: Duration = Duration::from_secs(5);
 
 /// Half-width of the corridor the start heading must keep clear (m): the footprint's half
 /// diagonal, 0.70, plus margin.
@@ -99,26 +108,26 @@ pub struct Args {
     record: Option<PathBuf>,
 }
 
-/// Why the episode ended.
+/// Why the demo ended the episode, besides the runner's own reasons (the model's `stop`, and
+/// `--max-sim-s` as the runner's time limit).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum End {
-    Stopped,
+enum Limit {
     MaxSteps,
     MaxRollbacks,
-    SimTime,
     RollbackStuck,
 }
 
-impl End {
-    fn describe(self) -> &'static str {
-        match self {
-            End::Stopped => "the model said stop",
-            End::MaxSteps => "--max-steps reached",
-            End::MaxRollbacks => "the detector fired again after --max-rollbacks rollbacks",
-            End::SimTime => "--max-sim-s reached",
-            End::RollbackStuck => {
-                "a rollback did not reach the checkpoint within --rollback-timeout-s"
-            }
+fn describe(end: End<Limit>) -> &'static str {
+    match end {
+        End::Stopped => "the model said stop",
+        End::Duration => "--max-sim-s reached",
+        End::Signal => "interrupted",
+        End::Watch(Limit::MaxSteps) => "--max-steps reached",
+        End::Watch(Limit::MaxRollbacks) => {
+            "the detector fired again after --max-rollbacks rollbacks"
+        }
+        End::Watch(Limit::RollbackStuck) => {
+            "a rollback did not reach the checkpoint within --rollback-timeout-s"
         }
     }
 }
@@ -137,26 +146,10 @@ struct Tick {
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
-    if args.max_steps == 0 {
-        bail!("--max-steps must be at least 1");
-    }
-    for (flag, v) in [
-        ("--max-sim-s", args.max_sim_s),
-        ("--rollback-timeout-s", args.rollback_timeout_s),
-    ] {
-        if !(v.is_finite() && v > 0.0) {
-            bail!("{flag} must be a positive number of seconds, got {v}");
-        }
-    }
-    if args.force_anomaly_at == Some(0) {
-        bail!(
-            "--force-anomaly-at must be at least 1: R_t needs W ≥ 1 earlier steps to compare with"
-        );
-    }
+    check(args)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating --out {}", args.out.display()))?;
     let started = Instant::now();
-
     let (server, url) = match &args.server {
         Some(url) => (None, url.clone()),
         None => {
@@ -170,45 +163,137 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         api_key: args.api_key.clone(),
         ..ClientConfig::default()
     })?;
-    wait_ready(&client, &url)?;
+    let (terrain, start, sim) = simulator(args.terrain_seed)?;
+    // Simulated time: the runner's clock, moved one control period per tick by the station.
+    let clock = ManualClock::new();
+    let never = AtomicBool::new(false);
+    let mut station = Simulated::new(sim, clock.clone(), IdlePace::RealTime);
+    let period = Duration::from_secs_f64(PilotConfig::default().dt_s);
+    let start_opts = StartOptions {
+        timeout: READY_TIMEOUT,
+        timeout_setting: None,
+        unreachable_after: Some(UNREACHABLE_AFTER),
+    };
+    wait_for_start(&client, &mut station, &clock, period, &start_opts, &never)?;
     let model = client
         .model()
         .with_context(|| format!("asking {url} for its model"))?;
-    let detector = args.force_anomaly_at.map(|step| {
-        let (window, patience) = forced_window_patience(step);
-        json!({"heads": model.detector.heads, "window": window, "patience": patience,
-               "threshold": 0.0, "direction": "above"})
-    });
-    let mut request = json!({"instruction": args.instruction});
-    if let Some(d) = detector {
-        request["detector"] = d;
+    let detector = args
+        .force_anomaly_at
+        .map(|step| forced_detector(&model.detector.heads, step))
+        .transpose()?;
+    let (actor, policy, policy_line) = choose_actor(args.policy.as_deref())?;
+    let cfg = NavigatorConfig {
+        policy,
+        rollback: rollback_config(args),
+        ..NavigatorConfig::default()
+    };
+    let run_opts = RunOptions {
+        max_duration: Some(Duration::from_secs_f64(args.max_sim_s)),
+        ..RunOptions::default()
+    };
+    let request = episode_request(args.instruction.clone(), detector);
+    let mut runner = Runner::open(
+        client.clone(),
+        &request,
+        &actor,
+        &cfg,
+        Arc::new(clock),
+        run_opts,
+    )
+    .with_context(|| format!("creating the episode on {url}"))?;
+    let id = runner.episode().episode_id.clone();
+    let spec = runner.episode().detector.clone();
+    print_episode(&url, &model, runner.episode(), args.force_anomaly_at);
+    if let Some(line) = policy_line {
+        println!("{line}");
     }
-    let request: CreateEpisodeRequest = serde_json::from_value(request)?;
-    let created = client
-        .create_episode(&request)
-        .with_context(|| format!("creating the episode on {url}"))?;
-    let id = created.episode_id.clone();
-    let spec = &created.detector;
-    println!(
-        "server {url}: model {} ({}), episode {id}\ndetector: heads {:?}, W = {}, P = {}, τ = {}{}",
-        model.name,
-        if model.embedded_tiny {
-            "embedded tiny, random weights"
-        } else {
-            model.source.as_str()
-        },
-        spec.heads,
-        spec.window,
-        spec.patience,
-        spec.threshold,
-        match args.force_anomaly_at {
-            Some(s) => format!(" (forced: fires at step {s})"),
-            None => String::new(),
-        }
-    );
+    let mut robot = match &args.record {
+        Some(path) => RecordingRobot::create(station, path, Some(spec.threshold))
+            .with_context(|| format!("--record {}", path.display()))?,
+        None => RecordingRobot::unrecorded(station),
+    };
 
+    println!(
+        "\n{:>4} {:>7}  {:<26}  {:<18} {:>8} {:>7}  {:<8} {:>5}",
+        "step", "t_sim", "pose (x m, y m, yaw)", "action", "R_t", "E_t", "state", "k/P"
+    );
+    let mut follow = Follow::new(args, &client, &id, start, spec.patience);
+    let end = runner
+        .run(&mut robot, &never, |tick, nav, sim| {
+            follow.after(tick, nav, sim)
+        })
+        .map_err(|e| anyhow::anyhow!("episode {id}: {e}"))?;
+    let end = match end {
+        End::Watch(limit) => End::Watch(limit?),
+        End::Stopped => End::Stopped,
+        End::Signal => End::Signal,
+        End::Duration => End::Duration,
+    };
+    let collided = robot.inner().robot().collided();
+    let path_m = path_length(&follow.ticks);
+    let finished = runner
+        .finish(&finish_request(end, path_m, collided), READY_TIMEOUT)
+        .with_context(|| format!("finishing episode {id}"))?;
+    let view = client.episode(&id)?;
+    follow
+        .reporter
+        .catch_up(&view.trace, follow.clock_s, &follow.ticks);
+    if let Some(server) = server {
+        server
+            .shutdown()
+            .context("stopping the in-process server")?;
+    }
+
+    let ran = Ran {
+        end,
+        finished: &finished,
+        path_m,
+        sim_s: follow.clock_s,
+        wall_s: started.elapsed().as_secs_f64(),
+        collided,
+    };
+    report(args, &ran, &follow);
+    write_figures(args, &terrain, &follow, &view.trace, spec.threshold)?;
+    if let Some(log) = &finished.log_path {
+        println!("episode log: {log}");
+    }
+    let recorded = robot.finish().context("recording the episode (--record)")?;
+    if let Some(path) = &args.record {
+        let counts: Vec<String> = recorded
+            .iter()
+            .map(|(topic, n)| format!("{} {n}", topic.name()))
+            .collect();
+        println!("recorded {}: {}", path.display(), counts.join(", "));
+    }
+    Ok(())
+}
+
+fn check(args: &Args) -> anyhow::Result<()> {
+    if args.max_steps == 0 {
+        bail!("--max-steps must be at least 1");
+    }
+    for (flag, v) in [
+        ("--max-sim-s", args.max_sim_s),
+        ("--rollback-timeout-s", args.rollback_timeout_s),
+    ] {
+        if !(v.is_finite() && v > 0.0 && Duration::try_from_secs_f64(v).is_ok()) {
+            bail!("{flag} must be a positive number of seconds, got {v}");
+        }
+    }
+    if args.force_anomaly_at == Some(0) {
+        bail!(
+            "--force-anomaly-at must be at least 1: R_t needs W ≥ 1 earlier steps to compare with"
+        );
+    }
+    Ok(())
+}
+
+/// The evaluation-tile terrain of `seed` and the simulated robot at its centre, facing the
+/// clearest way.
+fn simulator(seed: u64) -> anyhow::Result<(Arc<Terrain>, Pose2, SimRobot)> {
     let terrain = Arc::new(Terrain::generate(TerrainConfig {
-        seed: args.terrain_seed,
+        seed,
         ..TerrainConfig::evaluation()
     })?);
     let centre = terrain.origins()[0];
@@ -223,207 +308,59 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         Camera::new(CameraConfig::default())?,
         start,
     );
-    let mut robot = match &args.record {
-        Some(path) => RecordingRobot::create(sim, path, Some(spec.threshold))
-            .with_context(|| format!("--record {}", path.display()))?,
-        None => RecordingRobot::unrecorded(sim),
-    };
-    let recording_epoch = unix_now();
-    let (actor, policy_config) = choose_actor(args.policy.as_deref())?;
-    let policy = Policy::new(&actor, policy_config)?;
-    let mut nav = Navigator::new(
-        Pilot::new(PilotConfig::default(), policy)?,
-        PlannerLink::new(client.clone(), WatchdogConfig::default())?,
-        id.clone(),
-        MotionConfig::default(),
-        Rollback::new(rollback_config(args), MotionConfig::default())?,
-        TrajectoryRecorder::new(RecorderConfig::default())?,
-    )?;
-
-    println!(
-        "\n{:>4} {:>7}  {:<26}  {:<18} {:>8} {:>7}  {:<8} {:>5}",
-        "step", "t_sim", "pose (x m, y m, yaw)", "action", "R_t", "E_t", "state", "k/P"
-    );
-    let mut reporter = Reporter {
-        patience: spec.patience,
-        ..Reporter::default()
-    };
-    let mut ticks = vec![Tick {
-        pose: start,
-        phase: RollbackPhase::Navigating,
-    }];
-    let mut clock_s = 0.0;
-    let mut seen = (0u64, 0u64, RollbackPhase::Navigating);
-    let mut attempts: Vec<Attempt> = Vec::new();
-    let end = loop {
-        let tick_started = Instant::now();
-        let held_before = nav.stats().held_ticks;
-        robot.set_time(recording_epoch + (clock_s * 1e9) as u64);
-        let outcome = nav
-            .tick(&mut robot)
-            .map_err(|e| anyhow::anyhow!("episode {id}: {e}"))?;
-        robot.after_tick(&nav);
-        clock_s += nav.pilot().dt();
-        let pose = robot.inner().pose();
-        let phase = nav.rollback_phase();
-        ticks.push(Tick { pose, phase });
-        let stats = nav.stats();
-        let now = (stats.actions, stats.rollbacks, phase);
-        if now != seen {
-            let view = client
-                .episode(&id)
-                .with_context(|| format!("reading episode {id}"))?;
-            if stats.rollbacks > seen.1 {
-                let cp = view
-                    .checkpoint
-                    .as_ref()
-                    .context("the detector fired but the server reports no checkpoint")?;
-                attempts.push(Attempt {
-                    from_tick: ticks.len() - 1,
-                    started_s: clock_s,
-                    checkpoint: pose2(cp.pose.x, cp.pose.y, cp.pose.yaw),
-                });
-                reporter.rollback_from = ticks.len() - 1;
-                reporter.recorded_m =
-                    recorded_since(&ticks, &attempts[attempts.len() - 1].checkpoint);
-            }
-            seen = now;
-            reporter.catch_up(&view.trace, clock_s, &ticks);
-        }
-        if outcome == TickOutcome::Stopped {
-            break End::Stopped;
-        }
-        if stats.rollbacks > args.max_rollbacks {
-            break End::MaxRollbacks;
-        }
-        if reporter.steps >= args.max_steps && nav.pilot().last_command() == Twist::ZERO {
-            break End::MaxSteps;
-        }
-        if clock_s >= args.max_sim_s {
-            break End::SimTime;
-        }
-        if phase != RollbackPhase::Navigating
-            && attempts
-                .last()
-                .is_some_and(|a| clock_s - a.started_s > args.rollback_timeout_s)
-        {
-            break End::RollbackStuck;
-        }
-        // Waiting for the server runs in real time (the robot's clock shows how long it held);
-        // driving runs as fast as the simulator goes.
-        if stats.held_ticks > held_before && nav.pilot().last_command() == Twist::ZERO {
-            let period = Duration::from_secs_f64(nav.pilot().dt());
-            std::thread::sleep(period.saturating_sub(tick_started.elapsed()));
-        }
-    };
-    let path_m: f64 = ticks
-        .windows(2)
-        .map(|w| (w[1].pose.translation.vector - w[0].pose.translation.vector).norm())
-        .sum();
-    let finish = FinishRequest {
-        success: false,
-        spl: 0.0,
-        extra: [
-            ("demo".to_string(), json!(true)),
-            ("stopped".to_string(), json!(end == End::Stopped)),
-            ("path_length_m".to_string(), json!(path_m)),
-            ("collided".to_string(), json!(robot.inner().collided())),
-        ]
-        .into_iter()
-        .collect(),
-    };
-    // The navigator may have a step in flight; the server refuses to finish until it is done.
-    drop(nav);
-    let finish_started = Instant::now();
-    let finished = loop {
-        match client.finish(&id, &finish) {
-            Err(ClientError::Api {
-                code: ErrorCode::EpisodeBusy,
-                ..
-            }) if finish_started.elapsed() < READY_TIMEOUT => {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            other => break other.with_context(|| format!("finishing episode {id}"))?,
-        }
-    };
-    let view = client.episode(&id)?;
-    reporter.catch_up(&view.trace, clock_s, &ticks);
-    if let Some(server) = server {
-        server
-            .shutdown()
-            .context("stopping the in-process server")?;
-    }
-
-    println!(
-        "\nended: {} after {} VLA steps, {} rollback(s), {:.2} m driven in {:.1} s simulated ({:.1} s wall){}",
-        end.describe(),
-        finished.steps,
-        finished.rollbacks,
-        path_m,
-        clock_s,
-        started.elapsed().as_secs_f64(),
-        if robot.inner().collided() {
-            ", TOUCHED AN OBSTACLE"
-        } else {
-            ""
-        }
-    );
-    if let (End::RollbackStuck, Some(a)) = (end, attempts.last()) {
-        let cp = a.checkpoint.translation.vector;
-        let closest = ticks[a.from_tick..]
-            .iter()
-            .map(|t| (t.pose.translation.vector - cp).norm())
-            .fold(f64::INFINITY, f64::min);
-        println!(
-            "the policy came within {closest:.2} m of the checkpoint, the rollback needs {:.2} m \
-             (RollbackConfig.position_tolerance_m); `--policy pursuit` drives straight to it",
-            rollback_config(args).position_tolerance_m
-        );
-    }
-    if finished.rollbacks == 0 && args.force_anomaly_at.is_none() {
-        println!(
-            "the detector did not fire; with the tiny model, --force-anomaly-at STEP makes it"
-        );
-    }
-    let trace_path = args.out.join("trace.json");
-    std::fs::write(&trace_path, serde_json::to_string_pretty(&view.trace)?)
-        .with_context(|| format!("writing {}", trace_path.display()))?;
-    let text = font();
-    if !text {
-        eprintln!("note: no TrueType font found (set NAVHEADS_FONT); the PNGs have no text");
-    }
-    let map_path = args.out.join("map.png");
-    draw_map(&map_path, &terrain, &ticks, &attempts, &view.trace, text)
-        .with_context(|| format!("drawing {}", map_path.display()))?;
-    let r_t_path = args.out.join("r_t.png");
-    draw_r_t(&r_t_path, &view.trace, spec.threshold, text)
-        .with_context(|| format!("drawing {}", r_t_path.display()))?;
-    println!(
-        "wrote {}, {}, {}",
-        map_path.display(),
-        r_t_path.display(),
-        trace_path.display()
-    );
-    if let Some(log) = finished.log_path {
-        println!("episode log: {log}");
-    }
-    let recorded = robot.finish().context("recording the episode (--record)")?;
-    if let Some(path) = &args.record {
-        let counts: Vec<String> = recorded
-            .iter()
-            .map(|(topic, n)| format!("{} {n}", topic.name()))
-            .collect();
-        println!("recorded {}: {}", path.display(), counts.join(", "));
-    }
-    Ok(())
+    Ok((terrain, start, sim))
 }
 
-/// W and P of the forced detector: with τ = 0 every scored step is suspicious, so steps 0..W-1
-/// fill the buffer (the checkpoint stays at step W-1) and the alarm fires at step W + P - 1 =
-/// `step`; W is half of it, so the rollback has somewhere to go.
-fn forced_window_patience(step: usize) -> (usize, usize) {
-    let window = (step / 2).max(1);
-    (window, step + 1 - window)
+fn print_episode(
+    url: &str,
+    model: &ModelResponse,
+    created: &CreateEpisodeResponse,
+    forced: Option<usize>,
+) {
+    let spec = &created.detector;
+    println!(
+        "server {url}: model {} ({}), episode {}\ndetector: heads {:?}, W = {}, P = {}, τ = {}{}",
+        model.name,
+        if model.embedded_tiny {
+            "embedded tiny, random weights"
+        } else {
+            model.source.as_str()
+        },
+        created.episode_id,
+        spec.heads,
+        spec.window,
+        spec.patience,
+        spec.threshold,
+        match forced {
+            Some(s) => format!(" (forced: fires at step {s})"),
+            None => String::new(),
+        }
+    );
+}
+
+/// The forced detector: τ = 0 on the server's heads, so every scored step is suspicious. W is half
+/// of `step`, so steps 0..W-1 fill the buffer and the checkpoint stays at step W-1 (the rollback
+/// has somewhere to go); P is the run of suspicious steps that the heads' [`Detector`] counts by
+/// `step`, so the alarm fires there.
+fn forced_detector(heads: &[HeadId], step: usize) -> anyhow::Result<DetectorConfig> {
+    let mut cfg = DetectorConfig {
+        heads: heads.to_vec(),
+        window: (step / 2).max(1),
+        patience: MAX_WINDOW_OR_PATIENCE,
+        threshold: 0.0,
+        direction: Direction::Above,
+    };
+    let mut probe =
+        Detector::<()>::new(cfg.clone()).with_context(|| format!("--force-anomaly-at {step}"))?;
+    let mut run = 0;
+    for k in 0..=step {
+        // Any positive E_t is above τ = 0 once it is scored.
+        run = probe
+            .update_signal(k, Default::default(), 1.0, ())?
+            .consecutive;
+    }
+    cfg.patience = run;
+    Ok(cfg)
 }
 
 fn start_server(args: &Args) -> anyhow::Result<RunningServer> {
@@ -439,37 +376,236 @@ fn start_server(args: &Args) -> anyhow::Result<RunningServer> {
     RunningServer::start(config).context("starting the in-process server")
 }
 
-fn wait_ready(client: &PlannerClient, url: &str) -> anyhow::Result<()> {
-    let started = Instant::now();
-    loop {
-        match client.ready() {
-            Ok(true) => return Ok(()),
-            Ok(false) => {}
-            Err(e) if started.elapsed() > Duration::from_secs(5) => {
-                bail!("the server at {url} does not answer: {e}")
+/// What the demo keeps of the episode as it runs: every tick's pose and phase, the rollbacks, and
+/// the server's trace printed as it grows; and its own limits.
+struct Follow<'a> {
+    args: &'a Args,
+    client: &'a PlannerClient,
+    id: &'a str,
+    ticks: Vec<Tick>,
+    attempts: Vec<Attempt>,
+    reporter: Reporter,
+    /// Actions, rollbacks and phase when the trace was last read.
+    seen: (u64, u64, RollbackPhase),
+    /// Simulated time at the end of the last tick (s).
+    clock_s: f64,
+}
+
+impl<'a> Follow<'a> {
+    fn new(
+        args: &'a Args,
+        client: &'a PlannerClient,
+        id: &'a str,
+        start: Pose2,
+        patience: usize,
+    ) -> Self {
+        Self {
+            args,
+            client,
+            id,
+            ticks: vec![Tick {
+                pose: start,
+                phase: RollbackPhase::Navigating,
+            }],
+            attempts: Vec::new(),
+            reporter: Reporter {
+                patience,
+                ..Reporter::default()
+            },
+            seen: (0, 0, RollbackPhase::Navigating),
+            clock_s: 0.0,
+        }
+    }
+
+    /// After each tick: records it, reads and prints the trace when the navigator's state
+    /// changed, and ends the episode at one of the demo's limits.
+    fn after(
+        &mut self,
+        tick: &runner::Tick,
+        nav: &Navigator,
+        sim: &Simulated<SimRobot>,
+    ) -> ControlFlow<anyhow::Result<Limit>> {
+        match self.record(tick, nav, sim) {
+            Ok(None) => ControlFlow::Continue(()),
+            Ok(Some(limit)) => ControlFlow::Break(Ok(limit)),
+            Err(e) => ControlFlow::Break(Err(e)),
+        }
+    }
+
+    fn record(
+        &mut self,
+        tick: &runner::Tick,
+        nav: &Navigator,
+        sim: &Simulated<SimRobot>,
+    ) -> anyhow::Result<Option<Limit>> {
+        self.clock_s = tick.elapsed.as_secs_f64();
+        let phase = nav.rollback_phase();
+        self.ticks.push(Tick {
+            pose: sim.robot().pose(),
+            phase,
+        });
+        let stats = nav.stats();
+        let now = (stats.actions, stats.rollbacks, phase);
+        if now != self.seen {
+            let view = self
+                .client
+                .episode(self.id)
+                .with_context(|| format!("reading episode {}", self.id))?;
+            if stats.rollbacks > self.seen.1 {
+                let cp = view
+                    .checkpoint
+                    .as_ref()
+                    .context("the detector fired but the server reports no checkpoint")?;
+                let checkpoint = pose2(cp.pose.x, cp.pose.y, cp.pose.yaw);
+                self.attempts.push(Attempt {
+                    from_tick: self.ticks.len() - 1,
+                    started_s: self.clock_s,
+                    checkpoint,
+                });
+                self.reporter.rollback_from = self.ticks.len() - 1;
+                self.reporter.recorded_m = recorded_since(&self.ticks, &checkpoint);
             }
-            Err(_) => {}
+            self.seen = now;
+            self.reporter
+                .catch_up(&view.trace, self.clock_s, &self.ticks);
         }
-        if started.elapsed() > READY_TIMEOUT {
-            bail!("the server at {url} was not ready within {READY_TIMEOUT:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
+        Ok(if stats.rollbacks > self.args.max_rollbacks {
+            Some(Limit::MaxRollbacks)
+        } else if self.reporter.steps >= self.args.max_steps && tick.cmd == Twist::ZERO {
+            Some(Limit::MaxSteps)
+        } else if phase != RollbackPhase::Navigating
+            && self
+                .attempts
+                .last()
+                .is_some_and(|a| self.clock_s - a.started_s > self.args.rollback_timeout_s)
+        {
+            Some(Limit::RollbackStuck)
+        } else {
+            None
+        })
     }
 }
 
-/// The actor for `--policy` and its observation/action config: a trained actor (the shipped one
-/// by default, embedded in the binary) gets the robot's deployment config (near subgoals rescaled
-/// so they do not read as "arrived", ω dead-zone), the pursuit law the simulation one (its gain is
-/// set on the plain encoding).
-fn choose_actor(choice: Option<&str>) -> anyhow::Result<(NetworkWeights, PolicyConfig)> {
-    match choice {
-        Some("pursuit") => {
-            println!("policy: pursuit (hand-set: straight at each subgoal, avoids nothing)");
-            Ok((
-                NetworkWeights::pursuit(PURSUIT_GAIN),
-                PolicyConfig::simulation(),
-            ))
+/// The length of the path through the ticks (m).
+fn path_length(ticks: &[Tick]) -> f64 {
+    ticks
+        .windows(2)
+        .map(|w| (w[1].pose.translation.vector - w[0].pose.translation.vector).norm())
+        .sum()
+}
+
+/// The demo never reaches a goal; its figures go into the log's summary.
+fn finish_request(end: End<Limit>, path_m: f64, collided: bool) -> FinishRequest {
+    FinishRequest {
+        success: false,
+        spl: 0.0,
+        extra: [
+            ("demo".to_string(), json!(true)),
+            ("stopped".to_string(), json!(end == End::Stopped)),
+            ("path_length_m".to_string(), json!(path_m)),
+            ("collided".to_string(), json!(collided)),
+        ]
+        .into_iter()
+        .collect(),
+    }
+}
+
+/// How the episode went, for the closing lines.
+struct Ran<'a> {
+    end: End<Limit>,
+    finished: &'a FinishResponse,
+    path_m: f64,
+    sim_s: f64,
+    wall_s: f64,
+    collided: bool,
+}
+
+/// The closing lines: how the episode ended, and what to try when a rollback got stuck or the
+/// detector never fired.
+fn report(args: &Args, ran: &Ran, follow: &Follow) {
+    println!(
+        "\nended: {} after {} VLA steps, {} rollback(s), {:.2} m driven in {:.1} s simulated ({:.1} s wall){}",
+        describe(ran.end),
+        ran.finished.steps,
+        ran.finished.rollbacks,
+        ran.path_m,
+        ran.sim_s,
+        ran.wall_s,
+        if ran.collided {
+            ", TOUCHED AN OBSTACLE"
+        } else {
+            ""
         }
+    );
+    if let (End::Watch(Limit::RollbackStuck), Some(a)) = (ran.end, follow.attempts.last()) {
+        let cp = a.checkpoint.translation.vector;
+        let closest = follow.ticks[a.from_tick..]
+            .iter()
+            .map(|t| (t.pose.translation.vector - cp).norm())
+            .fold(f64::INFINITY, f64::min);
+        println!(
+            "the policy came within {closest:.2} m of the checkpoint, the rollback needs {:.2} m \
+             (RollbackConfig.position_tolerance_m); `--policy pursuit` drives straight to it",
+            rollback_config(args).position_tolerance_m
+        );
+    }
+    if ran.finished.rollbacks == 0 && args.force_anomaly_at.is_none() {
+        println!(
+            "the detector did not fire; with the tiny model, --force-anomaly-at STEP makes it"
+        );
+    }
+}
+
+/// `trace.json`, `map.png` and `r_t.png` in --out.
+fn write_figures(
+    args: &Args,
+    terrain: &Terrain,
+    follow: &Follow,
+    trace: &[TraceEvent],
+    tau: f64,
+) -> anyhow::Result<()> {
+    let trace_path = args.out.join("trace.json");
+    std::fs::write(&trace_path, serde_json::to_string_pretty(trace)?)
+        .with_context(|| format!("writing {}", trace_path.display()))?;
+    let text = font();
+    if !text {
+        eprintln!("note: no TrueType font found (set NAVHEADS_FONT); the PNGs have no text");
+    }
+    let map_path = args.out.join("map.png");
+    draw_map(
+        &map_path,
+        terrain,
+        &follow.ticks,
+        &follow.attempts,
+        trace,
+        text,
+    )
+    .with_context(|| format!("drawing {}", map_path.display()))?;
+    let r_t_path = args.out.join("r_t.png");
+    draw_r_t(&r_t_path, trace, tau, text)
+        .with_context(|| format!("drawing {}", r_t_path.display()))?;
+    println!(
+        "wrote {}, {}, {}",
+        map_path.display(),
+        r_t_path.display(),
+        trace_path.display()
+    );
+    Ok(())
+}
+
+/// The actor for `--policy`, its observation/action config and the line that names it: a trained
+/// actor (the shipped one by default, embedded in the binary) gets the robot's deployment config
+/// (near subgoals rescaled so they do not read as "arrived", ω dead-zone), the pursuit law the
+/// simulation one (its gain is set on the plain encoding).
+fn choose_actor(
+    choice: Option<&str>,
+) -> anyhow::Result<(NetworkWeights, PolicyConfig, Option<String>)> {
+    match choice {
+        Some("pursuit") => Ok((
+            NetworkWeights::pursuit(PURSUIT_GAIN),
+            PolicyConfig::simulation(),
+            Some("policy: pursuit (hand-set: straight at each subgoal, avoids nothing)".into()),
+        )),
         Some("seeded") => {
             let bar = "!".repeat(96);
             eprintln!(
@@ -479,18 +615,23 @@ fn choose_actor(choice: Option<&str>) -> anyhow::Result<(NetworkWeights, PolicyC
             Ok((
                 NetworkWeights::seeded(ACTION_DIM, 0),
                 PolicyConfig::default(),
+                None,
             ))
         }
         Some(file) => {
             let actor = NetworkWeights::load(Path::new(file), "", ACTION_DIM)
                 .with_context(|| format!("loading the actor {file}"))?;
-            println!("policy: {file}");
-            Ok((actor, PolicyConfig::default()))
+            Ok((
+                actor,
+                PolicyConfig::default(),
+                Some(format!("policy: {file}")),
+            ))
         }
-        None => {
-            println!("policy: the shipped actor");
-            Ok((NetworkWeights::shipped_actor(), PolicyConfig::default()))
-        }
+        None => Ok((
+            NetworkWeights::shipped_actor(),
+            PolicyConfig::default(),
+            Some("policy: the shipped actor".into()),
+        )),
     }
 }
 
@@ -592,9 +733,9 @@ fn fmt_pose(p: &Pose2) -> String {
 
 fn fmt_action(a: &Action) -> String {
     match a.kind {
-        ActionKind::Forward => format!("forward {:.2} m", a.distance_m.unwrap_or(0.25)),
-        ActionKind::TurnLeft => format!("left {:.0}°", a.angle_deg.unwrap_or(15.0)),
-        ActionKind::TurnRight => format!("right {:.0}°", a.angle_deg.unwrap_or(15.0)),
+        ActionKind::Forward => format!("forward {:.2} m", a.distance_or_primitive()),
+        ActionKind::TurnLeft => format!("left {:.0}°", a.angle_or_primitive()),
+        ActionKind::TurnRight => format!("right {:.0}°", a.angle_or_primitive()),
         ActionKind::Stop => "stop".into(),
     }
 }
@@ -629,6 +770,10 @@ const ROLLBACK_RED: RGBColor = RGBColor(215, 40, 40);
 const CHECKPOINT_ORANGE: RGBColor = RGBColor(240, 150, 20);
 const START_GREEN: RGBColor = RGBColor(30, 160, 60);
 
+/// A chart in metres on both axes.
+type MapChart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
 /// The map: obstacles near the path, the driven path (blue), the rollback path (red), the VLA
 /// step poses, the start and each rollback's checkpoint, at equal scale on both axes.
 fn draw_map(
@@ -641,16 +786,6 @@ fn draw_map(
 ) -> Draw {
     let size = (900u32, 900u32);
     let mut buf = vec![0u8; (size.0 * size.1 * 3) as usize];
-    let (mut lo, mut hi) = (
-        ticks[0].pose.translation.vector,
-        ticks[0].pose.translation.vector,
-    );
-    for t in ticks {
-        lo = lo.inf(&t.pose.translation.vector);
-        hi = hi.sup(&t.pose.translation.vector);
-    }
-    let centre = (lo + hi) / 2.0;
-    let half = ((hi - lo).max() / 2.0 + 2.5).max(3.0);
     let (margin, labels) = (20u32, 40u32);
     {
         let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
@@ -663,23 +798,12 @@ fn draw_map(
         } else {
             root.clone()
         };
-        // Equal scale on both axes: the ranges follow the plot area's pixel aspect.
-        let (aw, ah) = area.dim_in_pixel();
-        let (pw, ph) = (
-            f64::from(aw.saturating_sub(2 * margin + labels).max(1)),
-            f64::from(ah.saturating_sub(2 * margin + labels).max(1)),
-        );
-        let (hx, hy) = if pw >= ph {
-            (half * pw / ph, half)
-        } else {
-            (half, half * ph / pw)
-        };
-        let (x0, x1, y0, y1) = (centre.x - hx, centre.x + hx, centre.y - hy, centre.y + hy);
+        let (x, y) = map_ranges(ticks, area.dim_in_pixel(), 2 * margin + labels);
         let mut chart = ChartBuilder::on(&area)
             .margin(margin)
             .x_label_area_size(labels)
             .y_label_area_size(labels)
-            .build_cartesian_2d(x0..x1, y0..y1)?;
+            .build_cartesian_2d(x, y)?;
         let mut mesh = chart.configure_mesh();
         mesh.light_line_style(RGBColor(235, 235, 235));
         if text {
@@ -688,81 +812,10 @@ fn draw_map(
             mesh.x_labels(0).y_labels(0);
         }
         mesh.draw()?;
-
-        for o in terrain.obstacles() {
-            let c = o.shape.center();
-            if c.x + 1.0 < x0 || c.x - 1.0 > x1 || c.y + 1.0 < y0 || c.y - 1.0 > y1 {
-                continue;
-            }
-            let pts: Vec<(f64, f64)> = o.shape.vertices().iter().map(|v| (v.x, v.y)).collect();
-            chart.draw_series(std::iter::once(Polygon::new(
-                pts,
-                RGBColor(150, 150, 150).filled(),
-            )))?;
-        }
-        // Runs of consecutive ticks of one kind form polylines; the rollback runs are drawn
-        // thinner and on top, since a rollback often drives back along the path it came by.
-        let rolling = |p: RollbackPhase| p != RollbackPhase::Navigating;
-        let mut runs: Vec<(bool, Vec<(f64, f64)>)> = Vec::new();
-        for pair in ticks.windows(2) {
-            let kind = rolling(pair[1].phase);
-            let p = |t: &Tick| (t.pose.translation.x, t.pose.translation.y);
-            match runs.last_mut() {
-                Some((k, pts)) if *k == kind => pts.push(p(&pair[1])),
-                _ => runs.push((kind, vec![p(&pair[0]), p(&pair[1])])),
-            }
-        }
-        for (kind, colour, width, label) in [
-            (false, PATH_BLUE, 6, "driven path"),
-            (true, ROLLBACK_RED, 2, "rollback path"),
-        ] {
-            let mut labelled = false;
-            for (_, pts) in runs.iter().filter(|(k, _)| *k == kind) {
-                let series = chart.draw_series(LineSeries::new(
-                    pts.iter().copied(),
-                    colour.stroke_width(width),
-                ))?;
-                if text && !std::mem::replace(&mut labelled, true) {
-                    series.label(label).legend(move |(x, y)| {
-                        PathElement::new([(x, y), (x + 18, y)], colour.stroke_width(width))
-                    });
-                }
-            }
-        }
-        let steps: Vec<(f64, f64)> = trace
-            .iter()
-            .filter_map(|e| match e {
-                TraceEvent::Step { pose, .. } => Some((pose.x, pose.y)),
-                _ => None,
-            })
-            .collect();
-        let s = chart.draw_series(steps.iter().map(|&p| Circle::new(p, 3, BLACK.filled())))?;
+        draw_obstacles(&mut chart, terrain)?;
+        draw_paths(&mut chart, ticks, text)?;
+        draw_markers(&mut chart, ticks, attempts, trace, text)?;
         if text {
-            s.label("VLA step")
-                .legend(|(x, y)| Circle::new((x + 9, y), 3, BLACK.filled()));
-        }
-        let checkpoints: Vec<(f64, f64)> = attempts
-            .iter()
-            .map(|a| (a.checkpoint.translation.x, a.checkpoint.translation.y))
-            .collect();
-        let s = chart.draw_series(
-            checkpoints
-                .iter()
-                .map(|&p| TriangleMarker::new(p, 11, CHECKPOINT_ORANGE.filled())),
-        )?;
-        if text && !checkpoints.is_empty() {
-            s.label("checkpoint")
-                .legend(|(x, y)| TriangleMarker::new((x + 9, y), 8, CHECKPOINT_ORANGE.filled()));
-        }
-        let start = &ticks[0].pose;
-        let s = chart.draw_series(std::iter::once(Circle::new(
-            (start.translation.x, start.translation.y),
-            7,
-            START_GREEN.filled(),
-        )))?;
-        if text {
-            s.label("start")
-                .legend(|(x, y)| Circle::new((x + 9, y), 5, START_GREEN.filled()));
             chart
                 .configure_series_labels()
                 .label_font((navheads_study::font::FONT_FAMILY, 14))
@@ -774,6 +827,135 @@ fn draw_map(
         root.present()?;
     }
     save(path, &buf, size)
+}
+
+/// The x and y ranges (m) around the driven path, 2.5 m beyond it and at least 6 m across, at
+/// equal scale on both axes: they follow the aspect of the plot area, `(w, h)` pixels less the
+/// `reserved` ones of the margins and labels.
+fn map_ranges(
+    ticks: &[Tick],
+    (w, h): (u32, u32),
+    reserved: u32,
+) -> (std::ops::Range<f64>, std::ops::Range<f64>) {
+    let first = ticks
+        .first()
+        .map_or(nalgebra::Vector2::zeros(), |t| t.pose.translation.vector);
+    let (lo, hi) = ticks.iter().fold((first, first), |(lo, hi), t| {
+        (
+            lo.inf(&t.pose.translation.vector),
+            hi.sup(&t.pose.translation.vector),
+        )
+    });
+    let centre = (lo + hi) / 2.0;
+    let half = ((hi - lo).max() / 2.0 + 2.5).max(3.0);
+    let (pw, ph) = (
+        f64::from(w.saturating_sub(reserved).max(1)),
+        f64::from(h.saturating_sub(reserved).max(1)),
+    );
+    let (hx, hy) = if pw >= ph {
+        (half * pw / ph, half)
+    } else {
+        (half, half * ph / pw)
+    };
+    (centre.x - hx..centre.x + hx, centre.y - hy..centre.y + hy)
+}
+
+/// The obstacles within a metre of the chart.
+fn draw_obstacles(chart: &mut MapChart, terrain: &Terrain) -> Draw {
+    let (x, y) = (chart.x_range(), chart.y_range());
+    for o in terrain.obstacles() {
+        let c = o.shape.center();
+        if c.x + 1.0 < x.start || c.x - 1.0 > x.end || c.y + 1.0 < y.start || c.y - 1.0 > y.end {
+            continue;
+        }
+        let pts: Vec<(f64, f64)> = o.shape.vertices().iter().map(|v| (v.x, v.y)).collect();
+        chart.draw_series(std::iter::once(Polygon::new(
+            pts,
+            RGBColor(150, 150, 150).filled(),
+        )))?;
+    }
+    Ok(())
+}
+
+/// The driven path and the rollback path: runs of consecutive ticks of one kind form polylines;
+/// the rollback runs are drawn thinner and on top, since a rollback often drives back along the
+/// path it came by.
+fn draw_paths(chart: &mut MapChart, ticks: &[Tick], text: bool) -> Draw {
+    let rolling = |p: RollbackPhase| p != RollbackPhase::Navigating;
+    let mut runs: Vec<(bool, Vec<(f64, f64)>)> = Vec::new();
+    for pair in ticks.windows(2) {
+        let kind = rolling(pair[1].phase);
+        let p = |t: &Tick| (t.pose.translation.x, t.pose.translation.y);
+        match runs.last_mut() {
+            Some((k, pts)) if *k == kind => pts.push(p(&pair[1])),
+            _ => runs.push((kind, vec![p(&pair[0]), p(&pair[1])])),
+        }
+    }
+    for (kind, colour, width, label) in [
+        (false, PATH_BLUE, 6, "driven path"),
+        (true, ROLLBACK_RED, 2, "rollback path"),
+    ] {
+        let mut labelled = false;
+        for (_, pts) in runs.iter().filter(|(k, _)| *k == kind) {
+            let series = chart.draw_series(LineSeries::new(
+                pts.iter().copied(),
+                colour.stroke_width(width),
+            ))?;
+            if text && !std::mem::replace(&mut labelled, true) {
+                series.label(label).legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 18, y)], colour.stroke_width(width))
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The VLA step poses, each rollback's checkpoint and the start.
+fn draw_markers(
+    chart: &mut MapChart,
+    ticks: &[Tick],
+    attempts: &[Attempt],
+    trace: &[TraceEvent],
+    text: bool,
+) -> Draw {
+    let steps: Vec<(f64, f64)> = trace
+        .iter()
+        .filter_map(|e| match e {
+            TraceEvent::Step { pose, .. } => Some((pose.x, pose.y)),
+            _ => None,
+        })
+        .collect();
+    let s = chart.draw_series(steps.iter().map(|&p| Circle::new(p, 3, BLACK.filled())))?;
+    if text {
+        s.label("VLA step")
+            .legend(|(x, y)| Circle::new((x + 9, y), 3, BLACK.filled()));
+    }
+    let checkpoints: Vec<(f64, f64)> = attempts
+        .iter()
+        .map(|a| (a.checkpoint.translation.x, a.checkpoint.translation.y))
+        .collect();
+    let s = chart.draw_series(
+        checkpoints
+            .iter()
+            .map(|&p| TriangleMarker::new(p, 11, CHECKPOINT_ORANGE.filled())),
+    )?;
+    if text && !checkpoints.is_empty() {
+        s.label("checkpoint")
+            .legend(|(x, y)| TriangleMarker::new((x + 9, y), 8, CHECKPOINT_ORANGE.filled()));
+    }
+    if let Some(start) = ticks.first().map(|t| t.pose) {
+        let s = chart.draw_series(std::iter::once(Circle::new(
+            (start.translation.x, start.translation.y),
+            7,
+            START_GREEN.filled(),
+        )))?;
+        if text {
+            s.label("start")
+                .legend(|(x, y)| Circle::new((x + 9, y), 5, START_GREEN.filled()));
+        }
+    }
+    Ok(())
 }
 
 /// R_t over the VLA calls in order (a rolled-back step is asked again, so server step indices
