@@ -1,5 +1,5 @@
-//! Tables in the docs that restate code (command-line flags, error codes) are rendered from the
-//! code and kept between `<!-- name -->` and `<!-- /name -->` markers; a test of the crate that
+//! Tables in the docs that restate code (command-line flags, error codes, config parameters and
+//! their defaults) are rendered from the code and kept between `<!-- name -->` and `<!-- /name -->` markers; a test of the crate that
 //! owns the code calls [`check_or_bless`], which fails when the markdown differs and rewrites it
 //! when `NAVHEADS_BLESS=1` is set. Used as a dev-dependency only.
 
@@ -67,6 +67,21 @@ pub fn flag_table(command: &clap::Command) -> String {
             cell(&flag),
             cell(&what)
         ));
+    }
+    out
+}
+
+/// A markdown table of `columns` and `rows` (one cell per column); a `|` inside a cell is escaped.
+pub fn table(columns: &[&str], rows: &[Vec<String>]) -> String {
+    let cell = |text: &str| match text {
+        "" => " ".to_string(),
+        _ => format!(" {} ", text.replace('|', "\\|")),
+    };
+    let line = |cells: Vec<String>| format!("|{}|\n", cells.join("|"));
+    let mut out = line(columns.iter().map(|c| cell(c)).collect());
+    out.push_str(&format!("|{}\n", "---|".repeat(columns.len())));
+    for row in rows {
+        out.push_str(&line(row.iter().map(|c| cell(c)).collect()));
     }
     out
 }
@@ -139,6 +154,18 @@ mod tests {
         );
         assert!(t.contains("Mode. One of `a`, `b`."), "{t}");
         assert!(t.contains("| `--json` | `false` |"), "{t}");
+    }
+
+    #[test]
+    fn tables_have_a_header_a_rule_and_escaped_cells() {
+        let t = table(
+            &["a", "b"],
+            &[
+                vec!["1".into(), "x | y".into()],
+                vec!["2".into(), String::new()],
+            ],
+        );
+        assert_eq!(t, "| a | b |\n|---|---|\n| 1 | x \\| y |\n| 2 | |\n");
     }
 
     #[test]

@@ -596,6 +596,58 @@ mod tests {
     }
 
     #[test]
+    fn the_input_list_follows_the_topics_and_watches_what_feeds_the_loop() {
+        let ms = Duration::from_millis;
+        let summary = |cfg: &Ros2Config| {
+            cfg.inputs()
+                .into_iter()
+                .map(|i| (i.name, i.topic, i.kind, i.timeout))
+                .collect::<Vec<_>>()
+        };
+        let mut cfg = Ros2Config::default();
+        assert_eq!(
+            summary(&cfg),
+            [
+                ("odom", "/odom".into(), InputType::Odometry, Some(ms(200))),
+                (
+                    "points",
+                    "/points".into(),
+                    InputType::PointCloud2,
+                    Some(ms(250))
+                ),
+                (
+                    "camera",
+                    "/camera/color/image_raw".into(),
+                    InputType::Image,
+                    Some(ms(250))
+                ),
+            ]
+        );
+        // A scan beside the cloud is merged but not watched; alone it is watched as the points.
+        cfg.scan_topic = Some("/scan".into());
+        cfg.camera_format = CameraFormat::Compressed;
+        let inputs = cfg.inputs();
+        assert_eq!(
+            (inputs[2].name, inputs[2].kind, inputs[2].timeout),
+            ("scan", InputType::LaserScan, None)
+        );
+        assert_eq!(inputs[2].mount, Mount::at_height(0.30).isometry());
+        assert_eq!(inputs[3].kind, InputType::CompressedImage);
+        cfg.points_topic = None;
+        let inputs = cfg.inputs();
+        assert_eq!(
+            inputs.iter().map(|i| i.name).collect::<Vec<_>>(),
+            ["odom", "scan", "camera"]
+        );
+        assert_eq!(inputs[1].timeout, Some(ms(250)));
+        assert_eq!(inputs[1].kind.feed(), Feed::Points);
+        cfg.validate().unwrap();
+        // A bad input topic is named by its field.
+        cfg.scan_topic = Some("no spaces".into());
+        assert_eq!(cfg.validate().unwrap_err().parameter, "scan_topic");
+    }
+
+    #[test]
     fn the_domain_comes_from_the_file_then_the_environment() {
         let mut cfg = Ros2Config::default();
         assert_eq!(cfg.domain(None).unwrap(), 0);

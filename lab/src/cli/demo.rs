@@ -150,58 +150,15 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating --out {}", args.out.display()))?;
     let started = Instant::now();
-    let (server, url) = match &args.server {
-        Some(url) => (None, url.clone()),
-        None => {
-            let server = start_server(args)?;
-            let url = server.url();
-            (Some(server), url)
-        }
-    };
-    let client = PlannerClient::new(&ClientConfig {
-        base_url: url.clone(),
-        api_key: args.api_key.clone(),
-        ..ClientConfig::default()
-    })?;
+    let (server, url, client) = connect(args)?;
     let (terrain, start, sim) = simulator(args.terrain_seed)?;
     // Simulated time: the runner's clock, moved one control period per tick by the station.
     let clock = ManualClock::new();
     let never = AtomicBool::new(false);
     let mut station = Simulated::new(sim, clock.clone(), IdlePace::RealTime);
     let period = Duration::from_secs_f64(PilotConfig::default().dt_s);
-    let start_opts = StartOptions {
-        timeout: READY_TIMEOUT,
-        timeout_setting: None,
-        unreachable_after: Some(UNREACHABLE_AFTER),
-    };
-    wait_for_start(&client, &mut station, &clock, period, &start_opts, &never)?;
-    let model = client
-        .model()
-        .with_context(|| format!("asking {url} for its model"))?;
-    let detector = args
-        .force_anomaly_at
-        .map(|step| forced_detector(&model.detector.heads, step))
-        .transpose()?;
-    let (actor, policy, policy_line) = choose_actor(args.policy.as_deref())?;
-    let cfg = NavigatorConfig {
-        policy,
-        rollback: rollback_config(args),
-        ..NavigatorConfig::default()
-    };
-    let run_opts = RunOptions {
-        max_duration: Some(Duration::from_secs_f64(args.max_sim_s)),
-        ..RunOptions::default()
-    };
-    let request = episode_request(args.instruction.clone(), detector);
-    let mut runner = Runner::open(
-        client.clone(),
-        &request,
-        &actor,
-        &cfg,
-        Arc::new(clock),
-        run_opts,
-    )
-    .with_context(|| format!("creating the episode on {url}"))?;
+    wait_for_start(&client, &mut station, &clock, period, &START, &never)?;
+    let (mut runner, model, policy_line) = open_episode(args, &client, &url, &clock)?;
     let id = runner.episode().episode_id.clone();
     let spec = runner.episode().detector.clone();
     print_episode(&url, &model, runner.episode(), args.force_anomaly_at);
@@ -224,12 +181,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             follow.after(tick, nav, sim)
         })
         .map_err(|e| anyhow::anyhow!("episode {id}: {e}"))?;
-    let end = match end {
-        End::Watch(limit) => End::Watch(limit?),
-        End::Stopped => End::Stopped,
-        End::Signal => End::Signal,
-        End::Duration => End::Duration,
-    };
+    let end = settle(end)?;
     let collided = robot.inner().robot().collided();
     let path_m = path_length(&follow.ticks);
     let finished = runner
@@ -267,6 +219,81 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         println!("recorded {}: {}", path.display(), counts.join(", "));
     }
     Ok(())
+}
+
+/// Opens the episode on the server with the demo's detector (forced by `--force-anomaly-at`, the
+/// server's otherwise) and navigator (`--policy`, `--rollback-path`), timed on the simulated
+/// clock and ended at `--max-sim-s`; also the server's model and the line naming the policy.
+fn open_episode(
+    args: &Args,
+    client: &PlannerClient,
+    url: &str,
+    clock: &ManualClock,
+) -> anyhow::Result<(Runner, ModelResponse, Option<String>)> {
+    let model = client
+        .model()
+        .with_context(|| format!("asking {url} for its model"))?;
+    let detector = args
+        .force_anomaly_at
+        .map(|step| forced_detector(&model.detector.heads, step))
+        .transpose()?;
+    let (actor, policy, policy_line) = choose_actor(args.policy.as_deref())?;
+    let cfg = NavigatorConfig {
+        policy,
+        rollback: rollback_config(args),
+        ..NavigatorConfig::default()
+    };
+    let run_opts = RunOptions {
+        max_duration: Some(Duration::from_secs_f64(args.max_sim_s)),
+        ..RunOptions::default()
+    };
+    let request = episode_request(args.instruction.clone(), detector);
+    let runner = Runner::open(
+        client.clone(),
+        &request,
+        &actor,
+        &cfg,
+        Arc::new(clock.clone()),
+        run_opts,
+    )
+    .with_context(|| format!("creating the episode on {url}"))?;
+    Ok((runner, model, policy_line))
+}
+
+/// How the demo waits for the server: its first forward pass may take a while, but a server that
+/// has not answered at all after a few seconds is not coming.
+const START: StartOptions = StartOptions {
+    timeout: READY_TIMEOUT,
+    timeout_setting: None,
+    unreachable_after: Some(UNREACHABLE_AFTER),
+};
+
+/// The server (`--server`, or one started in-process), its URL and a client for it.
+fn connect(args: &Args) -> anyhow::Result<(Option<RunningServer>, String, PlannerClient)> {
+    let (server, url) = match &args.server {
+        Some(url) => (None, url.clone()),
+        None => {
+            let server = start_server(args)?;
+            let url = server.url();
+            (Some(server), url)
+        }
+    };
+    let client = PlannerClient::new(&ClientConfig {
+        base_url: url.clone(),
+        api_key: args.api_key.clone(),
+        ..ClientConfig::default()
+    })?;
+    Ok((server, url, client))
+}
+
+/// The runner's end with the watch's failure, if it failed, taken out.
+fn settle(end: End<anyhow::Result<Limit>>) -> anyhow::Result<End<Limit>> {
+    Ok(match end {
+        End::Watch(limit) => End::Watch(limit?),
+        End::Stopped => End::Stopped,
+        End::Signal => End::Signal,
+        End::Duration => End::Duration,
+    })
 }
 
 fn check(args: &Args) -> anyhow::Result<()> {
@@ -1064,4 +1091,33 @@ fn draw_r_t(path: &Path, trace: &[TraceEvent], tau: f64, text: bool) -> Draw {
         root.present()?;
     }
     save(path, &buf, size)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_forced_detector_fires_at_the_step_asked_for() {
+        for step in [1, 2, 3, 4, 7, 12] {
+            let cfg = forced_detector(&[(0, 0)], step).unwrap();
+            assert_eq!(cfg.window, (step / 2).max(1));
+            let mut detector = Detector::<()>::new(cfg).unwrap();
+            let fired: Vec<usize> = (0..step + 4)
+                .filter(|&k| {
+                    detector
+                        .update_signal(k, Default::default(), 1.0, ())
+                        .unwrap()
+                        .fired
+                })
+                .collect();
+            assert_eq!(fired, [step], "--force-anomaly-at {step}");
+        }
+        // The figures `lab/tests/demo.rs` reads off the demo's header.
+        let at_2 = forced_detector(&[(0, 0)], 2).unwrap();
+        assert_eq!((at_2.window, at_2.patience), (1, 2));
+        // A step past what W may be is refused, naming the field.
+        let err = forced_detector(&[(0, 0)], 2 * MAX_WINDOW_OR_PATIENCE + 2).unwrap_err();
+        assert!(format!("{err:#}").contains("window"), "{err:#}");
+    }
 }
