@@ -280,6 +280,21 @@ impl Default for Ros2Config {
     }
 }
 
+/// A sensor of the config file and the fields it comes from (`(field, value)` pairs), so the
+/// checks name the field at fault.
+struct Sensor<'a> {
+    /// Its name in the input list and the status counters.
+    name: &'static str,
+    kind: InputType,
+    /// Off when `None`.
+    topic: (&'static str, Option<&'a String>),
+    timeout_s: (&'static str, f64),
+    /// Whether `timeout_s` holds the robot.
+    watched: bool,
+    /// Sensor → robot frame, for points.
+    mount: Option<(&'static str, &'a Mount)>,
+}
+
 /// The highest domain id whose ports the DDS port mapping keeps below 65535.
 pub const MAX_DOMAIN_ID: u16 = 232;
 
@@ -305,10 +320,10 @@ impl Ros2Config {
                 "must be a ROS node name (letters, digits, _) in an absolute namespace",
             ));
         }
-        let inputs = self.inputs();
-        let topics = inputs
+        let sensors = self.sensors();
+        let topics = sensors
             .iter()
-            .map(|input| (input.parameter, &input.topic))
+            .filter_map(|s| Some((s.topic.0, s.topic.1?)))
             .chain([
                 ("cmd_vel_topic", &self.cmd_vel_topic),
                 ("costmap_topic", &self.costmap_topic),
@@ -324,7 +339,8 @@ impl Ros2Config {
                 ));
             }
         }
-        if !inputs.iter().any(|input| input.kind.feed() == Feed::Points) {
+        let points = |s: &Sensor| s.kind.feed() == Feed::Points && s.topic.1.is_some();
+        if !sensors.iter().any(points) {
             return Err(ConfigError::new(
                 c.0,
                 "points_topic",
@@ -340,8 +356,9 @@ impl Ros2Config {
                 "must not be empty",
             ));
         }
-        self.points_mount.validate(&c, "points_mount")?;
-        self.scan_mount.validate(&c, "scan_mount")?;
+        for (parameter, mount) in sensors.iter().filter_map(|s| s.mount) {
+            mount.validate(&c, parameter)?;
+        }
         for (parameter, qos) in [
             ("sensor_qos", &self.sensor_qos),
             ("cmd_vel_qos", &self.cmd_vel_qos),
@@ -358,9 +375,9 @@ impl Ros2Config {
             }
         }
         c.positive("costmap_rate_hz", self.costmap_rate_hz)?;
-        c.positive("odom_timeout_s", self.odom_timeout_s)?;
-        c.positive("points_timeout_s", self.points_timeout_s)?;
-        c.positive("camera_timeout_s", self.camera_timeout_s)?;
+        for (parameter, timeout_s) in sensors.iter().map(|s| s.timeout_s) {
+            c.positive(parameter, timeout_s)?;
+        }
         c.positive("server_timeout_s", self.server_timeout_s)?;
         c.positive("heartbeat_period_s", self.heartbeat_period_s)?;
         c.less(
@@ -372,55 +389,70 @@ impl Ros2Config {
         Ok(())
     }
 
-    /// The robot's inputs, one entry per sensor topic (`super::inputs`): the robot subscribes
-    /// to each, and the safety holds and the status counters iterate over them. A scan next to a
-    /// cloud is merged into the costmap but not watched; alone, it is watched as the points.
-    pub fn inputs(&self) -> Vec<Input> {
-        // Validation refuses a limit that is not a positive number; until then it is unwatched.
-        let secs = |s: f64| Duration::try_from_secs_f64(s).ok();
-        let mut inputs = vec![Input {
-            name: "odom",
-            parameter: "odom_topic",
-            topic: self.odom_topic.clone(),
-            kind: InputType::Odometry,
-            timeout: secs(self.odom_timeout_s),
-            mount: Isometry3::identity(),
-        }];
-        if let Some(topic) = &self.points_topic {
-            inputs.push(Input {
-                name: "points",
-                parameter: "points_topic",
-                topic: topic.clone(),
-                kind: InputType::PointCloud2,
-                timeout: secs(self.points_timeout_s),
-                mount: self.points_mount.isometry(),
-            });
-        }
-        if let Some(topic) = &self.scan_topic {
-            inputs.push(Input {
-                name: "scan",
-                parameter: "scan_topic",
-                topic: topic.clone(),
-                kind: InputType::LaserScan,
-                timeout: match self.points_topic {
-                    None => secs(self.points_timeout_s),
-                    Some(_) => None,
-                },
-                mount: self.scan_mount.isometry(),
-            });
-        }
-        inputs.push(Input {
-            name: "camera",
-            parameter: "camera_topic",
-            topic: self.camera_topic.clone(),
-            kind: match self.camera_format {
-                CameraFormat::Raw => InputType::Image,
-                CameraFormat::Compressed => InputType::CompressedImage,
+    /// The sensors of the config file, one entry each, with the fields they come from: the list
+    /// that [`Ros2Config::inputs`] and the checks of [`Ros2Config::validate`] iterate over. A
+    /// sensor of a type `super::inputs` decodes is one more entry here, beside its fields.
+    fn sensors(&self) -> Vec<Sensor<'_>> {
+        vec![
+            Sensor {
+                name: "odom",
+                kind: InputType::Odometry,
+                topic: ("odom_topic", Some(&self.odom_topic)),
+                timeout_s: ("odom_timeout_s", self.odom_timeout_s),
+                watched: true,
+                mount: None,
             },
-            timeout: secs(self.camera_timeout_s),
-            mount: Isometry3::identity(),
-        });
-        inputs
+            Sensor {
+                name: "points",
+                kind: InputType::PointCloud2,
+                topic: ("points_topic", self.points_topic.as_ref()),
+                timeout_s: ("points_timeout_s", self.points_timeout_s),
+                watched: true,
+                mount: Some(("points_mount", &self.points_mount)),
+            },
+            // Beside a cloud the scan is merged into the costmap but not watched; alone, it is
+            // watched as the points.
+            Sensor {
+                name: "scan",
+                kind: InputType::LaserScan,
+                topic: ("scan_topic", self.scan_topic.as_ref()),
+                timeout_s: ("points_timeout_s", self.points_timeout_s),
+                watched: self.points_topic.is_none(),
+                mount: Some(("scan_mount", &self.scan_mount)),
+            },
+            Sensor {
+                name: "camera",
+                kind: match self.camera_format {
+                    CameraFormat::Raw => InputType::Image,
+                    CameraFormat::Compressed => InputType::CompressedImage,
+                },
+                topic: ("camera_topic", Some(&self.camera_topic)),
+                timeout_s: ("camera_timeout_s", self.camera_timeout_s),
+                watched: true,
+                mount: None,
+            },
+        ]
+    }
+
+    /// The robot's inputs (`super::inputs`), one per sensor whose topic is set: the robot
+    /// subscribes to each, and the safety holds and the status counters iterate over them.
+    pub fn inputs(&self) -> Vec<Input> {
+        self.sensors()
+            .into_iter()
+            .filter_map(|s| {
+                Some(Input {
+                    name: s.name,
+                    topic: s.topic.1?.clone(),
+                    kind: s.kind,
+                    // Validation refuses a limit that is not a number of seconds; until then
+                    // the input is not watched.
+                    timeout: Duration::try_from_secs_f64(s.timeout_s.1)
+                        .ok()
+                        .filter(|_| s.watched),
+                    mount: s.mount.map_or(Isometry3::identity(), |(_, m)| m.isometry()),
+                })
+            })
+            .collect()
     }
 
     /// The domain to join: the configured one, else `ROS_DOMAIN_ID` (`env`), else 0. A

@@ -1,9 +1,10 @@
 //! The robot's ROS 2 inputs as one list, after Nav2's observation sources: each [`Input`] names its
 //! topic, its message type, the staleness limit that holds the robot at zero and its mount; the
-//! type brings the decoder. `Ros2Config::inputs` makes the list from the config file; the robot
-//! subscribes to every entry, and the topic checks, the safety holds and the counters of the status
-//! topic iterate over it. So a sensor of a type listed here is one more entry in that list, and a
-//! new type is one more [`InputType`] (its message in `msg.rs`, its decoder in `convert.rs`).
+//! type brings the decoder. `Ros2Config::inputs` makes the list from the sensors of the config
+//! file; the robot subscribes to every entry, and the safety holds and the counters of the status
+//! topic iterate over it (the config's checks iterate over the same sensors). So a sensor of a type
+//! listed here is one more entry in `Ros2Config`'s sensor list, beside its fields, and a new type
+//! is one more [`InputType`] (its message in `msg.rs`, its decoder in `convert.rs`).
 
 use std::time::Duration;
 
@@ -118,8 +119,6 @@ impl InputType {
 pub struct Input {
     /// Its key in the status topic's counters (`odom`, `points`, `scan`, `camera`).
     pub name: &'static str,
-    /// The `Ros2Config` field its topic comes from, for the config's errors.
-    pub parameter: &'static str,
     pub topic: String,
     pub kind: InputType,
     /// Older than this (or never arrived) holds the robot at zero; `None`: not watched (a scan
