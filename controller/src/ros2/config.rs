@@ -5,14 +5,17 @@
 //! `/points`, an RGB camera, driven through `/cmd_vel` (`controller/config/scout_mini.json`).
 
 use std::path::Path;
+use std::time::Duration;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 use ros2_client::Name;
 use ros2_client::qos::{Durability, History, QosProfile, Reliability, WhenFull};
 use serde::{Deserialize, Serialize};
 
+use super::inputs::{Feed, Input, InputType};
 use crate::config::{Check, ConfigError};
 use crate::motion::MotionConfig;
+use crate::navigator::NavigatorConfig;
 use crate::pilot::PilotConfig;
 use crate::policy::PolicyConfig;
 use crate::recorder::RecorderConfig;
@@ -277,6 +280,21 @@ impl Default for Ros2Config {
     }
 }
 
+/// A sensor of the config file and the fields it comes from (`(field, value)` pairs), so the
+/// checks name the field at fault.
+struct Sensor<'a> {
+    /// Its name in the input list and the status counters.
+    name: &'static str,
+    kind: InputType,
+    /// Off when `None`.
+    topic: (&'static str, Option<&'a String>),
+    timeout_s: (&'static str, f64),
+    /// Whether `timeout_s` holds the robot.
+    watched: bool,
+    /// Sensor → robot frame, for points.
+    mount: Option<(&'static str, &'a Mount)>,
+}
+
 /// The highest domain id whose ports the DDS port mapping keeps below 65535.
 pub const MAX_DOMAIN_ID: u16 = 232;
 
@@ -302,28 +320,27 @@ impl Ros2Config {
                 "must be a ROS node name (letters, digits, _) in an absolute namespace",
             ));
         }
-        let topics = [
-            ("odom_topic", Some(&self.odom_topic)),
-            ("points_topic", self.points_topic.as_ref()),
-            ("scan_topic", self.scan_topic.as_ref()),
-            ("camera_topic", Some(&self.camera_topic)),
-            ("cmd_vel_topic", Some(&self.cmd_vel_topic)),
-            ("costmap_topic", Some(&self.costmap_topic)),
-            ("status_topic", Some(&self.status_topic)),
-        ];
+        let sensors = self.sensors();
+        let topics = sensors
+            .iter()
+            .filter_map(|s| Some((s.topic.0, s.topic.1?)))
+            .chain([
+                ("cmd_vel_topic", &self.cmd_vel_topic),
+                ("costmap_topic", &self.costmap_topic),
+                ("status_topic", &self.status_topic),
+            ]);
         for (parameter, topic) in topics {
-            if let Some(t) = topic
-                && Name::parse(t).is_err()
-            {
+            if Name::parse(topic).is_err() {
                 return Err(ConfigError::new(
                     c.0,
                     parameter,
-                    t,
+                    topic,
                     "must be a ROS topic name such as /odom",
                 ));
             }
         }
-        if self.points_topic.is_none() && self.scan_topic.is_none() {
+        let points = |s: &Sensor| s.kind.feed() == Feed::Points && s.topic.1.is_some();
+        if !sensors.iter().any(points) {
             return Err(ConfigError::new(
                 c.0,
                 "points_topic",
@@ -339,8 +356,9 @@ impl Ros2Config {
                 "must not be empty",
             ));
         }
-        self.points_mount.validate(&c, "points_mount")?;
-        self.scan_mount.validate(&c, "scan_mount")?;
+        for (parameter, mount) in sensors.iter().filter_map(|s| s.mount) {
+            mount.validate(&c, parameter)?;
+        }
         for (parameter, qos) in [
             ("sensor_qos", &self.sensor_qos),
             ("cmd_vel_qos", &self.cmd_vel_qos),
@@ -357,9 +375,9 @@ impl Ros2Config {
             }
         }
         c.positive("costmap_rate_hz", self.costmap_rate_hz)?;
-        c.positive("odom_timeout_s", self.odom_timeout_s)?;
-        c.positive("points_timeout_s", self.points_timeout_s)?;
-        c.positive("camera_timeout_s", self.camera_timeout_s)?;
+        for (parameter, timeout_s) in sensors.iter().map(|s| s.timeout_s) {
+            c.positive(parameter, timeout_s)?;
+        }
         c.positive("server_timeout_s", self.server_timeout_s)?;
         c.positive("heartbeat_period_s", self.heartbeat_period_s)?;
         c.less(
@@ -369,6 +387,72 @@ impl Ros2Config {
             self.server_timeout_s,
         )?;
         Ok(())
+    }
+
+    /// The sensors of the config file, one entry each, with the fields they come from: the list
+    /// that [`Ros2Config::inputs`] and the checks of [`Ros2Config::validate`] iterate over. A
+    /// sensor of a type `super::inputs` decodes is one more entry here, beside its fields.
+    fn sensors(&self) -> Vec<Sensor<'_>> {
+        vec![
+            Sensor {
+                name: "odom",
+                kind: InputType::Odometry,
+                topic: ("odom_topic", Some(&self.odom_topic)),
+                timeout_s: ("odom_timeout_s", self.odom_timeout_s),
+                watched: true,
+                mount: None,
+            },
+            Sensor {
+                name: "points",
+                kind: InputType::PointCloud2,
+                topic: ("points_topic", self.points_topic.as_ref()),
+                timeout_s: ("points_timeout_s", self.points_timeout_s),
+                watched: true,
+                mount: Some(("points_mount", &self.points_mount)),
+            },
+            // Beside a cloud the scan is merged into the costmap but not watched; alone, it is
+            // watched as the points.
+            Sensor {
+                name: "scan",
+                kind: InputType::LaserScan,
+                topic: ("scan_topic", self.scan_topic.as_ref()),
+                timeout_s: ("points_timeout_s", self.points_timeout_s),
+                watched: self.points_topic.is_none(),
+                mount: Some(("scan_mount", &self.scan_mount)),
+            },
+            Sensor {
+                name: "camera",
+                kind: match self.camera_format {
+                    CameraFormat::Raw => InputType::Image,
+                    CameraFormat::Compressed => InputType::CompressedImage,
+                },
+                topic: ("camera_topic", Some(&self.camera_topic)),
+                timeout_s: ("camera_timeout_s", self.camera_timeout_s),
+                watched: true,
+                mount: None,
+            },
+        ]
+    }
+
+    /// The robot's inputs (`super::inputs`), one per sensor whose topic is set: the robot
+    /// subscribes to each, and the safety holds and the status counters iterate over them.
+    pub fn inputs(&self) -> Vec<Input> {
+        self.sensors()
+            .into_iter()
+            .filter_map(|s| {
+                Some(Input {
+                    name: s.name,
+                    topic: s.topic.1?.clone(),
+                    kind: s.kind,
+                    // Validation refuses a limit that is not a number of seconds; until then
+                    // the input is not watched.
+                    timeout: Duration::try_from_secs_f64(s.timeout_s.1)
+                        .ok()
+                        .filter(|_| s.watched),
+                    mount: s.mount.map_or(Isometry3::identity(), |(_, m)| m.isometry()),
+                })
+            })
+            .collect()
     }
 
     /// The domain to join: the configured one, else `ROS_DOMAIN_ID` (`env`), else 0. A
@@ -454,18 +538,22 @@ impl DriveConfig {
         Ok(cfg)
     }
 
+    /// The runtime sections, as the navigator is built from them.
+    pub fn navigator(&self) -> NavigatorConfig {
+        NavigatorConfig {
+            pilot: self.pilot.clone(),
+            policy: self.policy.clone(),
+            motion: self.motion.clone(),
+            rollback: self.rollback.clone(),
+            recorder: self.recorder.clone(),
+            watchdog: self.watchdog.clone(),
+        }
+    }
+
     /// Validates every section; the error names the first bad field.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.ros2.validate()?;
-        Check("PilotConfig").positive("dt_s", self.pilot.dt_s)?;
-        self.pilot.costmap.validate()?;
-        self.pilot.smoother.validate()?;
-        self.policy.validate()?;
-        self.motion.validate()?;
-        self.rollback.validate()?;
-        self.watchdog.validate()?;
-        // The recorder validates at construction only; build one to check.
-        crate::recorder::TrajectoryRecorder::new(self.recorder.clone())?;
+        self.navigator().validate()?;
         let control_hz = 1.0 / self.pilot.dt_s;
         if self.ros2.costmap_rate_hz > control_hz * (1.0 + 1e-9) {
             return Err(ConfigError::new(
@@ -537,6 +625,58 @@ mod tests {
             (e.config, e.parameter),
             ("RollbackConfig", "position_tolerance_m")
         );
+    }
+
+    #[test]
+    fn the_input_list_follows_the_topics_and_watches_what_feeds_the_loop() {
+        let ms = Duration::from_millis;
+        let summary = |cfg: &Ros2Config| {
+            cfg.inputs()
+                .into_iter()
+                .map(|i| (i.name, i.topic, i.kind, i.timeout))
+                .collect::<Vec<_>>()
+        };
+        let mut cfg = Ros2Config::default();
+        assert_eq!(
+            summary(&cfg),
+            [
+                ("odom", "/odom".into(), InputType::Odometry, Some(ms(200))),
+                (
+                    "points",
+                    "/points".into(),
+                    InputType::PointCloud2,
+                    Some(ms(250))
+                ),
+                (
+                    "camera",
+                    "/camera/color/image_raw".into(),
+                    InputType::Image,
+                    Some(ms(250))
+                ),
+            ]
+        );
+        // A scan beside the cloud is merged but not watched; alone it is watched as the points.
+        cfg.scan_topic = Some("/scan".into());
+        cfg.camera_format = CameraFormat::Compressed;
+        let inputs = cfg.inputs();
+        assert_eq!(
+            (inputs[2].name, inputs[2].kind, inputs[2].timeout),
+            ("scan", InputType::LaserScan, None)
+        );
+        assert_eq!(inputs[2].mount, Mount::at_height(0.30).isometry());
+        assert_eq!(inputs[3].kind, InputType::CompressedImage);
+        cfg.points_topic = None;
+        let inputs = cfg.inputs();
+        assert_eq!(
+            inputs.iter().map(|i| i.name).collect::<Vec<_>>(),
+            ["odom", "scan", "camera"]
+        );
+        assert_eq!(inputs[1].timeout, Some(ms(250)));
+        assert_eq!(inputs[1].kind.feed(), Feed::Points);
+        cfg.validate().unwrap();
+        // A bad input topic is named by its field.
+        cfg.scan_topic = Some("no spaces".into());
+        assert_eq!(cfg.validate().unwrap_err().parameter, "scan_topic");
     }
 
     #[test]
