@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The GPU checks in one run, for the day a GPU machine is lent (not run yet: no session so far had
-# one). Writes a JSON report (default target-cuda/gpu-report.json):
+# The GPU checks in one run, on a machine with an NVIDIA GPU (not yet measured on a GPU: no figure in
+# the READMEs comes from it). Writes a JSON report (default target-cuda/gpu-report.json):
 #
 #   1. parity with the transformers fixture on the GPU, f32 and bf16/f16
 #      (NAVHEADS_TEST_DEVICE=cuda, model/src/parity_tests.rs);

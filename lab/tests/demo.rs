@@ -122,10 +122,9 @@ fn recording_holds_the_episode(mcap: &std::path::Path, stdout: &str) {
     assert_eq!(first["/navheads/pose"]["frame_id"], "odom");
 }
 
-/// Item 4 of issue 14: with the shipped actor, a rollback drives at most 1.5× the path it undoes
-/// and touches nothing. Seeds 3 and 7 were the worst before the turns in place (5.2× looping
-/// round the checkpoint, and never reaching it); both the default `retrace` and `direct` are
-/// checked.
+/// With the shipped actor, a rollback drives at most 1.5× the path it undoes and touches nothing.
+/// Seeds 3 and 7 are the worst without the turns in place (5.2× looping round the checkpoint, and
+/// never reaching it); both the default `retrace` and `direct` are checked.
 #[test]
 fn rollbacks_with_the_shipped_actor_are_short() {
     for (seed, path) in [("3", "retrace"), ("7", "retrace"), ("7", "direct")] {

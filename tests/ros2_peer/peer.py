@@ -170,7 +170,7 @@ ODOM_PERIOD_S = 0.02
 CLOUD_PERIOD_S = 0.1
 CAMERA_PERIOD_S = 0.1
 BASE_CMD_TIMEOUT_S = 0.5  # a base stops on its own after this without a command
-STOP_BOUND_S = 0.5  # the bound: zero within 0.5 s
+STOP_BOUND_S = 0.5  # zero within 0.5 s of a fault (controller/README.md, diff_drive_controller's cmd_vel_timeout)
 OUTAGE_S = 1.2  # how long each input is withheld
 MOVING = 0.05  # |v| (m/s) or |omega| (rad/s) above this counts as moving
 
