@@ -26,6 +26,15 @@ pub enum ActionKind {
 }
 
 impl ActionKind {
+    /// Every kind, in declaration order: the list the record schemas and the dashboard's test
+    /// take, so neither keeps a copy of its own.
+    pub const ALL: [ActionKind; 4] = [
+        ActionKind::Forward,
+        ActionKind::TurnLeft,
+        ActionKind::TurnRight,
+        ActionKind::Stop,
+    ];
+
     /// A rotation in the sense of the phase labeler (`docs/method.md#phase-labels`).
     pub fn is_rotation(self) -> bool {
         matches!(self, ActionKind::TurnLeft | ActionKind::TurnRight)
@@ -93,12 +102,7 @@ mod tests {
 
     #[test]
     fn kinds_spell_as_serde_does_and_accept_habitat_names() {
-        for kind in [
-            ActionKind::Forward,
-            ActionKind::TurnLeft,
-            ActionKind::TurnRight,
-            ActionKind::Stop,
-        ] {
+        for kind in ActionKind::ALL {
             assert_eq!(
                 serde_json::to_value(kind).unwrap(),
                 serde_json::Value::String(kind.as_str().into())
@@ -116,6 +120,20 @@ mod tests {
             ]
         );
         assert!(serde_json::from_str::<ActionKind>(r#""LOOK_UP""#).is_err());
+    }
+
+    #[test]
+    fn all_holds_every_kind_once() {
+        // A new variant stops this match compiling: add it here and to `ALL`.
+        let position = |k: ActionKind| match k {
+            ActionKind::Forward => 0,
+            ActionKind::TurnLeft => 1,
+            ActionKind::TurnRight => 2,
+            ActionKind::Stop => 3,
+        };
+        for (i, kind) in ActionKind::ALL.into_iter().enumerate() {
+            assert_eq!(position(kind), i, "{kind:?}");
+        }
     }
 
     #[test]

@@ -2,6 +2,8 @@
 //! well-known types carry their published names and fields, so Foxglove's panels (3D, Image, Plot,
 //! Raw Messages) show them as they are; the navheads types are this crate's own.
 
+use navheads_api::ActionKind;
+
 /// `{sec, nsec}`: what Foxglove's JSON encoding calls a time.
 const TIME: &str = r#"{"type": "object", "title": "time", "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}"#;
 
@@ -47,16 +49,20 @@ pub fn grid() -> String {
     ))
 }
 
-/// `navheads.Action`: the action the VLA gave at a step.
+/// `navheads.Action`: the action the VLA gave at a step; `kind` lists every [`ActionKind`] in its
+/// wire spelling (`as_str`, which navheads-api's tests hold equal to serde's).
 pub fn action() -> String {
-    with_time(
-        r#"{"title": "navheads.Action", "description": "The action the VLA answered (docs/http-contract.md#posting-a-step)", "type": "object", "properties": {
-    "timestamp": TIME, "step": {"type": "integer", "minimum": 0},
-    "kind": {"type": "string", "enum": ["forward", "turn_left", "turn_right", "stop"]},
-    "distance_m": {"type": ["number", "null"], "description": "metres, for forward"},
-    "angle_deg": {"type": ["number", "null"], "description": "degrees, for turns"},
-    "raw_text": {"type": "string"}, "fallback": {"type": "boolean"}}}"#,
-    )
+    let kinds = ActionKind::ALL
+        .map(|k| format!("\"{}\"", k.as_str()))
+        .join(", ");
+    with_time(&format!(
+        r#"{{"title": "navheads.Action", "description": "The action the VLA answered (docs/http-contract.md#posting-a-step)", "type": "object", "properties": {{
+    "timestamp": TIME, "step": {{"type": "integer", "minimum": 0}},
+    "kind": {{"type": "string", "enum": [{kinds}]}},
+    "distance_m": {{"type": ["number", "null"], "description": "metres, for forward"}},
+    "angle_deg": {{"type": ["number", "null"], "description": "degrees, for turns"}},
+    "raw_text": {{"type": "string"}}, "fallback": {{"type": "boolean"}}}}}}"#
+    ))
 }
 
 /// `navheads.Detector`: R_t, E_t and the suspicious run at a step (plottable numbers).
