@@ -251,15 +251,18 @@ function scheduleRender() {
 const fmt = (v, digits) => (v === null || v === undefined || Number.isNaN(v) ? "–" : Number(v).toFixed(digits));
 const deg = (rad) => (rad * 180) / Math.PI;
 
+// One entry per `ActionKind` (api/src/action.rs), keyed by its wire spelling:
+// server/tests/ui_action_kinds.rs holds these keys equal to the enum's serde names.
+const ACTION_TEXT = {
+  forward: (a) => `forward ${fmt(a.distance_m, 2)} m`,
+  turn_left: (a) => `turn left ${fmt(a.angle_deg, 0)}°`,
+  turn_right: (a) => `turn right ${fmt(a.angle_deg, 0)}°`,
+  stop: () => "stop",
+};
+
 function actionText(a) {
   if (!a) return "–";
-  switch (a.kind) {
-    case "forward": return `forward ${fmt(a.distance_m, 2)} m`;
-    case "turn_left": return `turn left ${fmt(a.angle_deg, 0)}°`;
-    case "turn_right": return `turn right ${fmt(a.angle_deg, 0)}°`;
-    case "stop": return "stop";
-    default: return a.kind;
-  }
+  return Object.hasOwn(ACTION_TEXT, a.kind) ? ACTION_TEXT[a.kind](a) : a.kind;
 }
 
 function facts(dl, pairs) {
