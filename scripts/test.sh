@@ -53,6 +53,8 @@ if cargo tree --locked -p navheads-controller -e normal --prefix none |
     echo "navheads-controller's normal dependency tree holds the crates above; the robot must not link them" >&2
     status=1
 fi
+# Every dependency a member declares is named in its code (about 2 s, no build).
+python3 scripts/unused-deps.py || status=1
 cargo test --workspace --locked --no-fail-fast "$@" || status=$?
 scripts/fuzz-api.sh || status=$?
 # The robot on ROS 2 against Cyclone DDS, in a private network namespace it creates itself.
