@@ -34,6 +34,25 @@ use navheads_controller::policy::{
 use navheads_sim::curriculum::Curriculum;
 use navheads_sim::{EnvConfig, LidarConfig, Observations, Outcome, Terrain, TerrainConfig, VecEnv};
 
+// The random numbers of a run, all from `TrainConfig::seed`. Each stage seeds its environments
+// when it starts (or resumes) with the seed plus an offset (environment k takes ChaCha8 stream k
+// of it), and each DAgger round and PPO iteration draws its sampling from a ChaCha8 stream of
+// its own. The offsets only keep these sequences apart; changing one changes every run.
+
+/// Seeds apart per round (per iteration) a stage starts at: DAgger's environments, started at
+/// round r, are seeded `seed + r · ENV_SEED_STRIDE`.
+const ENV_SEED_STRIDE: u64 = 1000;
+/// PPO's environments, started at iteration i, are seeded
+/// `seed + PPO_ENV_SEED_OFFSET + i · ENV_SEED_STRIDE`: 7919 (the 1000th prime) is no multiple of
+/// the stride, so they never reuse a DAgger round's seed.
+const PPO_ENV_SEED_OFFSET: u64 = 7919;
+/// DAgger round r's expert-or-learner draws and mini-batch shuffles: stream
+/// `BC_SAMPLING_STREAM + r`.
+const BC_SAMPLING_STREAM: u64 = 10_000;
+/// PPO iteration i's action noise and mini-batch shuffles: stream `PPO_SAMPLING_STREAM + i`,
+/// 10,000 iterations clear of DAgger's.
+const PPO_SAMPLING_STREAM: u64 = 20_000;
+
 /// Training parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -485,7 +504,7 @@ impl Trainer {
             let stream = self
                 .cfg
                 .seed
-                .wrapping_add(1000 * self.state.bc_rounds_done as u64);
+                .wrapping_add(ENV_SEED_STRIDE * self.state.bc_rounds_done as u64);
             let curriculum = Curriculum::at(1.0);
             let mut envs = VecEnv::new(
                 &env_cfg,
@@ -529,10 +548,9 @@ impl Trainer {
                 self.state.curriculum = Curriculum::at(self.cfg.ppo_initial_level);
             }
             let env_cfg = self.cfg.env_config();
-            let stream = self
-                .cfg
-                .seed
-                .wrapping_add(7919 + 1000 * self.state.ppo_iterations_done as u64);
+            let stream = self.cfg.seed.wrapping_add(
+                PPO_ENV_SEED_OFFSET + ENV_SEED_STRIDE * self.state.ppo_iterations_done as u64,
+            );
             let mut envs = VecEnv::new(
                 &env_cfg,
                 self.terrain.clone(),
@@ -574,7 +592,7 @@ impl Trainer {
         let round = self.state.bc_rounds_done;
         let beta = self.cfg.expert_probability(round);
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
-        rng.set_stream(10_000 + round as u64);
+        rng.set_stream(BC_SAMPLING_STREAM + round as u64);
         let n = envs.len();
         let mut obs = Observations::zeros(n);
         let mut episodes = Episodes::new(n);
@@ -689,6 +707,7 @@ impl Trainer {
             .collect())
     }
 
+    /// One PPO iteration: a rollout, its GAE targets, the update, the logged row.
     fn ppo_iteration(
         &mut self,
         envs: &mut VecEnv,
@@ -697,117 +716,27 @@ impl Trainer {
         episodes: &mut Episodes,
     ) -> Result<LogRow, TrainError> {
         let cfg = self.cfg.ppo.clone();
-        let iteration = self.state.ppo_iterations_done;
         let mut rng = ChaCha8Rng::seed_from_u64(self.cfg.seed);
-        rng.set_stream(20_000 + iteration as u64);
-        let n = envs.len();
-        let t_len = cfg.rollouts;
-        let log_std: Vec<f32> = self
-            .models
-            .log_std
-            .as_tensor()
-            .to_vec1::<f32>()
-            .map_err(cx("log std"))?;
-        let std: Vec<f32> = log_std.iter().map(|l| l.clamp(-20.0, 2.0).exp()).collect();
-        let mut obs = Observations::zeros(n);
-        let mut visual = Vec::with_capacity(t_len * n * CELLS);
-        let mut states = Vec::with_capacity(t_len * n * 2);
-        let mut actions = Vec::with_capacity(t_len * n * 2);
-        let (mut rewards, mut dones, mut values) = (Vec::new(), Vec::new(), Vec::new());
-        let mut old_logp: Vec<f32> = Vec::with_capacity(t_len * n);
-        for _ in 0..t_len {
-            envs.observe(&mut obs);
-            let mean = self.mean_actions(&obs)?;
-            values.extend(self.values(&obs)?);
-            let sampled: Vec<[f32; 2]> = mean
-                .iter()
-                .map(|m| std::array::from_fn(|i| m[i] + std[i] * normal(&mut rng) as f32))
-                .collect();
-            visual.extend_from_slice(&obs.visual);
-            states.extend_from_slice(&obs.state);
-            sampled.iter().for_each(|a| actions.extend_from_slice(a));
-            old_logp.extend(
-                mean.iter()
-                    .zip(&sampled)
-                    .map(|(m, a)| gaussian_log_prob(a, m, &log_std)),
-            );
-            let results = envs.step(&sampled);
-            for (k, r) in results.iter().enumerate() {
-                rewards.push(r.reward as f32);
-                dones.push(r.outcome.is_some());
-                episodes.record(k, r.reward, r.outcome);
-            }
-            self.state.timesteps += n as u64;
-        }
-        envs.observe(&mut obs);
-        let last_values = self.values(&obs)?;
+        rng.set_stream(PPO_SAMPLING_STREAM + self.state.ppo_iterations_done as u64);
+        let rollout = self.collect_rollout(envs, episodes, cfg.rollouts, &mut rng)?;
         let (returns, advantages) = ppo::gae(
-            &rewards,
-            &values,
-            &dones,
-            &last_values,
+            &rollout.rewards,
+            &rollout.values,
+            &rollout.dones,
+            &rollout.last_values,
             cfg.discount,
             cfg.lambda,
         );
-        self.state.value_scaler.update(&values);
+        // The value targets are standardised with the scaler updated by this rollout; the
+        // rollout's own values were read with the one before.
+        self.state.value_scaler.update(&rollout.values);
         self.state.value_scaler.update(&returns);
-        let scaler = self.state.value_scaler.clone();
-        let returns_n: Vec<f32> = returns.iter().map(|&r| scaler.normalize(r)).collect();
-        let dev = self.models.device.clone();
-        let total = t_len * n;
-        let mb = total.div_ceil(cfg.mini_batches);
-        let (mut lp, mut lv, mut le, mut kl_last) = (0.0, 0.0, 0.0, 0.0);
-        for _ in 0..cfg.learning_epochs {
-            let mut order: Vec<usize> = (0..total).collect();
-            rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut rng);
-            let mut kls = Vec::new();
-            for chunk in order.chunks(mb) {
-                let (v, s, a) = gather(&visual, &states, &actions, chunk, &dev)?;
-                let pick = |xs: &[f32]| {
-                    Tensor::from_vec(
-                        chunk.iter().map(|&i| xs[i]).collect::<Vec<_>>(),
-                        chunk.len(),
-                        &dev,
-                    )
-                };
-                let old = pick(&old_logp).map_err(cx("minibatch"))?;
-                let adv = pick(&advantages).map_err(cx("minibatch"))?;
-                let ret = pick(&returns_n).map_err(cx("minibatch"))?;
-                let mean = self
-                    .models
-                    .actor
-                    .forward(&v, &s)
-                    .map_err(TrainError::from)?;
-                let value = self
-                    .models
-                    .critic
-                    .forward(&v, &s)
-                    .map_err(TrainError::from)?
-                    .flatten_all()
-                    .map_err(cx("value"))?;
-                let new_logp = ppo::log_prob(&a, &mean, self.models.log_std.as_tensor())
-                    .map_err(cx("log-prob"))?;
-                let ent = ppo::entropy(self.models.log_std.as_tensor()).map_err(cx("entropy"))?;
-                let l = ppo::losses(&cfg, &new_logp, &old, &adv, &value, &ret, &ent)
-                    .map_err(cx("losses"))?;
-                let total_loss = l
-                    .policy
-                    .add(&l.entropy)
-                    .and_then(|x| x.add(&l.value))
-                    .map_err(cx("loss sum"))?;
-                ppo::clipped_step(opt, vars, &total_loss, cfg.grad_norm_clip)
-                    .map_err(cx("ppo step"))?;
-                let scalar = |t: &Tensor| t.to_scalar::<f32>().map(f64::from).map_err(cx("loss"));
-                lp = scalar(&l.policy)?;
-                lv = scalar(&l.value)?;
-                le = scalar(&l.entropy)?;
-                kls.push(l.kl);
-            }
-            kl_last = kls.iter().sum::<f64>() / kls.len().max(1) as f64;
-            self.state.learning_rate =
-                ppo::kl_adapt(self.state.learning_rate, kl_last, cfg.kl_threshold);
-            opt.set_learning_rate(self.state.learning_rate);
-        }
+        let scaler = &self.state.value_scaler;
+        let targets = Targets {
+            advantages,
+            returns: returns.iter().map(|&r| scaler.normalize(r)).collect(),
+        };
+        let update = self.ppo_update(&cfg, &rollout, &targets, opt, vars, &mut rng)?;
         self.state.ppo_iterations_done += 1;
         self.state.curriculum = envs.curriculum();
         let (count, mean_return, sr, cr) = episodes.take_row();
@@ -819,15 +748,152 @@ impl Trainer {
             mean_return,
             success_rate: sr,
             collision_rate: cr,
-            policy_loss: lp,
-            value_loss: lv,
-            entropy_loss: le,
-            kl: kl_last,
+            policy_loss: update.policy_loss,
+            value_loss: update.value_loss,
+            entropy_loss: update.entropy_loss,
+            kl: update.kl,
             learning_rate: self.state.learning_rate,
             curriculum: self.state.curriculum.level,
             ..LogRow::default()
         };
         self.finish_iteration(row)
+    }
+
+    /// `t_len` steps of every environment with actions sampled from the current policy (its mean
+    /// plus σ-scaled normals from `rng`), and the critic's values along the way.
+    fn collect_rollout(
+        &mut self,
+        envs: &mut VecEnv,
+        episodes: &mut Episodes,
+        t_len: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Rollout, TrainError> {
+        let n = envs.len();
+        let log_std: Vec<f32> = self
+            .models
+            .log_std
+            .as_tensor()
+            .to_vec1::<f32>()
+            .map_err(cx("log std"))?;
+        let std: Vec<f32> = log_std.iter().map(|l| l.clamp(-20.0, 2.0).exp()).collect();
+        let mut obs = Observations::zeros(n);
+        let mut r = Rollout {
+            visual: Vec::with_capacity(t_len * n * CELLS),
+            states: Vec::with_capacity(t_len * n * 2),
+            actions: Vec::with_capacity(t_len * n * 2),
+            rewards: Vec::new(),
+            dones: Vec::new(),
+            values: Vec::new(),
+            old_logp: Vec::with_capacity(t_len * n),
+            last_values: Vec::new(),
+        };
+        for _ in 0..t_len {
+            envs.observe(&mut obs);
+            let mean = self.mean_actions(&obs)?;
+            r.values.extend(self.values(&obs)?);
+            let sampled: Vec<[f32; 2]> = mean
+                .iter()
+                .map(|m| std::array::from_fn(|i| m[i] + std[i] * normal(rng) as f32))
+                .collect();
+            r.visual.extend_from_slice(&obs.visual);
+            r.states.extend_from_slice(&obs.state);
+            sampled.iter().for_each(|a| r.actions.extend_from_slice(a));
+            r.old_logp.extend(
+                mean.iter()
+                    .zip(&sampled)
+                    .map(|(m, a)| gaussian_log_prob(a, m, &log_std)),
+            );
+            let results = envs.step(&sampled);
+            for (k, step) in results.iter().enumerate() {
+                r.rewards.push(step.reward as f32);
+                r.dones.push(step.outcome.is_some());
+                episodes.record(k, step.reward, step.outcome);
+            }
+            self.state.timesteps += n as u64;
+        }
+        envs.observe(&mut obs);
+        r.last_values = self.values(&obs)?;
+        Ok(r)
+    }
+
+    /// `learning_epochs` passes over the rollout in `mini_batches` shuffled mini-batches, each
+    /// one clipped optimizer step; the learning rate adapts to each pass's mean KL.
+    fn ppo_update(
+        &mut self,
+        cfg: &PpoConfig,
+        rollout: &Rollout,
+        targets: &Targets,
+        opt: &mut AdamW,
+        vars: &[Var],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<UpdateStats, TrainError> {
+        let total = rollout.old_logp.len();
+        let mb = total.div_ceil(cfg.mini_batches);
+        let mut stats = UpdateStats::default();
+        for _ in 0..cfg.learning_epochs {
+            let mut order: Vec<usize> = (0..total).collect();
+            rand::seq::SliceRandom::shuffle(order.as_mut_slice(), rng);
+            let mut kls = Vec::new();
+            for chunk in order.chunks(mb) {
+                let l = self.minibatch_losses(cfg, rollout, targets, chunk)?;
+                let total_loss = l
+                    .policy
+                    .add(&l.entropy)
+                    .and_then(|x| x.add(&l.value))
+                    .map_err(cx("loss sum"))?;
+                ppo::clipped_step(opt, vars, &total_loss, cfg.grad_norm_clip)
+                    .map_err(cx("ppo step"))?;
+                let scalar = |t: &Tensor| t.to_scalar::<f32>().map(f64::from).map_err(cx("loss"));
+                stats.policy_loss = scalar(&l.policy)?;
+                stats.value_loss = scalar(&l.value)?;
+                stats.entropy_loss = scalar(&l.entropy)?;
+                kls.push(l.kl);
+            }
+            stats.kl = kls.iter().sum::<f64>() / kls.len().max(1) as f64;
+            self.state.learning_rate =
+                ppo::kl_adapt(self.state.learning_rate, stats.kl, cfg.kl_threshold);
+            opt.set_learning_rate(self.state.learning_rate);
+        }
+        Ok(stats)
+    }
+
+    /// PPO's losses on the rollout samples `idx`, from the current networks.
+    fn minibatch_losses(
+        &self,
+        cfg: &PpoConfig,
+        rollout: &Rollout,
+        targets: &Targets,
+        idx: &[usize],
+    ) -> Result<ppo::Losses, TrainError> {
+        let dev = &self.models.device;
+        let (v, s, a) = gather(&rollout.visual, &rollout.states, &rollout.actions, idx, dev)?;
+        let pick = |xs: &[f32]| {
+            Tensor::from_vec(
+                idx.iter().map(|&i| xs[i]).collect::<Vec<_>>(),
+                idx.len(),
+                dev,
+            )
+            .map_err(cx("minibatch"))
+        };
+        let old = pick(&rollout.old_logp)?;
+        let adv = pick(&targets.advantages)?;
+        let ret = pick(&targets.returns)?;
+        let mean = self
+            .models
+            .actor
+            .forward(&v, &s)
+            .map_err(TrainError::from)?;
+        let value = self
+            .models
+            .critic
+            .forward(&v, &s)
+            .map_err(TrainError::from)?
+            .flatten_all()
+            .map_err(cx("value"))?;
+        let log_std = self.models.log_std.as_tensor();
+        let new_logp = ppo::log_prob(&a, &mean, log_std).map_err(cx("log-prob"))?;
+        let ent = ppo::entropy(log_std).map_err(cx("entropy"))?;
+        ppo::losses(cfg, &new_logp, &old, &adv, &value, &ret, &ent).map_err(cx("losses"))
     }
 
     /// Saves checkpoint, shipped actor and state, then logs the row and redraws the curve (a
@@ -847,6 +913,41 @@ impl Trainer {
         log::plot(&rows, &self.dir.join("curve.png"))?;
         Ok(row)
     }
+}
+
+/// One PPO rollout, every sequence laid out `[t][env]`.
+struct Rollout {
+    /// Costmaps, `CELLS` per sample.
+    visual: Vec<f32>,
+    /// Goal observations, 2 per sample.
+    states: Vec<f32>,
+    /// The sampled actions, 2 per sample.
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    dones: Vec<bool>,
+    /// The critic's values of the observations, on the reward scale.
+    values: Vec<f32>,
+    /// log π(a) of the sampled actions under the rollout policy.
+    old_logp: Vec<f32>,
+    /// The critic's values after the last step: GAE's bootstrap.
+    last_values: Vec<f32>,
+}
+
+/// GAE's targets for a rollout's samples.
+struct Targets {
+    /// Standardised over the rollout.
+    advantages: Vec<f32>,
+    /// Standardised by the value scaler, as the critic predicts them.
+    returns: Vec<f32>,
+}
+
+/// What an update logs: the last mini-batch's losses and the last pass's mean KL.
+#[derive(Default)]
+struct UpdateStats {
+    policy_loss: f64,
+    value_loss: f64,
+    entropy_loss: f64,
+    kl: f64,
 }
 
 fn gather(
