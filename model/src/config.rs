@@ -38,7 +38,8 @@ fn default_aspect() -> String {
 }
 
 /// `llm/config.json` (`LlamaForCausalLM`). Accepts both the transformers 4.x spelling
-/// (`rope_theta`, `rope_scaling`) and the 5.x one (`rope_parameters`).
+/// (`rope_theta`, `rope_scaling`) and the 5.x one (`rope_parameters`). Serialized (the tiny
+/// checkpoints' files), the fields the release's 4.x file lacks stay out while unset.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct LlamaConfig {
     pub hidden_size: usize,
@@ -49,14 +50,14 @@ pub struct LlamaConfig {
     #[serde(default)]
     pub num_key_value_heads: Option<usize>,
     /// Defaults to `hidden_size / num_attention_heads`.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub head_dim: Option<usize>,
     pub rms_norm_eps: f64,
     #[serde(default)]
     pub rope_theta: Option<f64>,
     #[serde(default)]
     pub rope_scaling: Option<RopeScaling>,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rope_parameters: Option<RopeScaling>,
     pub max_position_embeddings: usize,
     /// Informational: the vocabulary size actually used is read from the embedding's shape.
@@ -72,7 +73,7 @@ pub struct LlamaConfig {
     pub hidden_act: String,
     #[serde(default)]
     pub attention_bias: bool,
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub mlp_bias: bool,
 }
 

@@ -4,6 +4,20 @@
 //!
 //! The door is [`Navila`]: [`Navila::load`] a checkpoint directory or hub id, [`Navila::encode_frame`]
 //! each new frame once, [`Navila::step`] over the frame history with [`StepOptions`] (taps, decoding).
+//!
+//! One step, in the order it runs:
+//! - loading: `checkpoint` (directory or hub, tensors by name), `hub` (the hub cache), `config`
+//!   (the checkpoint's own `config.json` files), `tiny` (seeded checkpoints for tests and the
+//!   server's default);
+//! - a frame: `image` (NaVILA's resize and normalisation), `siglip` (the vision tower up to the
+//!   selected layer), `projector` (`mlp_downsample`);
+//! - the prompt: `prompt` (frame selection, the llama_3 template, image placeholders);
+//! - the LLM: `llama` (LLaMA-3 with its KV cache), `taps` (the chosen heads'
+//!   instruction-to-frame attention), `decode` (greedy, free or constrained to the answers),
+//!   `action` (the answer sentences and their parsing); `navila` ties them into one step;
+//! - the CPU kernels under them: `attention`, `linear`, `norm`, `fast`; `allocator` is the
+//!   binaries' mimalloc;
+//! - [`ModelError`] (`error`) names what is at fault in every failure.
 
 mod action;
 pub mod allocator;

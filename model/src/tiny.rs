@@ -8,11 +8,14 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use serde::Serialize;
 use serde_json::{Value, json};
 use tokenizers::Tokenizer;
 
 use crate::checkpoint::Weights;
-use crate::config::{LlamaConfig, NavilaConfig, ProjectorConfig, SiglipVisionConfig, TopConfig};
+use crate::config::{
+    LlamaConfig, NavilaConfig, ProjectorConfig, SiglipVisionConfig, TokenIds, TopConfig,
+};
 use crate::error::{ModelError, Result};
 use crate::navila::{LoadOptions, Navila, Parts, TensorMap};
 use crate::prompt::PromptTokenizer;
@@ -194,14 +197,13 @@ struct Builder {
 }
 
 impl Builder {
-    fn add(&mut self, name: &str, shape: &[usize], mean: f32, std: f32) -> Result<()> {
+    fn add(&mut self, name: &str, shape: &[usize], mean: f32, std: f32) {
         self.specs.push(Spec {
             name: name.to_string(),
             shape: shape.to_vec(),
             mean,
             std,
         });
-        Ok(())
     }
 }
 
@@ -343,17 +345,111 @@ fn llama3_with_pad(path: &Path) -> Result<Value> {
     Ok(json)
 }
 
+/// A component's `config.json` as HF writes it: the class and model type, what the loader reads
+/// ([`LlamaConfig`], [`SiglipVisionConfig`], [`ProjectorConfig`]) and the stored dtype.
+#[derive(Serialize)]
+struct ComponentFile<'a, C> {
+    architectures: [&'static str; 1],
+    model_type: &'static str,
+    #[serde(flatten)]
+    config: &'a C,
+    torch_dtype: &'static str,
+    /// The component's folder, where the top-level config embeds it; absent in its own file.
+    #[serde(rename = "_name_or_path", skip_serializing_if = "Option::is_none")]
+    name_or_path: Option<&'static str>,
+}
+
+/// The top-level `config.json` (`LlavaLlamaConfig`): [`TopConfig`], the sizes and dtype VILA
+/// records, the seed, and each component's config under VILA's keys.
+#[derive(Serialize)]
+struct TopFile<'a> {
+    architectures: [&'static str; 1],
+    model_type: &'static str,
+    #[serde(flatten)]
+    config: &'a TopConfig,
+    hidden_size: usize,
+    mm_hidden_size: usize,
+    model_dtype: String,
+    navheads_tiny_seed: u64,
+    llm_cfg: ComponentFile<'a, LlamaConfig>,
+    vision_tower_cfg: ComponentFile<'a, SiglipVisionConfig>,
+    mm_projector_cfg: ComponentFile<'a, ProjectorConfig>,
+}
+
 /// A complete tiny checkpoint held in memory.
 struct TinyCheckpoint {
-    top: Value,
-    llm: Value,
-    vision: Value,
-    projector: Value,
+    seed: u64,
+    top: TopConfig,
+    llm: LlamaConfig,
+    vision: SiglipVisionConfig,
+    projector: ProjectorConfig,
     tokenizer: Value,
     llm_specs: Vec<Spec>,
     vision_specs: Vec<Spec>,
     projector_specs: Vec<Spec>,
     dims: Dims,
+}
+
+impl TinyCheckpoint {
+    /// HF's name of the stored precision.
+    fn torch_dtype(&self) -> &'static str {
+        if self.dims.stored == DType::BF16 {
+            "bfloat16"
+        } else {
+            "float32"
+        }
+    }
+
+    fn llm_file(&self, name_or_path: Option<&'static str>) -> ComponentFile<'_, LlamaConfig> {
+        ComponentFile {
+            architectures: ["LlamaForCausalLM"],
+            model_type: "llama",
+            config: &self.llm,
+            torch_dtype: self.torch_dtype(),
+            name_or_path,
+        }
+    }
+
+    fn vision_file(
+        &self,
+        name_or_path: Option<&'static str>,
+    ) -> ComponentFile<'_, SiglipVisionConfig> {
+        ComponentFile {
+            architectures: ["SiglipVisionModel"],
+            model_type: "siglip_vision_model",
+            config: &self.vision,
+            torch_dtype: self.torch_dtype(),
+            name_or_path,
+        }
+    }
+
+    fn projector_file(
+        &self,
+        name_or_path: Option<&'static str>,
+    ) -> ComponentFile<'_, ProjectorConfig> {
+        ComponentFile {
+            architectures: ["MultimodalProjector"],
+            model_type: "v2l_projector",
+            config: &self.projector,
+            torch_dtype: self.torch_dtype(),
+            name_or_path,
+        }
+    }
+
+    fn top_file(&self) -> TopFile<'_> {
+        TopFile {
+            architectures: ["LlavaLlamaModel"],
+            model_type: "llava_llama",
+            config: &self.top,
+            hidden_size: self.dims.hidden,
+            mm_hidden_size: self.dims.vision_hidden,
+            model_dtype: format!("torch.{}", self.torch_dtype()),
+            navheads_tiny_seed: self.seed,
+            llm_cfg: self.llm_file(Some("./llm")),
+            vision_tower_cfg: self.vision_file(Some("./vision_tower")),
+            mm_projector_cfg: self.projector_file(Some("./mm_projector")),
+        }
+    }
 }
 
 fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
@@ -365,11 +461,6 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
                 .into(),
         ));
     }
-    let torch_dtype = if d.stored == DType::BF16 {
-        "bfloat16"
-    } else {
-        "float32"
-    };
     let tokenizer_json = match &spec.tokenizer {
         TinyTokenizer::Generated => generated_tokenizer(),
         TinyTokenizer::Llama3(path) => llama3_with_pad(path)?,
@@ -382,45 +473,75 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
     })?;
     let vocab = tokenizer.get_vocab_size(true);
     let id = |t: &str| tokenizer.token_to_id(t);
-    let (bos, eos) = (id("<|begin_of_text|>"), id("<|end_of_text|>"));
-    let head_dim = d.hidden / d.heads;
-    let llm = json!({
-        "architectures": ["LlamaForCausalLM"], "model_type": "llama",
-        "hidden_size": d.hidden, "intermediate_size": d.intermediate,
-        "num_hidden_layers": d.layers, "num_attention_heads": d.heads,
-        "num_key_value_heads": d.kv_heads, "hidden_act": "silu", "rms_norm_eps": 1e-5,
-        "rope_theta": 500000.0, "rope_scaling": null, "max_position_embeddings": 8192,
-        "tie_word_embeddings": false, "attention_bias": false, "vocab_size": vocab,
-        "bos_token_id": bos, "eos_token_id": eos, "torch_dtype": torch_dtype
-    });
-    let vision = json!({
-        "architectures": ["SiglipVisionModel"], "model_type": "siglip_vision_model",
-        "hidden_size": d.vision_hidden, "intermediate_size": d.vision_intermediate,
-        "num_hidden_layers": d.vision_layers, "num_attention_heads": d.vision_heads,
-        "image_size": 384, "patch_size": 14, "num_channels": 3,
-        "hidden_act": "gelu_pytorch_tanh", "layer_norm_eps": 1e-6, "torch_dtype": torch_dtype
-    });
-    let projector = json!({
-        "architectures": ["MultimodalProjector"], "mm_projector_type": "mlp_downsample",
-        "model_type": "v2l_projector", "torch_dtype": torch_dtype
-    });
-    let with_path = |v: &Value, p: &str| {
-        let mut v = v.clone();
-        v["_name_or_path"] = json!(p);
-        v
-    };
-    let top = json!({
-        "architectures": ["LlavaLlamaModel"], "model_type": "llava_llama",
-        "hidden_size": d.hidden, "mm_hidden_size": d.vision_hidden,
-        "mm_vision_select_layer": -2, "mm_vision_select_feature": "cls_patch",
-        "image_aspect_ratio": "resize", "num_video_frames": 8,
-        "mm_use_im_start_end": false, "mm_use_im_patch_token": false,
-        "model_dtype": format!("torch.{torch_dtype}"), "navheads_tiny_seed": spec.seed,
-        "llm_cfg": with_path(&llm, "./llm"),
-        "vision_tower_cfg": with_path(&vision, "./vision_tower"),
-        "mm_projector_cfg": with_path(&projector, "./mm_projector")
-    });
+    Ok(TinyCheckpoint {
+        seed: spec.seed,
+        top: top_config(),
+        llm: llm_config(&d, vocab, id("<|begin_of_text|>"), id("<|end_of_text|>")),
+        vision: vision_config(&d),
+        projector: ProjectorConfig {
+            mm_projector_type: "mlp_downsample".into(),
+        },
+        tokenizer: tokenizer_json,
+        llm_specs: llm_specs(&d, vocab),
+        vision_specs: vision_specs(&d),
+        projector_specs: projector_specs(&d),
+        dims: d,
+    })
+}
 
+/// NaVILA's settings: layer −2 with every token, 8 frames, plain resize, no image start/end tokens.
+fn top_config() -> TopConfig {
+    TopConfig {
+        mm_vision_select_layer: -2,
+        mm_vision_select_feature: "cls_patch".into(),
+        num_video_frames: 8,
+        image_aspect_ratio: "resize".into(),
+        mm_use_im_start_end: false,
+        mm_use_im_patch_token: false,
+    }
+}
+
+/// LLaMA-3's settings (θ 500,000, no rope scaling, untied head) at the preset's sizes.
+fn llm_config(d: &Dims, vocab: usize, bos: Option<u32>, eos: Option<u32>) -> LlamaConfig {
+    LlamaConfig {
+        hidden_size: d.hidden,
+        intermediate_size: d.intermediate,
+        num_hidden_layers: d.layers,
+        num_attention_heads: d.heads,
+        num_key_value_heads: Some(d.kv_heads),
+        head_dim: None,
+        rms_norm_eps: 1e-5,
+        rope_theta: Some(500000.0),
+        rope_scaling: None,
+        rope_parameters: None,
+        max_position_embeddings: 8192,
+        vocab_size: Some(vocab),
+        tie_word_embeddings: false,
+        bos_token_id: bos,
+        eos_token_id: eos.map(TokenIds::One),
+        hidden_act: "silu".into(),
+        attention_bias: false,
+        mlp_bias: false,
+    }
+}
+
+/// SigLIP's settings (384 × 384 frames, 14-pixel patches, tanh GELU) at the preset's sizes.
+fn vision_config(d: &Dims) -> SiglipVisionConfig {
+    SiglipVisionConfig {
+        hidden_size: d.vision_hidden,
+        intermediate_size: d.vision_intermediate,
+        num_hidden_layers: d.vision_layers,
+        num_attention_heads: d.vision_heads,
+        image_size: 384,
+        patch_size: 14,
+        num_channels: 3,
+        layer_norm_eps: 1e-6,
+        hidden_act: "gelu_pytorch_tanh".into(),
+    }
+}
+
+/// The vision tower's tensors, named as in the released `vision_tower/`.
+fn vision_specs(d: &Dims) -> Vec<Spec> {
     let std = d.weight_std;
     let mut b = Builder::default();
     let (vh, vi) = (d.vision_hidden, d.vision_intermediate);
@@ -429,108 +550,106 @@ fn build(spec: &TinySpec) -> Result<TinyCheckpoint> {
         &[vh, 3, 14, 14],
         0.0,
         std,
-    )?;
+    );
     b.add(
         "vision_model.embeddings.patch_embedding.bias",
         &[vh],
         0.0,
         0.02,
-    )?;
+    );
     b.add(
         "vision_model.embeddings.position_embedding.weight",
         &[729, vh],
         0.0,
         std,
-    )?;
+    );
     for l in 0..d.vision_layers {
         let p = format!("vision_model.encoder.layers.{l}");
         for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-            b.add(&format!("{p}.self_attn.{proj}.weight"), &[vh, vh], 0.0, std)?;
-            b.add(&format!("{p}.self_attn.{proj}.bias"), &[vh], 0.0, 0.02)?;
+            b.add(&format!("{p}.self_attn.{proj}.weight"), &[vh, vh], 0.0, std);
+            b.add(&format!("{p}.self_attn.{proj}.bias"), &[vh], 0.0, 0.02);
         }
         for norm in ["layer_norm1", "layer_norm2"] {
-            b.add(&format!("{p}.{norm}.weight"), &[vh], 1.0, 0.1)?;
-            b.add(&format!("{p}.{norm}.bias"), &[vh], 0.0, 0.02)?;
+            b.add(&format!("{p}.{norm}.weight"), &[vh], 1.0, 0.1);
+            b.add(&format!("{p}.{norm}.bias"), &[vh], 0.0, 0.02);
         }
-        b.add(&format!("{p}.mlp.fc1.weight"), &[vi, vh], 0.0, std)?;
-        b.add(&format!("{p}.mlp.fc1.bias"), &[vi], 0.0, 0.02)?;
-        b.add(&format!("{p}.mlp.fc2.weight"), &[vh, vi], 0.0, std)?;
-        b.add(&format!("{p}.mlp.fc2.bias"), &[vh], 0.0, 0.02)?;
+        b.add(&format!("{p}.mlp.fc1.weight"), &[vi, vh], 0.0, std);
+        b.add(&format!("{p}.mlp.fc1.bias"), &[vi], 0.0, 0.02);
+        b.add(&format!("{p}.mlp.fc2.weight"), &[vh, vi], 0.0, std);
+        b.add(&format!("{p}.mlp.fc2.bias"), &[vh], 0.0, 0.02);
     }
     // Stored but never run, as in the released checkpoint.
-    b.add("vision_model.post_layernorm.weight", &[vh], 1.0, 0.1)?;
-    b.add("vision_model.post_layernorm.bias", &[vh], 0.0, 0.02)?;
-    let vision_specs = std::mem::take(&mut b.specs);
+    b.add("vision_model.post_layernorm.weight", &[vh], 1.0, 0.1);
+    b.add("vision_model.post_layernorm.bias", &[vh], 0.0, 0.02);
+    b.specs
+}
 
-    let merged = 4 * vh;
-    b.add("layers.1.weight", &[merged], 1.0, 0.1)?;
-    b.add("layers.1.bias", &[merged], 0.0, 0.02)?;
-    b.add("layers.2.weight", &[d.hidden, merged], 0.0, std)?;
-    b.add("layers.2.bias", &[d.hidden], 0.0, 0.02)?;
-    b.add("layers.4.weight", &[d.hidden, d.hidden], 0.0, std)?;
-    b.add("layers.4.bias", &[d.hidden], 0.0, 0.02)?;
-    let projector_specs = std::mem::take(&mut b.specs);
+/// `mlp_downsample`'s tensors: LayerNorm over 4 merged tokens, Linear, GELU, Linear.
+fn projector_specs(d: &Dims) -> Vec<Spec> {
+    let (std, merged) = (d.weight_std, 4 * d.vision_hidden);
+    let mut b = Builder::default();
+    b.add("layers.1.weight", &[merged], 1.0, 0.1);
+    b.add("layers.1.bias", &[merged], 0.0, 0.02);
+    b.add("layers.2.weight", &[d.hidden, merged], 0.0, std);
+    b.add("layers.2.bias", &[d.hidden], 0.0, 0.02);
+    b.add("layers.4.weight", &[d.hidden, d.hidden], 0.0, std);
+    b.add("layers.4.bias", &[d.hidden], 0.0, 0.02);
+    b.specs
+}
 
+/// The LLM's tensors, named as in the released `llm/`.
+fn llm_specs(d: &Dims, vocab: usize) -> Vec<Spec> {
+    let std = d.weight_std;
+    let head_dim = d.hidden / d.heads;
     let (h, q, kv) = (d.hidden, d.heads * head_dim, d.kv_heads * head_dim);
-    b.add("model.embed_tokens.weight", &[vocab, h], 0.0, std)?;
+    let mut b = Builder::default();
+    b.add("model.embed_tokens.weight", &[vocab, h], 0.0, std);
     for l in 0..d.layers {
         let p = format!("model.layers.{l}");
-        b.add(&format!("{p}.input_layernorm.weight"), &[h], 1.0, 0.1)?;
+        b.add(&format!("{p}.input_layernorm.weight"), &[h], 1.0, 0.1);
         b.add(
             &format!("{p}.post_attention_layernorm.weight"),
             &[h],
             1.0,
             0.1,
-        )?;
-        b.add(&format!("{p}.self_attn.q_proj.weight"), &[q, h], 0.0, std)?;
-        b.add(&format!("{p}.self_attn.k_proj.weight"), &[kv, h], 0.0, std)?;
-        b.add(&format!("{p}.self_attn.v_proj.weight"), &[kv, h], 0.0, std)?;
-        b.add(&format!("{p}.self_attn.o_proj.weight"), &[h, q], 0.0, std)?;
+        );
+        b.add(&format!("{p}.self_attn.q_proj.weight"), &[q, h], 0.0, std);
+        b.add(&format!("{p}.self_attn.k_proj.weight"), &[kv, h], 0.0, std);
+        b.add(&format!("{p}.self_attn.v_proj.weight"), &[kv, h], 0.0, std);
+        b.add(&format!("{p}.self_attn.o_proj.weight"), &[h, q], 0.0, std);
         b.add(
             &format!("{p}.mlp.gate_proj.weight"),
             &[d.intermediate, h],
             0.0,
             std,
-        )?;
+        );
         b.add(
             &format!("{p}.mlp.up_proj.weight"),
             &[d.intermediate, h],
             0.0,
             std,
-        )?;
+        );
         b.add(
             &format!("{p}.mlp.down_proj.weight"),
             &[h, d.intermediate],
             0.0,
             std,
-        )?;
+        );
     }
-    b.add("model.norm.weight", &[h], 1.0, 0.1)?;
-    b.add("lm_head.weight", &[vocab, h], 0.0, std)?;
-    let llm_specs = std::mem::take(&mut b.specs);
-
-    Ok(TinyCheckpoint {
-        top,
-        llm,
-        vision,
-        projector,
-        tokenizer: tokenizer_json,
-        llm_specs,
-        vision_specs,
-        projector_specs,
-        dims: d,
-    })
+    b.add("model.norm.weight", &[h], 1.0, 0.1);
+    b.add("lm_head.weight", &[vocab, h], 0.0, std);
+    b.specs
 }
 
-fn from_value<T: serde::de::DeserializeOwned>(value: Value, what: &str) -> Result<T> {
-    serde_json::from_value(value).map_err(|source| ModelError::Config {
-        path: what.into(),
+/// Pretty JSON through a [`Value`], whose keys are sorted: a file's bytes do not depend on the
+/// order of a struct's fields.
+fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
+    let encode = |source| ModelError::Config {
+        path: path.to_path_buf(),
         source,
-    })
-}
-
-fn write_json(path: &Path, value: &Value) -> Result<()> {
-    let text = serde_json::to_string_pretty(value).expect("JSON values always serialize");
+    };
+    let value = serde_json::to_value(value).map_err(encode)?;
+    let text = serde_json::to_string_pretty(&value).map_err(encode)?;
     std::fs::write(path, text).map_err(|e| ModelError::io(path, e))
 }
 
@@ -543,11 +662,11 @@ pub fn make_tiny(dir: &Path, spec: &TinySpec) -> Result<()> {
         let p = dir.join(sub);
         std::fs::create_dir_all(&p).map_err(|e| ModelError::io(&p, e))?;
     }
-    write_json(&dir.join("config.json"), &ckpt.top)?;
-    write_json(&dir.join("llm/config.json"), &ckpt.llm)?;
+    write_json(&dir.join("config.json"), &ckpt.top_file())?;
+    write_json(&dir.join("llm/config.json"), &ckpt.llm_file(None))?;
     write_json(
         &dir.join("llm/generation_config.json"),
-        &json!({"bos_token_id": ckpt.llm["bos_token_id"], "eos_token_id": ckpt.llm["eos_token_id"]}),
+        &json!({"bos_token_id": ckpt.llm.bos_token_id, "eos_token_id": ckpt.llm.eos_token_id}),
     )?;
     write_json(&dir.join("llm/tokenizer.json"), &ckpt.tokenizer)?;
     write_json(
@@ -559,7 +678,10 @@ pub fn make_tiny(dir: &Path, spec: &TinySpec) -> Result<()> {
         &dir.join("llm/special_tokens_map.json"),
         &json!({"bos_token": "<|begin_of_text|>", "eos_token": "<|end_of_text|>", "pad_token": "[PAD]"}),
     )?;
-    write_json(&dir.join("vision_tower/config.json"), &ckpt.vision)?;
+    write_json(
+        &dir.join("vision_tower/config.json"),
+        &ckpt.vision_file(None),
+    )?;
     write_json(
         &dir.join("vision_tower/preprocessor_config.json"),
         &json!({"do_resize": true, "size": {"height": 384, "width": 384}, "resample": 3,
@@ -567,7 +689,10 @@ pub fn make_tiny(dir: &Path, spec: &TinySpec) -> Result<()> {
                 "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5],
                 "image_processor_type": "SiglipImageProcessor"}),
     )?;
-    write_json(&dir.join("mm_projector/config.json"), &ckpt.projector)?;
+    write_json(
+        &dir.join("mm_projector/config.json"),
+        &ckpt.projector_file(None),
+    )?;
     let (seed, stored) = (spec.seed, ckpt.dims.stored);
     write_streaming(
         &dir.join("vision_tower/model.safetensors"),
@@ -581,6 +706,13 @@ pub fn make_tiny(dir: &Path, spec: &TinySpec) -> Result<()> {
         seed,
         stored,
     )?;
+    write_llm(&dir.join("llm"), &ckpt)
+}
+
+/// The LLM in `dims.shards` files with the index that maps each tensor to its file, as the
+/// release lays it out: layers spread evenly, the final norm and `lm_head` in the last shard.
+fn write_llm(llm_dir: &Path, ckpt: &TinyCheckpoint) -> Result<()> {
+    let (seed, stored) = (ckpt.seed, ckpt.dims.stored);
     let n = ckpt.dims.shards;
     let layers = ckpt.dims.layers;
     let shard_of = |name: &str| -> usize {
@@ -613,13 +745,12 @@ pub fn make_tiny(dir: &Path, spec: &TinySpec) -> Result<()> {
             .iter()
             .filter(|s| shard_of(&s.name) == i)
             .collect();
-        write_streaming(&dir.join("llm").join(file), &shard, seed, stored)?;
+        write_streaming(&llm_dir.join(file), &shard, seed, stored)?;
     }
     write_json(
-        &dir.join("llm/model.safetensors.index.json"),
+        &llm_dir.join("model.safetensors.index.json"),
         &json!({"metadata": {"total_size": total}, "weight_map": weight_map}),
-    )?;
-    Ok(())
+    )
 }
 
 impl Navila {
@@ -644,15 +775,11 @@ impl Navila {
             ));
         }
         let ckpt = build(spec)?;
-        let top: TopConfig = from_value(ckpt.top, "config.json")?;
-        let llm: LlamaConfig = from_value(ckpt.llm, "llm/config.json")?;
-        let vision: SiglipVisionConfig = from_value(ckpt.vision, "vision_tower/config.json")?;
-        let projector: ProjectorConfig = from_value(ckpt.projector, "mm_projector/config.json")?;
         let config = NavilaConfig::assemble(
-            top,
-            llm,
-            vision,
-            projector,
+            ckpt.top,
+            ckpt.llm,
+            ckpt.vision,
+            ckpt.projector,
             Path::new("config.json"),
             Path::new("llm/config.json"),
         )?;
@@ -769,7 +896,9 @@ mod tests {
         assert_eq!(count(l), 8_030_269_440);
         assert_eq!(count(&ckpt.projector_specs), 35_668_992);
         assert_eq!((ckpt.dims.stored, ckpt.dims.shards), (DType::BF16, 4));
-        assert_eq!(ckpt.llm["num_key_value_heads"], 8);
+        let llm_file = serde_json::to_value(ckpt.llm_file(None)).unwrap();
+        assert_eq!(llm_file["num_key_value_heads"], 8);
+        assert_eq!(llm_file["torch_dtype"], "bfloat16");
         assert!(
             Navila::tiny(&TinySpec {
                 preset: TinyPreset::Navila8b,
