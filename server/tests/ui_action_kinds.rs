@@ -16,7 +16,11 @@ fn action_text_keys(js: &str) -> Vec<String> {
     body[..end]
         .lines()
         .skip(1)
-        .filter_map(|line| line.trim().split_once(':').map(|(k, _)| k.trim().to_string()))
+        .filter_map(|line| {
+            line.trim()
+                .split_once(':')
+                .map(|(k, _)| k.trim().to_string())
+        })
         .collect()
 }
 
@@ -26,7 +30,11 @@ fn the_dashboard_names_every_action_kind_as_the_wire_spells_it() {
     let js = std::fs::read_to_string(path).expect("server/ui/app.js");
     let keys = action_text_keys(&js);
     let unique: BTreeSet<&str> = keys.iter().map(String::as_str).collect();
-    assert_eq!(unique.len(), keys.len(), "a key twice in ACTION_TEXT: {keys:?}");
+    assert_eq!(
+        unique.len(),
+        keys.len(),
+        "a key twice in ACTION_TEXT: {keys:?}"
+    );
     let wire: BTreeSet<String> = ActionKind::ALL
         .iter()
         .map(|k| match serde_json::to_value(k).unwrap() {
@@ -43,6 +51,7 @@ fn the_dashboard_names_every_action_kind_as_the_wire_spells_it() {
 
 #[test]
 fn the_table_reader_sees_every_entry() {
-    let js = "x\nconst ACTION_TEXT = {\n  forward: (a) => `f`,\n  stop: () => \"stop\",\n};\ny: 1\n";
+    let js =
+        "x\nconst ACTION_TEXT = {\n  forward: (a) => `f`,\n  stop: () => \"stop\",\n};\ny: 1\n";
     assert_eq!(action_text_keys(js), ["forward", "stop"]);
 }
