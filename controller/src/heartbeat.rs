@@ -1,7 +1,5 @@
 //! The server's pulse: `GET /healthz` on a thread of its own, so the episode loop can hold the robot
-//! at zero when the server is gone. The planner link cannot tell a dead server from a slow step (a
-//! step takes seconds), so this is what notices that the server is gone while the robot is
-//! executing an action. The limits of a real robot (0.3 s without an answer, asked every 0.1 s)
+//! at zero when the server is gone. The limits of a real robot (0.3 s without an answer, asked every 0.1 s)
 //! keep the robot within `diff_drive_controller`'s 0.5 s `cmd_vel_timeout` of the fault
 //! (`docs/conventions.md`, "Sources").
 

@@ -1,7 +1,8 @@
-//! The robot loop of one episode (`docs/architecture.md#one-step-end-to-end`): ask the
-//! planner, turn its action into motion, drive it through the pilot, and on `anomaly.fired` roll
-//! back to the checkpoint and have the server restore its history. Any tick without an action to
-//! execute holds zero through the smoother.
+//! One episode's control tick (`docs/architecture.md#one-step-end-to-end`), which the episode
+//! runner (`crate::runner`) calls at the control rate: ask the planner, turn its action into
+//! motion, drive it through the pilot, and on `anomaly.fired` roll back to the checkpoint and have
+//! the server restore its history. Any tick without an action to execute holds zero through the
+//! smoother.
 
 use nalgebra::Point2;
 use navheads_api::StepResponse;
