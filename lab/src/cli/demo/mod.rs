@@ -4,9 +4,12 @@
 //! The episode is the robot runtime's runner (`navheads_controller::runner`) on the simulator's
 //! station; the demo adds its limits, prints one line per VLA step and writes the map with the
 //! trajectory and the R_t plot.
+//!
+//! - this file: the flags, the set-up (server, simulator, episode) and the closing report;
+//! - `follow`: what is kept of each tick, and the demo's limits;
+//! - `trace`: the printed lines of the server's trace;
+//! - `figures`: `map.png` and `r_t.png`.
 
-use std::f64::consts::PI;
-use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -15,26 +18,30 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use navheads_api::limits::MAX_WINDOW_OR_PATIENCE;
 use navheads_api::{
-    Action, ActionKind, AnomalyState, CreateEpisodeResponse, DetectorConfig, Direction,
-    FinishRequest, FinishResponse, HeadId, ModelResponse, TraceEvent,
+    CreateEpisodeResponse, DetectorConfig, Direction, FinishRequest, FinishResponse, HeadId,
+    ModelResponse, TraceEvent,
 };
 use navheads_controller::client::episode_request;
 use navheads_controller::clock::ManualClock;
-use navheads_controller::geometry::{Pose2, pose2, wrap_angle, yaw};
+use navheads_controller::geometry::{Pose2, pose2};
 use navheads_controller::policy::ACTION_DIM;
 use navheads_controller::recording::RecordingRobot;
-use navheads_controller::runner::{self, RunOptions, StartOptions, wait_for_start};
+use navheads_controller::runner::{RunOptions, StartOptions, wait_for_start};
 use navheads_controller::{
-    ClientConfig, End, IdlePace, Navigator, NavigatorConfig, NetworkWeights, PURSUIT_GAIN,
-    PilotConfig, PlannerClient, PolicyConfig, RollbackConfig, RollbackPath, RollbackPhase, Runner,
-    Simulated, Twist,
+    ClientConfig, End, IdlePace, NavigatorConfig, NetworkWeights, PURSUIT_GAIN, PilotConfig,
+    PlannerClient, PolicyConfig, RollbackConfig, RollbackPath, Runner, Simulated,
 };
 use navheads_heads::Detector;
 use navheads_server::{ModelChoice, RunningServer, ServeConfig};
 use navheads_sim::{Camera, CameraConfig, Lidar, LidarConfig, SimRobot, Terrain, TerrainConfig};
-use plotters::coord::types::RangedCoordf64;
-use plotters::prelude::*;
 use serde_json::json;
+
+mod figures;
+mod follow;
+mod trace;
+
+use figures::{draw_map, draw_r_t, font};
+use follow::{Attempt, Follow, Limit, Tick, path_length};
 
 /// Longest wait for the server's first forward pass.
 const READY_TIMEOUT: Duration = Duration::from_secs(120);
@@ -108,15 +115,6 @@ pub struct Args {
     record: Option<PathBuf>,
 }
 
-/// Why the demo ended the episode, besides the runner's own reasons (the model's `stop`, and
-/// `--max-sim-s` as the runner's time limit).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Limit {
-    MaxSteps,
-    MaxRollbacks,
-    RollbackStuck,
-}
-
 fn describe(end: End<Limit>) -> &'static str {
     match end {
         End::Stopped => "the model said stop",
@@ -130,19 +128,6 @@ fn describe(end: End<Limit>) -> &'static str {
             "a rollback did not reach the checkpoint within --rollback-timeout-s"
         }
     }
-}
-
-/// A rollback the navigator started: when, and the checkpoint it drives back to.
-struct Attempt {
-    from_tick: usize,
-    started_s: f64,
-    checkpoint: Pose2,
-}
-
-/// One control tick as drawn on the map.
-struct Tick {
-    pose: Pose2,
-    phase: RollbackPhase,
 }
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
@@ -403,124 +388,6 @@ fn start_server(args: &Args) -> anyhow::Result<RunningServer> {
     RunningServer::start(config).context("starting the in-process server")
 }
 
-/// What the demo keeps of the episode as it runs: every tick's pose and phase, the rollbacks, and
-/// the server's trace printed as it grows; and its own limits.
-struct Follow<'a> {
-    args: &'a Args,
-    client: &'a PlannerClient,
-    id: &'a str,
-    ticks: Vec<Tick>,
-    attempts: Vec<Attempt>,
-    reporter: Reporter,
-    /// Actions, rollbacks and phase when the trace was last read.
-    seen: (u64, u64, RollbackPhase),
-    /// Simulated time at the end of the last tick (s).
-    clock_s: f64,
-}
-
-impl<'a> Follow<'a> {
-    fn new(
-        args: &'a Args,
-        client: &'a PlannerClient,
-        id: &'a str,
-        start: Pose2,
-        patience: usize,
-    ) -> Self {
-        Self {
-            args,
-            client,
-            id,
-            ticks: vec![Tick {
-                pose: start,
-                phase: RollbackPhase::Navigating,
-            }],
-            attempts: Vec::new(),
-            reporter: Reporter {
-                patience,
-                ..Reporter::default()
-            },
-            seen: (0, 0, RollbackPhase::Navigating),
-            clock_s: 0.0,
-        }
-    }
-
-    /// After each tick: records it, reads and prints the trace when the navigator's state
-    /// changed, and ends the episode at one of the demo's limits.
-    fn after(
-        &mut self,
-        tick: &runner::Tick,
-        nav: &Navigator,
-        sim: &Simulated<SimRobot>,
-    ) -> ControlFlow<anyhow::Result<Limit>> {
-        match self.record(tick, nav, sim) {
-            Ok(None) => ControlFlow::Continue(()),
-            Ok(Some(limit)) => ControlFlow::Break(Ok(limit)),
-            Err(e) => ControlFlow::Break(Err(e)),
-        }
-    }
-
-    fn record(
-        &mut self,
-        tick: &runner::Tick,
-        nav: &Navigator,
-        sim: &Simulated<SimRobot>,
-    ) -> anyhow::Result<Option<Limit>> {
-        self.clock_s = tick.elapsed.as_secs_f64();
-        let phase = nav.rollback_phase();
-        self.ticks.push(Tick {
-            pose: sim.robot().pose(),
-            phase,
-        });
-        let stats = nav.stats();
-        let now = (stats.actions, stats.rollbacks, phase);
-        if now != self.seen {
-            let view = self
-                .client
-                .episode(self.id)
-                .with_context(|| format!("reading episode {}", self.id))?;
-            if stats.rollbacks > self.seen.1 {
-                let cp = view
-                    .checkpoint
-                    .as_ref()
-                    .context("the detector fired but the server reports no checkpoint")?;
-                let checkpoint = pose2(cp.pose.x, cp.pose.y, cp.pose.yaw);
-                self.attempts.push(Attempt {
-                    from_tick: self.ticks.len() - 1,
-                    started_s: self.clock_s,
-                    checkpoint,
-                });
-                self.reporter.rollback_from = self.ticks.len() - 1;
-                self.reporter.recorded_m = recorded_since(&self.ticks, &checkpoint);
-            }
-            self.seen = now;
-            self.reporter
-                .catch_up(&view.trace, self.clock_s, &self.ticks);
-        }
-        Ok(if stats.rollbacks > self.args.max_rollbacks {
-            Some(Limit::MaxRollbacks)
-        } else if self.reporter.steps >= self.args.max_steps && tick.cmd == Twist::ZERO {
-            Some(Limit::MaxSteps)
-        } else if phase != RollbackPhase::Navigating
-            && self
-                .attempts
-                .last()
-                .is_some_and(|a| self.clock_s - a.started_s > self.args.rollback_timeout_s)
-        {
-            Some(Limit::RollbackStuck)
-        } else {
-            None
-        })
-    }
-}
-
-/// The length of the path through the ticks (m).
-fn path_length(ticks: &[Tick]) -> f64 {
-    ticks
-        .windows(2)
-        .map(|w| (w[1].pose.translation.vector - w[0].pose.translation.vector).norm())
-        .sum()
-}
-
 /// The demo never reaches a goal; its figures go into the log's summary.
 fn finish_request(end: End<Limit>, path_m: f64, collided: bool) -> FinishRequest {
     FinishRequest {
@@ -662,111 +529,6 @@ fn choose_actor(
     }
 }
 
-/// Prints the trace events not printed yet.
-#[derive(Default)]
-struct Reporter {
-    printed: usize,
-    /// Step events seen.
-    steps: usize,
-    /// P, for the consecutive-suspicious column.
-    patience: usize,
-    /// The tick the current rollback began at.
-    rollback_from: usize,
-    /// The path driven from the checkpoint to the alarm (m), what the rollback undoes.
-    recorded_m: f64,
-}
-
-impl Reporter {
-    fn catch_up(&mut self, trace: &[TraceEvent], clock_s: f64, ticks: &[Tick]) {
-        let robot = &ticks[ticks.len() - 1].pose;
-        for event in trace.iter().skip(self.printed) {
-            match event {
-                TraceEvent::Step {
-                    step,
-                    pose,
-                    action,
-                    anomaly,
-                    ..
-                } => {
-                    self.steps += 1;
-                    let state = match (anomaly.state, anomaly.fired) {
-                        (_, true) => "FIRED",
-                        (AnomalyState::Anomaly, false) => "anomaly",
-                        (AnomalyState::Normal, _) => "normal",
-                    };
-                    println!(
-                        "{step:>4} {clock_s:>6.1}s  {}  {:<18} {:>8} {:>7.4}  {state:<8} {:>5}",
-                        fmt_pose(&pose2(pose.x, pose.y, pose.yaw)),
-                        fmt_action(action),
-                        anomaly.r_t.map_or("warm-up".into(), |r| format!("{r:.4}")),
-                        anomaly.e_t,
-                        format!("{}/{}", anomaly.consecutive, self.patience),
-                    );
-                }
-                TraceEvent::Rollback { checkpoint } => {
-                    let cp = &checkpoint.pose;
-                    let off_m = ((robot.translation.x - cp.x).powi(2)
-                        + (robot.translation.y - cp.y).powi(2))
-                    .sqrt();
-                    let off_rad = wrap_angle(yaw(robot) - cp.yaw).abs();
-                    let back_m: f64 = ticks[self.rollback_from.min(ticks.len() - 1)..]
-                        .windows(2)
-                        .map(|w| {
-                            (w[1].pose.translation.vector - w[0].pose.translation.vector).norm()
-                        })
-                        .sum();
-                    println!(
-                        "{:>4} {clock_s:>6.1}s  {}  ROLLBACK: drove {back_m:.2} m back to step {}'s pose \
-                         ({off_m:.3} m / {off_rad:.3} rad off), {:.2}× the {:.2} m driven from it to \
-                         the alarm; the server restored its {} frames",
-                        "",
-                        fmt_pose(robot),
-                        checkpoint.step,
-                        back_m / self.recorded_m.max(1e-9),
-                        self.recorded_m,
-                        checkpoint.frames
-                    );
-                }
-                TraceEvent::Frame { .. } | TraceEvent::Finish { .. } => {}
-            }
-        }
-        self.printed = trace.len();
-    }
-}
-
-/// The length of the path driven since the robot was last at `checkpoint`'s position (the tick
-/// nearest to it, the latest of equals): what a rollback from the last tick has to undo.
-fn recorded_since(ticks: &[Tick], checkpoint: &Pose2) -> f64 {
-    let cp = checkpoint.translation.vector;
-    let dist = |t: &Tick| (t.pose.translation.vector - cp).norm();
-    let from = (0..ticks.len())
-        .rev()
-        .min_by(|&a, &b| dist(&ticks[a]).total_cmp(&dist(&ticks[b])))
-        .unwrap_or(0);
-    ticks[from..]
-        .windows(2)
-        .map(|w| (w[1].pose.translation.vector - w[0].pose.translation.vector).norm())
-        .sum()
-}
-
-fn fmt_pose(p: &Pose2) -> String {
-    format!(
-        "({:>7.2}, {:>7.2}, {:>5.0}°)",
-        p.translation.x,
-        p.translation.y,
-        yaw(p) * 180.0 / PI
-    )
-}
-
-fn fmt_action(a: &Action) -> String {
-    match a.kind {
-        ActionKind::Forward => format!("forward {:.2} m", a.distance_or_primitive()),
-        ActionKind::TurnLeft => format!("left {:.0}°", a.angle_or_primitive()),
-        ActionKind::TurnRight => format!("right {:.0}°", a.angle_or_primitive()),
-        ActionKind::Stop => "stop".into(),
-    }
-}
-
 fn parse_rollback_path(text: &str) -> Result<RollbackPath, String> {
     serde_json::from_value(json!(text)).map_err(|_| format!("`{text}`: direct or retrace"))
 }
@@ -777,320 +539,6 @@ fn rollback_config(args: &Args) -> RollbackConfig {
         path: args.rollback_path.unwrap_or(default.path),
         ..default
     }
-}
-
-/// Registers the figures' TrueType font once; false when none is found, and the figures are drawn
-/// without text.
-fn font() -> bool {
-    navheads_study::font::register_font().is_ok()
-}
-
-type Draw = anyhow::Result<()>;
-
-fn save(path: &Path, buf: &[u8], (w, h): (u32, u32)) -> Draw {
-    image::save_buffer(path, buf, w, h, image::ExtendedColorType::Rgb8)?;
-    Ok(())
-}
-
-const PATH_BLUE: RGBColor = RGBColor(40, 90, 200);
-const ROLLBACK_RED: RGBColor = RGBColor(215, 40, 40);
-const CHECKPOINT_ORANGE: RGBColor = RGBColor(240, 150, 20);
-const START_GREEN: RGBColor = RGBColor(30, 160, 60);
-
-/// A chart in metres on both axes.
-type MapChart<'a, 'b> =
-    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
-
-/// The map: obstacles near the path, the driven path (blue), the rollback path (red), the VLA
-/// step poses, the start and each rollback's checkpoint, at equal scale on both axes.
-fn draw_map(
-    path: &Path,
-    terrain: &Terrain,
-    ticks: &[Tick],
-    attempts: &[Attempt],
-    trace: &[TraceEvent],
-    text: bool,
-) -> Draw {
-    let size = (900u32, 900u32);
-    let mut buf = vec![0u8; (size.0 * size.1 * 3) as usize];
-    let (margin, labels) = (20u32, 40u32);
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
-        root.fill(&WHITE)?;
-        let area = if text {
-            root.titled(
-                "demo episode: driven path, checkpoint and rollback path (m)",
-                (navheads_study::font::FONT_FAMILY, 20),
-            )?
-        } else {
-            root.clone()
-        };
-        let (x, y) = map_ranges(ticks, area.dim_in_pixel(), 2 * margin + labels);
-        let mut chart = ChartBuilder::on(&area)
-            .margin(margin)
-            .x_label_area_size(labels)
-            .y_label_area_size(labels)
-            .build_cartesian_2d(x, y)?;
-        let mut mesh = chart.configure_mesh();
-        mesh.light_line_style(RGBColor(235, 235, 235));
-        if text {
-            mesh.label_style((navheads_study::font::FONT_FAMILY, 13));
-        } else {
-            mesh.x_labels(0).y_labels(0);
-        }
-        mesh.draw()?;
-        draw_obstacles(&mut chart, terrain)?;
-        draw_paths(&mut chart, ticks, text)?;
-        draw_markers(&mut chart, ticks, attempts, trace, text)?;
-        if text {
-            chart
-                .configure_series_labels()
-                .label_font((navheads_study::font::FONT_FAMILY, 14))
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .position(SeriesLabelPosition::UpperLeft)
-                .draw()?;
-        }
-        root.present()?;
-    }
-    save(path, &buf, size)
-}
-
-/// The x and y ranges (m) around the driven path, 2.5 m beyond it and at least 6 m across, at
-/// equal scale on both axes: they follow the aspect of the plot area, `(w, h)` pixels less the
-/// `reserved` ones of the margins and labels.
-fn map_ranges(
-    ticks: &[Tick],
-    (w, h): (u32, u32),
-    reserved: u32,
-) -> (std::ops::Range<f64>, std::ops::Range<f64>) {
-    let first = ticks
-        .first()
-        .map_or(nalgebra::Vector2::zeros(), |t| t.pose.translation.vector);
-    let (lo, hi) = ticks.iter().fold((first, first), |(lo, hi), t| {
-        (
-            lo.inf(&t.pose.translation.vector),
-            hi.sup(&t.pose.translation.vector),
-        )
-    });
-    let centre = (lo + hi) / 2.0;
-    let half = ((hi - lo).max() / 2.0 + 2.5).max(3.0);
-    let (pw, ph) = (
-        f64::from(w.saturating_sub(reserved).max(1)),
-        f64::from(h.saturating_sub(reserved).max(1)),
-    );
-    let (hx, hy) = if pw >= ph {
-        (half * pw / ph, half)
-    } else {
-        (half, half * ph / pw)
-    };
-    (centre.x - hx..centre.x + hx, centre.y - hy..centre.y + hy)
-}
-
-/// The obstacles within a metre of the chart.
-fn draw_obstacles(chart: &mut MapChart, terrain: &Terrain) -> Draw {
-    let (x, y) = (chart.x_range(), chart.y_range());
-    for o in terrain.obstacles() {
-        let c = o.shape.center();
-        if c.x + 1.0 < x.start || c.x - 1.0 > x.end || c.y + 1.0 < y.start || c.y - 1.0 > y.end {
-            continue;
-        }
-        let pts: Vec<(f64, f64)> = o.shape.vertices().iter().map(|v| (v.x, v.y)).collect();
-        chart.draw_series(std::iter::once(Polygon::new(
-            pts,
-            RGBColor(150, 150, 150).filled(),
-        )))?;
-    }
-    Ok(())
-}
-
-/// The driven path and the rollback path: runs of consecutive ticks of one kind form polylines;
-/// the rollback runs are drawn thinner and on top, since a rollback often drives back along the
-/// path it came by.
-fn draw_paths(chart: &mut MapChart, ticks: &[Tick], text: bool) -> Draw {
-    let rolling = |p: RollbackPhase| p != RollbackPhase::Navigating;
-    let mut runs: Vec<(bool, Vec<(f64, f64)>)> = Vec::new();
-    for pair in ticks.windows(2) {
-        let kind = rolling(pair[1].phase);
-        let p = |t: &Tick| (t.pose.translation.x, t.pose.translation.y);
-        match runs.last_mut() {
-            Some((k, pts)) if *k == kind => pts.push(p(&pair[1])),
-            _ => runs.push((kind, vec![p(&pair[0]), p(&pair[1])])),
-        }
-    }
-    for (kind, colour, width, label) in [
-        (false, PATH_BLUE, 6, "driven path"),
-        (true, ROLLBACK_RED, 2, "rollback path"),
-    ] {
-        let mut labelled = false;
-        for (_, pts) in runs.iter().filter(|(k, _)| *k == kind) {
-            let series = chart.draw_series(LineSeries::new(
-                pts.iter().copied(),
-                colour.stroke_width(width),
-            ))?;
-            if text && !std::mem::replace(&mut labelled, true) {
-                series.label(label).legend(move |(x, y)| {
-                    PathElement::new([(x, y), (x + 18, y)], colour.stroke_width(width))
-                });
-            }
-        }
-    }
-    Ok(())
-}
-
-/// The VLA step poses, each rollback's checkpoint and the start.
-fn draw_markers(
-    chart: &mut MapChart,
-    ticks: &[Tick],
-    attempts: &[Attempt],
-    trace: &[TraceEvent],
-    text: bool,
-) -> Draw {
-    let steps: Vec<(f64, f64)> = trace
-        .iter()
-        .filter_map(|e| match e {
-            TraceEvent::Step { pose, .. } => Some((pose.x, pose.y)),
-            _ => None,
-        })
-        .collect();
-    let s = chart.draw_series(steps.iter().map(|&p| Circle::new(p, 3, BLACK.filled())))?;
-    if text {
-        s.label("VLA step")
-            .legend(|(x, y)| Circle::new((x + 9, y), 3, BLACK.filled()));
-    }
-    let checkpoints: Vec<(f64, f64)> = attempts
-        .iter()
-        .map(|a| (a.checkpoint.translation.x, a.checkpoint.translation.y))
-        .collect();
-    let s = chart.draw_series(
-        checkpoints
-            .iter()
-            .map(|&p| TriangleMarker::new(p, 11, CHECKPOINT_ORANGE.filled())),
-    )?;
-    if text && !checkpoints.is_empty() {
-        s.label("checkpoint")
-            .legend(|(x, y)| TriangleMarker::new((x + 9, y), 8, CHECKPOINT_ORANGE.filled()));
-    }
-    if let Some(start) = ticks.first().map(|t| t.pose) {
-        let s = chart.draw_series(std::iter::once(Circle::new(
-            (start.translation.x, start.translation.y),
-            7,
-            START_GREEN.filled(),
-        )))?;
-        if text {
-            s.label("start")
-                .legend(|(x, y)| Circle::new((x + 9, y), 5, START_GREEN.filled()));
-        }
-    }
-    Ok(())
-}
-
-/// R_t over the VLA calls in order (a rolled-back step is asked again, so server step indices
-/// repeat): τ as a line, fired steps in red, a dashed line where each rollback happened.
-fn draw_r_t(path: &Path, trace: &[TraceEvent], tau: f64, text: bool) -> Draw {
-    let size = (900u32, 420u32);
-    let mut buf = vec![0u8; (size.0 * size.1 * 3) as usize];
-    let mut points = Vec::new();
-    let mut fired = Vec::new();
-    let mut rollbacks = Vec::new();
-    let mut calls = 0usize;
-    for e in trace {
-        match e {
-            TraceEvent::Step { anomaly, .. } => {
-                if let Some(r) = anomaly.r_t {
-                    points.push((calls as f64, r));
-                    if anomaly.fired {
-                        fired.push((calls as f64, r));
-                    }
-                }
-                calls += 1;
-            }
-            TraceEvent::Rollback { .. } => rollbacks.push(calls as f64 - 0.5),
-            _ => {}
-        }
-    }
-    let values = points.iter().map(|p| p.1).chain(std::iter::once(tau));
-    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
-        (l.min(v), h.max(v))
-    });
-    let pad = ((hi - lo) * 0.1).max(1e-3);
-    let (y0, y1) = (lo - pad, hi + pad);
-    let x1 = calls.max(2) as f64 - 0.5;
-    {
-        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
-        root.fill(&WHITE)?;
-        let mut builder = ChartBuilder::on(&root);
-        builder
-            .margin(15)
-            .x_label_area_size(40)
-            .y_label_area_size(70);
-        if text {
-            builder.caption(
-                "R_t (Eq. 5) per VLA call",
-                (navheads_study::font::FONT_FAMILY, 20),
-            );
-        }
-        let mut chart = builder.build_cartesian_2d(-0.5..x1, y0..y1)?;
-        let mut mesh = chart.configure_mesh();
-        if text {
-            mesh.x_desc("VLA call (a rolled-back step is asked again)")
-                .y_desc("R_t")
-                .x_label_formatter(&|x| format!("{x:.0}"))
-                .label_style((navheads_study::font::FONT_FAMILY, 13));
-        } else {
-            mesh.x_labels(0).y_labels(0);
-        }
-        mesh.draw()?;
-        for &x in &rollbacks {
-            chart.draw_series(DashedLineSeries::new(
-                [(x, y0), (x, y1)],
-                6,
-                4,
-                ROLLBACK_RED.stroke_width(1),
-            ))?;
-        }
-        let s = chart.draw_series(LineSeries::new(
-            [(-0.5, tau), (x1, tau)],
-            CHECKPOINT_ORANGE.stroke_width(2),
-        ))?;
-        if text {
-            s.label(format!("τ = {tau}")).legend(|(x, y)| {
-                PathElement::new([(x, y), (x + 18, y)], CHECKPOINT_ORANGE.stroke_width(2))
-            });
-        }
-        let s = chart.draw_series(LineSeries::new(
-            points.iter().copied(),
-            PATH_BLUE.stroke_width(2),
-        ))?;
-        if text {
-            s.label("R_t").legend(|(x, y)| {
-                PathElement::new([(x, y), (x + 18, y)], PATH_BLUE.stroke_width(2))
-            });
-        }
-        chart.draw_series(
-            points
-                .iter()
-                .map(|&p| Circle::new(p, 3, PATH_BLUE.filled())),
-        )?;
-        let s = chart.draw_series(
-            fired
-                .iter()
-                .map(|&p| Circle::new(p, 7, ROLLBACK_RED.filled())),
-        )?;
-        if text {
-            s.label("fired (rollback)")
-                .legend(|(x, y)| Circle::new((x + 9, y), 5, ROLLBACK_RED.filled()));
-            chart
-                .configure_series_labels()
-                .label_font((navheads_study::font::FONT_FAMILY, 14))
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .position(SeriesLabelPosition::LowerRight)
-                .draw()?;
-        }
-        root.present()?;
-    }
-    save(path, &buf, size)
 }
 
 #[cfg(test)]
