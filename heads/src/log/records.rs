@@ -10,7 +10,7 @@ use crate::{
 };
 
 /// One line of an episode log. Every record carries its `episode_id`, so several episodes may be
-/// interleaved in one file (concurrent sessions) or written to a file each.
+/// interleaved in one file (episodes served at the same time) or written to a file each.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum LogRecord {
