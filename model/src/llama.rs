@@ -114,7 +114,7 @@ impl Attention {
                     )?);
                     offset += seg.rows;
                 }
-                cat_rows(rotated)?
+                Tensor::cat(&rotated, 1)?
             }
         };
         let scale = 1.0 / (hd as f64).sqrt();
@@ -163,7 +163,7 @@ impl Attention {
         }
         Ok((
             self.o_proj
-                .forward_residual(&cat_rows(outputs)?, &cat_rows(residuals)?)?,
+                .forward_residual(&Tensor::cat(&outputs, 1)?, &Tensor::cat(&residuals, 1)?)?,
             tapped,
         ))
     }
@@ -322,14 +322,6 @@ pub struct Pass<'a> {
     pub state: &'a mut DecodeState,
     pub taps: Option<&'a TapPlan>,
     pub keep: usize,
-}
-
-/// Tensors of `[1, rows, …]` joined along the rows; one tensor is returned as it is.
-fn cat_rows(mut parts: Vec<Tensor>) -> candle_core::Result<Tensor> {
-    if parts.len() == 1 {
-        return Ok(parts.pop().expect("one part"));
-    }
-    Tensor::cat(&parts, 1)
 }
 
 /// Per-sequence state: one preallocated K/V buffer per layer and the position reached.
@@ -496,7 +488,7 @@ impl Llama {
             .iter()
             .map(|p| p.x.to_dtype(self.dtype))
             .collect::<candle_core::Result<Vec<_>>>()?;
-        let mut x = cat_rows(inputs)?;
+        let mut x = Tensor::cat(&inputs, 1)?;
         let mut tapped: Vec<Vec<(usize, Tensor)>> = vec![Vec::new(); passes.len()];
         for (i, block) in self.layers.iter().enumerate() {
             let h = block.input_layernorm.forward(&x)?;
