@@ -82,6 +82,7 @@ error_codes! {
     EpisodeBusy = (409, "episode_busy", "another request on this episode is still being processed"),
     EpisodeFinished = (409, "episode_finished", "the episode was finished; it accepts no more steps or rollbacks"),
     NoCheckpoint = (409, "no_checkpoint", "rollback asked for before any inference step established a checkpoint"),
+    StaleStep = (409, "stale_step", "the step's `seq` is below the last one this episode answered: a late duplicate, not applied"),
     RollbackNotSupported = (409, "rollback_not_supported", "the episode records every head into an append-only sidecar, which cannot be rolled back"),
     PayloadTooLarge = (413, "payload_too_large", "the request body is over the server's body limit"),
     ImageTooLarge = (413, "image_too_large", "the image header declares dimensions over the limit (checked before decoding)"),
@@ -96,6 +97,7 @@ error_codes! {
     NotReady = (503, "not_ready", "the model has not completed its first forward pass yet"),
     DeadlineExceeded = (503, "deadline_exceeded", "the request's deadline passed before the worker could answer"),
     ShuttingDown = (503, "shutting_down", "the server is draining for shutdown"),
+    StateUnavailable = (503, "state_unavailable", "the shared episode state (`serve --state redis://…`) could not be read or written; nothing was applied, retry"),
     Internal = (500, "internal", "the server or the model failed on a valid request (a server fault, never caused by the request)"),
 }
 

@@ -203,6 +203,7 @@ mod tests {
                 banned_answer: None,
                 timing_ms: TimingMs::default(),
                 attention: None,
+                replayed: false,
             },
         });
         let data = event.data_json().unwrap();

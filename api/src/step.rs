@@ -39,6 +39,13 @@ pub struct StepRequest {
     /// Add the tapped frame × instruction matrices to the answer; default false.
     #[serde(default)]
     pub return_attention: bool,
+    /// The client's number for this step, counting up across the episode (0, 1, 2, … whether or
+    /// not a rollback came between). Optional; with it a resent step is answered once: the same
+    /// `seq` as the last step answered gets that answer again (`replayed: true`, the resent frame
+    /// is not looked at), a lower one is refused (409 `stale_step`). Send the same `seq` again when
+    /// an answer never arrived (a timeout, a gateway error) and the next number once one did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seq: Option<u64>,
 }
 
 impl StepRequest {
@@ -160,6 +167,10 @@ pub struct StepResponse {
     /// Only with `return_attention: true` on an inference step.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub attention: Option<Attention>,
+    /// true when this is the stored answer to a step already answered (the request repeated the
+    /// last `seq`): nothing was applied again. Absent (false) otherwise.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub replayed: bool,
 }
 
 /// 200 answer to `POST /v1/episodes/{id}/rollback`.
@@ -212,6 +223,7 @@ mod tests {
             banned_answer: None,
             timing_ms: TimingMs::default(),
             attention: None,
+            replayed: false,
         };
         let v = serde_json::to_value(&resp).unwrap();
         assert!(v.get("action").is_none());

@@ -83,6 +83,7 @@ impl EventsProbe {
             banned_answer: None,
             timing_ms: TimingMs::default(),
             attention: None,
+            replayed: false,
         };
         self.hub
             .step(Pose::default(), &answer, Some(attention), Some(image));

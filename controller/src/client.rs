@@ -68,12 +68,13 @@ pub enum ClientError {
 }
 
 impl ClientError {
-    /// Worth trying again later: no answer, or the server said it is busy or not ready.
+    /// Worth trying again later: no answer, the server said it is busy or not ready, or a gateway
+    /// in front of it (HAProxy) found no replica to answer (502, 504).
     pub fn is_retryable(&self) -> bool {
         match self {
             ClientError::Transport { .. } => true,
             ClientError::Api { status, code, .. } => {
-                matches!(status, 429 | 503) || *code == ErrorCode::EpisodeBusy
+                matches!(status, 429 | 502 | 503 | 504) || *code == ErrorCode::EpisodeBusy
             }
             ClientError::Decode { .. } | ClientError::Image(_) => false,
         }
@@ -274,6 +275,7 @@ pub fn step_request(
         infer: true,
         decoding: api::Decoding::Constrained,
         return_attention: false,
+        seq: None,
     })
 }
 

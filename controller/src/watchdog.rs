@@ -154,6 +154,10 @@ pub struct PlannerLink {
     retry_at: Option<Duration>,
     stats: LinkStats,
     clock: Arc<dyn Clock>,
+    /// The episode of the last step sent and the `seq` its next step carries: it moves on once an
+    /// answer arrives (even one dropped as stale, since the server applied it) and stays while
+    /// none has, so a resent step is answered once ([`navheads_api::StepRequest::seq`]).
+    seq: (String, u64),
 }
 
 impl PlannerLink {
@@ -217,6 +221,7 @@ impl PlannerLink {
             retry_at: None,
             stats: LinkStats::default(),
             clock,
+            seq: (String::new(), 0),
         })
     }
 
@@ -240,7 +245,11 @@ impl PlannerLink {
         if !self.ready() {
             return Ok(false);
         }
-        let req = step_request(frame, odometry)?;
+        let mut req = step_request(frame, odometry)?;
+        if self.seq.0 != episode {
+            self.seq = (episode.to_string(), 0);
+        }
+        req.seq = Some(self.seq.1);
         self.send(
             CallKind::Step,
             planar(odometry),
@@ -295,6 +304,9 @@ impl PlannerLink {
             let kind = out.kind;
             let drift = (pose.translation.vector - out.pose.translation.vector).norm();
             let turn = wrap_angle(yaw(pose) - yaw(&out.pose)).abs();
+            if matches!(&reply, Reply::Step(r) if r.is_ok()) {
+                self.seq.1 += 1;
+            }
             let result = match reply {
                 Reply::Step(r) => match *r {
                     Ok(_) if drift > self.cfg.max_drift_m || turn > self.cfg.max_drift_rad => {

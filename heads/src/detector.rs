@@ -97,6 +97,19 @@ pub struct SafeCheckpoint<A = ()> {
     pub attachment: A,
 }
 
+/// What a [`Detector`] holds besides its configuration: enough to carry an episode on in another
+/// process ([`Detector::state`], [`Detector::with_state`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DetectorState<A = ()> {
+    /// E of the last steps, oldest first, at most W values.
+    pub buffer: Vec<f64>,
+    /// Suspicious steps in a row (the patience count).
+    pub consecutive: usize,
+    /// The last step fed, if any.
+    pub last_step: Option<usize>,
+    pub checkpoint: Option<SafeCheckpoint<A>>,
+}
+
 /// Eq. 5 with the patience rule ([`AlarmRule`]), one VLA step at a time, plus the safe checkpoint.
 ///
 /// The checkpoint moves forward on every step that ends normal with `consecutive == 0`, warm-up
@@ -128,6 +141,32 @@ impl<A: Clone> Detector<A> {
     /// The configuration in force.
     pub fn config(&self) -> &DetectorConfig {
         &self.cfg
+    }
+
+    /// The buffer, count, last step and checkpoint, to be stored and handed to
+    /// [`Detector::with_state`].
+    pub fn state(&self) -> DetectorState<A> {
+        DetectorState {
+            buffer: self.buffer.iter().copied().collect(),
+            consecutive: self.consecutive,
+            last_step: self.last_step,
+            checkpoint: self.checkpoint.clone(),
+        }
+    }
+
+    /// A detector that carries on from `state` under `cfg`; the error names what does not fit
+    /// (a buffer longer than W or not finite, a checkpoint's likewise).
+    pub fn with_state(cfg: DetectorConfig, state: DetectorState<A>) -> Result<Self, HeadsError> {
+        let mut detector = Detector::new(cfg)?;
+        check_buffer(&detector.cfg, "buffer", &state.buffer)?;
+        if let Some(cp) = &state.checkpoint {
+            check_buffer(&detector.cfg, "checkpoint buffer", &cp.buffer)?;
+        }
+        detector.buffer = state.buffer.into();
+        detector.consecutive = state.consecutive;
+        detector.last_step = state.last_step;
+        detector.checkpoint = state.checkpoint;
+        Ok(detector)
     }
 
     /// Feeds one VLA step: `matrices[i]` is the matrix of `config().heads[i]`. A wrong number of
@@ -215,25 +254,31 @@ impl<A: Clone> Detector<A> {
     /// Returns the detector to `checkpoint`: its buffer, a zero suspicious count, and its step as the
     /// last step seen. The checkpoint becomes the current one. Errors if its buffer is longer than W.
     pub fn restore(&mut self, checkpoint: &SafeCheckpoint<A>) -> Result<(), HeadsError> {
-        if checkpoint.buffer.len() > self.cfg.window {
-            return Err(HeadsError::config(
-                "window",
-                format!(
-                    "checkpoint buffer holds {} values, more than W = {}",
-                    checkpoint.buffer.len(),
-                    self.cfg.window
-                ),
-            ));
-        }
-        if let Some(v) = checkpoint.buffer.iter().find(|v| !v.is_finite()) {
-            return Err(HeadsError::shape("checkpoint buffer", format!("value {v}")));
-        }
+        check_buffer(&self.cfg, "checkpoint buffer", &checkpoint.buffer)?;
         self.buffer = checkpoint.buffer.iter().copied().collect();
         self.consecutive = 0;
         self.last_step = Some(checkpoint.step);
         self.checkpoint = Some(checkpoint.clone());
         Ok(())
     }
+}
+
+/// An entropy buffer fits W and holds only finite values.
+fn check_buffer(cfg: &DetectorConfig, what: &str, buffer: &[f64]) -> Result<(), HeadsError> {
+    if buffer.len() > cfg.window {
+        return Err(HeadsError::config(
+            "window",
+            format!(
+                "{what} holds {} values, more than W = {}",
+                buffer.len(),
+                cfg.window
+            ),
+        ));
+    }
+    if let Some(v) = buffer.iter().find(|v| !v.is_finite()) {
+        return Err(HeadsError::shape(what, format!("value {v}")));
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -325,5 +370,47 @@ mod tests {
                 }
             )
         );
+    }
+
+    #[test]
+    fn a_detector_carried_on_from_its_state_gives_the_same_verdicts() {
+        let cfg = DetectorConfig {
+            window: 3,
+            patience: 2,
+            threshold: 1.05,
+            ..DetectorConfig::default()
+        };
+        let signal = [1.0, 1.1, 0.9, 1.4, 1.5, 1.6, 0.7, 1.0, 1.2];
+        let pose = |k: usize| Pose {
+            x: k as f64,
+            ..Pose::default()
+        };
+        let mut whole = Detector::<usize>::new(cfg.clone()).unwrap();
+        let mut first = Detector::<usize>::new(cfg.clone()).unwrap();
+        let mut verdicts = Vec::new();
+        for (k, e) in signal.iter().enumerate() {
+            verdicts.push(whole.update_signal(k, pose(k), *e, k).unwrap());
+        }
+        for (k, e) in signal.iter().enumerate().take(5) {
+            first.update_signal(k, pose(k), *e, k).unwrap();
+        }
+        let state = first.state();
+        let json = serde_json::to_string(&state).unwrap();
+        let mut carried =
+            Detector::with_state(cfg.clone(), serde_json::from_str(&json).unwrap()).unwrap();
+        for (k, e) in signal.iter().enumerate().skip(5) {
+            assert_eq!(
+                carried.update_signal(k, pose(k), *e, k).unwrap(),
+                verdicts[k]
+            );
+        }
+        assert_eq!(carried.state(), whole.state());
+        // Steps must still go forward, and a state that does not fit W is refused.
+        assert!(carried.update_signal(3, pose(3), 1.0, 3).is_err());
+        let long = DetectorState::<usize> {
+            buffer: vec![1.0; 4],
+            ..whole.state()
+        };
+        assert!(Detector::with_state(cfg, long).is_err());
     }
 }

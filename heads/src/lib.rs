@@ -27,7 +27,7 @@ pub mod matrix;
 pub mod scores;
 pub mod stats;
 
-pub use detector::{AlarmRule, Detector, RuleStep, SafeCheckpoint};
+pub use detector::{AlarmRule, Detector, DetectorState, RuleStep, SafeCheckpoint};
 pub use entropy::HeadMetrics;
 pub use error::HeadsError;
 pub use matrix::FrameInstructionMatrix;

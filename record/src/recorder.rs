@@ -385,6 +385,7 @@ mod tests {
             banned_answer: None,
             timing_ms: TimingMs::default(),
             attention: None,
+            replayed: false,
         };
         rec.step(2_000, &answer, Some(1.05)).unwrap();
         let grid = Grid {

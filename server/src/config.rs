@@ -25,7 +25,7 @@ pub struct ConfigError {
 }
 
 impl ConfigError {
-    fn new(parameter: &'static str, message: impl Into<String>) -> Self {
+    pub(crate) fn new(parameter: &'static str, message: impl Into<String>) -> Self {
         ConfigError {
             parameter,
             message: message.into(),
@@ -77,6 +77,13 @@ pub struct ServeConfig {
     pub body_limit: usize,
     /// Largest image accepted, checked from the header before decoding; larger is 413. Default 4096×4096.
     pub image_limits: ImageLimits,
+    /// Where episodes live beside this process, so that replicas share them: `redis://HOST:PORT[/DB]`
+    /// (`--state`). Default: none, episodes live in this process's memory only.
+    pub state: Option<String>,
+    /// How long a replica holds an episode in the shared state for one request before another
+    /// replica may take it (`--lease-ms`): the longest a replica that died mid-request keeps its
+    /// episodes waiting. Default 5 s.
+    pub lease: Duration,
     /// Artificial pause before each inference job, for tests that need a slow worker to fill the
     /// queue or overlap two steps of one episode. Default 0; never set it in production.
     pub worker_delay: Duration,
@@ -99,6 +106,8 @@ impl Default for ServeConfig {
             deadline: Duration::from_secs(30),
             body_limit: 8 << 20,
             image_limits: ImageLimits::default(),
+            state: None,
+            lease: Duration::from_secs(5),
             worker_delay: Duration::ZERO,
         }
     }
@@ -144,6 +153,24 @@ impl ServeConfig {
             detector
                 .validate()
                 .map_err(|e| ConfigError::new("detector", e.to_string()))?;
+        }
+        if let Some(url) = &self.state {
+            if !url.starts_with("redis://") {
+                return Err(ConfigError::new(
+                    "state",
+                    format!(
+                        "{url:?} is not a redis://HOST:PORT URL (TLS to Redis is not built in)"
+                    ),
+                ));
+            }
+            redis::Client::open(url.as_str())
+                .map_err(|e| ConfigError::new("state", format!("{url:?}: {e}")))?;
+        }
+        if self.lease < Duration::from_millis(100) || self.lease > Duration::from_secs(600) {
+            return Err(ConfigError::new(
+                "lease",
+                format!("{:?} is outside 100 ms ..= 600 s", self.lease),
+            ));
         }
         if let Some(key) = &self.api_key
             && key.trim().is_empty()
@@ -227,6 +254,27 @@ mod tests {
                     ..base.clone()
                 },
                 "deadline",
+            ),
+            (
+                ServeConfig {
+                    state: Some("http://127.0.0.1:6379".into()),
+                    ..base.clone()
+                },
+                "state",
+            ),
+            (
+                ServeConfig {
+                    state: Some("redis://127.0.0.1:notaport".into()),
+                    ..base.clone()
+                },
+                "state",
+            ),
+            (
+                ServeConfig {
+                    lease: Duration::from_millis(10),
+                    ..base.clone()
+                },
+                "lease",
             ),
             (
                 ServeConfig {

@@ -8,7 +8,9 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use navheads_heads::log::{EpisodeHeader, StepRecord};
-use navheads_heads::{Detector, DetectorConfig, FrameInstructionMatrix, HeadId, HeadsError};
+use navheads_heads::{
+    Detector, DetectorConfig, DetectorState, FrameInstructionMatrix, HeadId, HeadsError,
+};
 use navheads_model::{
     ANSWERS, FrameFeatures, StepOptions, StepOutput, answer_action, answer_sentence,
 };
@@ -21,6 +23,7 @@ use crate::cache::CachedFrame;
 use crate::config::TRACE_CAP;
 use crate::logs::{self, EpisodeLog};
 use crate::validate::{ValidationError, field};
+use serde::{Deserialize, Serialize};
 
 /// Why an episode refused a request or could not finish a step.
 #[derive(Debug, thiserror::Error)]
@@ -60,11 +63,17 @@ pub enum EpisodeError {
     Restore(#[source] HeadsError),
     #[error("checkpoint vanished on restore")]
     CheckpointVanished,
+    #[error(
+        "step `seq` {seq} of episode {id:?} is below {last}, the last one it answered: a late duplicate, not applied"
+    )]
+    StaleStep { id: String, seq: u64, last: u64 },
+    #[error("the shared record of episode {0:?} does not fit its detector")]
+    Record(String, #[source] HeadsError),
 }
 
 /// What the server attaches to each safe checkpoint: the history length and the answer given at
 /// that step, so a rollback can truncate the frames and ban that answer once.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Attachment {
     frames: usize,
     answer: Option<String>,
@@ -82,6 +91,70 @@ pub struct EpisodeSettings {
     pub max_frames: usize,
     /// Every head of the model, for `record_heads: all`.
     pub all_heads: Vec<HeadId>,
+    /// The episode lives in the shared state (`serve --state`): its changes are journaled for
+    /// the commit ([`Episode::changes`]) and its log is buffered into it.
+    pub shared: bool,
+}
+
+/// A frame as the robot posted it, with its pose: what the shared state keeps, so that another
+/// replica can encode it again.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PostedFrame {
+    /// The base64 image as posted.
+    pub image: String,
+    pub pose: Pose,
+}
+
+/// An episode's state but its frames, trace and log lines (kept in lists beside it): the record
+/// a replica commits to the shared state and another one carries on from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    pub instruction: String,
+    pub detector: DetectorConfig,
+    pub detector_state: DetectorState<Attachment>,
+    pub record_heads: RecordHeads,
+    pub ban_after_rollback: bool,
+    pub max_frames: usize,
+    pub next_step: usize,
+    pub pending_ban: Option<String>,
+    pub last_anomaly: Option<Anomaly>,
+    pub finished: bool,
+    pub steps_run: u64,
+    pub frames_posted: u64,
+    pub anomalies_fired: u64,
+    pub rollbacks: u64,
+    /// Whether the episode keeps a log (the server had `--log-dir`).
+    pub logged: bool,
+    pub log_error: Option<String>,
+    /// The last step answered with a `seq`, and its answer.
+    pub last_answer: Option<(u64, api::StepResponse)>,
+}
+
+/// What changed since the last commit, for the shared state: the record as it is now, and what to
+/// do to the lists beside it.
+#[derive(Debug)]
+pub struct Changes {
+    pub record: EpisodeRecord,
+    /// Cut the frame list to this many first (a rollback).
+    pub truncate_frames: Option<usize>,
+    /// Frames to append.
+    pub frames: Vec<PostedFrame>,
+    /// Trace events to append (the list keeps the last `TRACE_CAP`).
+    pub trace: Vec<TraceEvent>,
+    /// Log lines to append.
+    pub log_lines: Vec<String>,
+}
+
+/// The changes since the last commit.
+#[derive(Debug, Default)]
+struct Journal {
+    /// Frames the shared state held at the last commit.
+    committed_frames: usize,
+    truncate_frames: Option<usize>,
+    frames: Vec<PostedFrame>,
+    trace: Vec<TraceEvent>,
+    /// Lines of a log already taken from its writer (the summary of a finished episode).
+    log_lines: Vec<String>,
 }
 
 /// What one inference step hands back to the handler.
@@ -123,6 +196,12 @@ pub struct Episode {
     /// The first log failure; from it on the episode runs without a log.
     log_error: Option<String>,
     last_used: Instant,
+    /// The last step answered with a `seq`, and its answer (sent again if that step comes again).
+    last_answer: Option<(u64, api::StepResponse)>,
+    /// Changes not yet committed to the shared state; `None` for an episode held only here.
+    journal: Option<Journal>,
+    /// The shared record's version this copy matches (0 for an episode held only here).
+    version: u64,
 }
 
 impl Episode {
@@ -143,10 +222,30 @@ impl Episode {
             ban_after_rollback,
             max_frames,
             all_heads,
+            shared,
         } = settings;
         let mut log_error = None;
         let log_path = log_dir.map(|dir| logs::jsonl_path(dir, &id));
         let log = match log_dir {
+            Some(dir) if shared => {
+                let header = EpisodeHeader {
+                    episode_id: id.clone(),
+                    source_episode_id,
+                    instruction: instruction.clone(),
+                    detector: Some(detector.clone()),
+                    heads: detector.heads.clone(),
+                    record_heads,
+                    sidecar: None,
+                    model: Some(model_name.to_string()),
+                };
+                match EpisodeLog::buffered(dir, &id, Some(header)) {
+                    Ok(log) => Some(log),
+                    Err(e) => {
+                        log_error = Some(format!("cannot create the episode log: {e}"));
+                        None
+                    }
+                }
+            }
             Some(dir) => {
                 let (heads, sidecar) = match record_heads {
                     RecordHeads::Selected => (detector.heads.clone(), None),
@@ -195,7 +294,195 @@ impl Episode {
             log_path,
             log_error,
             last_used: Instant::now(),
+            last_answer: None,
+            journal: shared.then(Journal::default),
+            version: 0,
         })
+    }
+
+    /// The episode as another replica left it in the shared state: `record` at `version`, its
+    /// frames encoded again here (oldest first), its trace, and its log (buffered) continued in
+    /// `log_dir`.
+    pub fn restore(
+        id: String,
+        record: EpisodeRecord,
+        version: u64,
+        frames: Vec<CachedFrame>,
+        trace: Vec<TraceEvent>,
+        log_dir: Option<&std::path::Path>,
+        all_heads: Vec<HeadId>,
+    ) -> Result<Self, EpisodeError> {
+        let EpisodeRecord {
+            instruction,
+            detector,
+            detector_state,
+            record_heads,
+            ban_after_rollback,
+            max_frames,
+            next_step,
+            pending_ban,
+            last_anomaly,
+            finished,
+            steps_run,
+            frames_posted,
+            anomalies_fired,
+            rollbacks,
+            logged,
+            mut log_error,
+            last_answer,
+        } = record;
+        let detector = Detector::with_state(detector, detector_state)
+            .map_err(|e| EpisodeError::Record(id.clone(), e))?;
+        let log_dir = log_dir.filter(|_| logged);
+        let log_path = log_dir.map(|dir| logs::jsonl_path(dir, &id));
+        let log = match log_dir {
+            Some(dir) if log_error.is_none() && !finished => {
+                match EpisodeLog::buffered(dir, &id, None) {
+                    Ok(log) => Some(log),
+                    Err(e) => {
+                        log_error = Some(format!("cannot continue the episode log: {e}"));
+                        None
+                    }
+                }
+            }
+            _ => None,
+        };
+        let mut trace: VecDeque<TraceEvent> = trace.into();
+        while trace.len() > TRACE_CAP {
+            trace.pop_front();
+        }
+        Ok(Episode {
+            journal: Some(Journal {
+                committed_frames: frames.len(),
+                ..Journal::default()
+            }),
+            id,
+            instruction: instruction.into(),
+            detector,
+            record_heads,
+            ban_after_rollback,
+            max_frames,
+            all_heads,
+            frames,
+            next_step,
+            pending_ban,
+            last_anomaly,
+            finished,
+            trace,
+            steps_run,
+            frames_posted,
+            anomalies_fired,
+            rollbacks,
+            log,
+            log_path,
+            log_error,
+            last_used: Instant::now(),
+            last_answer,
+            version,
+        })
+    }
+
+    /// The record of the shared state, as the episode is now.
+    pub fn record(&self) -> EpisodeRecord {
+        EpisodeRecord {
+            instruction: self.instruction.to_string(),
+            detector: self.detector.config().clone(),
+            detector_state: self.detector.state(),
+            record_heads: self.record_heads,
+            ban_after_rollback: self.ban_after_rollback,
+            max_frames: self.max_frames,
+            next_step: self.next_step,
+            pending_ban: self.pending_ban.clone(),
+            last_anomaly: self.last_anomaly,
+            finished: self.finished,
+            steps_run: self.steps_run,
+            frames_posted: self.frames_posted,
+            anomalies_fired: self.anomalies_fired,
+            rollbacks: self.rollbacks,
+            logged: self.log_path.is_some(),
+            log_error: self.log_error.clone(),
+            last_answer: self.last_answer.clone(),
+        }
+    }
+
+    /// What changed since the last call, for the shared state's commit; `None` for an episode held
+    /// only here. The journal starts afresh, as if the commit had succeeded: a copy whose commit
+    /// fails is dropped, never committed again.
+    pub fn changes(&mut self) -> Option<Changes> {
+        let frames_now = self.frames.len();
+        let journal = self.journal.as_mut()?;
+        let taken = std::mem::replace(
+            journal,
+            Journal {
+                committed_frames: frames_now,
+                ..Journal::default()
+            },
+        );
+        let mut log_lines = taken.log_lines;
+        log_lines.extend(
+            self.log
+                .as_mut()
+                .map(EpisodeLog::take_lines)
+                .unwrap_or_default(),
+        );
+        Some(Changes {
+            record: self.record(),
+            truncate_frames: taken.truncate_frames,
+            frames: taken.frames,
+            trace: taken.trace,
+            log_lines,
+        })
+    }
+
+    /// The shared record's version this copy matches.
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// Records the version the last commit produced.
+    pub fn set_version(&mut self, version: u64) {
+        self.version = version;
+    }
+
+    /// The id.
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+
+    /// For a step that carries `seq`: the stored answer when it repeats the last step answered,
+    /// an error when it is older, `None` when it is new.
+    pub fn replay(&self, seq: Option<u64>) -> Result<Option<api::StepResponse>, EpisodeError> {
+        let (Some(seq), Some((last, answer))) = (seq, &self.last_answer) else {
+            return Ok(None);
+        };
+        match seq.cmp(last) {
+            std::cmp::Ordering::Equal => Ok(Some(api::StepResponse {
+                replayed: true,
+                ..answer.clone()
+            })),
+            std::cmp::Ordering::Less => Err(EpisodeError::StaleStep {
+                id: self.id.clone(),
+                seq,
+                last: *last,
+            }),
+            std::cmp::Ordering::Greater => Ok(None),
+        }
+    }
+
+    /// Keeps the answer of a step that carried `seq`, for [`Episode::replay`].
+    pub fn answered(&mut self, seq: Option<u64>, answer: &api::StepResponse) {
+        if let Some(seq) = seq {
+            self.last_answer = Some((seq, answer.clone()));
+        }
+    }
+
+    fn journal_frame(&mut self, image: &str, pose: Pose) {
+        if let Some(journal) = &mut self.journal {
+            journal.frames.push(PostedFrame {
+                image: image.to_string(),
+                pose,
+            });
+        }
     }
 
     /// Runs one write on the log. The first failure ends the log: the writer has cut the file back
@@ -279,8 +566,14 @@ impl Episode {
     }
 
     /// Appends a frame without inference (`infer: false`).
-    pub fn append_frame(&mut self, frame: CachedFrame, pose: Pose) -> api::StepResponse {
+    pub fn append_frame(
+        &mut self,
+        frame: CachedFrame,
+        posted: &str,
+        pose: Pose,
+    ) -> api::StepResponse {
         self.frames.push(frame);
+        self.journal_frame(posted, pose);
         self.frames_posted += 1;
         self.push_trace(TraceEvent::Frame {
             step: self.next_step as u64,
@@ -296,6 +589,7 @@ impl Episode {
             banned_answer: None,
             timing_ms: api::TimingMs::default(),
             attention: None,
+            replayed: false,
         }
     }
 
@@ -305,6 +599,7 @@ impl Episode {
     pub fn apply_step(
         &mut self,
         frame: CachedFrame,
+        posted: &str,
         pose: Pose,
         out: &StepOutput,
         ban_enforced: bool,
@@ -337,6 +632,7 @@ impl Episode {
             None
         };
         self.frames.push(frame);
+        self.journal_frame(posted, pose);
         self.frames_posted += 1;
         self.next_step += 1;
         self.steps_run += 1;
@@ -367,6 +663,7 @@ impl Episode {
                     ..Default::default()
                 },
                 attention: return_attention.then(|| attention.clone()),
+                replayed: false,
             },
             fired: anomaly.fired,
             log_error,
@@ -450,6 +747,17 @@ impl Episode {
             .restore(&checkpoint)
             .map_err(EpisodeError::Restore)?;
         self.frames.truncate(checkpoint.attachment.frames);
+        if let Some(journal) = &mut self.journal {
+            let keep = checkpoint.attachment.frames;
+            if keep < journal.committed_frames {
+                journal.frames.clear();
+                journal.truncate_frames =
+                    Some(journal.truncate_frames.map_or(keep, |cut| cut.min(keep)));
+                journal.committed_frames = keep;
+            } else {
+                journal.frames.truncate(keep - journal.committed_frames);
+            }
+        }
         self.next_step = checkpoint.step + 1;
         self.pending_ban = if self.ban_after_rollback {
             checkpoint.attachment.answer.clone()
@@ -481,19 +789,31 @@ impl Episode {
         field(req.validate())?;
         self.finished = true;
         self.frames.clear();
+        if let Some(journal) = &mut self.journal {
+            journal.frames.clear();
+            journal.truncate_frames = Some(0);
+            journal.committed_frames = 0;
+        }
         self.pending_ban = None;
         self.push_trace(TraceEvent::Finish {
             success: req.success,
             spl: req.spl,
         });
-        let (log_path, failed) = match self.log.take() {
-            Some(log) => {
-                match log.finish(logs::summary(&self.id, req.success, req.spl, &req.extra)) {
-                    Ok(path) => (Some(path.display().to_string()), None),
-                    Err(e) => (None, Some(e.to_string())),
+        let summary = logs::summary(&self.id, req.success, req.spl, &req.extra);
+        let (log_path, failed) = match (self.log.take(), &mut self.journal) {
+            // The whole log is written out once this is committed (`crate::shared`).
+            (Some(mut log), Some(journal)) => match log.write_summary(summary) {
+                Ok(()) => {
+                    journal.log_lines.extend(log.take_lines());
+                    (Some(log.path().display().to_string()), None)
                 }
-            }
-            None => (None, None),
+                Err(e) => (None, Some(e.to_string())),
+            },
+            (Some(log), None) => match log.finish(summary) {
+                Ok(path) => (Some(path.display().to_string()), None),
+                Err(e) => (None, Some(e.to_string())),
+            },
+            (None, _) => (None, None),
         };
         if let Some(e) = &failed {
             self.log_error
@@ -555,6 +875,9 @@ impl Episode {
     }
 
     fn push_trace(&mut self, event: TraceEvent) {
+        if let Some(journal) = &mut self.journal {
+            journal.trace.push(event.clone());
+        }
         if self.trace.len() == TRACE_CAP {
             self.trace.pop_front();
         }

@@ -479,6 +479,7 @@ mod tests {
             banned_answer: None,
             timing_ms: TimingMs::default(),
             attention: None,
+            replayed: false,
         }
     }
 

@@ -4,6 +4,12 @@
 //!
 //! A SIGKILL loses at most the record being written; the sidecar is assembled from its streamed
 //! `.partial` file when the episode finishes, is deleted or evicted, or the server drains.
+//!
+//! An episode kept in the shared state (`serve --state redis://…`) may be served by several
+//! replicas in turn, so its log cannot grow in one replica's file: its records are held as lines
+//! ([`EpisodeLog::buffered`]), committed to the shared state with the step that made them, and
+//! written out whole by the replica that finishes or deletes the episode
+//! (`crate::shared::SharedState::write_log`).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -18,8 +24,42 @@ use navheads_heads::{FrameInstructionMatrix, HeadId, HeadMetrics, HeadsError, co
 #[derive(Debug)]
 pub struct EpisodeLog {
     episode_id: String,
-    jsonl: EpisodeLogWriter,
+    jsonl: Sink,
     sidecar: Option<SidecarWriter>,
+}
+
+/// Where the records go.
+#[derive(Debug)]
+enum Sink {
+    /// Appended to the file as they come.
+    File(EpisodeLogWriter),
+    /// Held as JSON lines until [`EpisodeLog::take_lines`]; `path` is where the whole log will be
+    /// written.
+    Lines { lines: Vec<String>, path: PathBuf },
+}
+
+impl Sink {
+    fn write(&mut self, record: &LogRecord) -> Result<(), HeadsError> {
+        match self {
+            Sink::File(writer) => writer.write(record),
+            Sink::Lines { lines, path } => {
+                let line = serde_json::to_string(record).map_err(|source| HeadsError::Json {
+                    path: path.clone(),
+                    line: 0,
+                    source,
+                })?;
+                lines.push(line);
+                Ok(())
+            }
+        }
+    }
+
+    fn path(&self) -> &Path {
+        match self {
+            Sink::File(writer) => writer.path(),
+            Sink::Lines { path, .. } => path,
+        }
+    }
 }
 
 impl EpisodeLog {
@@ -40,13 +80,48 @@ impl EpisodeLog {
             }
             None => None,
         };
-        let mut jsonl = EpisodeLogWriter::create_new(jsonl_path(dir, &id))?;
+        let mut jsonl = Sink::File(EpisodeLogWriter::create_new(jsonl_path(dir, &id))?);
         jsonl.write(&LogRecord::Header(header))?;
         Ok(EpisodeLog {
             episode_id: id,
             jsonl,
             sidecar,
         })
+    }
+
+    /// A log whose records are held as lines (see the module doc), to become
+    /// `<dir>/<episode_id>.jsonl`; with `header`, the header is its first line. Every head is
+    /// recorded inline: a buffered log has no sidecar.
+    pub fn buffered(
+        dir: &Path,
+        episode_id: &str,
+        header: Option<EpisodeHeader>,
+    ) -> Result<Self, HeadsError> {
+        let mut jsonl = Sink::Lines {
+            lines: Vec::new(),
+            path: jsonl_path(dir, episode_id),
+        };
+        if let Some(header) = header {
+            jsonl.write(&LogRecord::Header(header))?;
+        }
+        Ok(EpisodeLog {
+            episode_id: episode_id.into(),
+            jsonl,
+            sidecar: None,
+        })
+    }
+
+    /// The file the log is (or will be) in.
+    pub fn path(&self) -> &Path {
+        self.jsonl.path()
+    }
+
+    /// The lines written since the last call (none for a file log).
+    pub fn take_lines(&mut self) -> Vec<String> {
+        match &mut self.jsonl {
+            Sink::File(_) => Vec::new(),
+            Sink::Lines { lines, .. } => std::mem::take(lines),
+        }
     }
 
     /// Appends one inference step. `matrices[i]` belongs to `heads[i]`: inline in the record when
@@ -86,8 +161,14 @@ impl EpisodeLog {
 
     /// Writes the summary and closes the log (the sidecar is assembled).
     pub fn finish(mut self, summary: EpisodeSummary) -> Result<PathBuf, HeadsError> {
-        self.jsonl.write(&LogRecord::Summary(summary))?;
+        self.write_summary(summary)?;
         self.close()
+    }
+
+    /// Writes the summary, the last record, and leaves the log open (a buffered log's lines are
+    /// then taken with [`EpisodeLog::take_lines`]).
+    pub fn write_summary(&mut self, summary: EpisodeSummary) -> Result<(), HeadsError> {
+        self.jsonl.write(&LogRecord::Summary(summary))
     }
 
     /// Closes the log without a summary (delete, eviction, shutdown).

@@ -13,6 +13,8 @@
 //! | `navheads_anomalies_fired_total` | counter | | detector alarms |
 //! | `navheads_rollbacks_total` | counter | | rollbacks done |
 //! | `navheads_episodes_evicted_total` | counter | | episodes dropped after their idle TTL |
+//! | `navheads_episodes_loaded_total` | counter | | episodes loaded from the shared state (`--state`), frames encoded again |
+//! | `navheads_steps_replayed_total` | counter | | steps answered again from a repeated `seq`, not applied twice |
 //! | `navheads_log_errors_total` | counter | | episode-log writes that failed |
 
 use std::fmt::Write;
@@ -100,6 +102,8 @@ pub struct Metrics {
     pub anomalies_fired: Counter,
     pub rollbacks: Counter,
     pub episodes_evicted: Counter,
+    pub episodes_loaded: Counter,
+    pub steps_replayed: Counter,
     pub log_errors: Counter,
 }
 
@@ -129,6 +133,8 @@ impl Metrics {
             anomalies_fired: Counter::default(),
             rollbacks: Counter::default(),
             episodes_evicted: Counter::default(),
+            episodes_loaded: Counter::default(),
+            steps_replayed: Counter::default(),
             log_errors: Counter::default(),
             registry: Registry::default(),
         };
@@ -182,6 +188,16 @@ impl Metrics {
             "episodes_evicted",
             "Episodes evicted after their idle TTL",
             m.episodes_evicted.clone(),
+        );
+        registry.register(
+            "episodes_loaded",
+            "Episodes loaded from the shared state, their frames encoded again",
+            m.episodes_loaded.clone(),
+        );
+        registry.register(
+            "steps_replayed",
+            "Steps answered again from a repeated seq",
+            m.steps_replayed.clone(),
         );
         registry.register(
             "log_errors",

@@ -76,6 +76,17 @@ pub struct ServeArgs {
     /// Largest image width and height, pixels, checked from the header before decoding (then 413).
     #[arg(long, default_value_t = ImageLimits::default().max_width)]
     max_image_side: u32,
+    /// Keep every episode in Redis (redis://HOST:PORT[/DB]) as well as here, so that replicas
+    /// behind a load balancer share them: a replica that gets a step of an episode it has not
+    /// served loads it and encodes its frames again, and one replica's death loses no episode
+    /// (docs/deployment.md). Redis unreachable: 503 `state_unavailable`. Without it, episodes live
+    /// in this process only.
+    #[arg(long, value_name = "URL")]
+    state: Option<String>,
+    /// With --state: how long a replica holds an episode for one request before another may take
+    /// it, milliseconds; the longest a replica that died mid-step keeps its episodes waiting.
+    #[arg(long, default_value_t = ServeConfig::default().lease.as_millis() as u64, requires = "state")]
+    lease_ms: u64,
 }
 
 impl ServeArgs {
@@ -131,6 +142,8 @@ impl ServeArgs {
                 max_width: self.max_image_side,
                 max_height: self.max_image_side,
             },
+            state: self.state.clone(),
+            lease: Duration::from_millis(self.lease_ms),
             ..ServeConfig::default()
         };
         cfg.validate()?;

@@ -15,6 +15,7 @@ use crate::http::openapi::{complete, with_model_bounds};
 use crate::http::router;
 use crate::metrics::Metrics;
 use crate::report::chain;
+use crate::shared::SharedState;
 use crate::state::{AppState, Ready};
 use crate::validate::{DetectorError, check_detector};
 use crate::worker::{ModelInfo, StartError, Worker, WorkerOptions, WorkerStatus};
@@ -102,7 +103,22 @@ pub async fn serve(
         metrics.queue_depth.clone(),
     )
     .map_err(|e| ServeError::io("starting the inference thread", e))?;
-    let state = Arc::new(AppState::new(config, worker, metrics));
+    let shared = match &config.state {
+        Some(url) => {
+            let shared = SharedState::new(url, config.lease, config.episode_ttl)
+                .map_err(|e| ConfigError::new("state", format!("{url:?}: {e}")))?;
+            match shared.ping().await {
+                Ok(()) => tracing::info!("episode state shared through {url}"),
+                // Not fatal: requests answer 503 `state_unavailable` until it answers.
+                Err(e) => {
+                    tracing::error!("the shared state {url} does not answer yet: {}", chain(&e))
+                }
+            }
+            Some(shared)
+        }
+        None => None,
+    };
+    let state = Arc::new(AppState::new(config, worker, metrics, shared));
     let (app, openapi) = router(Arc::clone(&state));
     let generated = serde_json::to_value(&openapi).map_err(ServeError::Document)?;
     state.set_openapi(complete(generated, state.api_key.is_some()));

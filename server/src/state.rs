@@ -5,7 +5,7 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 
-use navheads_heads::DetectorConfig;
+use navheads_heads::{DetectorConfig, HeadId};
 
 use crate::api::CreateEpisodeResponse;
 use crate::auth::ApiKey;
@@ -13,6 +13,7 @@ use crate::cache::FrameCache;
 use crate::config::ServeConfig;
 use crate::events::{EventHub, EventRegistry};
 use crate::metrics::Metrics;
+use crate::shared::SharedState;
 use crate::store::EpisodeStore;
 use crate::worker::{ModelInfo, Worker, WorkerError};
 
@@ -22,6 +23,16 @@ pub struct Ready {
     pub model: Arc<ModelInfo>,
     /// The server's detector, checked against the model.
     pub detector: DetectorConfig,
+}
+
+impl Ready {
+    /// Every head of the model, for `record_heads: all`.
+    pub fn all_heads(&self) -> Vec<HeadId> {
+        let heads = self.model.heads;
+        (0..self.model.layers)
+            .flat_map(|l| (0..heads).map(move |h| (l, h)))
+            .collect()
+    }
 }
 
 /// Why the server takes no new work (503).
@@ -44,6 +55,8 @@ pub struct AppState {
     pub cache: Arc<FrameCache>,
     pub metrics: Arc<Metrics>,
     pub api_key: Option<ApiKey>,
+    /// The shared episode state (`--state`); `None`: episodes live only in this process.
+    pub shared: Option<SharedState>,
     /// Every episode's live events (`GET /v1/episodes/{id}/events`), held apart from the episodes
     /// so a listener never takes an episode's lock.
     pub events: EventRegistry,
@@ -57,7 +70,12 @@ pub struct AppState {
 
 impl AppState {
     /// The state of a server that is starting: not ready, not draining, no document yet.
-    pub fn new(config: ServeConfig, worker: Arc<Worker>, metrics: Arc<Metrics>) -> Self {
+    pub fn new(
+        config: ServeConfig,
+        worker: Arc<Worker>,
+        metrics: Arc<Metrics>,
+        shared: Option<SharedState>,
+    ) -> Self {
         AppState {
             cache: FrameCache::new(
                 config.cache_bytes(),
@@ -71,6 +89,7 @@ impl AppState {
                 metrics.episodes_evicted.clone(),
             ),
             api_key: config.api_key.as_deref().map(ApiKey::new),
+            shared,
             events: EventRegistry::default(),
             worker,
             metrics,

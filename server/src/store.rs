@@ -126,6 +126,46 @@ impl EpisodeStore {
         Ok(slot)
     }
 
+    /// A fresh id, for an episode that goes to the shared state rather than into this store.
+    pub fn new_id(&self) -> String {
+        self.ids.next()
+    }
+
+    /// Holds a copy of an episode loaded from the shared state, locked for the request that loaded
+    /// it; it replaces any older copy. A full store first drops its least recently used idle
+    /// copies (the shared state keeps them); only if every one is busy is the load refused.
+    pub fn insert_loaded(&self, episode: Episode) -> Result<OwnedMutexGuard<Episode>, StoreError> {
+        let mut map = self.map();
+        map.remove(episode.id());
+        while map.len() >= self.max {
+            let idle = map
+                .iter()
+                .filter_map(|(id, slot)| {
+                    slot.try_lock().ok().map(|ep| (ep.last_used(), id.clone()))
+                })
+                .min();
+            let Some((_, id)) = idle else {
+                return Err(StoreError::LimitExceeded(self.max));
+            };
+            map.remove(&id);
+        }
+        let id = episode.id().to_string();
+        let slot = Arc::new(AsyncMutex::new(episode));
+        let guard = Arc::clone(&slot)
+            .try_lock_owned()
+            .map_err(|_| StoreError::Busy(id.clone()))?;
+        map.insert(id, slot);
+        self.active.set(map.len() as i64);
+        Ok(guard)
+    }
+
+    /// Drops this process's copy of an episode (the shared state's is the one that counts).
+    pub fn forget(&self, id: &str) {
+        let mut map = self.map();
+        map.remove(id);
+        self.active.set(map.len() as i64);
+    }
+
     /// The episode.
     pub fn get(&self, id: &str) -> Result<Slot, StoreError> {
         self.map()

@@ -220,6 +220,7 @@ pub fn step_answer(
         banned_answer: None,
         timing_ms: api::TimingMs::default(),
         attention: None,
+        replayed: false,
     };
     serde_json::to_string(&resp).unwrap()
 }

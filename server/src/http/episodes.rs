@@ -16,7 +16,9 @@ use crate::api::{
     FinishResponse, ModelResponse, RollbackResponse, StepRequest, StepResponse, TimingMs,
     routes as paths,
 };
+use crate::api::{FieldError, RecordHeads};
 use crate::episode::{Episode, EpisodeSettings};
+use crate::held;
 use crate::metrics::Stage;
 use crate::validate::{check_detector, decode_step_image, field};
 use crate::worker::Job;
@@ -63,24 +65,46 @@ pub async fn create_episode(
         }
         None => ready.detector.clone(),
     };
+    let record_heads = req.record_heads.unwrap_or_default();
+    if state.shared.is_some() && record_heads == RecordHeads::All {
+        field(Err(FieldError::new(
+            "record_heads",
+            "`all` streams every head into a sidecar file on one replica, which a shared episode \
+             (`serve --state`) cannot keep whole; use `selected`",
+        )))?;
+    }
     let settings = EpisodeSettings {
         instruction: req.instruction,
         source_episode_id: req.source_episode_id,
         detector,
-        record_heads: req.record_heads.unwrap_or_default(),
+        record_heads,
         ban_after_rollback: req.ban_after_rollback.unwrap_or(true),
         max_frames: state.config.max_frames,
-        all_heads: (0..ready.model.layers)
-            .flat_map(|l| (0..ready.model.heads).map(move |h| (l, h)))
-            .collect(),
+        all_heads: ready.all_heads(),
+        shared: state.shared.is_some(),
     };
     let log_dir = state.config.log_dir.clone();
     let model_name = ready.model.name.clone();
-    let slot = state
-        .episodes
-        .create(|id| Episode::new(id, settings, log_dir.as_deref(), &model_name))?;
-    let created = slot.lock().await.created();
-    state.open_events(&created);
+    let created = match &state.shared {
+        // Stored there only: the replica its steps reach loads it (`crate::held`).
+        Some(shared) => {
+            let id = state.episodes.new_id();
+            let mut episode = Episode::new(id.clone(), settings, log_dir.as_deref(), &model_name)?;
+            let created = episode.created();
+            if let Some(changes) = episode.changes() {
+                shared.create(&id, changes).await?;
+            }
+            created
+        }
+        None => {
+            let slot = state
+                .episodes
+                .create(|id| Episode::new(id, settings, log_dir.as_deref(), &model_name))?;
+            let created = slot.lock().await.created();
+            state.open_events(&created);
+            created
+        }
+    };
     if let Some(e) = &created.log_error {
         state.log_failed(&created.episode_id, e);
     }
@@ -100,26 +124,42 @@ pub async fn get_episode(
     State(state): St,
     EpisodeId(id): EpisodeId,
 ) -> AppResult<Json<EpisodeResponse>> {
-    let slot = state.episodes.get(&id)?;
     let deadline = Instant::now() + state.config.deadline;
-    let mut episode = tokio::time::timeout_at(deadline.into(), slot.lock())
-        .await
-        .map_err(|_| {
-            ApiError::new(
+    match held::view(&state, &id, deadline).await {
+        Err(held::HoldError::Worker(crate::worker::WorkerError::DeadlineExceeded)) => {
+            Err(ApiError::new(
                 ErrorCode::DeadlineExceeded,
                 format!("episode {id:?} stayed busy past the request deadline"),
-            )
-        })?;
-    episode.touch();
-    Ok(Json(episode.view()))
+            ))
+        }
+        other => Ok(Json(other?)),
+    }
 }
 
 /// Deletes the episode and frees its frames (its log is closed, not removed).
 #[utoipa::path(delete, path = paths::EPISODE, tag = "episodes",
     params(("id" = String, Path, description = "episode id")), responses((status = 204, description = "deleted: frames freed, log closed")))]
 pub async fn delete_episode(State(state): St, EpisodeId(id): EpisodeId) -> AppResult<StatusCode> {
-    if let Some(e) = state.episodes.delete(&id)? {
-        state.log_failed(&id, &e);
+    match &state.shared {
+        Some(shared) => {
+            let deadline = Instant::now() + state.config.deadline;
+            let episode = held::hold(&state, &id, deadline).await?;
+            // The log as committed becomes the file, without a summary (as a deleted episode's
+            // log in memory is closed as it stands).
+            if let Some(path) = episode.view().log_path
+                && !episode.is_finished()
+                && let Err(e) = shared.write_log(&id, std::path::Path::new(&path)).await
+            {
+                state.log_failed(&id, &crate::report::chain(&e));
+            }
+            state.episodes.forget(&id);
+            episode.delete_shared().await?;
+        }
+        None => {
+            if let Some(e) = state.episodes.delete(&id)? {
+                state.log_failed(&id, &e);
+            }
+        }
     }
     if let Some(hub) = state.events.get(&id) {
         hub.removed();
@@ -140,7 +180,12 @@ pub async fn post_step(
     state.accepting()?;
     let ready = state.ready()?;
     field(req.validate())?;
-    let mut episode = state.episodes.lock(&id)?;
+    let mut episode = held::hold(&state, &id, deadline).await?;
+    if let Some(answer) = episode.replay(req.seq)? {
+        state.metrics.steps_replayed.inc();
+        tracing::info!(episode = %id, seq = req.seq, step = answer.step, "step repeated: its first answer again");
+        return Ok(Json(answer));
+    }
     episode.check_can_post()?;
 
     let limits = state.config.image_limits;
@@ -176,8 +221,14 @@ pub async fn post_step(
     let mut attention = None;
     let mut response = match &output.step {
         Some(step) => {
-            let applied =
-                episode.apply_step(frame, req.pose, step, ban_enforced, req.return_attention)?;
+            let applied = episode.apply_step(
+                frame,
+                &posted,
+                req.pose,
+                step,
+                ban_enforced,
+                req.return_attention,
+            )?;
             attention = Some(applied.attention);
             state.metrics.inference_steps.inc();
             if applied.fired {
@@ -191,7 +242,7 @@ pub async fn post_step(
             response.timing_ms.llm = step.timing.prefill_ms + step.timing.decode_ms;
             response
         }
-        None => episode.append_frame(frame, req.pose),
+        None => episode.append_frame(frame, &posted, req.pose),
     };
     response.timing_ms = TimingMs {
         vision: decode_ms + output.vision_ms,
@@ -209,6 +260,8 @@ pub async fn post_step(
         state.metrics.observe_stage(stage, ms / 1e3);
     }
     state.metrics.observe_stage(Stage::Step, t.total / 1e3);
+    episode.answered(req.seq, &response);
+    episode.commit(&state).await?;
     if let Some(hub) = hub {
         if let Some(tokens) = output.tokens {
             hub.set_tokens(tokens);
@@ -225,8 +278,10 @@ pub async fn rollback(
     State(state): St,
     EpisodeId(id): EpisodeId,
 ) -> AppResult<Json<RollbackResponse>> {
-    let mut episode = state.episodes.lock(&id)?;
+    let deadline = Instant::now() + state.config.deadline;
+    let mut episode = held::hold(&state, &id, deadline).await?;
     let (response, log_error) = episode.rollback()?;
+    episode.commit(&state).await?;
     state.metrics.rollbacks.inc();
     if let Some(e) = log_error {
         state.log_failed(&id, &e);
@@ -246,8 +301,18 @@ pub async fn finish(
     EpisodeId(id): EpisodeId,
     ApiJson(req): ApiJson<FinishRequest>,
 ) -> AppResult<Json<FinishResponse>> {
-    let mut episode = state.episodes.lock(&id)?;
-    let (response, log_error) = episode.finish(&req)?;
+    let deadline = Instant::now() + state.config.deadline;
+    let mut episode = held::hold(&state, &id, deadline).await?;
+    let (mut response, mut log_error) = episode.finish(&req)?;
+    episode.commit(&state).await?;
+    if let (Some(shared), Some(path)) = (&state.shared, &response.log_path)
+        && let Err(e) = shared.write_log(&id, std::path::Path::new(path)).await
+    {
+        let message = crate::report::chain(&e);
+        response.log_path = None;
+        response.log_error = Some(format!("episode log stopped: {message}"));
+        log_error = Some(message);
+    }
     if let Some(e) = log_error {
         state.log_failed(&id, &e);
     }

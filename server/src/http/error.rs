@@ -11,7 +11,9 @@ use navheads_model::ModelError;
 use crate::api::{ErrorBody, ErrorCode, ErrorDetail};
 use crate::cache::CacheFull;
 use crate::episode::EpisodeError;
+use crate::held::HoldError;
 use crate::report::chain;
+use crate::shared::SharedError;
 use crate::state::Unavailable;
 use crate::store::StoreError;
 use crate::validate::{DetectorError, ValidationError};
@@ -88,12 +90,38 @@ impl Coded for EpisodeError {
             EpisodeError::RollbackNotSupported(_) => ErrorCode::RollbackNotSupported,
             EpisodeError::NoCheckpoint(_) => ErrorCode::NoCheckpoint,
             EpisodeError::Invalid(e) => e.code(),
-            EpisodeError::AttentionShape { .. }
+            EpisodeError::StaleStep { .. } => ErrorCode::StaleStep,
+            EpisodeError::Record(..)
+            | EpisodeError::AttentionShape { .. }
             | EpisodeError::TappedAttention(_)
             | EpisodeError::MissingHead(_)
             | EpisodeError::Detector(_)
             | EpisodeError::Restore(_)
             | EpisodeError::CheckpointVanished => ErrorCode::Internal,
+        }
+    }
+}
+
+impl Coded for SharedError {
+    fn code(&self) -> ErrorCode {
+        match self {
+            SharedError::Unreachable(_) => ErrorCode::StateUnavailable,
+            SharedError::NotFound(_) => ErrorCode::EpisodeNotFound,
+            SharedError::Leased(_) | SharedError::Conflict(_) => ErrorCode::EpisodeBusy,
+            SharedError::Corrupt { .. } | SharedError::Exists(_) => ErrorCode::Internal,
+        }
+    }
+}
+
+impl Coded for HoldError {
+    fn code(&self) -> ErrorCode {
+        match self {
+            HoldError::Store(e) => e.code(),
+            HoldError::Shared(e) => e.code(),
+            HoldError::Episode(e) => e.code(),
+            HoldError::Worker(e) => e.code(),
+            HoldError::Cache(e) => e.code(),
+            HoldError::Frame { .. } | HoldError::Task(_) => ErrorCode::Internal,
         }
     }
 }

@@ -95,11 +95,17 @@ pub async fn healthz() -> Json<HealthResponse> {
     })
 }
 
-/// Readiness: 200 only once the model has completed a real forward pass (and not while draining).
+/// Readiness: 200 only once the model has completed a real forward pass (and not while draining;
+/// with `--state`, not while the shared state does not answer).
 #[utoipa::path(get, path = paths::READYZ, tag = "service", responses((status = 200, description = "the model is warm and the server takes episodes", body = ReadyResponse)))]
 pub async fn readyz(State(state): St) -> Result<Json<ReadyResponse>, ApiError> {
     state.accepting()?;
     state.ready()?;
+    // A replica that cannot reach the shared state could not serve its episodes: out of the
+    // load balancer's rotation until it can.
+    if let Some(shared) = &state.shared {
+        shared.ping().await?;
+    }
     Ok(Json(ReadyResponse {
         status: "ready".into(),
     }))
