@@ -26,6 +26,16 @@ if [ ! -x /usr/bin/chromium ] && [ -z "${NAVHEADS_CHROMIUM:-}" ]; then
         exit 1
     fi
 fi
+# The shared episode state and the fleet test (server/tests/shared_state.rs, tests/tests/fleet.rs)
+# run Debian's redis-server and haproxy on loopback.
+if ! command -v redis-server >/dev/null || ! command -v haproxy >/dev/null; then
+    if [ "$(id -u)" = 0 ]; then
+        apt-get update -qq && apt-get install -y -qq redis-server haproxy >/dev/null
+    else
+        echo "install Debian's redis-server and haproxy for the shared-state and fleet tests" >&2
+        exit 1
+    fi
+fi
 if [ ! -d server/tests/ui/node_modules/playwright-core ]; then
     PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 npm ci --prefix server/tests/ui --no-audit --no-fund --loglevel=error
 fi

@@ -7,8 +7,11 @@
 //! - [`world`]: the evaluation terrain and a start pose with a clear way ahead; the simulated robot.
 //! - [`drive`]: the robot runtime's episode runner on the simulated robot, driving the pursuit
 //!   actor on simulated time, every tick recorded.
+//! - [`fleet`]: Redis, HAProxy with `deploy/haproxy.cfg` and `navheads serve` replicas as real
+//!   processes on loopback, stopped by their PIDs.
 
 pub mod drive;
+pub mod fleet;
 pub mod server;
 pub mod world;
 

@@ -40,6 +40,8 @@ pub enum HarnessError {
     Open(#[from] OpenError),
     #[error("navigator: {0}")]
     Navigator(#[from] NavigatorError<Infallible>),
+    #[error("{0}")]
+    Process(String),
     #[error("{what} did not happen within {limit:?} of wall time")]
     Timeout { what: String, limit: Duration },
 }
