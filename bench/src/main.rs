@@ -4,6 +4,7 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+mod batch;
 mod events;
 mod frames;
 mod model;
@@ -33,6 +34,8 @@ enum Command {
     /// One whole VLA step on 8 frames, by stage (vision, prefill, decode); constrained decoding times
     /// jump-forward against token by token.
     Step(step::StepArgs),
+    /// N robots' steps through the model at once (one batched forward) against one after another.
+    Batch(batch::BatchArgs),
     /// The isolated cost of tapping three heads and running the detector at NaVILA-8B shapes.
     #[command(name = "tap-8b")]
     Tap8b(tap8b::Tap8bArgs),
@@ -53,6 +56,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Overhead(args) => overhead::run(args),
         Command::Step(args) => step::run(args),
+        Command::Batch(args) => batch::run(args),
         Command::Tap8b(args) => tap8b::run(args),
         Command::Policy(args) => policy::run(args),
         Command::Sweep(args) => sweep::run(args),

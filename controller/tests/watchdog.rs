@@ -244,3 +244,58 @@ fn answer_timeout_must_cover_the_request_timeout() {
     .unwrap();
     assert_eq!(err.parameter, "answer_timeout_s");
 }
+
+#[test]
+fn a_step_keeps_its_seq_until_an_answer_arrives() {
+    // The first try dies at a gateway (502, HTML body as HAProxy sends it), the second is
+    // answered, the third is answered but dropped as stale: seq 0, 0, 1, then 2 for the next.
+    let tries = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let counter = Arc::clone(&tries);
+    let server = ScriptedServer::start(Box::new(move |_| {
+        match counter.fetch_add(1, std::sync::atomic::Ordering::SeqCst) {
+            0 => (502, "<html>502 Bad Gateway</html>".into(), Duration::ZERO),
+            n => (
+                200,
+                step_answer(
+                    n as u64 - 1,
+                    Some((ActionKind::Forward, Some(0.25), None)),
+                    false,
+                    ORIGIN,
+                ),
+                Duration::ZERO,
+            ),
+        }
+    }));
+    let clock = ManualClock::new();
+    let mut link = link(&server.url, 5.0, &clock);
+    let mut robot = KinematicRobot::at(0.0, 0.0, 0.0);
+    let frame = robot.camera().unwrap();
+    let odom = robot.odometry().unwrap();
+    let here = pose2(0.0, 0.0, 0.0);
+    link.request_step("ep", &frame, &odom).unwrap();
+    match wait(&mut link, &here) {
+        LinkEvent::Retry { error, .. } => assert!(error.contains("502"), "{error}"),
+        other => panic!("a gateway error is retried: {other:?}"),
+    }
+    clock.advance(Duration::from_secs(1));
+    link.request_step("ep", &frame, &odom).unwrap();
+    assert!(matches!(wait(&mut link, &here), LinkEvent::Step(_)));
+    link.request_step("ep", &frame, &odom).unwrap();
+    assert!(matches!(
+        wait(&mut link, &pose2(0.5, 0.0, 0.0)),
+        LinkEvent::Idle
+    ));
+    link.request_step("ep", &frame, &odom).unwrap();
+    assert!(matches!(wait(&mut link, &here), LinkEvent::Step(_)));
+    // A new episode counts from 0 again.
+    link.request_step("other", &frame, &odom).unwrap();
+    assert!(matches!(wait(&mut link, &here), LinkEvent::Step(_)));
+    let seqs: Vec<Option<u64>> = server
+        .seen
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|s| serde_json::from_str::<serde_json::Value>(&s.body).unwrap()["seq"].as_u64())
+        .collect();
+    assert_eq!(seqs, [Some(0), Some(0), Some(1), Some(2), Some(0)]);
+}
