@@ -8,7 +8,10 @@
 #   3. one whole step at 8B shapes by stage (navheads-bench step, best/median of --runs);
 #   4. the served step with the frame cache (7 cached frames, 1 new) with and without taps +
 #      detector, as a paired difference with its 95 % interval plus the instrumented share
-#      (navheads-bench overhead).
+#      (navheads-bench overhead);
+#   5. batched steps at 8B shapes for 1, 4, 16 and 32 robots, each with its own instruction and
+#      8-frame history, against the same steps one by one (navheads-bench batch): the goal is 16
+#      robots at one step a second each, p95 ≤ 1 s, on one H100.
 #
 #   scripts/gpu-report.sh [REPORT.json]
 #
@@ -55,6 +58,9 @@ fi
     > "$LOGS/step.json"
 "$BIN/navheads-bench" overhead --model "$CKPT" --device cuda --dtype bf16 --runs "$RUNS" --json \
     > "$LOGS/overhead.json"
+# 5.
+"$BIN/navheads-bench" batch --model "$CKPT" --device cuda --dtype bf16 --robots 1,4,16,32 \
+    --runs "${BATCH_RUNS:-5}" --json > "$LOGS/batch.json"
 
 python3 - "$REPORT" "$LOGS" "$PARITY" <<'EOF'
 import json, sys
@@ -62,6 +68,7 @@ from pathlib import Path
 report, logs, parity = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
 step = json.loads((logs / "step.json").read_text())
 overhead = json.loads((logs / "overhead.json").read_text())
+batch = json.loads((logs / "batch.json").read_text())
 log = (logs / "parity.log").read_text()
 doc = {
     "gpu": (logs / "gpu.txt").read_text().strip(),
@@ -75,6 +82,7 @@ doc = {
         "paired_diff_ms": overhead["paired_diff_ms"],
         "instrumented": overhead["instrumented"],
     },
+    "batched_8b": batch["rows"],
 }
 report.write_text(json.dumps(doc, indent=2) + "\n")
 print(json.dumps(doc, indent=2))
