@@ -22,12 +22,12 @@ use navheads_controller::watchdog::LinkStats;
 use navheads_heads::log::{ReadOptions, read_logs};
 use navheads_server::ServeConfig;
 use navheads_sim::Terrain;
+use navheads_tests::Drive;
 use navheads_tests::fleet::{free_port, haproxy, redis, replica, wait_ready};
 use navheads_tests::server::{
     WALL_LIMIT, any_port, client, loopback_config, serve, stopping_model,
 };
 use navheads_tests::world::{sim_robot, world};
-use navheads_tests::{Drive, HarnessError};
 
 const INSTRUCTIONS: [&str; 8] = [
     "Walk forward and stop.",
@@ -72,12 +72,13 @@ fn drive_robot(
     terrain: Arc<Terrain>,
     start: Pose2,
     answered: &AtomicUsize,
-) -> Result<RobotRun, HarnessError> {
+) -> RobotRun {
     let mut drive = Drive::open(
         url,
         &episode_request(instruction, Some(detector())),
-        sim_robot(terrain, start)?,
-    )?;
+        sim_robot(terrain, start).unwrap(),
+    )
+    .unwrap();
     let episode = drive.episode_id().to_string();
     let mut answered_at = Vec::new();
     let mut seen = 0;
@@ -88,8 +89,9 @@ fn drive_robot(
             answered.fetch_add(1, Ordering::SeqCst);
         }
         s.outcome == TickOutcome::Stopped
-    })?;
-    let view = client(url)?.episode(&episode)?;
+    });
+    let last = last.unwrap_or_else(|e| panic!("{instruction:?}: {e}"));
+    let view = client(url).unwrap().episode(&episode).unwrap();
     let steps = view
         .trace
         .iter()
@@ -103,21 +105,24 @@ fn drive_robot(
             _ => None,
         })
         .collect();
-    let finished = drive.runner.finish(
-        &FinishRequest {
-            success: true,
-            spl: 1.0,
-            extra: Default::default(),
-        },
-        WALL_LIMIT,
-    )?;
-    Ok(RobotRun {
+    let finished = drive
+        .runner
+        .finish(
+            &FinishRequest {
+                success: true,
+                spl: 1.0,
+                extra: Default::default(),
+            },
+            WALL_LIMIT,
+        )
+        .unwrap();
+    RobotRun {
         episode,
         steps,
         answered_at,
         link: last.link,
         finished_steps: finished.steps,
-    })
+    }
 }
 
 /// Every robot at once against `url`.
@@ -132,10 +137,7 @@ fn drive_fleet(url: &str, answered: &AtomicUsize, during: impl FnOnce()) -> Vec<
             })
             .collect();
         during();
-        robots
-            .into_iter()
-            .map(|r| r.join().unwrap().unwrap())
-            .collect()
+        robots.into_iter().map(|r| r.join().unwrap()).collect()
     })
 }
 
@@ -290,7 +292,7 @@ fn a_fleet_survives_a_replica_killed_mid_run() {
         heads: None,
         matrices: false,
     };
-    let logged: Vec<_> = read_logs(&[logs.clone()], None, opts)
+    let logged: Vec<_> = read_logs(std::slice::from_ref(&logs), None, opts)
         .unwrap()
         .map(Result::unwrap)
         .collect();
