@@ -145,6 +145,17 @@ pub struct Changes {
     pub log_lines: Vec<String>,
 }
 
+/// What an episode holds besides its record.
+struct Parts {
+    log: Option<EpisodeLog>,
+    log_path: Option<std::path::PathBuf>,
+    frames: Vec<CachedFrame>,
+    trace: Vec<TraceEvent>,
+    all_heads: Vec<HeadId>,
+    version: u64,
+    journal: Option<Journal>,
+}
+
 /// The changes since the last commit.
 #[derive(Debug, Default)]
 struct Journal {
@@ -224,80 +235,69 @@ impl Episode {
             all_heads,
             shared,
         } = settings;
-        let mut log_error = None;
-        let log_path = log_dir.map(|dir| logs::jsonl_path(dir, &id));
-        let log = match log_dir {
-            Some(dir) if shared => {
-                let header = EpisodeHeader {
-                    episode_id: id.clone(),
-                    source_episode_id,
-                    instruction: instruction.clone(),
-                    detector: Some(detector.clone()),
-                    heads: detector.heads.clone(),
-                    record_heads,
-                    sidecar: None,
-                    model: Some(model_name.to_string()),
-                };
-                match EpisodeLog::buffered(dir, &id, Some(header)) {
-                    Ok(log) => Some(log),
-                    Err(e) => {
-                        log_error = Some(format!("cannot create the episode log: {e}"));
-                        None
-                    }
-                }
-            }
-            Some(dir) => {
-                let (heads, sidecar) = match record_heads {
-                    RecordHeads::Selected => (detector.heads.clone(), None),
-                    RecordHeads::All => (all_heads.clone(), Some(all_heads.as_slice())),
-                };
-                let header = EpisodeHeader {
-                    episode_id: id.clone(),
-                    source_episode_id,
-                    instruction: instruction.clone(),
-                    detector: Some(detector.clone()),
-                    heads,
-                    record_heads,
-                    sidecar: None,
-                    model: Some(model_name.to_string()),
-                };
-                match EpisodeLog::create(dir, header, sidecar) {
-                    Ok(log) => Some(log),
-                    Err(e) => {
-                        log_error = Some(format!("cannot create the episode log: {e}"));
-                        None
-                    }
-                }
-            }
-            None => None,
+        // Refused before a log exists.
+        Detector::<Attachment>::new(detector.clone()).map_err(EpisodeError::InvalidDetector)?;
+        let (heads, sidecar) = match record_heads {
+            RecordHeads::Selected => (detector.heads.clone(), None),
+            RecordHeads::All => (all_heads.clone(), Some(all_heads.as_slice())),
         };
-        let detector = Detector::new(detector).map_err(EpisodeError::InvalidDetector)?;
-        Ok(Episode {
-            id,
-            instruction: instruction.into(),
+        let header = EpisodeHeader {
+            episode_id: id.clone(),
+            source_episode_id,
+            instruction: instruction.clone(),
+            detector: Some(detector.clone()),
+            heads,
+            record_heads,
+            sidecar: None,
+            model: Some(model_name.to_string()),
+        };
+        let created = log_dir.map(|dir| {
+            if shared {
+                EpisodeLog::buffered(dir, &id, Some(header))
+            } else {
+                EpisodeLog::create(dir, header, sidecar)
+            }
+        });
+        let (log, log_error) = match created {
+            Some(Ok(log)) => (Some(log), None),
+            Some(Err(e)) => (None, Some(format!("cannot create the episode log: {e}"))),
+            None => (None, None),
+        };
+        let record = EpisodeRecord {
+            instruction,
             detector,
+            detector_state: DetectorState {
+                buffer: Vec::new(),
+                consecutive: 0,
+                last_step: None,
+                checkpoint: None,
+            },
             record_heads,
             ban_after_rollback,
             max_frames,
-            all_heads,
-            frames: Vec::new(),
             next_step: 0,
             pending_ban: None,
             last_anomaly: None,
             finished: false,
-            trace: VecDeque::new(),
             steps_run: 0,
             frames_posted: 0,
             anomalies_fired: 0,
             rollbacks: 0,
-            log,
-            log_path,
+            logged: log_dir.is_some(),
             log_error,
-            last_used: Instant::now(),
             last_answer: None,
-            journal: shared.then(Journal::default),
+        };
+        let journal = shared.then(Journal::default);
+        let parts = Parts {
+            log,
+            log_path: log_dir.map(|dir| logs::jsonl_path(dir, &id)),
+            frames: Vec::new(),
+            trace: Vec::new(),
+            all_heads,
             version: 0,
-        })
+            journal,
+        };
+        Self::assemble(id, record, parts)
     }
 
     /// The episode as another replica left it in the shared state: `record` at `version`, its
@@ -305,13 +305,42 @@ impl Episode {
     /// `log_dir`.
     pub fn restore(
         id: String,
-        record: EpisodeRecord,
+        mut record: EpisodeRecord,
         version: u64,
         frames: Vec<CachedFrame>,
         trace: Vec<TraceEvent>,
         log_dir: Option<&std::path::Path>,
         all_heads: Vec<HeadId>,
     ) -> Result<Self, EpisodeError> {
+        let log_dir = log_dir.filter(|_| record.logged);
+        let log = match log_dir {
+            Some(dir) if record.log_error.is_none() && !record.finished => {
+                match EpisodeLog::buffered(dir, &id, None) {
+                    Ok(log) => Some(log),
+                    Err(e) => {
+                        record.log_error = Some(format!("cannot continue the episode log: {e}"));
+                        None
+                    }
+                }
+            }
+            _ => None,
+        };
+        let parts = Parts {
+            log,
+            log_path: log_dir.map(|dir| logs::jsonl_path(dir, &id)),
+            journal: Some(Journal {
+                committed_frames: frames.len(),
+                ..Journal::default()
+            }),
+            frames,
+            trace,
+            all_heads,
+            version,
+        };
+        Self::assemble(id, record, parts)
+    }
+
+    fn assemble(id: String, record: EpisodeRecord, parts: Parts) -> Result<Self, EpisodeError> {
         let EpisodeRecord {
             instruction,
             detector,
@@ -327,35 +356,26 @@ impl Episode {
             frames_posted,
             anomalies_fired,
             rollbacks,
-            logged,
-            mut log_error,
+            logged: _,
+            log_error,
             last_answer,
         } = record;
+        let Parts {
+            log,
+            log_path,
+            frames,
+            trace,
+            all_heads,
+            version,
+            journal,
+        } = parts;
         let detector = Detector::with_state(detector, detector_state)
             .map_err(|e| EpisodeError::Record(id.clone(), e))?;
-        let log_dir = log_dir.filter(|_| logged);
-        let log_path = log_dir.map(|dir| logs::jsonl_path(dir, &id));
-        let log = match log_dir {
-            Some(dir) if log_error.is_none() && !finished => {
-                match EpisodeLog::buffered(dir, &id, None) {
-                    Ok(log) => Some(log),
-                    Err(e) => {
-                        log_error = Some(format!("cannot continue the episode log: {e}"));
-                        None
-                    }
-                }
-            }
-            _ => None,
-        };
         let mut trace: VecDeque<TraceEvent> = trace.into();
         while trace.len() > TRACE_CAP {
             trace.pop_front();
         }
         Ok(Episode {
-            journal: Some(Journal {
-                committed_frames: frames.len(),
-                ..Journal::default()
-            }),
             id,
             instruction: instruction.into(),
             detector,
@@ -378,6 +398,7 @@ impl Episode {
             log_error,
             last_used: Instant::now(),
             last_answer,
+            journal,
             version,
         })
     }

@@ -72,8 +72,9 @@ impl Held {
         let Some((shared, lease)) = self.lease.take() else {
             return Ok(());
         };
+        // An episode held under a lease is a shared one, whose changes are journaled.
         let Some(changes) = self.episode.changes() else {
-            shared.release_later(lease);
+            shared.release(&lease).await?;
             return Ok(());
         };
         match shared.commit(&lease, &changes).await {
@@ -88,6 +89,17 @@ impl Held {
                 shared.release_later(lease);
                 Err(e.into())
             }
+        }
+    }
+
+    /// Gives the lease back now, before the answer goes out (a request that changed nothing, such
+    /// as a replayed step, whose client may send its next request at once). A lease that cannot be
+    /// given back lapses on its own.
+    pub async fn release(mut self) {
+        if let Some((shared, lease)) = self.lease.take()
+            && let Err(e) = shared.release(&lease).await
+        {
+            tracing::warn!(episode = %self.episode.id(), "giving the lease back: {e}");
         }
     }
 

@@ -184,6 +184,7 @@ pub async fn post_step(
     if let Some(answer) = episode.replay(req.seq)? {
         state.metrics.steps_replayed.inc();
         tracing::info!(episode = %id, seq = req.seq, step = answer.step, "step repeated: its first answer again");
+        episode.release().await;
         return Ok(Json(answer));
     }
     episode.check_can_post()?;
