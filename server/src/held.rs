@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use tokio::sync::OwnedMutexGuard;
 
-use crate::cache::CacheFull;
+use crate::cache::{CacheFull, CachedFrame};
 use crate::episode::{Episode, EpisodeError};
 use crate::shared::{Lease, Loaded, SharedError, SharedState};
 use crate::state::AppState;
@@ -234,6 +234,33 @@ pub async fn view(
     Ok(view)
 }
 
+/// Posted frames of a loading episode encoded at once.
+const LOAD_IN_FLIGHT: usize = 4;
+
+/// One posted frame decoded and encoded again, its memory reserved.
+async fn encode_posted(
+    state: &AppState,
+    id: &str,
+    index: usize,
+    frame: &crate::episode::PostedFrame,
+    frame_bytes: usize,
+    deadline: Instant,
+) -> Result<CachedFrame, HoldError> {
+    let limits = state.config.image_limits;
+    let image_b64 = frame.image.clone();
+    let image = tokio::task::spawn_blocking(move || decode_step_image(&image_b64, &limits))
+        .await
+        .map_err(HoldError::Task)?
+        .map_err(|source| HoldError::Frame {
+            id: id.into(),
+            index,
+            source,
+        })?;
+    let reservation = state.cache.reserve(frame_bytes)?;
+    let out = state.worker.run(Job::Encode { image }, deadline).await?;
+    Ok(reservation.hold(out.frame))
+}
+
 /// The episode as the shared state has it, its frames encoded again through the worker.
 async fn load(
     state: &AppState,
@@ -250,19 +277,14 @@ async fn load(
     } = shared.load(id).await?;
     let ready = state.ready().map_err(|_| WorkerError::Starting)?;
     let mut frames = Vec::with_capacity(posted.len());
-    for (index, frame) in posted.into_iter().enumerate() {
-        let limits = state.config.image_limits;
-        let image = tokio::task::spawn_blocking(move || decode_step_image(&frame.image, &limits))
-            .await
-            .map_err(HoldError::Task)?
-            .map_err(|source| HoldError::Frame {
-                id: id.into(),
-                index,
-                source,
-            })?;
-        let reservation = state.cache.reserve(ready.model.frame_bytes)?;
-        let out = state.worker.run(Job::Encode { image }, deadline).await?;
-        frames.push(reservation.hold(out.frame));
+    // A few frames in flight at once, so a batching worker encodes them together, yet few enough
+    // to leave room in the queue for other robots' steps.
+    for (chunk, group) in posted.chunks(LOAD_IN_FLIGHT).enumerate() {
+        let encoded = group.iter().enumerate().map(|(k, frame)| {
+            let index = chunk * LOAD_IN_FLIGHT + k;
+            encode_posted(state, id, index, frame, ready.model.frame_bytes, deadline)
+        });
+        frames.extend(futures_util::future::try_join_all(encoded).await?);
     }
     let count = frames.len();
     let episode = Episode::restore(
