@@ -1,4 +1,5 @@
-//! `navheads-robot`: the robot-side tool. `drive --ros2` runs an episode on a robot over ROS 2;
+//! `navheads-robot`: the robot-side tool. `drive --ros2` runs an episode on a robot over ROS 2,
+//! `node --ros2` is the robot as a ROS 2 node taking instructions as an action;
 //! debug commands replay logs through the costmap and the policy, so both can be checked from
 //! outside.
 
@@ -23,6 +24,8 @@ enum Command {
     PolicyEval(cli::policy_eval::Args),
     #[cfg(feature = "ros2")]
     Drive(cli::drive::Args),
+    #[cfg(feature = "ros2")]
+    Node(cli::node::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -31,5 +34,7 @@ fn main() -> anyhow::Result<()> {
         Command::PolicyEval(args) => cli::policy_eval::run(&args),
         #[cfg(feature = "ros2")]
         Command::Drive(args) => cli::drive::run(&args),
+        #[cfg(feature = "ros2")]
+        Command::Node(args) => cli::node::run(&args),
     }
 }

@@ -175,23 +175,25 @@ pub enum End<L = Infallible> {
     Watch(L),
 }
 
-/// `"stopped"`, `"signal"` or `"duration"`, in the summary and the finish request.
-impl Serialize for End {
+/// `"stopped"`, `"signal"`, `"duration"` or the caller's reason as it displays, in the summary
+/// and the finish request.
+impl<L: std::fmt::Display> Serialize for End<L> {
     fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(match self {
-            End::Stopped => "stopped",
-            End::Signal => "signal",
-            End::Duration => "duration",
-            End::Watch(never) => match *never {},
-        })
+        match self {
+            End::Stopped => s.serialize_str("stopped"),
+            End::Signal => s.serialize_str("signal"),
+            End::Duration => s.serialize_str("duration"),
+            End::Watch(reason) => s.collect_str(reason),
+        }
     }
 }
 
-/// The closing report of an episode.
+/// The closing report of an episode; `L` is the caller's reason to end it (none for `drive`).
 #[derive(Debug, Clone, Serialize)]
-pub struct Summary {
+#[serde(bound(serialize = "L: std::fmt::Display"))]
+pub struct Summary<L = Infallible> {
     pub episode_id: String,
-    pub end: End,
+    pub end: End<L>,
     pub ticks: u64,
     pub actions: u64,
     pub rollbacks: u64,
@@ -327,13 +329,13 @@ pub fn wait_for_start<S: Station>(
 ) -> Result<(), StartError> {
     let started = clock.now();
     let waited = |clock: &dyn Clock| clock.now().saturating_sub(started);
-    let hold_on = |station: &mut S, what: &dyn Fn() -> String| {
+    let hold_on = |station: &mut S, what: &dyn Fn(&S) -> String| {
         if stop.load(Ordering::Relaxed) {
             return Err(StartError::Interrupted);
         }
         if waited(clock) > opts.timeout {
             return Err(StartError::Timeout {
-                what: what(),
+                what: what(station),
                 limit_s: opts.timeout.as_secs_f64(),
                 setting: opts.timeout_setting,
             });
@@ -355,10 +357,13 @@ pub fn wait_for_start<S: Station>(
             }
             Err(_) => {}
         }
-        hold_on(station, &|| format!("the server at {url} was not ready"))?;
+        hold_on(station, &|_| format!("the server at {url} was not ready"))?;
     }
     while let Some(input) = station.stale() {
-        hold_on(station, &|| format!("no {input} arrived"))?;
+        hold_on(station, &|s| {
+            s.waiting_for()
+                .unwrap_or_else(|| format!("no {input} arrived"))
+        })?;
     }
     Ok(())
 }
@@ -538,7 +543,7 @@ impl Runner {
     }
 
     /// The closing report.
-    pub fn summary(&self, end: End) -> Summary {
+    pub fn summary<L>(&self, end: End<L>) -> Summary<L> {
         let stats = self.nav.stats();
         Summary {
             episode_id: self.created.episode_id.clone(),
@@ -624,12 +629,24 @@ pub fn drive<S: Station>(
     clock: Arc<dyn Clock>,
     stop: &AtomicBool,
 ) -> Result<Summary, DriveError<S::Error>> {
-    let result = drive_episode(station, client, plan, actor, cfg, clock.clone(), stop);
-    final_zeros(station, clock.as_ref());
-    result
+    drive_with(
+        station,
+        client,
+        plan,
+        actor,
+        cfg,
+        clock,
+        stop,
+        |_, _, _| ControlFlow::<Infallible>::Continue(()),
+        |end, _| finish_request(end),
+    )
 }
 
-fn drive_episode<S: Station>(
+/// [`drive`] with the caller's `watch` over every tick (as [`Runner::run`] takes it), which may
+/// end the episode with a reason of its own, and the finish request made from how it ended and
+/// the station (`navheads-robot node --ros2` tells the server a goal was cancelled or preempted).
+#[allow(clippy::too_many_arguments)]
+pub fn drive_with<S: Station, L>(
     station: &mut S,
     client: &PlannerClient,
     plan: &DrivePlan,
@@ -637,7 +654,48 @@ fn drive_episode<S: Station>(
     cfg: &NavigatorConfig,
     clock: Arc<dyn Clock>,
     stop: &AtomicBool,
-) -> Result<Summary, DriveError<S::Error>> {
+    watch: impl FnMut(&Tick, &Navigator, &S) -> ControlFlow<L>,
+    finish: impl FnOnce(&End<L>, &S) -> FinishRequest,
+) -> Result<Summary<L>, DriveError<S::Error>> {
+    let result = drive_episode(
+        station,
+        client,
+        plan,
+        actor,
+        cfg,
+        clock.clone(),
+        stop,
+        watch,
+        finish,
+    );
+    final_zeros(station, clock.as_ref());
+    result
+}
+
+/// The finish request of an episode that ended so: success on the model's `stop`, the end in
+/// `extra.ended`.
+pub fn finish_request<L: std::fmt::Display>(end: &End<L>) -> FinishRequest {
+    FinishRequest {
+        success: matches!(end, End::Stopped),
+        spl: 0.0,
+        extra: [("ended".to_string(), serde_json::json!(end))]
+            .into_iter()
+            .collect(),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn drive_episode<S: Station, L>(
+    station: &mut S,
+    client: &PlannerClient,
+    plan: &DrivePlan,
+    actor: &NetworkWeights,
+    cfg: &NavigatorConfig,
+    clock: Arc<dyn Clock>,
+    stop: &AtomicBool,
+    mut watch: impl FnMut(&Tick, &Navigator, &S) -> ControlFlow<L>,
+    finish: impl FnOnce(&End<L>, &S) -> FinishRequest,
+) -> Result<Summary<L>, DriveError<S::Error>> {
     let period = control_period(cfg).map_err(OpenError::Build)?;
     wait_for_start(client, station, clock.as_ref(), period, &plan.start, stop)?;
     let mut runner = Runner::open(
@@ -653,23 +711,17 @@ fn drive_episode<S: Station>(
         None => RecordingRobot::unrecorded(&mut *station),
     };
     let end = runner
-        .run(&mut robot, stop, |_, _, _| {
-            ControlFlow::<Infallible>::Continue(())
+        .run(&mut robot, stop, |tick, nav, station: &&mut S| {
+            watch(tick, nav, station)
         })
         .map_err(|source| DriveError::Navigator {
             episode: runner.episode().episode_id.clone(),
             source: Box::new(source),
         })?;
     robot.inner_mut().command_zero();
+    let req = finish(&end, &**robot.inner());
     let summary = runner.summary(end);
     robot.finish()?;
-    let req = FinishRequest {
-        success: end == End::Stopped,
-        spl: 0.0,
-        extra: [("ended".to_string(), serde_json::json!(end))]
-            .into_iter()
-            .collect(),
-    };
     // Best effort: the summary stands whether or not the server took it.
     let _ = runner.finish(&req, FINISH_PATIENCE);
     Ok(summary)

@@ -29,6 +29,12 @@ pub trait Station: Robot {
         None
     }
 
+    /// What the robot waits for while an input is stale, in words (the topic, and what could be
+    /// meant): the error of a start that timed out quotes it. None: only the input's name is known.
+    fn waiting_for(&self) -> Option<String> {
+        None
+    }
+
     /// Commands zero at once, outside a tick: while the episode waits to start, and at its end.
     fn command_zero(&mut self);
 
@@ -53,6 +59,10 @@ impl<S: Station + ?Sized> Station for &mut S {
 
     fn stale(&self) -> Option<&'static str> {
         (**self).stale()
+    }
+
+    fn waiting_for(&self) -> Option<String> {
+        (**self).waiting_for()
     }
 
     fn command_zero(&mut self) {

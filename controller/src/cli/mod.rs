@@ -3,4 +3,6 @@
 pub mod costmap_replay;
 #[cfg(feature = "ros2")]
 pub mod drive;
+#[cfg(feature = "ros2")]
+pub mod node;
 pub mod policy_eval;

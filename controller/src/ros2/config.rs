@@ -479,12 +479,142 @@ impl Ros2Config {
     }
 }
 
-/// Everything `navheads-robot drive --ros2` reads from `--config`: the ROS 2 side and the
-/// runtime's configs, each section optional and defaulted.
+/// How the action's requests and replies are framed on DDS. Services, unlike topics, differ
+/// between ROS 2's middlewares, and one server speaks one framing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ServiceMappingKind {
+    /// `rmw_fastrtps_cpp` (the default RMW of Humble and Jazzy): the bare request, its id in
+    /// the sample's `related_sample_identity`.
+    Enhanced,
+    /// `rmw_cyclonedds_cpp` (`RMW_IMPLEMENTATION=rmw_cyclonedds_cpp`): a 16-byte header (the
+    /// client's id and a sequence number) before the request, echoed before the reply.
+    Cyclone,
+}
+
+impl ServiceMappingKind {
+    /// As `ros2-client` takes it.
+    pub fn mapping(self) -> ros2_client::ServiceMapping {
+        match self {
+            ServiceMappingKind::Enhanced => ros2_client::ServiceMapping::Enhanced,
+            ServiceMappingKind::Cyclone => ros2_client::ServiceMapping::Cyclone,
+        }
+    }
+}
+
+/// What `navheads-robot node --ros2` adds to the ROS 2 side: the action, the paths, the
+/// diagnostics, and when a goal is given up.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NodeConfig {
+    /// The action `navheads_msgs/action/NavigateWithInstruction`; a relative name resolves in the
+    /// node's namespace. Default `navigate_with_instruction`.
+    pub action_name: String,
+    /// The framing of the action's services: `enhanced` for clients on `rmw_fastrtps_cpp`,
+    /// `cyclone` for clients on `rmw_cyclonedds_cpp`. Default `enhanced`, ROS 2's default RMW.
+    pub service_mapping: ServiceMappingKind,
+    /// `nav_msgs/msg/Path` out: the odometry path driven during the goal. Default
+    /// `/navheads/driven_path`.
+    pub driven_path_topic: String,
+    /// `nav_msgs/msg/Path` out: the recorded path a rollback would retrace to the last
+    /// checkpoint. Default `/navheads/retrace_path`.
+    pub retrace_path_topic: String,
+    /// QoS of both paths. Default reliable, transient local, depth 1, so a display that joins
+    /// late draws the last one.
+    pub path_qos: QosConfig,
+    /// How often the paths go out during a goal (Hz). Default 2.
+    pub path_rate_hz: f64,
+    /// `diagnostic_msgs/msg/DiagnosticArray` out, once a period. Default `/diagnostics`.
+    pub diagnostics_topic: String,
+    /// Default 1 s, `diagnostic_updater`'s period.
+    pub diagnostics_period_s: f64,
+    /// A goal held this long by one stale input is aborted, naming it (s). Default 10.
+    pub max_stale_s: f64,
+    /// A goal held this long by a server that does not answer `/healthz` is aborted (s).
+    /// Default 10.
+    pub max_server_lost_s: f64,
+    /// A rollback not back to navigating within this is aborted as failed (s). Default 120.
+    pub rollback_timeout_s: f64,
+}
+
+impl Default for NodeConfig {
+    fn default() -> Self {
+        Self {
+            action_name: "navigate_with_instruction".into(),
+            service_mapping: ServiceMappingKind::Enhanced,
+            driven_path_topic: "/navheads/driven_path".into(),
+            retrace_path_topic: "/navheads/retrace_path".into(),
+            path_qos: QosConfig::latched(),
+            path_rate_hz: 2.0,
+            diagnostics_topic: "/diagnostics".into(),
+            diagnostics_period_s: 1.0,
+            max_stale_s: 10.0,
+            max_server_lost_s: 10.0,
+            rollback_timeout_s: 120.0,
+        }
+    }
+}
+
+impl NodeConfig {
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let c = Check("NodeConfig");
+        for (parameter, name) in [
+            ("action_name", &self.action_name),
+            ("driven_path_topic", &self.driven_path_topic),
+            ("retrace_path_topic", &self.retrace_path_topic),
+            ("diagnostics_topic", &self.diagnostics_topic),
+        ] {
+            if Name::parse(name).is_err() {
+                return Err(ConfigError::new(
+                    c.0,
+                    parameter,
+                    name,
+                    "must be a ROS name such as navigate_with_instruction or /diagnostics",
+                ));
+            }
+        }
+        if self.path_qos.depth == 0 {
+            return Err(ConfigError::new(
+                c.0,
+                "path_qos",
+                "depth 0",
+                "depth must be at least 1",
+            ));
+        }
+        c.positive("path_rate_hz", self.path_rate_hz)?;
+        c.positive("diagnostics_period_s", self.diagnostics_period_s)?;
+        c.positive("max_stale_s", self.max_stale_s)?;
+        c.positive("max_server_lost_s", self.max_server_lost_s)?;
+        c.positive("rollback_timeout_s", self.rollback_timeout_s)?;
+        for (parameter, s) in [
+            ("path_rate_hz", 1.0 / self.path_rate_hz),
+            ("diagnostics_period_s", self.diagnostics_period_s),
+            ("max_stale_s", self.max_stale_s),
+            ("max_server_lost_s", self.max_server_lost_s),
+            ("rollback_timeout_s", self.rollback_timeout_s),
+        ] {
+            if Duration::try_from_secs_f64(s).is_err() {
+                return Err(ConfigError::new(
+                    c.0,
+                    parameter,
+                    s,
+                    "must be a number of seconds a Duration holds",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Everything `navheads-robot drive --ros2` and `node --ros2` read from `--config`: the ROS 2
+/// side, the node's additions and the runtime's configs, each section optional and defaulted.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DriveConfig {
     pub ros2: Ros2Config,
+    /// What `navheads-robot node --ros2` adds; `drive` ignores it.
+    pub node: NodeConfig,
     /// Control period, costmap (z band, self-mask) and smoother.
     pub pilot: PilotConfig,
     pub policy: PolicyConfig,
@@ -553,6 +683,7 @@ impl DriveConfig {
     /// Validates every section; the error names the first bad field.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.ros2.validate()?;
+        self.node.validate()?;
         self.navigator().validate()?;
         let control_hz = 1.0 / self.pilot.dt_s;
         if self.ros2.costmap_rate_hz > control_hz * (1.0 + 1e-9) {
@@ -620,6 +751,15 @@ mod tests {
         assert_eq!(e.parameter, "costmap_rate_hz");
         let e = bad(r#"{"pilot": {"costmap": {"decay": 2}}}"#);
         assert_eq!((e.config, e.parameter), ("CostmapConfig", "decay"));
+        let e = bad(r#"{"node": {"action_name": "two words"}}"#);
+        assert_eq!((e.config, e.parameter), ("NodeConfig", "action_name"));
+        let e = bad(r#"{"node": {"max_stale_s": 0}}"#);
+        assert_eq!(e.parameter, "max_stale_s");
+        let typo = r#"{"node": {"service_mapping": "fastdds"}}"#;
+        let err = serde_json::from_str::<DriveConfig>(typo)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("enhanced") && err.contains("cyclone"), "{err}");
         let e = bad(r#"{"rollback": {"position_tolerance_m": -1}}"#);
         assert_eq!(
             (e.config, e.parameter),

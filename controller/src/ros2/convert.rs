@@ -10,6 +10,7 @@ use super::msg::{
     PointCloud2, PointField,
 };
 use crate::costmap::{Costmap, GRID};
+use crate::geometry::{Pose2, yaw};
 use crate::kinematics::Twist;
 use crate::robot::CameraFrame;
 
@@ -217,6 +218,35 @@ pub fn twist_msg(cmd: Twist) -> msg::Twist {
             z: cmd.omega,
             ..msg::Vector3::default()
         },
+    }
+}
+
+/// Planar poses (the odometry frame) as a `nav_msgs/Path` with `header`: z = 0, yaw about +z.
+pub fn path_msg<'a>(header: Header, poses: impl IntoIterator<Item = &'a Pose2>) -> msg::Path {
+    msg::Path {
+        poses: poses
+            .into_iter()
+            .map(|p| {
+                let half = yaw(p) / 2.0;
+                msg::PoseStamped {
+                    header: header.clone(),
+                    pose: msg::Pose {
+                        position: msg::Point {
+                            x: p.translation.x,
+                            y: p.translation.y,
+                            z: 0.0,
+                        },
+                        orientation: msg::Quaternion {
+                            x: 0.0,
+                            y: 0.0,
+                            z: half.sin(),
+                            w: half.cos(),
+                        },
+                    },
+                }
+            })
+            .collect(),
+        header,
     }
 }
 

@@ -17,6 +17,7 @@ use super::config::DriveConfig;
 use super::inputs::InputCounts;
 use super::msg::Time;
 use super::robot::{Ros2Error, Ros2Robot};
+use super::waiting::{Waiting, summary};
 use crate::client::{ClientConfig, PlannerClient, episode_request};
 use crate::clock::Clock;
 use crate::config::ConfigError;
@@ -137,14 +138,17 @@ pub fn drive(
 }
 
 /// The status topic's object: the episode's state, the stamp of the odometry this tick's command
-/// was computed from, and the input counters.
+/// was computed from, the input counters and what the robot waits for.
 #[derive(Debug, Serialize)]
-struct Ros2Status<'a> {
+pub(super) struct Ros2Status<'a> {
     #[serde(flatten)]
-    status: Status<'a>,
+    pub status: Status<'a>,
     /// Header stamp (s) of the odometry this tick's command was computed from.
-    odom_stamp_s: Option<f64>,
-    inputs: InputCounts,
+    pub odom_stamp_s: Option<f64>,
+    pub inputs: InputCounts,
+    /// The inputs missing or stale, as last reported (once a second), with what the domain
+    /// offers that could be meant.
+    pub waiting_for: &'a [Waiting],
 }
 
 impl Station for Ros2Robot {
@@ -154,6 +158,11 @@ impl Station for Ros2Robot {
 
     fn stale(&self) -> Option<&'static str> {
         self.stale_input()
+    }
+
+    fn waiting_for(&self) -> Option<String> {
+        let waiting = self.diagnose();
+        (!waiting.is_empty()).then(|| summary(&waiting))
     }
 
     fn command_zero(&mut self) {
@@ -169,8 +178,11 @@ impl Station for Ros2Robot {
             status: Status::new(tick, nav, self.pose().map(|p| planar(&p))),
             odom_stamp_s: self.odometry_stamp().map(|t| t.as_secs_f64()),
             inputs: self.counts(),
+            waiting_for: self.waiting(),
         };
-        self.publish_status(&status);
+        let json = serde_json::to_string(&status)
+            .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+        self.publish_status_text(json);
     }
 
     /// Stamped with the wall clock, as ROS header stamps are.
@@ -180,7 +192,7 @@ impl Station for Ros2Robot {
 }
 
 /// Seconds since the Unix epoch: ROS header stamps are wall-clock time.
-fn wall_s() -> f64 {
+pub(super) fn wall_s() -> f64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0.0, |d| d.as_secs_f64())

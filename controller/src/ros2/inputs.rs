@@ -69,6 +69,18 @@ impl InputType {
         }
     }
 
+    /// Its ROS type name, `sensor_msgs/msg/Image`.
+    pub fn ros_type(self) -> String {
+        let (package, name) = match self {
+            InputType::Odometry => (Odometry::PACKAGE, Odometry::NAME),
+            InputType::PointCloud2 => (PointCloud2::PACKAGE, PointCloud2::NAME),
+            InputType::LaserScan => (LaserScan::PACKAGE, LaserScan::NAME),
+            InputType::Image => (Image::PACKAGE, Image::NAME),
+            InputType::CompressedImage => (CompressedImage::PACKAGE, CompressedImage::NAME),
+        };
+        format!("{package}/msg/{name}")
+    }
+
     /// A reader of `topic` that decodes this type.
     fn subscribe(
         self,
@@ -81,6 +93,7 @@ impl InputType {
                 *reading = Reading::Pose {
                     pose: odometry_pose(m)?,
                     stamp: m.header.stamp,
+                    frame: m.header.frame_id.clone(),
                 };
                 Ok(())
             })?,
@@ -136,6 +149,8 @@ pub enum Reading {
     Pose {
         pose: Isometry3<f64>,
         stamp: Time,
+        /// The odometry frame (`header.frame_id`), the frame of the paths the node publishes.
+        frame: String,
     },
     Points(Vec<Point3<f32>>),
     Frame(CameraFrame),

@@ -9,7 +9,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use nalgebra::{Isometry3, Point3};
-use ros2_client::dds::rustdds::mio1::{Events, Poll, Token};
+use ros2_client::dds::rustdds::RTPSEntity;
+use ros2_client::dds::rustdds::mio1::{Events, Poll, Registry, Token};
 use ros2_client::names::NameError;
 use ros2_client::{
     Context, ContextOptions, CreateError, Message, Name, Node, NodeCreateError, NodeName,
@@ -22,6 +23,7 @@ use super::convert::{occupancy_grid, twist_msg};
 use super::inputs::{Feed, InputCounts, Reading, Subscribed, TopicCounts};
 use super::msg::{Header, OccupancyGrid, RosType, StringMsg, Time, Twist as TwistMsg};
 use super::safety::Freshness;
+use super::waiting::{Diagnosis, SeenWriter, Waiting, summary};
 use crate::clock::Clock;
 use crate::costmap::Costmap;
 use crate::kinematics::Twist;
@@ -55,12 +57,26 @@ pub enum SetupError {
     Io(#[from] std::io::Error),
 }
 
-fn setup<E: Into<SetupError>>(what: impl Into<String>) -> impl FnOnce(E) -> Ros2Error {
+pub(super) fn setup<E: Into<SetupError>>(what: impl Into<String>) -> impl FnOnce(E) -> Ros2Error {
     let what = what.into();
     move |e| Ros2Error::Setup {
         what,
         source: e.into(),
     }
+}
+
+/// One input as `/diagnostics` reports it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputHealth {
+    pub name: &'static str,
+    pub topic: String,
+    pub type_name: String,
+    pub counts: TopicCounts,
+    pub age_s: Option<f64>,
+    /// The staleness limit; none when the input is not watched.
+    pub limit_s: Option<f64>,
+    /// Watched and missing or older than its limit.
+    pub stale: bool,
 }
 
 /// The robot on ROS 2.
@@ -72,14 +88,23 @@ pub struct Ros2Robot {
     cmd_pub: Publisher<TwistMsg>,
     costmap_pub: Publisher<OccupancyGrid>,
     status_pub: Publisher<StringMsg>,
-    _node: Node,
-    _context: Context,
+    node: Node,
+    context: Context,
     poll: Poll,
     events: Events,
     odom_used: Option<Time>,
     freshness: Freshness,
     counts: InputCounts,
+    /// Each input's topic as subscribed (resolved in the namespace, `/odom`).
+    resolved: Vec<String>,
+    sensor_qos: QosConfig,
+    /// What the robot waits for, as last reported ([`WAIT_REPORT_PERIOD`]).
+    waiting: Vec<Waiting>,
+    next_report: Duration,
 }
+
+/// How often the robot says what it waits for while an input is missing or stale.
+pub const WAIT_REPORT_PERIOD: Duration = Duration::from_secs(1);
 
 impl Ros2Robot {
     /// Joins DDS domain `domain` and creates a reader for every input of `cfg` and every writer
@@ -89,7 +114,7 @@ impl Ros2Robot {
             .map_err(setup(format!("joining domain {domain}")))?;
         let name = NodeName::new(&cfg.namespace, &cfg.node_name).map_err(setup("node name"))?;
         let mut node = context
-            .new_node(name, NodeOptions::new().enable_rosout(false))
+            .new_node(name.clone(), NodeOptions::new().enable_rosout(false))
             .map_err(setup("node"))?;
 
         let inputs = cfg
@@ -103,6 +128,16 @@ impl Ros2Robot {
 
         let poll = Poll::new().map_err(setup("poll"))?;
         let freshness = Freshness::new(inputs.iter().map(|s| s.input.timeout).collect());
+        let resolved = inputs
+            .iter()
+            .map(|s| {
+                Name::parse(&s.input.topic)
+                    .map(|n| n.to_dds_name("rt", &name, ""))
+                    .ok()
+                    .and_then(|dds| dds.strip_prefix("rt").map(str::to_string))
+                    .unwrap_or_else(|| s.input.topic.clone())
+            })
+            .collect();
         let counts = InputCounts {
             topics: inputs
                 .iter()
@@ -110,6 +145,8 @@ impl Ros2Robot {
                 .collect(),
             publish_failures: 0,
         };
+        // Discovery takes a moment: the first report comes a period after the start.
+        let next_report = clock.now() + WAIT_REPORT_PERIOD;
         let mut robot = Self {
             clock,
             base_frame: cfg.base_frame.clone(),
@@ -117,13 +154,17 @@ impl Ros2Robot {
             cmd_pub,
             costmap_pub,
             status_pub,
-            _node: node,
-            _context: context,
+            node,
+            context,
             poll,
             events: Events::with_capacity(16),
             odom_used: None,
             freshness,
             counts,
+            resolved,
+            sensor_qos: cfg.sensor_qos.clone(),
+            waiting: Vec::new(),
+            next_report,
         };
         robot.register()?;
         Ok(robot)
@@ -146,16 +187,104 @@ impl Ros2Robot {
     /// Takes what has arrived and waits for more until `deadline` (on the robot's clock) or until
     /// `stop` is set. This is where the control loop waits for its next tick.
     pub fn pump_until(&mut self, deadline: Duration, stop: &AtomicBool) {
+        self.pump_until_with(deadline, stop, || {});
+    }
+
+    /// [`Ros2Robot::pump_until`], calling `on_wake` each time the wait wakes (an input, another
+    /// source registered with [`Ros2Robot::registry`], or the deadline) before `stop` is checked.
+    pub fn pump_until_with(
+        &mut self,
+        deadline: Duration,
+        stop: &AtomicBool,
+        mut on_wake: impl FnMut(),
+    ) {
         loop {
             self.drain();
+            self.report_if_due();
+            on_wake();
             let now = self.clock.now();
             if now >= deadline || stop.load(Ordering::Relaxed) {
                 return;
             }
             // A signal interrupts the wait (EINTR), which is what lets Ctrl-C act at once; the
             // loop then re-checks `stop`. Other poll errors mean the same: look again.
-            let _ = self.poll.poll(&mut self.events, Some(deadline - now));
+            let wait = (deadline - now).min(self.next_report.saturating_sub(now));
+            let _ = self.poll.poll(&mut self.events, Some(wait.max(Duration::from_millis(1))));
         }
+    }
+
+    /// The poll's registry, for more sources to wake the wait (tokens from
+    /// [`Ros2Robot::FIRST_FREE_TOKEN`] on).
+    pub fn registry(&self) -> &Registry {
+        self.poll.registry()
+    }
+
+    /// The first poll token the inputs leave free.
+    pub const FIRST_FREE_TOKEN: usize = 1 << 16;
+
+    /// The node, for more readers and writers (which must be dropped before the robot).
+    pub fn node_mut(&mut self) -> &mut Node {
+        &mut self.node
+    }
+
+    /// Once a [`WAIT_REPORT_PERIOD`]: what the robot waits for, on stderr while an input is
+    /// missing or stale, and a line when everything has arrived after a wait.
+    fn report_if_due(&mut self) {
+        let now = self.clock.now();
+        if now < self.next_report {
+            return;
+        }
+        self.next_report = now + WAIT_REPORT_PERIOD;
+        let waiting = self.diagnose();
+        if !waiting.is_empty() {
+            eprintln!("navheads-robot: waiting for {}", summary(&waiting));
+        } else if !self.waiting.is_empty() {
+            eprintln!("navheads-robot: every input is arriving");
+        }
+        self.waiting = waiting;
+    }
+
+    /// What the robot waits for, as last reported (once a second): empty while every watched input
+    /// is fresh.
+    pub fn waiting(&self) -> &[Waiting] {
+        &self.waiting
+    }
+
+    /// What the robot waits for now, against what discovery shows on the domain.
+    pub fn diagnose(&self) -> Vec<Waiting> {
+        let now = self.clock.now();
+        let silent: Vec<_> = (0..self.inputs.len())
+            .filter_map(|k| Some((k, self.freshness.silence(k, now)?)))
+            .collect();
+        if silent.is_empty() {
+            return Vec::new();
+        }
+        let participant = self.context.domain_participant();
+        let ours = participant.guid().prefix;
+        let writers: Vec<SeenWriter> = participant
+            .discovered_writers()
+            .into_iter()
+            .filter(|w| w.publication_topic_data.key.prefix != ours)
+            .filter_map(|w| {
+                let p = &w.publication_topic_data;
+                SeenWriter::from_dds(&p.topic_name, &p.type_name, p.qos())
+            })
+            .collect();
+        silent
+            .into_iter()
+            .map(|(k, silence)| {
+                let input = &self.inputs[k].input;
+                Diagnosis {
+                    input: input.name,
+                    kind: input.kind,
+                    topic: &self.resolved[k],
+                    silence,
+                    refused: self.counts.topics[k].1.refused,
+                    qos: ("sensor_qos", &self.sensor_qos),
+                }
+                .against(&writers)
+            })
+            .collect()
     }
 
     /// Takes everything that has arrived and decodes the newest sample of each input.
@@ -213,9 +342,36 @@ impl Ros2Robot {
 
     fn odom(&self) -> Option<(Isometry3<f64>, Time)> {
         self.inputs.iter().find_map(|s| match s.reading {
-            Reading::Pose { pose, stamp } => Some((pose, stamp)),
+            Reading::Pose { pose, stamp, .. } => Some((pose, stamp)),
             _ => None,
         })
+    }
+
+    /// The odometry frame (`header.frame_id` of the newest odometry), if any has arrived.
+    pub fn odom_frame(&self) -> Option<&str> {
+        self.inputs.iter().find_map(|s| match &s.reading {
+            Reading::Pose { frame, .. } => Some(frame.as_str()),
+            _ => None,
+        })
+    }
+
+    /// Each input's name, topic as subscribed, type, and counters, with its age (s) if it has
+    /// arrived and its staleness limit if it is watched: what `/diagnostics` reports.
+    pub fn input_health(&self) -> Vec<InputHealth> {
+        let now = self.clock.now();
+        self.inputs
+            .iter()
+            .enumerate()
+            .map(|(k, s)| InputHealth {
+                name: s.input.name,
+                topic: self.resolved[k].clone(),
+                type_name: s.input.kind.ros_type(),
+                counts: self.counts.topics[k].1,
+                age_s: self.freshness.age_s(k, now),
+                limit_s: s.input.timeout.map(|t| t.as_secs_f64()),
+                stale: self.freshness.silence(k, now).is_some(),
+            })
+            .collect()
     }
 
     /// The header stamp of the odometry last handed to the loop (by [`Robot::odometry`]).
@@ -253,6 +409,11 @@ impl Ros2Robot {
     pub fn publish_status(&mut self, status: &impl Serialize) {
         let data =
             serde_json::to_string(status).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+        self.publish_status_text(data);
+    }
+
+    /// Publishes one status text (a JSON object) as it is.
+    pub fn publish_status_text(&mut self, data: String) {
         if self.status_pub.publish(StringMsg { data }).is_err() {
             self.counts.publish_failures += 1;
         }
@@ -323,7 +484,7 @@ pub(super) fn subscribe<M: RosType + Message + 'static>(
         .map_err(setup(format!("reader of {name}")))
 }
 
-fn advertise<M: RosType + Message>(
+pub(super) fn advertise<M: RosType + Message>(
     node: &mut Node,
     name: &str,
     qos: &QosConfig,

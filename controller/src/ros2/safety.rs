@@ -6,6 +6,8 @@
 
 use std::time::Duration;
 
+use super::waiting::Silence;
+
 /// When each input last arrived, against its limit; inputs are named by their index in the list.
 #[derive(Debug, Clone)]
 pub struct Freshness {
@@ -38,6 +40,19 @@ impl Freshness {
             .position(|(limit, last)| {
                 limit.is_some_and(|limit| last.is_none_or(|t| now.saturating_sub(t) > limit))
             })
+    }
+
+    /// Why watched input `input` holds the robot at `now`, if it does.
+    pub fn silence(&self, input: usize, now: Duration) -> Option<Silence> {
+        let limit = (*self.limits.get(input)?)?;
+        match self.last.get(input).copied().flatten() {
+            None => Some(Silence::NoMessage),
+            Some(t) if now.saturating_sub(t) > limit => Some(Silence::Stale {
+                age_s: now.saturating_sub(t).as_secs_f64(),
+                limit_s: limit.as_secs_f64(),
+            }),
+            Some(_) => None,
+        }
     }
 
     /// Seconds since input `input` last arrived, if it has.
@@ -75,5 +90,18 @@ mod tests {
         assert_eq!(f.stale(ms(301)), Some(points));
         assert_eq!(f.age_s(camera, ms(310)), Some(0.3));
         assert_eq!(f.age_s(scan, ms(310)), None);
+        assert_eq!(f.silence(scan, ms(310)), None, "not watched");
+        assert_eq!(f.silence(camera, ms(300)), None);
+        assert_eq!(
+            f.silence(points, ms(301)),
+            Some(Silence::Stale {
+                age_s: 0.301,
+                limit_s: 0.3
+            })
+        );
+        assert_eq!(
+            Freshness::new(vec![Some(ms(1))]).silence(0, ms(5)),
+            Some(Silence::NoMessage)
+        );
     }
 }
