@@ -1,21 +1,27 @@
 #!/usr/bin/env bash
-# `navheads-robot drive --ros2` against an independent DDS implementation: the Python peer
-# (tests/ros2_peer/peer.py, on Cyclone DDS from PyPI, pinned below) plays the robot's drivers while
-# the real `navheads serve` (embedded tiny model) and the real `navheads-robot` run as processes,
-# all on loopback inside a private network namespace that this script creates (`unshare -n`, or
-# `unshare -rn` when not root), so no DDS discovery packet reaches the host's interfaces. The
-# binaries are the dev-profile ones the tests build (target/debug); the peer prints its figures and
-# fails the script on any failed check. scripts/test.sh calls it after the tests; alone:
-# `cargo build -p navheads-server -p navheads-controller && scripts/ros2-peer.sh`.
+# `navheads-robot drive --ros2` and `navheads-robot node --ros2` against an independent DDS
+# implementation: the Python peers (tests/ros2_peer/peer.py, the robot's drivers; node_peer.py, the
+# drivers and an action client on the wire as rclpy's; Cyclone DDS from PyPI, pinned below) run
+# beside the real `navheads serve` (embedded tiny model) and the real `navheads-robot` as
+# processes, all on loopback inside a private network namespace that this script creates
+# (`unshare -n`, or `unshare -rn` when not root), so no DDS discovery packet reaches the host's
+# interfaces. First one `drive` episode; then the node with the Cyclone service mapping (the full
+# scenario: a missing camera named, a goal to its result, a preemption, a cancel) and with the
+# Enhanced mapping (a goal and a cancel). The binaries are the dev-profile ones the tests build
+# (target/debug); the peers print their figures and fail the script on any failed check.
+# scripts/test.sh calls it after the tests; alone:
+# `cargo build -p navheads-server -p navheads-controller && scripts/ros2-peer.sh [drive] [node]`
+# (both parts when none is named).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+PARTS=" ${*:-drive node} "
 
 CYCLONEDDS_VERSION=11.0.1
 VENV=target/ros2-peer
 SERVER_BIN=target/debug/navheads
 ROBOT_BIN=target/debug/navheads-robot
-# Bounds the whole scenario; it takes about 40 s on 2 cores.
-RUN_LIMIT_S=300
+# Bounds the whole run; it takes about 2 minutes on 2 cores.
+RUN_LIMIT_S=480
 
 if [ -z "${NAVHEADS_ROS2_NETNS:-}" ]; then
     for bin in "$SERVER_BIN" "$ROBOT_BIN"; do
@@ -77,13 +83,14 @@ if [ -z "$URL" ]; then
     exit 1
 fi
 
+status=0
+if [[ "$PARTS" == *" drive "* ]]; then
 "$ROBOT_BIN" drive --ros2 --server "$URL" \
     --instruction "Walk forward along the corridor and stop at the end." \
     --start-timeout-s 120 --max-duration-s 200 --record "$WORK/drive.mcap" \
     >"$WORK/robot.out" 2>"$WORK/robot.err" &
 ROBOT_PID=$!
 
-status=0
 "$VENV/bin/python" tests/ros2_peer/peer.py --robot-pid "$ROBOT_PID" --server-pid "$SERVER_PID" \
     --out "$WORK/figures.json" || status=$?
 
@@ -112,6 +119,41 @@ then
     echo "ros2-peer: the robot's --record file does not hold the episode" >&2
     status=1
 fi
+fi
+
+# The node, against each service mapping; the robot's stdout stays empty and SIGTERM exits 0.
+for mapping in cyclone enhanced; do
+    [[ "$PARTS" == *" node "* ]] || break
+    scenario=short
+    [ "$mapping" = cyclone ] && scenario=full
+    printf '{"node": {"service_mapping": "%s"}}\n' "$mapping" >"$WORK/node-$mapping.json"
+    "$ROBOT_BIN" node --ros2 --config "$WORK/node-$mapping.json" --server "$URL" --start-timeout-s 3 \
+        >"$WORK/node-$mapping.out" 2>"$WORK/node-$mapping.err" &
+    ROBOT_PID=$!
+    node_status=0
+    "$VENV/bin/python" tests/ros2_peer/node_peer.py --robot-pid "$ROBOT_PID" --server-pid "$SERVER_PID" \
+        --server-url "$URL" --mapping "$mapping" --scenario "$scenario" \
+        --out "$WORK/node-$mapping-figures.json" || node_status=$?
+    robot_status=0
+    wait "$ROBOT_PID" || robot_status=$?
+    ROBOT_PID=""
+    echo "ros2-peer: navheads-robot node ($mapping) exited with $robot_status"
+    if [ "$robot_status" != 0 ] || [ -s "$WORK/node-$mapping.out" ]; then
+        echo "ros2-peer: the node must exit 0 on SIGTERM with nothing on stdout" >&2
+        node_status=1
+    fi
+    # What it waited for, in the log as in the status topic.
+    wanted="waiting for camera: no message on /camera/color/image_raw (sensor_msgs/msg/Image); on the domain: /camera/image_raw (sensor_msgs/msg/Image)"
+    if [ "$scenario" = full ] && ! grep -qF "$wanted" "$WORK/node-$mapping.err"; then
+        echo "ros2-peer: the node's log does not say: $wanted" >&2
+        node_status=1
+    fi
+    if [ "$node_status" != 0 ]; then
+        cat "$WORK/node-$mapping.err" >&2
+        status=1
+    fi
+done
+
 if [ "$status" != 0 ]; then
     echo "ros2-peer: FAILED" >&2
     tail -20 "$WORK/server.log" >&2

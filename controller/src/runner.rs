@@ -272,11 +272,17 @@ impl<'a> Status<'a> {
 /// Why the episode could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum StartError {
-    #[error("{what} within {limit_s} s{}", setting.map(|s| format!(" ({s})")).unwrap_or_default())]
+    #[error(
+        "{what} within {limit_s} s{}{}",
+        setting.map(|s| format!(" ({s})")).unwrap_or_default(),
+        detail.as_ref().map(|d| format!(": {d}")).unwrap_or_default()
+    )]
     Timeout {
         what: String,
         limit_s: f64,
         setting: Option<&'static str>,
+        /// What the station says it waits for (`Station::waiting_for`).
+        detail: Option<String>,
     },
     #[error("the server at {url} does not answer: {source}")]
     Unreachable {
@@ -329,15 +335,16 @@ pub fn wait_for_start<S: Station>(
 ) -> Result<(), StartError> {
     let started = clock.now();
     let waited = |clock: &dyn Clock| clock.now().saturating_sub(started);
-    let hold_on = |station: &mut S, what: &dyn Fn(&S) -> String| {
+    let hold_on = |station: &mut S, what: &dyn Fn() -> String| {
         if stop.load(Ordering::Relaxed) {
             return Err(StartError::Interrupted);
         }
         if waited(clock) > opts.timeout {
             return Err(StartError::Timeout {
-                what: what(station),
+                what: what(),
                 limit_s: opts.timeout.as_secs_f64(),
                 setting: opts.timeout_setting,
+                detail: station.waiting_for(),
             });
         }
         station.command_zero();
@@ -357,13 +364,10 @@ pub fn wait_for_start<S: Station>(
             }
             Err(_) => {}
         }
-        hold_on(station, &|_| format!("the server at {url} was not ready"))?;
+        hold_on(station, &|| format!("the server at {url} was not ready"))?;
     }
     while let Some(input) = station.stale() {
-        hold_on(station, &|s| {
-            s.waiting_for()
-                .unwrap_or_else(|| format!("no {input} arrived"))
-        })?;
+        hold_on(station, &|| format!("no {input} arrived"))?;
     }
     Ok(())
 }

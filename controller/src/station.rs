@@ -29,8 +29,9 @@ pub trait Station: Robot {
         None
     }
 
-    /// What the robot waits for while an input is stale, in words (the topic, and what could be
-    /// meant): the error of a start that timed out quotes it. None: only the input's name is known.
+    /// What the robot waits for, in words (the topic, and what could be meant), while an input is
+    /// stale: the error of a start that timed out quotes it. None: nothing to add to the input's
+    /// name.
     fn waiting_for(&self) -> Option<String> {
         None
     }

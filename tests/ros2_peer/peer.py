@@ -192,7 +192,7 @@ def walls():
 
 
 class Peer:
-    def __init__(self, args):
+    def __init__(self, args, camera_topic="rt/camera/color/image_raw"):
         self.args = args
         self.failures = []
         self.dp = DomainParticipant(0)
@@ -211,7 +211,7 @@ class Peer:
         self.odom_w = DataWriter(self.dp, Topic(self.dp, "rt/odom", Odometry_), qos=reliable)
         self.bogus_w = DataWriter(self.dp_bogus, Topic(self.dp_bogus, "rt/odom", BogusOdometry_), qos=reliable)
         self.cloud_w = DataWriter(self.dp, Topic(self.dp, "rt/points", PointCloud2_), qos=best_effort)
-        self.cam_w = DataWriter(self.dp, Topic(self.dp, "rt/camera/color/image_raw", Image_), qos=reliable)
+        self.cam_w = DataWriter(self.dp, Topic(self.dp, camera_topic, Image_), qos=reliable)
         self.twist_r = DataReader(self.dp, Topic(self.dp, "rt/cmd_vel", Twist_), qos=reliable)
         self.status_r = DataReader(self.dp, Topic(self.dp, "rt/navheads/status", String_), qos=reliable)
         self.grid_r = DataReader(self.dp, Topic(self.dp, "rt/navheads/costmap", OccupancyGrid_), qos=latched)

@@ -26,7 +26,7 @@ use ros2_client::service::ServiceMapping;
 use ros2_client::{Name, Node, RmwRequestId};
 use serde::Deserialize;
 
-use super::config::{DurabilityKind, QosConfig, ReliabilityKind};
+use super::config::{DurabilityKind, QosConfig, ReliabilityKind, resolve};
 use super::goals::{Entry, GoalBook};
 use super::navigate::{Feedback, Goal, NavResult, action_type};
 use super::robot::{Ros2Error, setup};
@@ -83,7 +83,8 @@ fn service_qos(depth: usize, durability: DurabilityKind) -> QosProfile {
 impl ActionEndpoint {
     /// The action `name` (resolved in the node's namespace) with `mapping`'s request framing.
     pub fn new(node: &mut Node, name: &str, mapping: ServiceMapping) -> Result<Self, Ros2Error> {
-        let parsed = Name::parse(name).map_err(setup(format!("action name {name}")))?;
+        let parsed = Name::parse(&resolve(node.namespace(), name))
+            .map_err(setup(format!("action name {name}")))?;
         let volatile = service_qos(10, DurabilityKind::Volatile);
         let qos = ActionServerQosPolicies {
             goal_service: volatile.clone(),

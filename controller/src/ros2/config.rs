@@ -295,6 +295,18 @@ struct Sensor<'a> {
     mount: Option<(&'static str, &'a Mount)>,
 }
 
+/// `name` resolved in `namespace` as `rcl` resolves it: an absolute name as it is, a relative one
+/// under the namespace (`odom` in `/` is `/odom`, in `/robot1` it is `/robot1/odom`).
+/// `ros2-client` would put a relative name in the root namespace under `rt//odom`, which no
+/// other ROS 2 node reads, so the robot resolves every name itself.
+pub fn resolve(namespace: &str, name: &str) -> String {
+    if name.starts_with('/') {
+        name.to_string()
+    } else {
+        format!("{}/{name}", namespace.trim_end_matches('/'))
+    }
+}
+
 /// The highest domain id whose ports the DDS port mapping keeps below 65535.
 pub const MAX_DOMAIN_ID: u16 = 232;
 
@@ -829,6 +841,17 @@ mod tests {
         assert!(cfg.domain(Some("seven")).is_err());
         cfg.domain_id = Some(7);
         assert_eq!(cfg.domain(Some("42")).unwrap(), 7);
+    }
+
+    #[test]
+    fn relative_names_resolve_in_the_namespace() {
+        assert_eq!(resolve("/", "odom"), "/odom");
+        assert_eq!(resolve("/robot1", "odom"), "/robot1/odom");
+        assert_eq!(resolve("/robot1", "/odom"), "/odom");
+        assert_eq!(
+            resolve("/", "navigate_with_instruction"),
+            "/navigate_with_instruction"
+        );
     }
 
     #[test]

@@ -18,7 +18,7 @@ use ros2_client::{
 };
 use serde::Serialize;
 
-use super::config::{QosConfig, Ros2Config};
+use super::config::{QosConfig, Ros2Config, resolve};
 use super::convert::{occupancy_grid, twist_msg};
 use super::inputs::{Feed, InputCounts, Reading, Subscribed, TopicCounts};
 use super::msg::{Header, OccupancyGrid, RosType, StringMsg, Time, Twist as TwistMsg};
@@ -114,7 +114,7 @@ impl Ros2Robot {
             .map_err(setup(format!("joining domain {domain}")))?;
         let name = NodeName::new(&cfg.namespace, &cfg.node_name).map_err(setup("node name"))?;
         let mut node = context
-            .new_node(name.clone(), NodeOptions::new().enable_rosout(false))
+            .new_node(name, NodeOptions::new().enable_rosout(false))
             .map_err(setup("node"))?;
 
         let inputs = cfg
@@ -130,13 +130,7 @@ impl Ros2Robot {
         let freshness = Freshness::new(inputs.iter().map(|s| s.input.timeout).collect());
         let resolved = inputs
             .iter()
-            .map(|s| {
-                Name::parse(&s.input.topic)
-                    .map(|n| n.to_dds_name("rt", &name, ""))
-                    .ok()
-                    .and_then(|dds| dds.strip_prefix("rt").map(str::to_string))
-                    .unwrap_or_else(|| s.input.topic.clone())
-            })
+            .map(|s| resolve(&cfg.namespace, &s.input.topic))
             .collect();
         let counts = InputCounts {
             topics: inputs
@@ -468,7 +462,8 @@ fn topic<M: RosType>(
     name: &str,
     qos: &QosConfig,
 ) -> Result<ros2_client::dds::rustdds::Topic, Ros2Error> {
-    let parsed = Name::parse(name).map_err(setup(format!("topic {name}")))?;
+    let parsed = Name::parse(&resolve(node.namespace(), name))
+        .map_err(setup(format!("topic {name}")))?;
     node.create_topic(&parsed, M::type_name(), &qos.profile())
         .map_err(setup(format!("topic {name}")))
 }
