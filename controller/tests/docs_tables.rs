@@ -7,8 +7,8 @@ use std::fmt::Display;
 use std::path::Path;
 
 use navheads_controller::kinematics::SkidSteerConfig;
-use navheads_controller::ros2::Ros2Config;
 use navheads_controller::ros2::config::{DurabilityKind, Mount, QosConfig, ReliabilityKind};
+use navheads_controller::ros2::{NodeConfig, Ros2Config};
 use navheads_controller::{
     ClientConfig, CostmapConfig, MotionConfig, PilotConfig, PolicyConfig, RecorderConfig,
     RollbackConfig, SmootherConfig, WatchdogConfig,
@@ -404,11 +404,57 @@ fn ros2() -> String {
     table(&["Ros2Config.field", "default", "what"], &rows)
 }
 
+fn node() -> String {
+    let n = NodeConfig::default();
+    let row = |field: &str, default: String, what: &str| vec![field.into(), default, what.into()];
+    let rows = vec![
+        row(
+            "action_name",
+            format!("`{}`", n.action_name),
+            "`navheads_msgs/action/NavigateWithInstruction`; a relative name resolves in the namespace",
+        ),
+        row(
+            "service_mapping",
+            format!("`{}`", spelled(n.service_mapping)),
+            "`enhanced` for clients on `rmw_fastrtps_cpp` (ROS 2's default RMW), `cyclone` for `rmw_cyclonedds_cpp`",
+        ),
+        row(
+            "driven_path_topic, retrace_path_topic",
+            [&n.driven_path_topic, &n.retrace_path_topic]
+                .map(|t| topic(Some(t)))
+                .join(", "),
+            "`nav_msgs/msg/Path` in the odometry frame",
+        ),
+        row(
+            "path_qos",
+            qos(&n.path_qos),
+            "a display that joins late draws the last path",
+        ),
+        row("path_rate_hz", n.path_rate_hz.to_string(), ""),
+        row(
+            "diagnostics_topic / diagnostics_period_s",
+            format!(
+                "{} / {} s",
+                topic(Some(&n.diagnostics_topic)),
+                n.diagnostics_period_s
+            ),
+            "`diagnostic_msgs/msg/DiagnosticArray`",
+        ),
+        row(
+            "max_stale_s / max_server_lost_s / rollback_timeout_s",
+            all(&[n.max_stale_s, n.max_server_lost_s, n.rollback_timeout_s]),
+            "a goal held this long by one stale input, by a silent server, or in a rollback is aborted",
+        ),
+    ];
+    table(&["NodeConfig.field", "default", "what"], &rows)
+}
+
 #[test]
 fn the_parameter_tables_match_the_code() {
     let readme = Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md");
     check_or_bless(&readme, "parameters", &parameters(), BLESS);
     check_or_bless(&readme, "ros2-parameters", &ros2(), BLESS);
+    check_or_bless(&readme, "node-parameters", &node(), BLESS);
 }
 
 #[test]

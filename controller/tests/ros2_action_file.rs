@@ -91,7 +91,9 @@ fn scalar(name: &str) -> Result<Layout, Unsupported> {
 }
 
 fn unsupported<T>(what: &str) -> Result<T, Unsupported> {
-    Err(Unsupported(format!("{what} has no ROS interface type here")))
+    Err(Unsupported(format!(
+        "{what} has no ROS interface type here"
+    )))
 }
 
 impl ser::Serializer for Recorder {

@@ -310,7 +310,10 @@ class NodePeer(Peer):
 
     def result(self, goal, limit_s):
         answer = self.wait_reply("get_result", goal["result_seq"], f"the result of goal {goal['hex']}", limit_s)
-        return answer[1] if answer else None
+        if answer is None:
+            return None
+        goal["result_at"] = answer[0]
+        return answer[1]
 
     def first_motion_after(self, t0, limit_s=60.0):
         """Seconds from t0 to the first nonzero Twist after it."""
@@ -342,7 +345,10 @@ class NodePeer(Peer):
     def cancel(self, goal):
         """Cancels `goal` while the robot moves; returns seconds from the request to the first zero
         Twist, after checking that zero holds for a second."""
+        # Mid-episode: a second into the goal's driving, and moving at that moment.
         self.spin_until("moving before the cancel", self.moving, 60.0)
+        self.spin(1.0)
+        self.spin_until("moving at the cancel", self.moving, 60.0)
         seen = len(self.twists)
         seq = self.client.send("cancel_goal", goal_info=GoalInfo_(goal_id=UUID_(uuid=goal["id"]),
                                                                  stamp=Time_(sec=0, nanosec=0)))
@@ -447,13 +453,15 @@ class NodePeer(Peer):
             return {}
         preempted = self.result(second, 30.0)
         self.check_result(second, preempted, ABORTED, "preempted", (third["hex"],))
+        preempt_s = second["result_at"] - accepted if preempted else None
         first = self.first_motion_after(accepted)
         to_zero = self.cancel(third)
         canceled = self.result(third, 30.0)
         self.check_result(third, canceled, CANCELED, "canceled")
         if canceled and canceled.result.episode_id and not self.episode_finished(canceled.result.episode_id):
             self.fail(f"the cancelled episode {canceled.result.episode_id} is not finished on the server")
-        return {"second": second, "third": third, "preempting_first_motion_s": first, "cancel_to_zero_s": to_zero}
+        return {"second": second, "third": third, "preempting_first_motion_s": first, "cancel_to_zero_s": to_zero,
+                "accepted_to_preempted_result_s": preempt_s}
 
     def check_status_array(self, expected):
         self.spin(0.5)
@@ -492,6 +500,7 @@ class NodePeer(Peer):
             figures["accepted_to_first_motion_s"] = [x for x in (end and end["first_motion_s"],
                                                                  c.get("preempting_first_motion_s")) if x is not None]
             figures["cancel_to_zero_s"] = c.get("cancel_to_zero_s")
+            figures["accepted_to_preempted_result_s"] = c.get("accepted_to_preempted_result_s")
             if end:
                 figures["feedback"] = {"messages": end["feedback"], "with_steps": end["feedback_steps"]}
             longest = max((p for _, p in self.paths), key=lambda p: len(p.poses), default=None)

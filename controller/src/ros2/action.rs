@@ -13,8 +13,8 @@ use std::cell::Cell;
 use std::time::Duration;
 
 use ros2_client::action::{
-    ActionServer, ActionServerQosPolicies, CancelGoalRequest, GoalId, GoalInfo, GoalStatusEnum,
-    GetResultResponse, SendGoalResponse,
+    ActionServer, ActionServerQosPolicies, CancelGoalRequest, GetResultResponse, GoalId, GoalInfo,
+    GoalStatusEnum, SendGoalResponse,
 };
 use ros2_client::builtin_interfaces::Time;
 use ros2_client::dds::rustdds::mio1::{Interest, Registry, Token};
@@ -148,15 +148,16 @@ impl ActionEndpoint {
                 Ok(Some((req_id, request))) => {
                     let id = request.goal_id;
                     let stamp = Time::now();
-                    let verdict = request
-                        .goal
-                        .validate()
-                        .map_err(|e| e.to_string())
-                        .and_then(|()| {
-                            self.book
-                                .accept(id, request.goal, stamp)
-                                .map_err(|e| e.to_string())
-                        });
+                    let verdict =
+                        request
+                            .goal
+                            .validate()
+                            .map_err(|e| e.to_string())
+                            .and_then(|()| {
+                                self.book
+                                    .accept(id, request.goal, stamp)
+                                    .map_err(|e| e.to_string())
+                            });
                     let accepted = verdict.is_ok();
                     // Status first: a client that sees the answer finds the goal listed.
                     if accepted {
@@ -183,7 +184,8 @@ impl ActionEndpoint {
                         continue;
                     };
                     let answer = self.book.cancel(&target);
-                    let ids: Vec<GoalId> = answer.goals_canceling.iter().map(|g| g.goal_id).collect();
+                    let ids: Vec<GoalId> =
+                        answer.goals_canceling.iter().map(|g| g.goal_id).collect();
                     if !ids.is_empty() {
                         changed = true;
                         events.push(ActionEvent::Canceling(ids));
@@ -199,7 +201,8 @@ impl ActionEndpoint {
         for _ in 0..MAX_TAKE {
             match self.server.receive_result_request() {
                 Ok(Some((req_id, request))) => {
-                    if let Some((status, result)) = self.book.result_request(request.goal_id, req_id)
+                    if let Some((status, result)) =
+                        self.book.result_request(request.goal_id, req_id)
                     {
                         self.answer_result(req_id, status, result);
                     }
@@ -235,7 +238,13 @@ impl ActionEndpoint {
 
     /// Ends goal `id` with `status` and `result`, answering the `get_result` requests waiting
     /// for it.
-    pub fn finish(&mut self, id: &GoalId, status: GoalStatusEnum, result: NavResult, now: Duration) {
+    pub fn finish(
+        &mut self,
+        id: &GoalId,
+        status: GoalStatusEnum,
+        result: NavResult,
+        now: Duration,
+    ) {
         let waiting = self.book.finish(id, status, result.clone(), now);
         self.publish_status();
         for req_id in waiting {

@@ -67,7 +67,10 @@ pub fn diagnostic_array(s: &Snapshot<'_>, stamp: Time) -> DiagnosticArray {
             ),
             (true, Some(age), limit) => (
                 DiagnosticStatus::ERROR,
-                format!("stale: last message {age:.1} s ago (limit {} s)", seconds(limit)),
+                format!(
+                    "stale: last message {age:.1} s ago (limit {} s)",
+                    seconds(limit)
+                ),
             ),
             (false, None, _) => (
                 DiagnosticStatus::WARN,
@@ -105,7 +108,10 @@ pub fn diagnostic_array(s: &Snapshot<'_>, stamp: Time) -> DiagnosticArray {
         vec![kv("url", s.server_url), kv("alive", s.server_alive)],
     ));
     let (level, message) = match (&s.goal, s.hold) {
-        (None, _) => (DiagnosticStatus::OK, "holding zero between goals".to_string()),
+        (None, _) => (
+            DiagnosticStatus::OK,
+            "holding zero between goals".to_string(),
+        ),
         (Some(_), Some(hold)) => (DiagnosticStatus::WARN, format!("held at zero: {hold}")),
         (Some(_), None) => (DiagnosticStatus::OK, "driving".to_string()),
     };
@@ -207,7 +213,10 @@ mod tests {
         let levels: Vec<u8> = a.status.iter().map(|s| s.level).collect();
         assert_eq!(levels, [0, 2, 2, 1, 2, 1, 0]);
         assert_eq!(a.status[1].message, "no message on /camera");
-        assert_eq!(a.status[2].message, "stale: last message 1.5 s ago (limit 0.250 s)");
+        assert_eq!(
+            a.status[2].message,
+            "stale: last message 1.5 s ago (limit 0.250 s)"
+        );
         assert_eq!(a.status[0].message, "50.0 Hz");
         assert!(a.status.iter().all(|s| s.hardware_id == "navheads_robot"));
         assert_eq!(a.status[5].message, "held at zero: camera stale");
@@ -230,6 +239,9 @@ mod tests {
         };
         let a = diagnostic_array(&idle, Time::default());
         assert_eq!(a.status[5].message, "holding zero between goals");
-        assert_eq!((a.status[4].level, a.status[6].message.as_str()), (0, "idle"));
+        assert_eq!(
+            (a.status[4].level, a.status[6].message.as_str()),
+            (0, "idle")
+        );
     }
 }

@@ -180,8 +180,8 @@ impl Station for Ros2Robot {
             inputs: self.counts(),
             waiting_for: self.waiting(),
         };
-        let json = serde_json::to_string(&status)
-            .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+        let json =
+            serde_json::to_string(&status).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
         self.publish_status_text(json);
     }
 

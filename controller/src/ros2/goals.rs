@@ -192,7 +192,11 @@ impl<R> GoalBook<R> {
     /// A `get_result` request for `id`: the answer now if the goal has ended or is unknown
     /// (status UNKNOWN and an empty result), else `None` and the request waits for
     /// [`GoalBook::finish`].
-    pub fn result_request(&mut self, id: GoalId, request: R) -> Option<(GoalStatusEnum, NavResult)> {
+    pub fn result_request(
+        &mut self,
+        id: GoalId,
+        request: R,
+    ) -> Option<(GoalStatusEnum, NavResult)> {
         match self.get(&id) {
             None => Some((GoalStatusEnum::Unknown, NavResult::default())),
             Some(Entry {
@@ -283,11 +287,17 @@ mod tests {
     #[test]
     fn goals_move_through_their_states_and_duplicates_are_refused() {
         let mut b = book();
-        assert_eq!(b.accept(id(1), Goal::default(), t(9)), Err(Duplicate(id(1))));
+        assert_eq!(
+            b.accept(id(1), Goal::default(), t(9)),
+            Err(Duplicate(id(1)))
+        );
         assert!(b.start(&id(1)));
         assert!(!b.start(&id(1)), "only an accepted goal starts");
         assert_eq!(statuses(&b), [2, 1, 1]);
-        assert_eq!(b.accepted().map(|e| e.id).collect::<Vec<_>>(), [id(2), id(3)]);
+        assert_eq!(
+            b.accepted().map(|e| e.id).collect::<Vec<_>>(),
+            [id(2), id(3)]
+        );
     }
 
     #[test]
@@ -302,7 +312,12 @@ mod tests {
         assert_eq!(r.goals_canceling.len(), 1);
         assert_eq!(r.goals_canceling[0].stamp, t(2));
         assert!(b.canceling(&id(2)));
-        b.finish(&id(2), GoalStatusEnum::Canceled, NavResult::default(), Duration::ZERO);
+        b.finish(
+            &id(2),
+            GoalStatusEnum::Canceled,
+            NavResult::default(),
+            Duration::ZERO,
+        );
         let again = b.cancel(&GoalInfo {
             goal_id: id(2),
             stamp: Time::ZERO,
@@ -360,12 +375,26 @@ mod tests {
             steps: 4,
             ..NavResult::default()
         };
-        let answer = b.finish(&id(1), GoalStatusEnum::Succeeded, result.clone(), Duration::ZERO);
-        assert_eq!(answer, [10, 11], "the requests for that goal, not the other's");
+        let answer = b.finish(
+            &id(1),
+            GoalStatusEnum::Succeeded,
+            result.clone(),
+            Duration::ZERO,
+        );
+        assert_eq!(
+            answer,
+            [10, 11],
+            "the requests for that goal, not the other's"
+        );
         // A second result is ignored; later requests get the first one at once.
         assert!(
-            b.finish(&id(1), GoalStatusEnum::Aborted, NavResult::default(), Duration::ZERO)
-                .is_empty()
+            b.finish(
+                &id(1),
+                GoalStatusEnum::Aborted,
+                NavResult::default(),
+                Duration::ZERO
+            )
+            .is_empty()
         );
         for request in [13, 14] {
             let (status, r) = b.result_request(id(1), request).unwrap();
@@ -379,7 +408,12 @@ mod tests {
     fn finished_goals_expire_and_running_ones_stay() {
         let mut b = book();
         b.start(&id(1));
-        b.finish(&id(2), GoalStatusEnum::Aborted, NavResult::default(), Duration::ZERO);
+        b.finish(
+            &id(2),
+            GoalStatusEnum::Aborted,
+            NavResult::default(),
+            Duration::ZERO,
+        );
         assert!(!b.expire(RESULT_TIMEOUT));
         assert!(b.expire(RESULT_TIMEOUT + Duration::from_secs(1)));
         assert_eq!(b.status_array().status_list.len(), 2);
@@ -388,7 +422,12 @@ mod tests {
         let mut b: GoalBook<u32> = GoalBook::default();
         for n in 0..(MAX_FINISHED as u8 + 5) {
             b.accept(id(n), Goal::default(), t(i64::from(n))).unwrap();
-            b.finish(&id(n), GoalStatusEnum::Succeeded, NavResult::default(), Duration::ZERO);
+            b.finish(
+                &id(n),
+                GoalStatusEnum::Succeeded,
+                NavResult::default(),
+                Duration::ZERO,
+            );
         }
         assert!(b.expire(Duration::ZERO));
         assert_eq!(b.status_array().status_list.len(), MAX_FINISHED);

@@ -139,7 +139,10 @@ impl Goal {
             ("max_duration_s", self.max_duration_s),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(refuse(field, format!("must be a finite number ≥ 0, got {v}")));
+                return Err(refuse(
+                    field,
+                    format!("must be a finite number ≥ 0, got {v}"),
+                ));
             }
         }
         Ok(())
@@ -250,7 +253,10 @@ mod tests {
         assert_eq!(d.heads, vec![(3, 1), (2, 0)]);
         assert_eq!((d.window, d.patience), (10, 9), "the server's W and P stay");
         assert_eq!((d.threshold, d.direction), (1.2, Direction::Below));
-        assert_eq!(g.max_duration(), Some(std::time::Duration::from_millis(4500)));
+        assert_eq!(
+            g.max_duration(),
+            Some(std::time::Duration::from_millis(4500))
+        );
     }
 
     #[test]

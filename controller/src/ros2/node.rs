@@ -223,7 +223,13 @@ impl Control {
     }
 
     /// Ends a goal that never ran.
-    fn end_unstarted(&mut self, id: GoalId, status: GoalStatusEnum, outcome: Outcome, reason: String) {
+    fn end_unstarted(
+        &mut self,
+        id: GoalId,
+        status: GoalStatusEnum,
+        outcome: Outcome,
+        reason: String,
+    ) {
         let duration_s = self
             .action
             .goal(&id)
@@ -448,7 +454,8 @@ impl Station for NodeStation {
                 .min(self.next_diagnostics)
                 .min(self.next_quiet_status);
             let control = &mut self.control;
-            self.robot.pump_until_with(until, stop, || control.service());
+            self.robot
+                .pump_until_with(until, stop, || control.service());
             if self.clock.now() >= deadline || stop.load(Ordering::Relaxed) {
                 return;
             }
@@ -938,8 +945,18 @@ mod tests {
     fn each_ending_gets_its_status_outcome_and_reason() {
         let some_goal = GoalId::new_random();
         let cases = [
-            (Ending::Ended(End::Stopped), None, GoalStatusEnum::Succeeded, Outcome::Stopped),
-            (Ending::Ended(End::Duration), None, GoalStatusEnum::Aborted, Outcome::Aborted),
+            (
+                Ending::Ended(End::Stopped),
+                None,
+                GoalStatusEnum::Succeeded,
+                Outcome::Stopped,
+            ),
+            (
+                Ending::Ended(End::Duration),
+                None,
+                GoalStatusEnum::Aborted,
+                Outcome::Aborted,
+            ),
             (
                 Ending::Ended(End::Signal),
                 Some(Interrupt::Canceled),
@@ -981,9 +998,13 @@ mod tests {
             "the goal's max_duration_s (4 s) passed"
         );
         assert!(
-            conclude(&Ending::Interrupted, Some(Interrupt::Preempted(some_goal)), 0.0)
-                .2
-                .starts_with("preempted by goal ")
+            conclude(
+                &Ending::Interrupted,
+                Some(Interrupt::Preempted(some_goal)),
+                0.0
+            )
+            .2
+            .starts_with("preempted by goal ")
         );
         assert_eq!(
             conclude(&Ending::Ended(End::Signal), None, 0.0).2,
@@ -1000,8 +1021,14 @@ mod tests {
             raw_text: String::new(),
             fallback: false,
         };
-        assert_eq!(action_text(&action(ActionKind::Forward, Some(0.75), None)), "forward 0.75 m");
-        assert_eq!(action_text(&action(ActionKind::TurnLeft, None, Some(30.0))), "turn_left 30 deg");
+        assert_eq!(
+            action_text(&action(ActionKind::Forward, Some(0.75), None)),
+            "forward 0.75 m"
+        );
+        assert_eq!(
+            action_text(&action(ActionKind::TurnLeft, None, Some(30.0))),
+            "turn_left 30 deg"
+        );
         assert_eq!(action_text(&action(ActionKind::Stop, None, None)), "stop");
         assert_eq!(spelled(RollbackPhase::Recovering), "recovering");
     }

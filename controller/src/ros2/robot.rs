@@ -203,7 +203,9 @@ impl Ros2Robot {
             // A signal interrupts the wait (EINTR), which is what lets Ctrl-C act at once; the
             // loop then re-checks `stop`. Other poll errors mean the same: look again.
             let wait = (deadline - now).min(self.next_report.saturating_sub(now));
-            let _ = self.poll.poll(&mut self.events, Some(wait.max(Duration::from_millis(1))));
+            let _ = self
+                .poll
+                .poll(&mut self.events, Some(wait.max(Duration::from_millis(1))));
         }
     }
 
@@ -462,8 +464,8 @@ fn topic<M: RosType>(
     name: &str,
     qos: &QosConfig,
 ) -> Result<ros2_client::dds::rustdds::Topic, Ros2Error> {
-    let parsed = Name::parse(&resolve(node.namespace(), name))
-        .map_err(setup(format!("topic {name}")))?;
+    let parsed =
+        Name::parse(&resolve(node.namespace(), name)).map_err(setup(format!("topic {name}")))?;
     node.create_topic(&parsed, M::type_name(), &qos.profile())
         .map_err(setup(format!("topic {name}")))
 }

@@ -239,12 +239,29 @@ mod tests {
 
     #[test]
     fn dds_names_map_to_ros_names() {
-        assert_eq!(ros_type_name("sensor_msgs::msg::dds_::Image_"), "sensor_msgs/msg/Image");
+        assert_eq!(
+            ros_type_name("sensor_msgs::msg::dds_::Image_"),
+            "sensor_msgs/msg/Image"
+        );
         assert_eq!(ros_type_name("odd"), "odd");
-        let w = SeenWriter::from_dds("rt/camera/image_raw", "x::msg::dds_::Y_", QosPolicies::qos_none())
-            .unwrap();
-        assert_eq!((w.topic.as_str(), w.type_name.as_str()), ("/camera/image_raw", "x/msg/Y"));
-        assert!(SeenWriter::from_dds("rq/a/_action/send_goalRequest", "t", QosPolicies::qos_none()).is_none());
+        let w = SeenWriter::from_dds(
+            "rt/camera/image_raw",
+            "x::msg::dds_::Y_",
+            QosPolicies::qos_none(),
+        )
+        .unwrap();
+        assert_eq!(
+            (w.topic.as_str(), w.type_name.as_str()),
+            ("/camera/image_raw", "x/msg/Y")
+        );
+        assert!(
+            SeenWriter::from_dds(
+                "rq/a/_action/send_goalRequest",
+                "t",
+                QosPolicies::qos_none()
+            )
+            .is_none()
+        );
         assert!(SeenWriter::from_dds("DCPSParticipant", "t", QosPolicies::qos_none()).is_none());
     }
 
@@ -261,7 +278,11 @@ mod tests {
         };
         let writers = [
             writer("/camera/image_raw", "sensor_msgs/msg/Image", false),
-            writer("/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage", false),
+            writer(
+                "/camera/image_raw/compressed",
+                "sensor_msgs/msg/CompressedImage",
+                false,
+            ),
             writer("/odom", "nav_msgs/msg/Odometry", false),
             writer("/camera/image_raw", "sensor_msgs/msg/Image", true),
         ];
@@ -279,7 +300,10 @@ mod tests {
              (sensor_msgs/msg/CompressedImage)"
         );
         let nothing = d.against(&[]).to_string();
-        assert!(nothing.ends_with("nothing on the domain publishes sensor_msgs/msg/Image"), "{nothing}");
+        assert!(
+            nothing.ends_with("nothing on the domain publishes sensor_msgs/msg/Image"),
+            "{nothing}"
+        );
     }
 
     #[test]
@@ -301,7 +325,11 @@ mod tests {
             writer("/points", "sensor_msgs/msg/LaserScan", false),
         ]);
         assert_eq!(w.qos_mismatch.len(), 1);
-        assert!(w.qos_mismatch[0].contains("offers best effort"), "{:?}", w.qos_mismatch);
+        assert!(
+            w.qos_mismatch[0].contains("offers best effort"),
+            "{:?}",
+            w.qos_mismatch
+        );
         assert!(w.qos_mismatch[0].contains("Ros2Config.sensor_qos asks reliable"));
         assert_eq!(w.other_types, ["sensor_msgs/msg/LaserScan"]);
         let text = w.to_string();
@@ -312,9 +340,10 @@ mod tests {
             qos: ("sensor_qos", &sensor),
             ..d
         };
-        assert!(d
-            .against(&[writer("/points", "sensor_msgs/msg/PointCloud2", false)])
-            .qos_mismatch
-            .is_empty());
+        assert!(
+            d.against(&[writer("/points", "sensor_msgs/msg/PointCloud2", false)])
+                .qos_mismatch
+                .is_empty()
+        );
     }
 }
