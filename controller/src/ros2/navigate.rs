@@ -124,7 +124,7 @@ impl Goal {
     /// of the episode ([`Goal::request`]).
     pub fn validate(&self) -> Result<(), GoalError> {
         episode_request(self.instruction.clone(), None).validate()?;
-        if self.heads.len() % 2 != 0 {
+        if !self.heads.len().is_multiple_of(2) {
             return Err(refuse(
                 "heads",
                 format!(
