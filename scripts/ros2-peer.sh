@@ -20,7 +20,7 @@ CYCLONEDDS_VERSION=11.0.1
 VENV=target/ros2-peer
 SERVER_BIN=target/debug/navheads
 ROBOT_BIN=target/debug/navheads-robot
-# Bounds the whole run; it takes about 2 minutes on 2 cores.
+# Bounds the whole run; it takes about 45 s on 2 cores.
 RUN_LIMIT_S=480
 
 if [ -z "${NAVHEADS_ROS2_NETNS:-}" ]; then

@@ -23,9 +23,11 @@ use signal_hook::consts::{SIGINT, SIGTERM};
 /// ROS installation is needed: DDS is RustDDS, in this binary.
 ///
 /// Safety: /cmd_vel gets zero within 0.5 s when odometry, the cloud or the camera goes stale, or
-/// the server stops answering /healthz; it is held until they are back. SIGINT/SIGTERM publish a
-/// last zero and end the episode. Exit status 0 when the model said stop, the time limit passed
-/// or a signal ended the episode; 1 on an error (a signal before the episode started is one).
+/// the server stops answering /healthz; it is held until they are back. While an input is missing
+/// or stale the robot says once a second, on stderr and in the status topic, which one and what
+/// the domain offers that could be meant. SIGINT/SIGTERM publish a last zero and end the episode.
+/// Exit status 0 when the model said stop, the time limit passed or a signal ended the episode; 1
+/// on an error (a signal before the episode started is one).
 #[derive(clap::Args)]
 pub struct Args {
     /// Drive through ROS 2 topics (the only robot interface so far; required, so a future
