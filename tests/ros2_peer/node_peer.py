@@ -19,7 +19,8 @@ private network namespace; it also plays the robot's drivers (tests/ros2_peer/pe
   finished on the server;
 - the status array lists every goal's end, and a reader that joins late still gets it;
 - SIGTERM gives a last zero Twist.
-`--scenario short` (either mapping): a goal to its result, and a cancel.
+`--scenario short` (either mapping): a goal to its result, and a cancel. `--scenario drivers`: the
+robot's drivers only, for a client of another implementation (tests/ros2_peer/rclpy_client.py).
 
 It prints the figures (goal accepted -> first motion, cancel -> zero) as JSON and exits 1 on any
 failed check.
@@ -533,18 +534,37 @@ class NodePeer(Peer):
         return 1 if self.failures else 0
 
 
+def drivers(args):
+    """Only the robot's drivers, the camera on its default topic, until SIGTERM or the time limit:
+    for a client of another implementation (tests/ros2_peer/rclpy_client.py)."""
+    peer = Peer(args)
+    stopped = []
+    signal.signal(signal.SIGTERM, lambda *_: stopped.append(True))
+    end = time.time() + args.duration_s
+    while not stopped and time.time() < end:
+        peer.spin_once()
+    return 0
+
+
 def main():
     if not only_loopback():
         sys.exit("node_peer.py: DDS discovery multicasts; run it through scripts/ros2-peer.sh, which gives it "
                  "a network namespace of its own (this one has interfaces besides lo)")
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--robot-pid", type=int, required=True)
-    p.add_argument("--server-pid", type=int, required=True)
-    p.add_argument("--server-url", required=True)
-    p.add_argument("--mapping", choices=["cyclone", "enhanced"], required=True)
-    p.add_argument("--scenario", choices=["full", "short"], required=True)
-    p.add_argument("--out", required=True, help="where the figures go (JSON)")
-    sys.exit(NodePeer(p.parse_args()).run())
+    p.add_argument("--scenario", choices=["full", "short", "drivers"], required=True)
+    p.add_argument("--robot-pid", type=int)
+    p.add_argument("--server-pid", type=int)
+    p.add_argument("--server-url")
+    p.add_argument("--mapping", choices=["cyclone", "enhanced"])
+    p.add_argument("--out", help="where the figures go (JSON)")
+    p.add_argument("--duration-s", type=float, default=300.0, help="how long the drivers run at most")
+    args = p.parse_args()
+    if args.scenario == "drivers":
+        sys.exit(drivers(args))
+    for flag in ("robot_pid", "server_pid", "server_url", "mapping", "out"):
+        if getattr(args, flag) is None:
+            p.error(f"--{flag.replace('_', '-')} is needed for --scenario {args.scenario}")
+    sys.exit(NodePeer(args).run())
 
 
 if __name__ == "__main__":
