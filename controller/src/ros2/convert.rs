@@ -1,6 +1,6 @@
 //! Between ROS messages and the runtime's types: odometry to a pose, a point cloud or a laser
 //! scan to robot-frame points, an image to an RGB frame; a command to a `Twist`, the costmap to an
-//! `OccupancyGrid`. Every decoder checks what it reads against the message's own sizes and returns
+//! `OccupancyGrid`, planar poses to a `Path`. Every decoder checks what it reads against the message's own sizes and returns
 //! an error instead of indexing past them, so a malformed message is refused, never a panic.
 
 use nalgebra::{Isometry3, Point3, Quaternion as NQuaternion, Translation3, UnitQuaternion};
@@ -507,6 +507,29 @@ mod tests {
         odom.pose.pose.orientation = msg::Quaternion::default();
         odom.pose.pose.position.y = f64::NAN;
         assert!(odometry_pose(&odom).is_err());
+    }
+
+    #[test]
+    fn paths_carry_each_pose_with_its_yaw_in_the_header_frame() {
+        let header = Header {
+            stamp: msg::Time { sec: 3, nanosec: 0 },
+            frame_id: "odom".into(),
+        };
+        let poses = [
+            pose2(1.0, -2.0, 0.0),
+            pose2(1.5, -2.0, std::f64::consts::FRAC_PI_2),
+        ];
+        let path = path_msg(header.clone(), &poses);
+        assert_eq!(path.header, header);
+        assert_eq!(path.poses.len(), 2);
+        assert!(path.poses.iter().all(|p| p.header == header));
+        let q = path.poses[1].pose.orientation;
+        assert!((q.z - 0.5f64.sqrt()).abs() < 1e-12 && (q.w - 0.5f64.sqrt()).abs() < 1e-12);
+        assert_eq!(
+            (path.poses[1].pose.position.x, path.poses[1].pose.position.y),
+            (1.5, -2.0)
+        );
+        assert!(path_msg(header, &[]).poses.is_empty());
     }
 
     #[test]
