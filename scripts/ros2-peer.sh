@@ -162,7 +162,12 @@ for mapping in cyclone enhanced; do
     [[ "$PARTS" == *" node "* ]] || break
     scenario=short
     [ "$mapping" = cyclone ] && scenario=full
-    printf '{"node": {"service_mapping": "%s"}}\n' "$mapping" >"$WORK/node-$mapping.json"
+    # The full scenario asks reliable sensor data, so the peer's best-effort LiDAR is a QoS
+    # mismatch the robot must name.
+    sensor_qos=""
+    [ "$scenario" = full ] &&
+        sensor_qos='"ros2": {"sensor_qos": {"reliability": "reliable", "durability": "volatile", "depth": 5}}, '
+    printf '{%s"node": {"service_mapping": "%s"}}\n' "$sensor_qos" "$mapping" >"$WORK/node-$mapping.json"
     "$ROBOT_BIN" node --ros2 --config "$WORK/node-$mapping.json" --server "$URL" --start-timeout-s 3 \
         >"$WORK/node-$mapping.out" 2>"$WORK/node-$mapping.err" &
     ROBOT_PID=$!
@@ -179,11 +184,13 @@ for mapping in cyclone enhanced; do
         node_status=1
     fi
     # What it waited for, in the log as in the status topic.
-    wanted="waiting for camera: no message on /camera/color/image_raw (sensor_msgs/msg/Image); on the domain: /camera/image_raw (sensor_msgs/msg/Image)"
-    if [ "$scenario" = full ] && ! grep -qF "$wanted" "$WORK/node-$mapping.err"; then
-        echo "ros2-peer: the node's log does not say: $wanted" >&2
-        node_status=1
-    fi
+    for wanted in "camera: no message on /camera/color/image_raw (sensor_msgs/msg/Image); on the domain: /camera/image_raw (sensor_msgs/msg/Image)" \
+        "a writer on /points offers best effort, volatile QoS that the subscription cannot match"; do
+        if [ "$scenario" = full ] && ! grep -qF "$wanted" "$WORK/node-$mapping.err"; then
+            echo "ros2-peer: the node's log does not say: $wanted" >&2
+            node_status=1
+        fi
+    done
     if [ "$node_status" != 0 ]; then
         cat "$WORK/node-$mapping.err" >&2
         status=1

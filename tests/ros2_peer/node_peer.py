@@ -8,9 +8,10 @@ NavigateWithInstruction.action itself, as rosidl would. scripts/ros2-peer.sh run
 private network namespace; it also plays the robot's drivers (tests/ros2_peer/peer.py's Peer).
 
 `--scenario full` (Cyclone):
-- the camera publishes under /camera/image_raw, not the robot's default: the status topic and
-  /diagnostics must name the missing /camera/color/image_raw and what the domain offers, and a
-  goal sent then is aborted after --start-timeout-s with a reason that names both;
+- the camera publishes under /camera/image_raw, not the robot's default, and the LiDAR best effort
+  while the robot's sensor_qos asks reliable: the status topic and /diagnostics must name the
+  missing /camera/color/image_raw and what the domain offers, and the cloud's QoS mismatch, and a
+  goal sent then is aborted after --start-timeout-s with a reason that names them;
 - with the camera on its default name, a goal with max_duration_s gets feedback (its start, VLA
   steps with actions) and its result (aborted on the time limit, steps, path length, the episode
   finished on the server); a second get_result for it is answered again; the driven path arrives;
@@ -46,7 +47,7 @@ from cyclonedds.sub import DataReader
 from cyclonedds.topic import Topic
 from cyclonedds.util import duration
 
-from peer import MOVING, STOP_BOUND_S, Header_, Image_, Peer, Pose_, Time_, only_loopback
+from peer import MOVING, STOP_BOUND_S, Header_, Image_, Peer, PointCloud2_, Pose_, Time_, only_loopback
 
 ACTION_FILE = os.path.join(os.path.dirname(__file__), "..", "..", "ros", "navheads_msgs", "action",
                            "NavigateWithInstruction.action")
@@ -387,16 +388,26 @@ class NodePeer(Peer):
     # -- scenarios ----------------------------------------------------------------------------------
 
     def missing_camera(self):
-        """The camera under /camera/image_raw: the robot names what it lacks and what there is."""
+        """The camera under /camera/image_raw, and the LiDAR best effort under a reliable sensor_qos
+        (scripts/ros2-peer.sh's config for this scenario): the robot names what it lacks and what
+        there is."""
         wanted = "/camera/image_raw (sensor_msgs/msg/Image)"
+        mismatch = "offers best effort, volatile QoS that the subscription cannot match"
+
+        def entry(name):
+            s = self.status()
+            return next((w for w in (s or {}).get("waiting_for", []) if w.get("input") == name), None)
 
         def named():
-            s = self.status()
-            return s and any(w.get("input") == "camera" and wanted in w.get("on_the_domain", [])
-                             and w.get("topic") == "/camera/color/image_raw" for w in s.get("waiting_for", []))
+            camera, points = entry("camera"), entry("points")
+            return (camera and wanted in camera["on_the_domain"] and camera["topic"] == "/camera/color/image_raw"
+                    and points and any(mismatch in m and "Ros2Config.sensor_qos asks reliable" in m
+                                       for m in points["qos_mismatch"]))
 
-        if self.spin_until("the status topic naming the missing camera and /camera/image_raw", named, 30.0):
-            print(f"peer: status names the camera: {[w for w in self.status()['waiting_for'] if w['input'] == 'camera']}", flush=True)
+        if self.spin_until("the status topic naming the missing camera, /camera/image_raw and the cloud's QoS",
+                           named, 30.0):
+            print(f"peer: status names the camera: {entry('camera')}", flush=True)
+            print(f"peer: status names the cloud's QoS: {entry('points')['qos_mismatch']}", flush=True)
 
         def diag_error():
             for _, d in self.diagnostics[-3:]:
@@ -415,9 +426,11 @@ class NodePeer(Peer):
         if goal:
             result = self.result(goal, 30.0)
             self.check_result(goal, result, ABORTED, "aborted",
-                              ("--start-timeout-s", "/camera/color/image_raw", wanted))
-        # Now where the robot looks.
+                              ("--start-timeout-s", "/camera/color/image_raw", wanted, mismatch))
+        # Now where and as the robot looks.
         self.camera_on_default_topic()
+        self.cloud_w = DataWriter(self.dp, Topic(self.dp, "rt/points", PointCloud2_),
+                                  qos=Qos(Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.History.KeepLast(5)))
 
     def goal_to_its_end(self, limit_s):
         goal, accepted = self.send_goal("Walk forward along the corridor and stop at the end.", max_duration_s=limit_s)

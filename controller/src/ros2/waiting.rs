@@ -103,7 +103,8 @@ impl fmt::Display for Waiting {
             write!(f, "; {mismatch}")?;
         }
         if self.on_the_domain.is_empty() {
-            if matches!(self.silence, Silence::NoMessage) {
+            let no_writer = self.other_types.is_empty() && self.qos_mismatch.is_empty();
+            if no_writer && matches!(self.silence, Silence::NoMessage) {
                 write!(f, "; nothing on the domain publishes {}", self.type_name)?;
             }
         } else {
@@ -334,11 +335,20 @@ mod tests {
         assert_eq!(w.other_types, ["sensor_msgs/msg/LaserScan"]);
         let text = w.to_string();
         assert!(text.starts_with("/points (sensor_msgs/msg/PointCloud2) is stale: last message 1.3 s ago (limit 0.25 s); 2 message(s) refused"), "{text}");
+        // A writer is there, only unmatched: not "nothing on the domain".
+        let silent = Diagnosis {
+            silence: Silence::NoMessage,
+            ..d
+        };
+        let text = silent
+            .against(&[writer("/points", "sensor_msgs/msg/PointCloud2", true)])
+            .to_string();
+        assert!(!text.contains("nothing on the domain"), "{text}");
         // A best-effort subscription matches a reliable writer.
         let sensor = QosConfig::sensor_data();
         let d = Diagnosis {
             qos: ("sensor_qos", &sensor),
-            ..d
+            ..silent
         };
         assert!(
             d.against(&[writer("/points", "sensor_msgs/msg/PointCloud2", false)])
