@@ -29,6 +29,13 @@ pub trait Station: Robot {
         None
     }
 
+    /// What the robot waits for, in words (the topic, and what could be meant), while an input is
+    /// stale: the error of a start that timed out quotes it. None: nothing to add to the input's
+    /// name.
+    fn waiting_for(&self) -> Option<String> {
+        None
+    }
+
     /// Commands zero at once, outside a tick: while the episode waits to start, and at its end.
     fn command_zero(&mut self);
 
@@ -53,6 +60,10 @@ impl<S: Station + ?Sized> Station for &mut S {
 
     fn stale(&self) -> Option<&'static str> {
         (**self).stale()
+    }
+
+    fn waiting_for(&self) -> Option<String> {
+        (**self).waiting_for()
     }
 
     fn command_zero(&mut self) {
