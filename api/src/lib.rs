@@ -46,7 +46,9 @@ pub use events::{
     CameraFrame, EpisodeEvent, EpisodeList, EpisodeSummary, FinishEvent, Resync, StepEvent,
 };
 pub use pose::Pose;
-pub use service::{HealthResponse, ModelResponse, ReadyResponse, RouteSummary, ServiceIndex};
+pub use service::{
+    Batching, HealthResponse, ModelResponse, ReadyResponse, RouteSummary, ServiceIndex,
+};
 pub use step::{
     Anomaly, AnomalyState, Attention, Checkpoint, Decoding, RollbackResponse, StepRequest,
     StepResponse, TimingMs,

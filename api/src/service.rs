@@ -71,4 +71,19 @@ pub struct ModelResponse {
     pub frame_bytes: usize,
     /// Frames an episode may hold.
     pub max_frames: usize,
+    /// How the inference worker batches the steps of different episodes.
+    pub batching: Batching,
+}
+
+/// The inference worker's batching (`navheads serve --max-batch`, `--batch-wait-ms`): each batch
+/// encodes its frames in one pass and runs its steps as one packed computation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Batching {
+    /// Most jobs run as one batch; 1 means one at a time.
+    #[cfg_attr(feature = "openapi", schema(minimum = 1))]
+    pub max_batch: usize,
+    /// Longest the worker waits for more jobs to join one it holds, milliseconds; 0 means a batch
+    /// is only the jobs already waiting.
+    pub batch_wait_ms: u64,
 }

@@ -12,6 +12,9 @@ use navheads_model::{ImageLimits, LoadOptions};
 /// frame per 25 cm / 15° primitive, so an R2R episode never holds more frames than this.
 pub const VLNCE_MAX_EPISODE_STEPS: usize = 500;
 
+/// Longest `batch_wait` accepted: waiting longer for company than a step takes only adds latency.
+pub const MAX_BATCH_WAIT: Duration = Duration::from_secs(1);
+
 /// Events kept in an episode's trace (`GET /v1/episodes/{id}`); older ones are dropped.
 pub const TRACE_CAP: usize = 1000;
 
@@ -60,8 +63,16 @@ pub struct ServeConfig {
     pub log_dir: Option<PathBuf>,
     /// Bearer key required on `/v1/*`. Default: none (open; only sensible on loopback).
     pub api_key: Option<String>,
-    /// Inference jobs that may wait behind the running one; more are answered 429. Default 8.
+    /// Inference jobs that may wait behind the running batch; more are answered 429. Default 8.
     pub queue: usize,
+    /// Most jobs the worker runs as one batch (one `encode_frames`, one `step_batch`). Default 8: the
+    /// default queue drains in one batch, and at 8 robots batching gives the tiny and `small` models
+    /// most of what larger batches give (`bench/README.md#server`). 1 turns batching off.
+    pub max_batch: usize,
+    /// How long the worker waits for more jobs once it holds one, when the queue has fewer than
+    /// `max_batch` waiting. Default 0: a batch is what is already queued, so a lone robot never
+    /// waits; at most [`MAX_BATCH_WAIT`]. Unused when `max_batch` is 1.
+    pub batch_wait: Duration,
     /// Live episodes the server holds; more are answered 429. Default 16.
     pub max_episodes: usize,
     /// Frames one episode may hold; more are answered 422. Default 500 (VLN-CE's episode step limit).
@@ -77,7 +88,8 @@ pub struct ServeConfig {
     pub body_limit: usize,
     /// Largest image accepted, checked from the header before decoding; larger is 413. Default 4096×4096.
     pub image_limits: ImageLimits,
-    /// Artificial pause before each inference job, for tests that need a slow worker to fill the
+    /// Artificial pause before each inference batch (after its first job is taken, before the
+    /// others are gathered), for tests that need a slow worker to fill the
     /// queue or overlap two steps of one episode. Default 0; never set it in production.
     pub worker_delay: Duration,
 }
@@ -92,6 +104,8 @@ impl Default for ServeConfig {
             log_dir: None,
             api_key: None,
             queue: 8,
+            max_batch: 8,
+            batch_wait: Duration::ZERO,
             max_episodes: 16,
             max_frames: VLNCE_MAX_EPISODE_STEPS,
             cache_mib: 8192,
@@ -115,6 +129,22 @@ impl ServeConfig {
             }
         };
         at_least_one("queue", self.queue)?;
+        if self.max_batch == 0 {
+            return Err(ConfigError::new(
+                "max_batch",
+                "--max-batch 0 runs nothing; 1 turns batching off",
+            ));
+        }
+        if self.batch_wait > MAX_BATCH_WAIT {
+            return Err(ConfigError::new(
+                "batch_wait",
+                format!(
+                    "--batch-wait-ms {} is longer than the {} ms allowed",
+                    self.batch_wait.as_millis(),
+                    MAX_BATCH_WAIT.as_millis()
+                ),
+            ));
+        }
         at_least_one("max_episodes", self.max_episodes)?;
         at_least_one("max_frames", self.max_frames)?;
         at_least_one("cache_mib", self.cache_mib)?;
@@ -168,6 +198,7 @@ mod tests {
         let cfg = ServeConfig::default();
         cfg.validate().unwrap();
         assert!(cfg.bind.ip().is_loopback());
+        assert_eq!((cfg.max_batch, cfg.batch_wait), (8, Duration::ZERO));
         assert_eq!(cfg.body_limit, 8 * 1024 * 1024);
         assert_eq!(
             (cfg.image_limits.max_width, cfg.image_limits.max_height),
@@ -185,6 +216,20 @@ mod tests {
                     ..base.clone()
                 },
                 "queue",
+            ),
+            (
+                ServeConfig {
+                    max_batch: 0,
+                    ..base.clone()
+                },
+                "max_batch",
+            ),
+            (
+                ServeConfig {
+                    batch_wait: Duration::from_millis(1001),
+                    ..base.clone()
+                },
+                "batch_wait",
             ),
             (
                 ServeConfig {
@@ -249,5 +294,25 @@ mod tests {
         for (cfg, parameter) in cases {
             assert_eq!(cfg.validate().unwrap_err().parameter, parameter);
         }
+    }
+
+    #[test]
+    fn batching_bounds() {
+        let at = |max_batch, wait_ms| ServeConfig {
+            max_batch,
+            batch_wait: Duration::from_millis(wait_ms),
+            ..ServeConfig::default()
+        };
+        at(1, 0).validate().unwrap();
+        at(64, 1000).validate().unwrap();
+        let err = at(8, 1500).validate().unwrap_err();
+        assert!(err.to_string().contains("--batch-wait-ms 1500"), "{err}");
+        assert!(
+            at(0, 0)
+                .validate()
+                .unwrap_err()
+                .to_string()
+                .contains("--max-batch 0")
+        );
     }
 }

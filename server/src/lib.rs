@@ -19,7 +19,8 @@
 //! | `episode` | one episode: frames, detector, checkpoint, rollback ban, trace, log |
 //! | `store` | the live episodes: ids, limit, per-episode locking, idle eviction |
 //! | `events` | the live view: each episode's event journal and its listeners' streams |
-//! | `worker` | the inference worker thread (the only code that touches the model) |
+//! | `worker` | the inference worker thread (the only code that touches the model): queue and batches |
+//! | `batch` | one batch of jobs: one frame encode, one batched step, each job answered alone |
 //! | `cache` | the frame-feature cache budget |
 //! | `logs` | episode logs (JSONL + safetensors sidecar) in the study's format |
 //! | `validate` | request validation: images, poses, instructions, detector configs |
@@ -28,6 +29,7 @@
 //! | `report` | an error's cause chain on one line, a caught panic's message |
 
 mod auth;
+mod batch;
 mod cache;
 mod config;
 mod episode;

@@ -6,6 +6,8 @@
 //! | `navheads_http_request_duration_seconds` | histogram | route | wall time per request |
 //! | `navheads_stage_duration_seconds` | histogram | stage | decode, queue, vision, llm, detect, step |
 //! | `navheads_queue_depth` | gauge | | inference jobs waiting for the worker |
+//! | `navheads_batch_size` | histogram | | jobs run together in one inference batch |
+//! | `navheads_batches_total` | counter | | inference batches run |
 //! | `navheads_active_episodes` | gauge | | episodes held (active or finished, not yet removed) |
 //! | `navheads_cached_frames` | gauge | | frame features cached over all episodes |
 //! | `navheads_frame_cache_bytes` | gauge | | memory those frames hold |
@@ -85,6 +87,11 @@ fn duration_histogram() -> Histogram {
     Histogram::new(exponential_buckets(1e-4, 1.5, 35))
 }
 
+/// Jobs per batch: 1, 2, 4, … 128 (a batch never holds more than `--queue` + 1 jobs).
+fn batch_size_histogram() -> Histogram {
+    Histogram::new(exponential_buckets(1.0, 2.0, 8))
+}
+
 /// All metrics of one server instance, in their own registry.
 #[derive(Debug)]
 pub struct Metrics {
@@ -93,6 +100,8 @@ pub struct Metrics {
     pub request_duration: HistogramFamily<RouteLabels>,
     pub stage_duration: HistogramFamily<StageLabels>,
     pub queue_depth: Gauge,
+    pub batch_size: Histogram,
+    pub batches: Counter,
     pub active_episodes: Gauge,
     pub cached_frames: Gauge,
     pub cache_bytes: Gauge,
@@ -122,6 +131,8 @@ impl Metrics {
             request_duration,
             stage_duration,
             queue_depth: Gauge::default(),
+            batch_size: batch_size_histogram(),
+            batches: Counter::default(),
             active_episodes: Gauge::default(),
             cached_frames: Gauge::default(),
             cache_bytes: Gauge::default(),
@@ -152,6 +163,12 @@ impl Metrics {
             "Inference jobs waiting for the worker",
             m.queue_depth.clone(),
         );
+        registry.register(
+            "batch_size",
+            "Inference jobs run together in one batch",
+            m.batch_size.clone(),
+        );
+        registry.register("batches", "Inference batches run", m.batches.clone());
         registry.register(
             "active_episodes",
             "Episodes held by the server",
@@ -235,12 +252,18 @@ mod tests {
         m.observe_request("POST", "/v1/episodes/{id}/steps", 429, 0.002);
         m.observe_stage(Stage::Llm, 0.5);
         m.queue_depth.set(3);
+        m.batch_size.observe(5.0);
+        m.batches.inc();
         m.anomalies_fired.inc();
         let text = m.render();
         for needle in [
             "navheads_http_requests_total{method=\"POST\",route=\"/v1/episodes/{id}/steps\",status=\"429\"} 1",
             "navheads_stage_duration_seconds_count{stage=\"llm\"} 1",
             "navheads_queue_depth 3",
+            "navheads_batch_size_bucket{le=\"4.0\"} 0",
+            "navheads_batch_size_bucket{le=\"8.0\"} 1",
+            "navheads_batch_size_sum 5.0",
+            "navheads_batches_total 1",
             "navheads_anomalies_fired_total 1",
             "navheads_frame_cache_bytes 0",
             "# HELP navheads_http_request_duration_seconds",

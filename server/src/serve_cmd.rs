@@ -52,9 +52,19 @@ pub struct ServeArgs {
     /// Require `Authorization: Bearer KEY` on /v1/*.
     #[arg(long, env = "NAVHEADS_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
-    /// Inference jobs that may wait behind the running one; more get 429.
+    /// Inference jobs that may wait behind the running batch; more get 429.
     #[arg(long, default_value_t = ServeConfig::default().queue)]
     queue: usize,
+    /// Most queued steps (of different episodes) run as one batch: one frame encode and one packed
+    /// forward pass share each weight read, so more robots are served per second, but each step of
+    /// a batch is answered when the whole batch is done. 1 runs one step at a time.
+    #[arg(long, default_value_t = ServeConfig::default().max_batch)]
+    max_batch: usize,
+    /// How long the worker holding one step waits for others to join its batch, milliseconds (at
+    /// most 1000). 0 batches only the steps already queued, so a lone robot never waits; more
+    /// forms larger batches at light load at the price of that much latency per step.
+    #[arg(long, default_value_t = ServeConfig::default().batch_wait.as_millis() as u64)]
+    batch_wait_ms: u64,
     /// Live episodes held; more get 429.
     #[arg(long, default_value_t = ServeConfig::default().max_episodes)]
     max_episodes: usize,
@@ -121,6 +131,8 @@ impl ServeArgs {
             log_dir: self.log_dir.clone(),
             api_key: self.api_key.clone(),
             queue: self.queue,
+            max_batch: self.max_batch,
+            batch_wait: Duration::from_millis(self.batch_wait_ms),
             max_episodes: self.max_episodes,
             max_frames: self.max_frames,
             cache_mib: self.cache_mib,
@@ -206,9 +218,39 @@ mod tests {
         args: ServeArgs,
     }
 
+    fn parse(flags: &[&str]) -> anyhow::Result<ServeArgs> {
+        Ok(Serve::try_parse_from(std::iter::once("serve").chain(flags.iter().copied()))?.args)
+    }
+
     fn detector(flags: &[&str]) -> anyhow::Result<Option<DetectorConfig>> {
-        let serve = Serve::try_parse_from(std::iter::once("serve").chain(flags.iter().copied()))?;
-        serve.args.detector()
+        parse(flags)?.detector()
+    }
+
+    #[test]
+    fn batching_flags_reach_the_config_and_bad_values_name_the_flag() {
+        let cfg = parse(&["--max-batch", "16", "--batch-wait-ms", "5"])
+            .unwrap()
+            .config()
+            .unwrap();
+        assert_eq!(
+            (cfg.max_batch, cfg.batch_wait),
+            (16, Duration::from_millis(5))
+        );
+        let defaults = parse(&[]).unwrap().config().unwrap();
+        assert_eq!(
+            (defaults.max_batch, defaults.batch_wait),
+            (8, Duration::ZERO)
+        );
+        let err = parse(&["--batch-wait-ms", "2000"])
+            .unwrap()
+            .config()
+            .unwrap_err();
+        assert!(
+            format!("{err:#}").contains("--batch-wait-ms 2000"),
+            "{err:#}"
+        );
+        let err = parse(&["--max-batch", "0"]).unwrap().config().unwrap_err();
+        assert!(format!("{err:#}").contains("--max-batch 0"), "{err:#}");
     }
 
     #[test]

@@ -96,10 +96,12 @@ pub async fn serve(
         config.model.clone(),
         WorkerOptions {
             queue: config.queue,
+            max_batch: config.max_batch,
+            batch_wait: config.batch_wait,
             load: config.load.clone(),
             delay: config.worker_delay,
         },
-        metrics.queue_depth.clone(),
+        Arc::clone(&metrics),
     )
     .map_err(|e| ServeError::io("starting the inference thread", e))?;
     let state = Arc::new(AppState::new(config, worker, metrics));

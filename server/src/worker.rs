@@ -1,7 +1,13 @@
 //! The inference worker: one OS thread that owns the model and runs jobs in arrival order from a
-//! bounded queue (mistral.rs / TGI practice). It is the only code that touches [`Navila`].
+//! bounded queue (mistral.rs / TGI practice), in batches. It is the only code that touches
+//! [`Navila`].
 //!
-//! - A full queue refuses at once (429 `queue_full`), it never blocks the caller.
+//! - After taking a job the worker takes up to `max_batch − 1` more of those already waiting
+//!   (waiting up to `batch_wait` for them when fewer are queued) and runs them as one batch
+//!   (`crate::batch`): the steps of different episodes share each weight read. With `max_batch` 1
+//!   it runs one job at a time and never waits.
+//! - A full queue refuses at once (429 `queue_full`), it never blocks the caller. The queue holds
+//!   the jobs waiting behind the running batch.
 //! - Every job carries its request's deadline; a job whose deadline passed, or whose caller has
 //!   gone, is skipped rather than run for nobody.
 //! - [`Worker::close`] lets the queue drain: jobs already accepted still run, then the thread ends.
@@ -16,10 +22,13 @@ use image::RgbImage;
 use navheads_model::{
     Decoding, FrameFeatures, LoadOptions, ModelError, Navila, StepOptions, StepOutput, TinySpec,
 };
-use prometheus_client::metrics::gauge::Gauge;
+use tokio::runtime::Runtime;
+use tokio::sync::mpsc::error::TryRecvError;
 use tokio::sync::{mpsc, oneshot, watch};
 
+use crate::batch::Batch;
 use crate::config::ModelChoice;
+use crate::metrics::Metrics;
 use crate::report::{Panic, chain};
 
 /// Why the model could not be served: kept for `/readyz` and for the server's exit.
@@ -114,9 +123,11 @@ pub struct JobOutput {
     pub frame: FrameFeatures,
     /// The step's output, for [`Job::Step`].
     pub step: Option<StepOutput>,
-    /// SigLIP + projector time, ms.
+    /// SigLIP + projector time of the job's batch, ms: the frames of a batch are encoded in one
+    /// pass, so every job of the batch reports that pass's whole time.
     pub vision_ms: f64,
-    /// Time spent waiting in the queue, ms.
+    /// From the job's arrival in the queue to the start of its batch, ms: waiting behind the
+    /// running batch, and for company (`batch_wait`).
     pub queue_ms: f64,
     /// The instruction's tokens as text, when the step asked for them.
     pub tokens: Option<Vec<String>>,
@@ -133,39 +144,60 @@ struct Envelope {
 #[derive(Debug)]
 pub struct Worker {
     tx: Mutex<Option<mpsc::Sender<Envelope>>>,
-    depth: Gauge,
+    metrics: Arc<Metrics>,
     status: watch::Receiver<WorkerStatus>,
 }
 
 /// Settings of the worker thread.
 #[derive(Debug, Clone)]
 pub struct WorkerOptions {
-    /// Jobs that may wait behind the running one.
+    /// Jobs that may wait behind the running batch.
     pub queue: usize,
-    /// Pause before each job (test hook, see `ServeConfig::worker_delay`).
+    /// Most jobs in one batch (`ServeConfig::max_batch`).
+    pub max_batch: usize,
+    /// Longest wait for more jobs once one is taken (`ServeConfig::batch_wait`).
+    pub batch_wait: Duration,
+    /// Pause before each batch (test hook, see `ServeConfig::worker_delay`).
     pub delay: Duration,
     /// Device and precision the model is built or loaded with.
     pub load: LoadOptions,
 }
 
 impl Worker {
-    /// Starts the thread: it loads `model`, warms up, then serves the queue. `depth` tracks the
-    /// number of waiting jobs.
+    /// Starts the thread: it loads `model`, warms up, then serves the queue. It keeps the queue
+    /// depth and the batch metrics in `metrics`.
     pub fn spawn(
         model: ModelChoice,
         options: WorkerOptions,
-        depth: Gauge,
+        metrics: Arc<Metrics>,
     ) -> std::io::Result<(Arc<Worker>, JoinHandle<()>)> {
         let (tx, rx) = mpsc::channel(options.queue);
         let (status_tx, status) = watch::channel(WorkerStatus::Starting);
-        let thread_depth = depth.clone();
+        // Waiting for company with a timeout needs a timer; the thread has no runtime of its own.
+        let timer = if options.max_batch > 1 && !options.batch_wait.is_zero() {
+            Some(
+                tokio::runtime::Builder::new_current_thread()
+                    .enable_time()
+                    .build()?,
+            )
+        } else {
+            None
+        };
+        let queue = Queue {
+            rx,
+            metrics: Arc::clone(&metrics),
+            max_batch: options.max_batch,
+            batch_wait: options.batch_wait,
+            delay: options.delay,
+            timer,
+        };
         let thread = std::thread::Builder::new()
             .name("navheads-inference".into())
-            .spawn(move || run_thread(model, options, rx, status_tx, thread_depth))?;
+            .spawn(move || run_thread(model, options.load, queue, status_tx))?;
         Ok((
             Arc::new(Worker {
                 tx: Mutex::new(Some(tx)),
-                depth,
+                metrics,
                 status,
             }),
             thread,
@@ -200,9 +232,9 @@ impl Worker {
             let Some(tx) = guard.as_ref() else {
                 return Err(WorkerError::Draining);
             };
-            self.depth.inc();
+            self.metrics.queue_depth.inc();
             if let Err(e) = tx.try_send(envelope) {
-                self.depth.dec();
+                self.metrics.queue_depth.dec();
                 return Err(match e {
                     mpsc::error::TrySendError::Full(_) => WorkerError::QueueFull,
                     mpsc::error::TrySendError::Closed(_) => WorkerError::Stopped,
@@ -224,21 +256,62 @@ impl Worker {
     }
 }
 
+/// The worker thread's end of the queue and how it forms batches.
+struct Queue {
+    rx: mpsc::Receiver<Envelope>,
+    metrics: Arc<Metrics>,
+    max_batch: usize,
+    batch_wait: Duration,
+    delay: Duration,
+    /// Set only when the worker may wait for company (`max_batch` > 1, `batch_wait` > 0).
+    timer: Option<Runtime>,
+}
+
+impl Queue {
+    /// The next batch: a job (waiting for one as long as the queue is open), then those that
+    /// join it; `None` once the queue is closed and empty.
+    fn next_batch(&mut self) -> Option<Vec<Envelope>> {
+        let first = self.rx.blocking_recv()?;
+        self.metrics.queue_depth.dec();
+        if !self.delay.is_zero() {
+            std::thread::sleep(self.delay);
+        }
+        let mut batch = vec![first];
+        let until = Instant::now() + self.batch_wait;
+        while batch.len() < self.max_batch {
+            let next = match self.rx.try_recv() {
+                Ok(envelope) => Some(envelope),
+                Err(TryRecvError::Disconnected) => None,
+                Err(TryRecvError::Empty) => match &self.timer {
+                    Some(timer) => timer
+                        .block_on(tokio::time::timeout_at(until.into(), self.rx.recv()))
+                        .ok()
+                        .flatten(),
+                    None => None,
+                },
+            };
+            let Some(envelope) = next else { break };
+            self.metrics.queue_depth.dec();
+            batch.push(envelope);
+        }
+        Some(batch)
+    }
+}
+
 fn run_thread(
     choice: ModelChoice,
-    options: WorkerOptions,
-    mut rx: mpsc::Receiver<Envelope>,
+    load: LoadOptions,
+    mut queue: Queue,
     status: watch::Sender<WorkerStatus>,
-    depth: Gauge,
 ) {
-    let delay = options.delay;
-    let started = catch_unwind(AssertUnwindSafe(|| start_model(&choice, &options.load)))
+    let started = catch_unwind(AssertUnwindSafe(|| start_model(&choice, &load)))
         .unwrap_or_else(|payload| Err(StartError::Panicked(Panic::from_payload(&*payload))));
     let model = match started {
         Ok((model, info)) => {
             tracing::info!(
                 model = %info.name, device = %info.device, dtype = %info.dtype,
-                frame_bytes = info.frame_bytes, "model warm"
+                frame_bytes = info.frame_bytes, max_batch = queue.max_batch,
+                batch_wait_ms = queue.batch_wait.as_millis() as u64, "model warm"
             );
             status.send_replace(WorkerStatus::Ready(Arc::new(info)));
             model
@@ -249,25 +322,39 @@ fn run_thread(
             return;
         }
     };
-    while let Some(envelope) = rx.blocking_recv() {
-        depth.dec();
-        let queue_ms = envelope.enqueued.elapsed().as_secs_f64() * 1e3;
-        if !delay.is_zero() {
-            std::thread::sleep(delay);
+    while let Some(taken) = queue.next_batch() {
+        let started = Instant::now();
+        let mut jobs = Vec::with_capacity(taken.len());
+        let mut replies = Vec::with_capacity(taken.len());
+        for Envelope {
+            job,
+            enqueued,
+            deadline,
+            reply,
+        } in taken
+        {
+            if reply.is_closed() {
+                continue;
+            }
+            if started >= deadline {
+                let _ = reply.send(Err(WorkerError::DeadlineExceeded));
+                continue;
+            }
+            jobs.push(job);
+            replies.push((reply, (started - enqueued).as_secs_f64() * 1e3));
         }
-        if envelope.reply.is_closed() {
+        if jobs.is_empty() {
             continue;
         }
-        if Instant::now() >= envelope.deadline {
-            let _ = envelope.reply.send(Err(WorkerError::DeadlineExceeded));
-            continue;
+        queue.metrics.batch_size.observe(jobs.len() as f64);
+        queue.metrics.batches.inc();
+        let answers = Batch::new(jobs).run(&model);
+        for ((reply, queue_ms), answer) in replies.into_iter().zip(answers) {
+            let _ = reply.send(answer.map(|mut out| {
+                out.queue_ms = queue_ms;
+                out
+            }));
         }
-        let result = catch_unwind(AssertUnwindSafe(|| run_job(&model, envelope.job)))
-            .unwrap_or_else(|payload| Err(WorkerError::Panicked(Panic::from_payload(&*payload))));
-        let _ = envelope.reply.send(result.map(|mut out| {
-            out.queue_ms = queue_ms;
-            out
-        }));
     }
     tracing::info!("inference worker drained and stopped");
 }
@@ -316,65 +403,4 @@ fn warm_up(model: &Navila, source: String, embedded_tiny: bool) -> Result<ModelI
         frame_bytes: frame.bytes(),
         summary: serde_json::to_value(&summary).unwrap_or(serde_json::Value::Null),
     })
-}
-
-fn run_job(model: &Navila, job: Job) -> Result<JobOutput, WorkerError> {
-    let encode = |image: &RgbImage| {
-        let started = Instant::now();
-        let frame = model.encode_frame(image).map_err(WorkerError::Model)?;
-        Ok::<_, WorkerError>((frame, started.elapsed().as_secs_f64() * 1e3))
-    };
-    match job {
-        Job::Encode { image } => {
-            let (frame, vision_ms) = encode(&image)?;
-            Ok(JobOutput {
-                frame,
-                step: None,
-                vision_ms,
-                queue_ms: 0.0,
-                tokens: None,
-            })
-        }
-        Job::Step {
-            instruction,
-            mut history,
-            image,
-            options,
-            label_tokens,
-        } => {
-            let (frame, vision_ms) = encode(&image)?;
-            history.push(frame.clone());
-            let out = model
-                .step(&instruction, &history, &options)
-                .map_err(WorkerError::Model)?;
-            let tokens = label_tokens.then(|| instruction_tokens(model, &out));
-            Ok(JobOutput {
-                frame,
-                step: Some(out),
-                vision_ms,
-                queue_ms: 0.0,
-                tokens,
-            })
-        }
-    }
-}
-
-/// The instruction's tokens as text, one per column of the tapped matrices. The instruction comes
-/// after every image in NaVILA's prompt, so its span in the unexpanded ids is the expanded span
-/// moved back by what the image placeholders grew by.
-fn instruction_tokens(model: &Navila, out: &StepOutput) -> Vec<String> {
-    let grown = out.sequence_len.saturating_sub(out.prompt_token_ids.len());
-    let (start, end) = out.instruction_span;
-    let ids = out
-        .prompt_token_ids
-        .get(start.saturating_sub(grown)..end.saturating_sub(grown))
-        .unwrap_or_default();
-    ids.iter()
-        .map(|&id| {
-            u32::try_from(id)
-                .ok()
-                .and_then(|id| model.tokenizer().decode(&[id]).ok())
-                .unwrap_or_else(|| format!("#{id}"))
-        })
-        .collect()
 }

@@ -12,9 +12,9 @@ use super::St;
 use super::error::ApiError;
 use super::extract::{ApiJson, EpisodeId};
 use crate::api::{
-    CreateEpisodeRequest, CreateEpisodeResponse, EpisodeResponse, ErrorCode, FinishRequest,
-    FinishResponse, ModelResponse, RollbackResponse, StepRequest, StepResponse, TimingMs,
-    routes as paths,
+    Batching, CreateEpisodeRequest, CreateEpisodeResponse, EpisodeResponse, ErrorCode,
+    FinishRequest, FinishResponse, ModelResponse, RollbackResponse, StepRequest, StepResponse,
+    TimingMs, routes as paths,
 };
 use crate::episode::{Episode, EpisodeSettings};
 use crate::metrics::Stage;
@@ -38,6 +38,10 @@ pub async fn get_model(State(state): St) -> AppResult<Json<ModelResponse>> {
         detector: ready.detector.clone(),
         frame_bytes: m.frame_bytes,
         max_frames: state.config.max_frames,
+        batching: Batching {
+            max_batch: state.config.max_batch,
+            batch_wait_ms: state.config.batch_wait.as_millis() as u64,
+        },
     }))
 }
 
