@@ -3,6 +3,11 @@
 //! the answered action, M times. Measures throughput, per-step latency as the robot sees it, and
 //! every refused or failed step; nothing is retried, so a full queue shows up as errors.
 //!
+//! `--clients`, `--max-batch` and `--config` take lists: one command sweeps robot counts, batching
+//! off (`--max-batch 1`) against on, and models, each run on a fresh in-process server. At each
+//! robot count the `--max-batch` values run back to back (in alternating order over `--rounds`),
+//! so the machine's drift falls on both alike.
+//!
 //! It also holds the server to the contract under load: every answer must be 200 or a documented
 //! refusal (429 `queue_full`, 503 `deadline_exceeded` / `not_ready` / `shutting_down`), and every
 //! episode must finish at once afterwards (none left busy). Anything else is listed and makes the
@@ -10,6 +15,7 @@
 
 use std::collections::BTreeMap;
 use std::f64::consts::TAU;
+use std::path::PathBuf;
 use std::sync::{Arc, Barrier};
 use std::time::{Duration, Instant};
 
@@ -19,34 +25,69 @@ use nalgebra::{Isometry3, Vector3};
 use navheads_controller::client::{ClientError, step_request};
 use navheads_controller::geometry::{Pose2, pose2, yaw};
 use navheads_controller::{ClientConfig, PlannerClient};
+use navheads_model::{TinyPreset, TinySpec, TinyTokenizer, make_tiny};
 use navheads_server::api::{
     ActionKind, CreateEpisodeRequest, ErrorCode, FinishRequest, StepResponse,
 };
-use navheads_server::{RunningServer, ServeConfig};
+use navheads_server::{ModelChoice, RunningServer, ServeConfig};
 use navheads_sim::{Camera, CameraConfig, Terrain, TerrainConfig};
 use serde::Serialize;
 
 use crate::stats::{percentile, table};
 
+/// How long a robot waits for an answer, and the in-process server's `--deadline-ms`: a robot at
+/// the back of a long queue still gets its answer, and the bench its latency.
+const REQUEST_TIMEOUT: Duration = Duration::from_secs(300);
+
 #[derive(Args)]
 pub struct ServerArgs {
-    /// Concurrent simulated robots, one episode each.
-    #[arg(long, default_value_t = 4)]
-    clients: usize,
+    /// Concurrent simulated robots, one episode each; a list (`1,2,4,8,16,64`) runs each count.
+    #[arg(long, value_delimiter = ',', default_value = "4")]
+    clients: Vec<usize>,
     /// VLA steps each robot posts.
     #[arg(long, default_value_t = 20)]
     steps: usize,
-    /// A running `navheads serve`; default: one in-process on a free loopback port with the
-    /// embedded tiny model.
+    /// Runs of every (model, robots, --max-batch) cell, pooled into one row; the --max-batch values
+    /// alternate their order from round to round.
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
+    /// A running `navheads serve`; default: one in-process server per run on a free loopback port.
     #[arg(long)]
     url: Option<String>,
     /// Bearer key for --url.
     #[arg(long, env = "NAVHEADS_API_KEY", requires = "url")]
     api_key: Option<String>,
-    /// Inference queue of the in-process server (jobs that may wait behind the running one; more
-    /// are refused with 429): `navheads serve --queue`.
-    #[arg(long, default_value_t = 8, conflicts_with = "url")]
-    queue: usize,
+    /// Model of the in-process server: `tiny` (embedded), `small` (the `small` preset, ~100M
+    /// parameters at NaVILA's frame and prompt shapes, written once to a temporary checkpoint and
+    /// loaded from it), or a checkpoint directory / hub id; a list (`tiny,small`) runs each.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "tiny",
+        conflicts_with = "url"
+    )]
+    config: Vec<String>,
+    /// Llama-3 tokenizer.json for `small` (default: $NAVHEADS_LLAMA3_TOKENIZER, else the generated
+    /// byte-level tokenizer, which makes the prompt ~4x longer).
+    #[arg(long, conflicts_with = "url")]
+    tokenizer: Option<PathBuf>,
+    /// `navheads serve --max-batch` of the in-process server; a list (`1,8`: batching off, on) runs
+    /// each.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "8",
+        conflicts_with = "url"
+    )]
+    max_batch: Vec<usize>,
+    /// `navheads serve --batch-wait-ms` of the in-process server.
+    #[arg(long, default_value_t = 0, conflicts_with = "url")]
+    batch_wait_ms: u64,
+    /// Inference queue of the in-process server (`navheads serve --queue`: jobs that may wait
+    /// behind the running batch; more are refused with 429). Default: the number of robots, so
+    /// no step is refused (a robot has one step in flight at a time).
+    #[arg(long, conflicts_with = "url")]
+    queue: Option<usize>,
     #[arg(long)]
     json: bool,
 }
@@ -81,13 +122,34 @@ fn documented(status: u16, code: ErrorCode) -> bool {
     )
 }
 
+/// The in-process server's settings of one cell (absent for --url).
+#[derive(Clone, Serialize)]
+struct Served {
+    config: String,
+    max_batch: usize,
+    batch_wait_ms: u64,
+    queue: usize,
+    deadline_s: u64,
+}
+
+/// One run: N robots against one server.
+#[derive(Default)]
+struct Sample {
+    robots: Vec<RobotRun>,
+    wall_s: f64,
+    /// `navheads_batches_total` and `navheads_batch_size_sum` of the in-process server.
+    batches: Option<(f64, f64)>,
+}
+
 #[derive(Serialize)]
 struct Report {
     url: String,
     in_process: bool,
+    /// The in-process server's model and batching (absent for --url).
+    server: Option<Served>,
     clients: usize,
     steps_per_client: usize,
-    queue: Option<usize>,
+    rounds: usize,
     steps_ok: usize,
     errors: usize,
     errors_by_code: BTreeMap<String, usize>,
@@ -95,6 +157,7 @@ struct Report {
     unexpected: Vec<String>,
     /// Episodes that could not be finished after the run (must be 0).
     stuck_episodes: usize,
+    /// Summed over the rounds.
     wall_s: f64,
     throughput_steps_per_s: f64,
     latency_p50_ms: f64,
@@ -102,67 +165,253 @@ struct Report {
     server_p50_ms: f64,
     queue_p50_ms: f64,
     queue_p99_ms: f64,
+    /// Inference batches the in-process server ran, and the mean jobs per batch.
+    batches: Option<f64>,
+    mean_batch: Option<f64>,
+}
+
+#[derive(Serialize)]
+struct SweepReport {
+    /// `/proc/loadavg`'s 1-minute figure before and after the sweep (Linux only).
+    load_average: (Option<f64>, Option<f64>),
+    runs: Vec<Report>,
+}
+
+/// The model of the in-process server, and what must live as long as it is served.
+struct ServedModel {
+    choice: ModelChoice,
+    _dir: Option<tempfile::TempDir>,
+}
+
+impl ServedModel {
+    fn prepare(config: &str, tokenizer: Option<&PathBuf>) -> Result<Self> {
+        Ok(match config {
+            "tiny" => ServedModel {
+                choice: ModelChoice::EmbeddedTiny,
+                _dir: None,
+            },
+            "small" => {
+                let tokenizer = tokenizer
+                    .cloned()
+                    .or_else(|| std::env::var_os("NAVHEADS_LLAMA3_TOKENIZER").map(PathBuf::from));
+                if tokenizer.is_none() {
+                    eprintln!(
+                        "note: no Llama-3 tokenizer given: the generated byte-level tokenizer makes the prompt longer than NaVILA's"
+                    );
+                }
+                let dir = tempfile::tempdir().context("a folder for the small checkpoint")?;
+                let spec = TinySpec {
+                    seed: 0,
+                    preset: TinyPreset::Small,
+                    tokenizer: tokenizer.map_or(TinyTokenizer::Generated, TinyTokenizer::Llama3),
+                };
+                eprintln!("writing the small checkpoint to {}", dir.path().display());
+                make_tiny(dir.path(), &spec).context("writing the small checkpoint")?;
+                ServedModel {
+                    choice: ModelChoice::Load(dir.path().to_string_lossy().into_owned()),
+                    _dir: Some(dir),
+                }
+            }
+            other => ServedModel {
+                choice: ModelChoice::Load(other.to_string()),
+                _dir: None,
+            },
+        })
+    }
+}
+
+fn load_average() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
 }
 
 pub fn run(args: ServerArgs) -> Result<()> {
-    if args.clients == 0 || args.steps == 0 {
-        bail!("--clients and --steps must be at least 1");
+    if args.clients.contains(&0) || args.steps == 0 || args.rounds == 0 {
+        bail!("--clients, --steps and --rounds must be at least 1");
     }
-    let (server, url) = match &args.url {
-        Some(url) => (None, url.clone()),
-        None => {
-            let server = RunningServer::start(ServeConfig {
-                bind: "127.0.0.1:0".parse()?,
-                queue: args.queue,
-                max_episodes: args.clients.max(ServeConfig::default().max_episodes),
-                ..ServeConfig::default()
-            })
-            .context("starting the in-process server")?;
-            let url = server.url();
-            (Some(server), url)
-        }
-    };
-    let client = PlannerClient::new(&ClientConfig {
-        base_url: url.clone(),
-        api_key: args.api_key.clone(),
-        // A robot at the back of a long queue still gets its answer, and the bench its latency.
-        request_timeout_s: 300.0,
-        ..ClientConfig::default()
-    })?;
-    wait_ready(&client, &url)?;
-
+    if args.max_batch.contains(&0) {
+        bail!("--max-batch must be at least 1");
+    }
     let terrain = Arc::new(Terrain::generate(TerrainConfig::evaluation())?);
     let camera = Camera::new(CameraConfig::default())?;
-    let start = Arc::new(Barrier::new(args.clients + 1));
-    let handles: Vec<_> = (0..args.clients)
-        .map(|k| {
-            let (client, terrain, camera, start) = (
-                client.clone(),
-                Arc::clone(&terrain),
-                camera.clone(),
-                Arc::clone(&start),
-            );
-            let centre = terrain.origins()[0];
-            let pose = pose2(centre.x, centre.y, k as f64 * TAU / args.clients as f64);
-            let steps = args.steps;
-            std::thread::spawn(move || robot(&client, &terrain, &camera, pose, steps, &start))
-        })
-        .collect();
-    // Every robot has its episode before the clock starts.
-    start.wait();
-    let started = Instant::now();
-    let mut runs = Vec::new();
-    for h in handles {
-        runs.push(
-            h.join()
-                .map_err(|_| anyhow::anyhow!("a robot thread panicked"))??,
-        );
+    let world = World {
+        terrain: &terrain,
+        camera: &camera,
+        steps: args.steps,
+        api_key: args.api_key.as_deref(),
+    };
+    let load_before = load_average();
+    let mut reports = Vec::new();
+    match &args.url {
+        Some(url) => {
+            for &clients in &args.clients {
+                let samples = (0..args.rounds)
+                    .map(|_| world.measure(url, clients))
+                    .collect::<Result<Vec<_>>>()?;
+                reports.push(report(url, None, clients, &args, &samples));
+            }
+        }
+        None => {
+            for config in &args.config {
+                let model = ServedModel::prepare(config, args.tokenizer.as_ref())?;
+                for &clients in &args.clients {
+                    let served: Vec<Served> = args
+                        .max_batch
+                        .iter()
+                        .map(|&max_batch| Served {
+                            config: config.clone(),
+                            max_batch,
+                            batch_wait_ms: args.batch_wait_ms,
+                            queue: args.queue.unwrap_or(clients),
+                            deadline_s: REQUEST_TIMEOUT.as_secs(),
+                        })
+                        .collect();
+                    let mut samples: Vec<Vec<Sample>> = served.iter().map(|_| Vec::new()).collect();
+                    for round in 0..args.rounds {
+                        let mut order: Vec<usize> = (0..served.len()).collect();
+                        if round % 2 == 1 {
+                            order.reverse();
+                        }
+                        for i in order {
+                            samples[i].push(world.in_process(&model, &served[i], clients)?);
+                        }
+                    }
+                    for (served, samples) in served.into_iter().zip(samples) {
+                        let url = "in-process".to_string();
+                        reports.push(report(&url, Some(served), clients, &args, &samples));
+                    }
+                }
+            }
+        }
     }
-    let wall_s = started.elapsed().as_secs_f64();
-    if let Some(s) = server {
-        s.shutdown().context("stopping the in-process server")?;
+    let sweep = SweepReport {
+        load_average: (load_before, load_average()),
+        runs: reports,
+    };
+    let broken = || {
+        let unexpected: Vec<&String> = sweep.runs.iter().flat_map(|r| &r.unexpected).collect();
+        let stuck: usize = sweep.runs.iter().map(|r| r.stuck_episodes).sum();
+        if unexpected.is_empty() && stuck == 0 {
+            Ok(())
+        } else {
+            bail!(
+                "the server broke the contract under load: {} undocumented answers {:?}, {stuck} stuck episodes",
+                unexpected.len(),
+                unexpected.iter().take(10).collect::<Vec<_>>(),
+            )
+        }
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&sweep)?);
+        return broken();
+    }
+    print_tables(&sweep, &args);
+    broken()
+}
+
+/// What every run shares: the world the robots see and how many steps each posts.
+struct World<'a> {
+    terrain: &'a Arc<Terrain>,
+    camera: &'a Camera,
+    steps: usize,
+    api_key: Option<&'a str>,
+}
+
+impl World<'_> {
+    /// One run on a fresh in-process server with `served`'s settings.
+    fn in_process(&self, model: &ServedModel, served: &Served, clients: usize) -> Result<Sample> {
+        let server = RunningServer::start(ServeConfig {
+            bind: "127.0.0.1:0".parse()?,
+            model: model.choice.clone(),
+            queue: served.queue,
+            max_batch: served.max_batch,
+            batch_wait: Duration::from_millis(served.batch_wait_ms),
+            deadline: REQUEST_TIMEOUT,
+            max_episodes: clients.max(ServeConfig::default().max_episodes),
+            ..ServeConfig::default()
+        })
+        .context("starting the in-process server")?;
+        let url = server.url();
+        let mut sample = self.measure(&url, clients)?;
+        sample.batches = Some(batch_counts(&url)?);
+        server
+            .shutdown()
+            .context("stopping the in-process server")?;
+        Ok(sample)
     }
 
+    /// `clients` robots, `steps` steps each, against `url`.
+    fn measure(&self, url: &str, clients: usize) -> Result<Sample> {
+        let client = PlannerClient::new(&ClientConfig {
+            base_url: url.to_string(),
+            api_key: self.api_key.map(str::to_string),
+            request_timeout_s: REQUEST_TIMEOUT.as_secs_f64(),
+            ..ClientConfig::default()
+        })?;
+        wait_ready(&client, url)?;
+        let start = Arc::new(Barrier::new(clients + 1));
+        let handles: Vec<_> = (0..clients)
+            .map(|k| {
+                let (client, terrain, camera, start) = (
+                    client.clone(),
+                    Arc::clone(self.terrain),
+                    self.camera.clone(),
+                    Arc::clone(&start),
+                );
+                let centre = terrain.origins()[0];
+                let pose = pose2(centre.x, centre.y, k as f64 * TAU / clients as f64);
+                let steps = self.steps;
+                std::thread::spawn(move || robot(&client, &terrain, &camera, pose, steps, &start))
+            })
+            .collect();
+        // Every robot has its episode before the clock starts.
+        start.wait();
+        let started = Instant::now();
+        let mut robots = Vec::new();
+        for h in handles {
+            robots.push(
+                h.join()
+                    .map_err(|_| anyhow::anyhow!("a robot thread panicked"))??,
+            );
+        }
+        Ok(Sample {
+            robots,
+            wall_s: started.elapsed().as_secs_f64(),
+            batches: None,
+        })
+    }
+}
+
+/// `navheads_batches_total` and `navheads_batch_size_sum` from the server's `/metrics`.
+fn batch_counts(url: &str) -> Result<(f64, f64)> {
+    let text = ureq::get(&format!("{url}/metrics"))
+        .call()
+        .context("reading the server's /metrics")?
+        .into_string()?;
+    let value = |name: &str| {
+        text.lines()
+            .find_map(|line| line.strip_prefix(name)?.strip_prefix(' '))
+            .and_then(|v| v.trim().parse::<f64>().ok())
+            .with_context(|| format!("{name} missing from /metrics"))
+    };
+    Ok((
+        value("navheads_batches_total")?,
+        value("navheads_batch_size_sum")?,
+    ))
+}
+
+fn report(
+    url: &str,
+    server: Option<Served>,
+    clients: usize,
+    args: &ServerArgs,
+    samples: &[Sample],
+) -> Report {
+    let runs: Vec<&RobotRun> = samples.iter().flat_map(|s| &s.robots).collect();
     let all = |f: fn(&RobotRun) -> &Vec<f64>| -> Vec<f64> {
         let mut v: Vec<f64> = runs.iter().flat_map(|r| f(r).iter().copied()).collect();
         v.sort_by(f64::total_cmp);
@@ -186,19 +435,27 @@ pub fn run(args: ServerArgs) -> Result<()> {
             percentile(v, p)
         }
     };
-    let unexpected: Vec<String> = runs.iter().flat_map(|r| r.unexpected.clone()).collect();
-    let stuck: Vec<&String> = runs.iter().filter_map(|r| r.stuck.as_ref()).collect();
-    let report = Report {
-        url,
-        in_process: args.url.is_none(),
-        clients: args.clients,
+    let wall_s: f64 = samples.iter().map(|s| s.wall_s).sum();
+    let batches: Option<(f64, f64)> = samples
+        .iter()
+        .map(|s| s.batches)
+        .collect::<Option<Vec<_>>>()
+        .map(|v| {
+            v.into_iter()
+                .fold((0.0, 0.0), |a, b| (a.0 + b.0, a.1 + b.1))
+        });
+    Report {
+        url: url.to_string(),
+        in_process: server.is_some(),
+        server,
+        clients,
         steps_per_client: args.steps,
-        queue: args.url.is_none().then_some(args.queue),
+        rounds: samples.len(),
         steps_ok: latency.len(),
         errors: errors_by_code.values().sum(),
         errors_by_code,
-        unexpected: unexpected.clone(),
-        stuck_episodes: stuck.len(),
+        unexpected: runs.iter().flat_map(|r| r.unexpected.clone()).collect(),
+        stuck_episodes: runs.iter().filter(|r| r.stuck.is_some()).count(),
         wall_s,
         throughput_steps_per_s: latency.len() as f64 / wall_s,
         latency_p50_ms: pct(&latency, 50.0),
@@ -206,85 +463,99 @@ pub fn run(args: ServerArgs) -> Result<()> {
         server_p50_ms: pct(&server_ms, 50.0),
         queue_p50_ms: pct(&queue_ms, 50.0),
         queue_p99_ms: pct(&queue_ms, 99.0),
-    };
-    let broken = || {
-        if unexpected.is_empty() && stuck.is_empty() {
-            Ok(())
-        } else {
-            bail!(
-                "the server broke the contract under load: {} undocumented answers {:?}, {} stuck episodes {:?}",
-                unexpected.len(),
-                unexpected.iter().take(10).collect::<Vec<_>>(),
-                stuck.len(),
-                stuck.iter().take(10).collect::<Vec<_>>()
-            )
-        }
-    };
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-        return broken();
+        batches: batches.map(|b| b.0),
+        mean_batch: batches.map(|(n, jobs)| jobs / n),
     }
+}
+
+fn print_tables(sweep: &SweepReport, args: &ServerArgs) {
+    let fmt_load = |l: Option<f64>| l.map_or("?".to_string(), |l| format!("{l:.2}"));
     println!(
-        "{} server {} ({} robots × {} steps, 384×384 PNG frames, constrained decoding){}\n",
-        if report.in_process {
-            "in-process"
-        } else {
-            "external"
-        },
-        report.url,
-        report.clients,
-        report.steps_per_client,
-        report
-            .queue
-            .map_or(String::new(), |q| format!(", queue {q}"))
+        "{} ({} steps per robot, {} round(s), 384×384 PNG frames, constrained decoding; load average {} before, {} after)\n",
+        args.url
+            .as_ref()
+            .map_or("in-process servers".to_string(), |u| format!(
+                "external server {u}"
+            )),
+        args.steps,
+        args.rounds,
+        fmt_load(sweep.load_average.0),
+        fmt_load(sweep.load_average.1),
     );
-    let row = vec![
-        report.clients.to_string(),
-        report.steps_ok.to_string(),
-        report.errors.to_string(),
-        format!("{:.2}", report.throughput_steps_per_s),
-        format!("{:.0}", report.latency_p50_ms),
-        format!("{:.0}", report.latency_p99_ms),
-        format!("{:.0}", report.server_p50_ms),
-        format!("{:.0}", report.queue_p50_ms),
-        format!("{:.0}", report.queue_p99_ms),
-    ];
+    // Throughput against the first --max-batch value's run at the same model and robot count.
+    let baseline = |r: &Report| {
+        sweep.runs.iter().find(|b| {
+            b.clients == r.clients
+                && match (&b.server, &r.server) {
+                    (Some(bs), Some(rs)) => bs.config == rs.config,
+                    _ => true,
+                }
+        })
+    };
+    let rows: Vec<Vec<String>> = sweep
+        .runs
+        .iter()
+        .map(|r| {
+            let errors = if r.errors_by_code.is_empty() {
+                "0".to_string()
+            } else {
+                let codes: Vec<String> = r
+                    .errors_by_code
+                    .iter()
+                    .map(|(c, n)| format!("{n} `{c}`"))
+                    .collect();
+                codes.join(", ")
+            };
+            let served = r.server.as_ref();
+            vec![
+                served.map_or("—".into(), |s| s.config.clone()),
+                served.map_or("—".into(), |s| s.max_batch.to_string()),
+                r.clients.to_string(),
+                served.map_or("—".into(), |s| s.queue.to_string()),
+                r.steps_ok.to_string(),
+                errors,
+                format!("{:.2}", r.throughput_steps_per_s),
+                baseline(r).map_or("—".into(), |b| {
+                    format!(
+                        "{:.2}×",
+                        r.throughput_steps_per_s / b.throughput_steps_per_s
+                    )
+                }),
+                format!("{:.0}", r.latency_p50_ms),
+                format!("{:.0}", r.latency_p99_ms),
+                format!("{:.0}", r.queue_p50_ms),
+                r.mean_batch.map_or("—".into(), |m| format!("{m:.1}")),
+            ]
+        })
+        .collect();
     print!(
         "{}",
         table(
             &[
-                "clients",
+                "model",
+                "max batch",
+                "robots",
+                "queue",
                 "steps ok",
                 "errors",
                 "steps/s",
+                "vs first max batch",
                 "p50 ms",
                 "p99 ms",
-                "server p50 ms",
                 "queue p50 ms",
-                "queue p99 ms",
+                "mean batch",
             ],
-            &[row]
+            &rows
         )
     );
-    if !report.errors_by_code.is_empty() {
-        let codes: Vec<String> = report
-            .errors_by_code
-            .iter()
-            .map(|(c, n)| format!("{c}: {n}"))
-            .collect();
-        println!("\nerrors by code: {}", codes.join(", "));
-    }
     println!(
         "\nlatency: post to answer as the robot sees it (frame rendering and PNG encoding excluded); \
-         server: its own total; queue: waiting for the inference worker"
+         queue: waiting for the inference worker; mean batch: jobs per inference batch"
     );
-    println!(
-        "contract: {} undocumented answers, {} of {} episodes stuck",
-        report.unexpected.len(),
-        report.stuck_episodes,
-        report.clients
-    );
-    broken()
+    let unexpected: usize = sweep.runs.iter().map(|r| r.unexpected.len()).sum();
+    let stuck: usize = sweep.runs.iter().map(|r| r.stuck_episodes).sum();
+    let episodes: usize = sweep.runs.iter().map(|r| r.clients * r.rounds).sum();
+    println!("contract: {unexpected} undocumented answers, {stuck} of {episodes} episodes stuck");
 }
 
 fn wait_ready(client: &PlannerClient, url: &str) -> Result<()> {
