@@ -86,7 +86,7 @@ impl Held {
                 state.episodes.forget(self.episode.id());
                 // A commit that did not get through may still have been applied (Redis answered
                 // after the timeout): the copy is unknown, so it goes; the lease lapses if held.
-                shared.release_later(lease);
+                let _ = shared.release(&lease).await;
                 Err(e.into())
             }
         }
@@ -155,7 +155,7 @@ pub async fn hold(state: &AppState, id: &str, deadline: Instant) -> Result<Held,
         let episode = match episode {
             Ok(episode) => episode,
             Err(e) => {
-                shared.release_later(lease);
+                let _ = shared.release(&lease).await;
                 return Err(e);
             }
         };
@@ -178,7 +178,7 @@ pub async fn hold(state: &AppState, id: &str, deadline: Instant) -> Result<Held,
             lease: Some((shared.clone(), lease)),
         }),
         Err(e) => {
-            shared.release_later(lease);
+            let _ = shared.release(&lease).await;
             Err(e)
         }
     }

@@ -182,16 +182,73 @@ pub async fn post_step(
     let started = Instant::now();
     let deadline = started + state.config.deadline;
     state.accepting()?;
-    let ready = state.ready()?;
+    state.ready()?;
     field(req.validate())?;
     let mut episode = held::hold(&state, &id, deadline).await?;
+    // Every way out gives the lease back before the answer goes, so the robot's next request
+    // finds the episode free.
+    match run_step(&state, &id, &mut episode, req, started, deadline).await {
+        Ok(Ran::Replayed(answer)) => {
+            episode.release().await;
+            Ok(Json(answer))
+        }
+        Ok(Ran::Applied(applied)) => {
+            episode.commit(&state).await?;
+            let Applied {
+                response,
+                pose,
+                attention,
+                tokens,
+                posted,
+                hub,
+            } = *applied;
+            if let Some(hub) = hub {
+                if let Some(tokens) = tokens {
+                    hub.set_tokens(tokens);
+                }
+                hub.step(pose, &response, attention, Some(posted));
+            }
+            Ok(Json(response))
+        }
+        Err(e) => {
+            episode.release().await;
+            Err(e)
+        }
+    }
+}
+
+/// What a step request came to, before its commit.
+enum Ran {
+    /// A repeated `seq`: the stored answer, nothing applied.
+    Replayed(StepResponse),
+    Applied(Box<Applied>),
+}
+
+/// An applied step and what its live view needs once it is committed.
+struct Applied {
+    response: StepResponse,
+    pose: crate::api::Pose,
+    attention: Option<crate::api::Attention>,
+    tokens: Option<Vec<String>>,
+    posted: String,
+    hub: Option<std::sync::Arc<crate::events::EventHub>>,
+}
+
+async fn run_step(
+    state: &crate::state::AppState,
+    id: &str,
+    episode: &mut held::Held,
+    req: StepRequest,
+    started: Instant,
+    deadline: Instant,
+) -> AppResult<Ran> {
     if let Some(answer) = episode.replay(req.seq)? {
         state.metrics.steps_replayed.inc();
         tracing::info!(episode = %id, seq = req.seq, step = answer.step, "step repeated: its first answer again");
-        episode.release().await;
-        return Ok(Json(answer));
+        return Ok(Ran::Replayed(answer));
     }
     episode.check_can_post()?;
+    let ready = state.ready()?;
 
     let limits = state.config.image_limits;
     let image_b64 = req.image;
@@ -202,7 +259,7 @@ pub async fn post_step(
     })
     .await
     .map_err(|e| ApiError::internal(format!("image decoding task failed: {e}")))??;
-    let hub = state.events.get(&id);
+    let hub = state.events.get(id);
     let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
     state.metrics.observe_stage(Stage::Decode, decode_ms / 1e3);
 
@@ -241,7 +298,7 @@ pub async fn post_step(
                 tracing::warn!(episode = %id, step = applied.response.step, "anomaly detector fired");
             }
             if let Some(e) = &applied.log_error {
-                state.log_failed(&id, e);
+                state.log_failed(id, e);
             }
             let mut response = applied.response;
             response.timing_ms.llm = step.timing.prefill_ms + step.timing.decode_ms;
@@ -266,14 +323,14 @@ pub async fn post_step(
     }
     state.metrics.observe_stage(Stage::Step, t.total / 1e3);
     episode.answered(req.seq, &response);
-    episode.commit(&state).await?;
-    if let Some(hub) = hub {
-        if let Some(tokens) = output.tokens {
-            hub.set_tokens(tokens);
-        }
-        hub.step(req.pose, &response, attention, Some(posted));
-    }
-    Ok(Json(response))
+    Ok(Ran::Applied(Box::new(Applied {
+        response,
+        pose: req.pose,
+        attention,
+        tokens: output.tokens,
+        posted,
+        hub,
+    })))
 }
 
 /// Restores frame history, detector buffer and step counter to the safe checkpoint.
@@ -285,7 +342,13 @@ pub async fn rollback(
 ) -> AppResult<Json<RollbackResponse>> {
     let deadline = Instant::now() + state.config.deadline;
     let mut episode = held::hold(&state, &id, deadline).await?;
-    let (response, log_error) = episode.rollback()?;
+    let (response, log_error) = match episode.rollback() {
+        Ok(done) => done,
+        Err(e) => {
+            episode.release().await;
+            return Err(e.into());
+        }
+    };
     episode.commit(&state).await?;
     state.metrics.rollbacks.inc();
     if let Some(e) = log_error {
@@ -308,7 +371,13 @@ pub async fn finish(
 ) -> AppResult<Json<FinishResponse>> {
     let deadline = Instant::now() + state.config.deadline;
     let mut episode = held::hold(&state, &id, deadline).await?;
-    let (mut response, mut log_error) = episode.finish(&req)?;
+    let (mut response, mut log_error) = match episode.finish(&req) {
+        Ok(done) => done,
+        Err(e) => {
+            episode.release().await;
+            return Err(e.into());
+        }
+    };
     episode.commit(&state).await?;
     if let (Some(shared), Some(path)) = (&state.shared, &response.log_path)
         && let Err(e) = shared.write_log(&id, std::path::Path::new(path)).await
