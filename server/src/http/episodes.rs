@@ -190,7 +190,7 @@ pub async fn post_step(
     match run_step(&state, &id, &mut episode, req, started, deadline).await {
         Ok(Ran::Replayed(answer)) => {
             episode.release().await;
-            Ok(Json(answer))
+            Ok(Json(*answer))
         }
         Ok(Ran::Applied(applied)) => {
             episode.commit(&state).await?;
@@ -220,7 +220,7 @@ pub async fn post_step(
 /// What a step request came to, before its commit.
 enum Ran {
     /// A repeated `seq`: the stored answer, nothing applied.
-    Replayed(StepResponse),
+    Replayed(Box<StepResponse>),
     Applied(Box<Applied>),
 }
 
@@ -245,7 +245,7 @@ async fn run_step(
     if let Some(answer) = episode.replay(req.seq)? {
         state.metrics.steps_replayed.inc();
         tracing::info!(episode = %id, seq = req.seq, step = answer.step, "step repeated: its first answer again");
-        return Ok(Ran::Replayed(answer));
+        return Ok(Ran::Replayed(Box::new(answer)));
     }
     episode.check_can_post()?;
     let ready = state.ready()?;
