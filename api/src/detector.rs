@@ -242,6 +242,13 @@ fn whole_number<'de, D: Deserializer<'de>>(deserializer: D) -> Result<usize, D::
     WholeNumber::deserialize(deserializer).map(|WholeNumber(n)| n)
 }
 
+/// An optional count (absent or `null`: `None`), spelled as [`WholeNumber`] allows.
+pub(crate) fn optional_whole_number<'de, D: Deserializer<'de>>(
+    deserializer: D,
+) -> Result<Option<u64>, D::Error> {
+    Option::<WholeNumber>::deserialize(deserializer).map(|n| n.map(|WholeNumber(n)| n as u64))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

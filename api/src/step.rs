@@ -44,7 +44,11 @@ pub struct StepRequest {
     /// `seq` as the last step answered gets that answer again (`replayed: true`, the resent frame
     /// is not looked at), a lower one is refused (409 `stale_step`). Send the same `seq` again when
     /// an answer never arrived (a timeout, a gateway error) and the next number once one did.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "crate::detector::optional_whole_number"
+    )]
     pub seq: Option<u64>,
 }
 
@@ -201,6 +205,22 @@ mod tests {
         assert_eq!(req.decoding, Decoding::Constrained);
         assert!(!req.return_attention);
         assert_eq!(req.pose.z, 0.0);
+        assert_eq!(req.seq, None);
+    }
+
+    #[test]
+    fn seq_is_a_whole_number_however_json_spells_it() {
+        let parse = |seq: &str| {
+            serde_json::from_str::<StepRequest>(&format!(
+                r#"{{"image": "AAAA", "pose": {{"x": 0, "y": 0, "yaw": 0}}, "seq": {seq}}}"#
+            ))
+            .map(|r| r.seq)
+        };
+        assert_eq!(parse("7").unwrap(), Some(7));
+        assert_eq!(parse("13760.0").unwrap(), Some(13760));
+        assert_eq!(parse("null").unwrap(), None);
+        assert!(parse("-1").is_err());
+        assert!(parse("1.5").is_err());
     }
 
     #[test]
