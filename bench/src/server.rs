@@ -33,7 +33,7 @@ use navheads_server::{ModelChoice, RunningServer, ServeConfig};
 use navheads_sim::{Camera, CameraConfig, Terrain, TerrainConfig};
 use serde::Serialize;
 
-use crate::stats::{percentile, table};
+use crate::stats::{MeanInterval, percentile, table};
 
 /// How long a robot waits for an answer, and the in-process server's `--deadline-ms`: a robot at
 /// the back of a long queue still gets its answer, and the bench its latency.
@@ -88,6 +88,11 @@ pub struct ServerArgs {
     /// no step is refused (a robot has one step in flight at a time).
     #[arg(long, conflicts_with = "url")]
     queue: Option<usize>,
+    /// Measure only while the rest of the machine keeps fewer than this many cores busy (a shared
+    /// machine): before each run wait until it does (over 5 s), and run again, up to 20 times, a
+    /// run during which it did not on average.
+    #[arg(long)]
+    quiet_below: Option<f64>,
     #[arg(long)]
     json: bool,
 }
@@ -139,6 +144,59 @@ struct Sample {
     wall_s: f64,
     /// `navheads_batches_total` and `navheads_batch_size_sum` of the in-process server.
     batches: Option<(f64, f64)>,
+    /// CPU seconds the rest of the machine used meanwhile (other processes, and time the
+    /// hypervisor took): what else competed for the cores.
+    others_cpu_s: Option<f64>,
+    /// Earlier tries of this run that the rest of the machine disturbed (`--quiet-below`).
+    rerun: usize,
+}
+
+impl Sample {
+    fn others_cores(&self) -> Option<f64> {
+        self.others_cpu_s.map(|cpu| cpu / self.wall_s)
+    }
+}
+
+/// Cores the rest of the machine keeps busy over the next `window`.
+fn others_cores_now(window: Duration) -> Option<f64> {
+    let before = cpu_ticks()?;
+    std::thread::sleep(window);
+    let after = cpu_ticks()?;
+    Some(others_ticks(before, after) as f64 / TICKS_PER_S / window.as_secs_f64())
+}
+
+/// Busy ticks of the machine between two readings, less this process's own.
+fn others_ticks((busy0, own0): (u64, u64), (busy1, own1): (u64, u64)) -> u64 {
+    (busy1 - busy0).saturating_sub(own1 - own0)
+}
+
+/// Tries a run up to 20 times until the rest of the machine stays below `limit` cores during it,
+/// waiting for it to be quiet (at most 2 h) before each try; without a limit, one try.
+fn quietly(limit: Option<f64>, mut run: impl FnMut() -> Result<Sample>) -> Result<Sample> {
+    let Some(limit) = limit else { return run() };
+    const TRIES: usize = 20;
+    for tries in 0..TRIES {
+        let started = Instant::now();
+        while others_cores_now(Duration::from_secs(5)).is_some_and(|c| c >= limit) {
+            if started.elapsed() > Duration::from_secs(1800) {
+                bail!(
+                    "the rest of the machine stayed above --quiet-below {limit} cores for 30 min"
+                );
+            }
+        }
+        let mut sample = run()?;
+        if sample.others_cores().is_none_or(|c| c < limit) {
+            sample.rerun = tries;
+            return Ok(sample);
+        }
+        eprintln!(
+            "the rest of the machine kept {:.2} cores busy during the run; measuring it again",
+            sample.others_cores().unwrap_or(f64::NAN)
+        );
+    }
+    bail!(
+        "every one of {TRIES} tries ran beside more than --quiet-below {limit} cores of other work"
+    )
 }
 
 #[derive(Serialize)]
@@ -168,6 +226,63 @@ struct Report {
     /// Inference batches the in-process server ran, and the mean jobs per batch.
     batches: Option<f64>,
     mean_batch: Option<f64>,
+    /// Cores the rest of the machine kept busy on average during the runs (Linux only): 0 on an
+    /// otherwise idle machine; a row with a large figure competed with other work.
+    others_cores: Option<f64>,
+    /// Runs measured again because the rest of the machine was busy (`--quiet-below`).
+    rerun: usize,
+    /// Against the first `--max-batch` value at the same model and robot count, round by round
+    /// (each round runs both back to back): the mean of the per-round ratios of throughput and of
+    /// p50 latency with their 95 % intervals (needs `--rounds` 2 or more; absent for the first).
+    vs_first: Option<Paired>,
+}
+
+#[derive(Serialize)]
+struct Paired {
+    throughput_ratio: MeanInterval,
+    latency_p50_ratio: MeanInterval,
+}
+
+impl Sample {
+    fn throughput(&self) -> f64 {
+        self.robots
+            .iter()
+            .map(|r| r.latency_ms.len())
+            .sum::<usize>() as f64
+            / self.wall_s
+    }
+
+    fn latency_p50(&self) -> f64 {
+        let mut v: Vec<f64> = self
+            .robots
+            .iter()
+            .flat_map(|r| r.latency_ms.iter().copied())
+            .collect();
+        v.sort_by(f64::total_cmp);
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            percentile(&v, 50.0)
+        }
+    }
+}
+
+/// Round-by-round ratios of `samples` to `first` (the same rounds of the first --max-batch value).
+fn paired(samples: &[Sample], first: &[Sample]) -> Option<Paired> {
+    if samples.len() < 2 {
+        return None;
+    }
+    let ratios = |f: fn(&Sample) -> f64| -> Vec<f64> {
+        samples
+            .iter()
+            .zip(first)
+            .map(|(s, b)| f(s) / f(b))
+            .collect()
+    };
+    Some(Paired {
+        throughput_ratio: MeanInterval::of(&ratios(Sample::throughput)),
+        latency_p50_ratio: MeanInterval::of(&ratios(Sample::latency_p50)),
+    })
 }
 
 #[derive(Serialize)]
@@ -220,6 +335,29 @@ impl ServedModel {
     }
 }
 
+/// Busy CPU time of the whole machine (steal included) and of this process, in clock ticks.
+fn cpu_ticks() -> Option<(u64, u64)> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let cpu: Vec<u64> = stat
+        .lines()
+        .next()?
+        .split_whitespace()
+        .skip(1)
+        .map(|v| v.parse().ok())
+        .collect::<Option<_>>()?;
+    // user nice system idle iowait irq softirq steal …: everything but idle and iowait.
+    let busy = cpu.iter().take(8).sum::<u64>() - cpu.get(3)? - cpu.get(4)?;
+    let me = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command's closing parenthesis start at field 3 (state); utime and stime
+    // are fields 14 and 15.
+    let fields: Vec<&str> = me.rsplit_once(')')?.1.split_whitespace().collect();
+    let own = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
+    Some((busy, own))
+}
+
+/// Linux reports /proc times in USER_HZ ticks, 100 per second on every mainstream architecture.
+const TICKS_PER_S: f64 = 100.0;
+
 fn load_average() -> Option<f64> {
     std::fs::read_to_string("/proc/loadavg")
         .ok()?
@@ -250,7 +388,7 @@ pub fn run(args: ServerArgs) -> Result<()> {
         Some(url) => {
             for &clients in &args.clients {
                 let samples = (0..args.rounds)
-                    .map(|_| world.measure(url, clients))
+                    .map(|_| quietly(args.quiet_below, || world.measure(url, clients)))
                     .collect::<Result<Vec<_>>>()?;
                 reports.push(report(url, None, clients, &args, &samples));
             }
@@ -277,12 +415,18 @@ pub fn run(args: ServerArgs) -> Result<()> {
                             order.reverse();
                         }
                         for i in order {
-                            samples[i].push(world.in_process(&model, &served[i], clients)?);
+                            samples[i].push(quietly(args.quiet_below, || {
+                                world.in_process(&model, &served[i], clients)
+                            })?);
                         }
                     }
-                    for (served, samples) in served.into_iter().zip(samples) {
+                    for (i, served) in served.into_iter().enumerate() {
                         let url = "in-process".to_string();
-                        reports.push(report(&url, Some(served), clients, &args, &samples));
+                        let mut report = report(&url, Some(served), clients, &args, &samples[i]);
+                        if i > 0 {
+                            report.vs_first = paired(&samples[i], &samples[0]);
+                        }
+                        reports.push(report);
                     }
                 }
             }
@@ -371,6 +515,7 @@ impl World<'_> {
         // Every robot has its episode before the clock starts.
         start.wait();
         let started = Instant::now();
+        let ticks_before = cpu_ticks();
         let mut robots = Vec::new();
         for h in handles {
             robots.push(
@@ -378,10 +523,15 @@ impl World<'_> {
                     .map_err(|_| anyhow::anyhow!("a robot thread panicked"))??,
             );
         }
+        let others_cpu_s = ticks_before
+            .zip(cpu_ticks())
+            .map(|(before, after)| others_ticks(before, after) as f64 / TICKS_PER_S);
         Ok(Sample {
             robots,
             wall_s: started.elapsed().as_secs_f64(),
             batches: None,
+            others_cpu_s,
+            rerun: 0,
         })
     }
 }
@@ -465,6 +615,27 @@ fn report(
         queue_p99_ms: pct(&queue_ms, 99.0),
         batches: batches.map(|b| b.0),
         mean_batch: batches.map(|(n, jobs)| jobs / n),
+        others_cores: samples
+            .iter()
+            .map(|s| s.others_cpu_s)
+            .sum::<Option<f64>>()
+            .map(|cpu| cpu / wall_s),
+        rerun: samples.iter().map(|s| s.rerun).sum(),
+        vs_first: None,
+    }
+}
+
+/// A ratio's mean with its 95 % interval.
+fn interval(m: &MeanInterval) -> String {
+    format!("{:.3} [{:.3}, {:.3}]", m.mean, m.low, m.high)
+}
+
+/// Milliseconds to three significant figures, at least whole ones.
+fn ms(v: f64) -> String {
+    if v < 100.0 {
+        format!("{v:.1}")
+    } else {
+        format!("{v:.0}")
     }
 }
 
@@ -521,10 +692,17 @@ fn print_tables(sweep: &SweepReport, args: &ServerArgs) {
                         r.throughput_steps_per_s / b.throughput_steps_per_s
                     )
                 }),
-                format!("{:.0}", r.latency_p50_ms),
-                format!("{:.0}", r.latency_p99_ms),
-                format!("{:.0}", r.queue_p50_ms),
+                r.vs_first
+                    .as_ref()
+                    .map_or("—".into(), |p| interval(&p.throughput_ratio)),
+                ms(r.latency_p50_ms),
+                r.vs_first
+                    .as_ref()
+                    .map_or("—".into(), |p| interval(&p.latency_p50_ratio)),
+                ms(r.latency_p99_ms),
+                ms(r.queue_p50_ms),
                 r.mean_batch.map_or("—".into(), |m| format!("{m:.1}")),
+                r.others_cores.map_or("—".into(), |c| format!("{c:.2}")),
             ]
         })
         .collect();
@@ -540,21 +718,33 @@ fn print_tables(sweep: &SweepReport, args: &ServerArgs) {
                 "errors",
                 "steps/s",
                 "vs first max batch",
+                "per round (95 %)",
                 "p50 ms",
+                "p50 per round (95 %)",
                 "p99 ms",
                 "queue p50 ms",
                 "mean batch",
+                "others' cores",
             ],
             &rows
         )
     );
     println!(
-        "\nlatency: post to answer as the robot sees it (frame rendering and PNG encoding excluded); \
-         queue: waiting for the inference worker; mean batch: jobs per inference batch"
+        "\nvs first max batch: steps/s over the first --max-batch value's at the same robots; per \
+         round: the mean of the round-by-round ratios of steps/s (and of p50) with its 95 % interval\n\
+         latency: post to answer as the robot sees it (frame rendering and PNG encoding excluded); \
+         queue: waiting for the inference worker; mean batch: jobs per inference batch; \
+         others' cores: how many cores the rest of the machine kept busy meanwhile"
     );
     let unexpected: usize = sweep.runs.iter().map(|r| r.unexpected.len()).sum();
     let stuck: usize = sweep.runs.iter().map(|r| r.stuck_episodes).sum();
     let episodes: usize = sweep.runs.iter().map(|r| r.clients * r.rounds).sum();
+    let rerun: usize = sweep.runs.iter().map(|r| r.rerun).sum();
+    if let Some(limit) = args.quiet_below {
+        println!(
+            "{rerun} runs were measured again because the rest of the machine kept {limit} cores or more busy"
+        );
+    }
     println!("contract: {unexpected} undocumented answers, {stuck} of {episodes} episodes stuck");
 }
 
