@@ -90,10 +90,14 @@ pub(crate) fn shard_names(index_path: &Path) -> Result<Vec<String>> {
 pub(crate) struct Weights {
     vb: VarBuilder<'static>,
     component: String,
+    /// The dtype of everything but the products' weights and the embedding (norms, biases,
+    /// position embeddings): the activations' ([`crate::linear::activation_dtype`]).
+    compute: DType,
 }
 
 impl Weights {
-    /// Memory-maps the component's safetensors; tensors are converted to `dtype` as they are read.
+    /// Memory-maps the component's safetensors; the products' weights and the embedding are
+    /// converted to `dtype` as they are read, the rest to the activations' dtype for `dtype`.
     pub fn open(root: &Path, component: &str, dtype: DType, device: &Device) -> Result<Self> {
         let files = component_files(&root.join(component))?;
         // SAFETY: the files are opened read-only and must not be modified while the model is loaded,
@@ -105,6 +109,7 @@ impl Weights {
         Ok(Self {
             vb,
             component: format!("{component}/"),
+            compute: crate::linear::activation_dtype(dtype, device),
         })
     }
 
@@ -117,13 +122,20 @@ impl Weights {
         Self {
             vb: VarBuilder::from_tensors(tensors, dtype, device),
             component: format!("{component}/"),
+            compute: crate::linear::activation_dtype(dtype, device),
         }
+    }
+
+    /// The activations' dtype for these weights.
+    pub fn compute_dtype(&self) -> DType {
+        self.compute
     }
 
     pub fn pp(&self, prefix: impl ToString) -> Self {
         Self {
             vb: self.vb.pp(prefix),
             component: self.component.clone(),
+            compute: self.compute,
         }
     }
 
@@ -136,10 +148,18 @@ impl Weights {
         }
     }
 
-    /// A tensor that must exist with exactly this shape.
+    /// A tensor that must exist with exactly this shape, in the activations' dtype.
     pub fn get(&self, shape: impl Into<Shape>, name: &str) -> Result<Tensor> {
-        let shape: Shape = shape.into();
-        let tensor = self.get_any(name, shape.dims())?;
+        self.checked(shape.into(), name, self.compute)
+    }
+
+    /// [`Self::get`] in the weights' own dtype (a product's weight matrix).
+    pub fn get_stored(&self, shape: impl Into<Shape>, name: &str) -> Result<Tensor> {
+        self.checked(shape.into(), name, self.vb.dtype())
+    }
+
+    fn checked(&self, shape: Shape, name: &str, dtype: DType) -> Result<Tensor> {
+        let tensor = self.get_any_as(name, shape.dims(), dtype)?;
         if tensor.dims() != shape.dims() {
             return Err(ModelError::TensorShape {
                 component: self.component.clone(),
@@ -151,9 +171,14 @@ impl Weights {
         Ok(tensor)
     }
 
-    /// A tensor whose shape the caller checks itself (e.g. the embedding, which defines the vocabulary);
-    /// `expected` is only used in the error when the tensor is missing.
+    /// A tensor whose shape the caller checks itself (e.g. the embedding, which defines the
+    /// vocabulary), in the weights' own dtype; `expected` is only used in the error when the
+    /// tensor is missing.
     pub fn get_any(&self, name: &str, expected: &[usize]) -> Result<Tensor> {
+        self.get_any_as(name, expected, self.vb.dtype())
+    }
+
+    fn get_any_as(&self, name: &str, expected: &[usize], dtype: DType) -> Result<Tensor> {
         if !self.vb.contains_tensor(name) {
             return Err(ModelError::MissingTensor {
                 component: self.component.clone(),
@@ -161,7 +186,7 @@ impl Weights {
                 expected: expected.to_vec(),
             });
         }
-        Ok(self.vb.get_unchecked(name)?)
+        Ok(self.vb.get_unchecked_dtype(name, dtype)?)
     }
 
     pub fn shape_error(&self, name: &str, expected: Vec<usize>, found: Vec<usize>) -> ModelError {
@@ -179,7 +204,7 @@ impl Weights {
         out_dim: usize,
         bias: bool,
     ) -> Result<crate::linear::Linear> {
-        let weight = self.get((out_dim, in_dim), "weight")?;
+        let weight = self.get_stored((out_dim, in_dim), "weight")?;
         let bias = if bias {
             Some(self.get(out_dim, "bias")?)
         } else {

@@ -27,6 +27,16 @@ impl Linear {
     }
 }
 
+/// The activations' dtype for weights stored in `weights`: f32 on the CPU for bf16 and f16 (the
+/// CPU has no arithmetic in either; the weights stay stored in it and are widened inside each
+/// product, so rounding the activations too would only lose accuracy and time), else the weights'.
+pub(crate) fn activation_dtype(weights: DType, device: &Device) -> DType {
+    match weights {
+        DType::BF16 | DType::F16 if device.is_cpu() => DType::F32,
+        other => other,
+    }
+}
+
 /// The dtype a product of tensors like `t` runs in: f32 for bf16 on the CPU (no kernel), else its own.
 pub(crate) fn matmul_dtype(t: &Tensor) -> DType {
     if t.dtype() == DType::BF16 && t.device().is_cpu() {
@@ -62,7 +72,10 @@ impl Linear {
         match self.product(x, None, false)? {
             Some((mut y, dims)) => {
                 match &self.bias {
-                    Some(b) => crate::fast::add_gelu_tanh_in_place(&mut y, &b.to_vec1::<f32>()?),
+                    Some(b) => crate::fast::add_gelu_tanh_in_place(
+                        &mut y,
+                        &b.to_dtype(DType::F32)?.to_vec1::<f32>()?,
+                    ),
                     None => crate::fast::gelu_tanh_in_place(&mut y),
                 }
                 Tensor::from_vec(y, dims, &Device::Cpu)
@@ -108,11 +121,12 @@ impl Linear {
         residual: Option<&Tensor>,
         with_bias: bool,
     ) -> candle_core::Result<Option<(Vec<f32>, Vec<usize>)>> {
-        let all_f32 = [Some(x), Some(&self.weight), self.bias.as_ref(), residual]
-            .into_iter()
-            .flatten()
-            .all(|t| t.dtype() == DType::F32 && t.device().is_cpu());
-        if !all_f32 {
+        // f32 activations; the weight f32 or half precision (widened in the product), the bias
+        // in any precision (read as f32 once).
+        let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu();
+        let weight_ok = self.weight.device().is_cpu()
+            && matches!(self.weight.dtype(), DType::F32 | DType::BF16 | DType::F16);
+        if !(f32_cpu(x) && residual.is_none_or(f32_cpu) && weight_ok) {
             return Ok(None);
         }
         let (n, k) = self.weight.dims2()?;
@@ -129,7 +143,7 @@ impl Linear {
         // The output starts as residual + bias, bias, or nothing at all (the product then writes
         // every value without reading), and the product is added to it.
         let bias = match &self.bias {
-            Some(b) if with_bias => Some(b.to_vec1::<f32>()?),
+            Some(b) if with_bias => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
             _ => None,
         };
         let mut read_dst = true;
@@ -151,45 +165,66 @@ impl Linear {
             (None, None) => vec![0f32; m * n],
         };
         let x = x.contiguous()?;
+        let weight = self.weight.contiguous()?;
+        let (storage, layout) = weight.storage_and_layout();
+        let w = WeightValues::of(&storage, layout)?;
         with_f32(&x, |xs| {
-            with_f32(&self.weight.contiguous()?, |w| {
-                if m <= FEW_ROWS {
-                    few_rows(xs, w, k, &mut y);
-                } else {
-                    // The buffer's start whether its values are set or only reserved.
-                    let dst = y.as_mut_ptr();
-                    // SAFETY: `xs` is `[m, k]`, `w` is `[n, k]` and `y` is `[m, n]`, all row-major
-                    // and contiguous; the product reads W as Wᵀ through its strides.
-                    unsafe {
-                        gemm::gemm(
-                            m,
-                            n,
-                            k,
-                            dst,
-                            1,
-                            n as isize,
-                            read_dst,
-                            xs.as_ptr(),
-                            1,
-                            k as isize,
-                            w.as_ptr(),
-                            k as isize,
-                            1,
-                            1.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::Rayon(rayon::current_num_threads()),
-                        );
+            if m <= FEW_ROWS {
+                few_rows(xs, &w, k, &mut y);
+                return Ok(());
+            }
+            // A half-precision weight is widened a tile of rows at a time into one buffer, each
+            // tile's product written into its columns of the output: the widening is a pass over
+            // the weight, small next to the product's m·n·k, and the f32 copy never exceeds a tile
+            // (an 8B-shaped layer cannot be widened whole on a 24 GiB machine and stay cheap).
+            let tile = match &w {
+                WeightValues::F32(_) => n,
+                _ => (WIDENED_TILE / k.max(1)).clamp(1, n),
+            };
+            let mut widened = Vec::new();
+            for start in (0..n).step_by(tile.max(1)) {
+                let cols = tile.min(n - start);
+                let w_tile: &[f32] = match &w {
+                    WeightValues::F32(w) => &w[start * k..(start + cols) * k],
+                    half => {
+                        widened.resize(cols * k, 0f32);
+                        half.widen_rows(start, k, &mut widened);
+                        &widened
                     }
-                    if !read_dst {
-                        // SAFETY: with k > 0 the product has written all m·n values.
-                        unsafe { y.set_len(m * n) };
-                    }
+                };
+                // SAFETY: `xs` is `[m, k]`, `w_tile` is `[cols, k]` and `y` is `[m, n]`, all
+                // row-major and contiguous; the product reads the tile as its transpose through
+                // its strides and writes columns `start..start + cols` of `y`, inside the buffer
+                // reserved for all m·n values.
+                unsafe {
+                    gemm::gemm(
+                        m,
+                        cols,
+                        k,
+                        y.as_mut_ptr().add(start),
+                        1,
+                        n as isize,
+                        read_dst,
+                        xs.as_ptr(),
+                        1,
+                        k as isize,
+                        w_tile.as_ptr(),
+                        k as isize,
+                        1,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::Rayon(rayon::current_num_threads()),
+                    );
                 }
-                Ok(())
-            })
+            }
+            if !read_dst {
+                // SAFETY: with k > 0 the tiles' products have written all m·n values.
+                unsafe { y.set_len(m * n) };
+            }
+            Ok(())
         })?;
         Ok(Some((y, out_dims)))
     }
@@ -244,6 +279,70 @@ fn rows_plus(rows: &[f32], n: usize, bias: Option<&[f32]>) -> Vec<f32> {
 /// Up to this many rows the weights are streamed through dot products instead of gemm.
 const FEW_ROWS: usize = 4;
 
+/// Values of a half-precision weight widened to f32 per product tile: 8 MiB of f32.
+const WIDENED_TILE: usize = 1 << 21;
+
+/// A contiguous CPU weight's values in its stored precision.
+enum WeightValues<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [half::bf16]),
+    F16(&'a [half::f16]),
+}
+
+impl<'a> WeightValues<'a> {
+    fn of(storage: &'a Storage, layout: &candle_core::Layout) -> candle_core::Result<Self> {
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("linear: a contiguous weight was expected")
+        };
+        Ok(match storage {
+            Storage::Cpu(CpuStorage::F32(w)) => Self::F32(&w[start..end]),
+            Storage::Cpu(CpuStorage::BF16(w)) => Self::Bf16(&w[start..end]),
+            Storage::Cpu(CpuStorage::F16(w)) => Self::F16(&w[start..end]),
+            _ => candle_core::bail!("linear: an f32, bf16 or f16 CPU weight was expected"),
+        })
+    }
+
+    /// Writes rows `first..first + out.len() / k` widened to f32 into `out`, on all threads.
+    fn widen_rows(&self, first: usize, k: usize, out: &mut [f32]) {
+        let (at, len) = (first * k, out.len());
+        let per_task = k * (16_384 / k.max(1)).max(1);
+        match self {
+            Self::F32(w) => out.copy_from_slice(&w[at..at + len]),
+            Self::Bf16(w) => out
+                .par_chunks_mut(per_task)
+                .zip(w[at..at + len].par_chunks(per_task))
+                .for_each(|(o, w)| widen_bf16(w, o)),
+            Self::F16(w) => out
+                .par_chunks_mut(per_task)
+                .zip(w[at..at + len].par_chunks(per_task))
+                .for_each(|(o, w)| {
+                    use half::slice::HalfFloatSliceExt;
+                    w.convert_to_f32_slice(o)
+                }),
+        }
+    }
+
+    /// [`Self::widen_rows`] on the calling thread only (inside a task of its own).
+    fn widen_rows_here(&self, first: usize, k: usize, out: &mut [f32]) {
+        let at = first * k;
+        match self {
+            Self::F32(w) => out.copy_from_slice(&w[at..at + out.len()]),
+            Self::Bf16(w) => widen_bf16(&w[at..at + out.len()], out),
+            Self::F16(w) => {
+                use half::slice::HalfFloatSliceExt;
+                w[at..at + out.len()].convert_to_f32_slice(out)
+            }
+        }
+    }
+}
+
+/// bf16 is the top half of an f32: widening is a shift, which the compiler vectorises.
+fn widen_bf16(w: &[half::bf16], out: &mut [f32]) {
+    for (o, v) in out.iter_mut().zip(w) {
+        *o = f32::from_bits((v.to_bits() as u32) << 16);
+    }
+}
+
 /// The contiguous f32 values of a CPU tensor, lent to `f`.
 pub(crate) fn with_f32<T>(
     t: &Tensor,
@@ -256,17 +355,31 @@ pub(crate) fn with_f32<T>(
     }
 }
 
-/// `y[r] += W · x[r]` for the few rows of `xs`, reading each weight row once for all of them.
-fn few_rows(xs: &[f32], w: &[f32], k: usize, y: &mut [f32]) {
+/// `y[r] += W · x[r]` for the few rows of `xs`, reading each weight row once for all of them; a
+/// half-precision weight is read in its own precision (half the bytes of f32, which is what a
+/// decoding step waits for) and widened 16 rows at a time in the task's own buffer.
+fn few_rows(xs: &[f32], w: &WeightValues<'_>, k: usize, y: &mut [f32]) {
     let m = xs.len() / k;
-    let n = w.len() / k;
+    let n = y.len() / m;
     // Outputs per task: 256 weight rows (384 KB at k = 384) are worth a hand-off between threads.
     const OUTPUTS: usize = 256;
+    const WIDENED: usize = 16;
     let mut transposed = vec![0f32; n * m];
     transposed
         .par_chunks_mut(OUTPUTS * m)
         .enumerate()
-        .for_each(|(c, out)| dot_rows(&w[c * OUTPUTS * k..], k, xs, out));
+        .for_each(|(c, out)| match w {
+            WeightValues::F32(w) => dot_rows(&w[c * OUTPUTS * k..], k, xs, out),
+            half => {
+                let mut rows = vec![0f32; WIDENED * k];
+                for (i, out) in out.chunks_mut(WIDENED * m).enumerate() {
+                    let count = out.len() / m;
+                    let rows = &mut rows[..count * k];
+                    half.widen_rows_here(c * OUTPUTS + i * WIDENED, k, rows);
+                    dot_rows(rows, k, xs, out);
+                }
+            }
+        });
     for (j, outs) in transposed.chunks_exact(m).enumerate() {
         for (r, v) in outs.iter().enumerate() {
             y[r * n + j] += v;
@@ -411,6 +524,53 @@ mod tests {
         for (a, e) in a.iter().zip(&e) {
             // These inputs are exact in bf16, so only the output rounding (8 bits) differs.
             assert!((a - e).abs() <= e.abs() / 128.0 + 1e-6, "{a} vs {e}");
+        }
+    }
+
+    /// Half-precision weights with f32 activations (the CPU's bf16 and f16): every path (few rows,
+    /// gemm in one tile and across several tiles, with bias, residual and the fused activations)
+    /// gives what f32 gives on the same weights widened, to the products' summation order.
+    #[test]
+    fn half_weights_with_f32_activations_match_the_widened_f32_layer() {
+        let dev = Device::Cpu;
+        // n·k above WIDENED_TILE: the gemm path runs in three tiles, the last one partial.
+        let (n, k) = (2 * (WIDENED_TILE / 1024) + 100, 1024);
+        for dtype in [DType::BF16, DType::F16] {
+            let w = Tensor::randn(0f32, 0.05, (n, k), &dev)
+                .unwrap()
+                .to_dtype(dtype)
+                .unwrap();
+            let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+            let wide = w.to_dtype(DType::F32).unwrap();
+            let half = Linear::new(w, Some(b.to_dtype(dtype).unwrap()));
+            let f32_layer = Linear::new(
+                wide,
+                Some(b.to_dtype(dtype).unwrap().to_dtype(DType::F32).unwrap()),
+            );
+            for rows in [1, 4, 5, 40] {
+                let x = Tensor::randn(0f32, 1.0, (1, rows, k), &dev).unwrap();
+                let r = Tensor::randn(0f32, 1.0, (1, rows, n), &dev).unwrap();
+                let max_diff = crate::testing::max_abs_diff;
+                let got = half.forward(&x).unwrap();
+                assert_eq!(got.dtype(), DType::F32);
+                let want = f32_layer.forward(&x).unwrap();
+                assert!(max_diff(&got, &want) < 1e-4, "{dtype:?}, {rows} rows");
+                let got = half.forward_residual(&x, &r).unwrap();
+                let want = f32_layer.forward_residual(&x, &r).unwrap();
+                assert!(
+                    max_diff(&got, &want) < 1e-4,
+                    "{dtype:?}, {rows} rows, residual"
+                );
+                let got = half.forward_gelu_tanh(&x).unwrap();
+                let want = f32_layer.forward_gelu_tanh(&x).unwrap();
+                assert!(max_diff(&got, &want) < 1e-4, "{dtype:?}, {rows} rows, GELU");
+                let got = half.forward_swiglu(&half, &x).unwrap();
+                let want = f32_layer.forward_swiglu(&f32_layer, &x).unwrap();
+                assert!(
+                    max_diff(&got, &want) < 1e-3,
+                    "{dtype:?}, {rows} rows, SwiGLU"
+                );
+            }
         }
     }
 }

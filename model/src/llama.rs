@@ -344,7 +344,7 @@ pub struct Llama {
 
 impl Llama {
     /// `w` is rooted at the LLM's safetensors (HF `LlamaForCausalLM` names).
-    pub(crate) fn load(w: &Weights, cfg: &LlamaConfig, rope: Rope, dtype: DType) -> Result<Self> {
+    pub(crate) fn load(w: &Weights, cfg: &LlamaConfig, rope: Rope) -> Result<Self> {
         let hidden = cfg.hidden_size;
         let embed_name = "model.embed_tokens.weight";
         let embed_tokens = w.get_any(embed_name, &[cfg.vocab_size.unwrap_or(0), hidden])?;
@@ -380,7 +380,7 @@ impl Llama {
             norm,
             lm_head,
             dims,
-            dtype,
+            dtype: w.compute_dtype(),
         })
     }
 
@@ -401,7 +401,10 @@ impl Llama {
             )));
         }
         let ids = Tensor::new(ids, self.device())?;
-        Ok(self.embed_tokens.index_select(&ids, 0)?)
+        Ok(self
+            .embed_tokens
+            .index_select(&ids, 0)?
+            .to_dtype(self.dtype)?)
     }
 
     /// A fresh state able to hold `capacity` positions without reallocating.

@@ -247,7 +247,10 @@ pub struct Navila {
     action_word_ids: Vec<u32>,
     black: OnceLock<FrameFeatures>,
     name: String,
+    /// The weights' precision.
     dtype: DType,
+    /// The activations' ([`crate::linear::activation_dtype`]): f32 on the CPU for every precision.
+    compute: DType,
     parameters: usize,
 }
 
@@ -303,7 +306,8 @@ impl Navila {
             config.vision.hidden_size,
             config.llm.hidden_size,
         )?;
-        let llm = Llama::load(&parts.llm, &config.llm, config.rope, dtype)?;
+        let llm = Llama::load(&parts.llm, &config.llm, config.rope)?;
+        let compute = parts.llm.compute_dtype();
         let answer_ids = ANSWERS
             .iter()
             .map(|a| tokenizer.encode_plain(a))
@@ -339,6 +343,7 @@ impl Navila {
             black: OnceLock::new(),
             name,
             dtype,
+            compute,
             parameters,
         })
     }
@@ -387,7 +392,7 @@ impl Navila {
         let size = self.config.vision.image_size as u32;
         Ok(crate::image::preprocess(image, size, self.device())?
             .unsqueeze(0)?
-            .to_dtype(self.dtype)?)
+            .to_dtype(self.compute)?)
     }
 
     /// The selected vision layer's hidden state `[1, patches, vision_hidden]` for given pixels.
@@ -398,7 +403,7 @@ impl Navila {
     /// Encodes one frame (decode → resize → SigLIP → projector); cache the result per episode.
     pub fn encode_frame(&self, image: &RgbImage) -> Result<FrameFeatures> {
         let hidden = self.vision_hidden(&self.pixels(image)?)?;
-        Ok(FrameFeatures(self.projector.forward(&hidden)?.squeeze(0)?))
+        self.features(self.projector.forward(&hidden)?.squeeze(0)?)
     }
 
     /// Encodes several frames in one batch through SigLIP and the projector (larger products than
@@ -415,8 +420,14 @@ impl Navila {
         let hidden = self.vision_hidden(&Tensor::cat(&pixels, 0)?)?;
         let projected = self.projector.forward(&hidden)?;
         (0..images.len())
-            .map(|i| Ok(FrameFeatures(projected.get(i)?)))
+            .map(|i| self.features(projected.get(i)?))
             .collect()
+    }
+
+    /// A frame's projector output as cached: in the weights' precision, so a half-precision model
+    /// holds half the bytes per frame even where it computes in f32 (the CPU).
+    fn features(&self, projected: Tensor) -> Result<FrameFeatures> {
+        Ok(FrameFeatures(projected.to_dtype(self.dtype)?))
     }
 
     /// The features of NaVILA's black pad frame (computed once).
@@ -460,7 +471,7 @@ impl Navila {
                         frame.0.dims()
                     )));
                 }
-                pieces.push(frame.0.to_dtype(self.dtype)?);
+                pieces.push(frame.0.to_dtype(self.compute)?);
             } else {
                 run.push(u32::try_from(id).map_err(|_| {
                     ModelError::InvalidRequest(format!("negative token id {id} in prompt"))

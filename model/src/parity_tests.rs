@@ -278,7 +278,7 @@ fn llama3_rope_scaling_matches_transformers() {
     assert!(rope.llama3.is_some());
     let weights =
         crate::checkpoint::Weights::open(&dir, "llm", DType::F32, f.model.device()).unwrap();
-    let llm = crate::llama::Llama::load(&weights, &config.llm, rope, DType::F32).unwrap();
+    let llm = crate::llama::Llama::load(&weights, &config.llm, rope).unwrap();
     let layout = f.model.layout(&f.expected.instruction).unwrap();
     let frames: Vec<_> = f
         .frames
@@ -362,8 +362,10 @@ struct Tolerance {
 
 #[test]
 fn reduced_precision_agrees_with_f32_within_stated_tolerances() {
-    // Measured: bf16 projector 0.044, logits 0.18, taps 3.7e-4 to 5.3e-4 (a change of the last bit
-    // anywhere moves bf16's result that much on these sharp heads); f16 0.0077, 0.014, 7.3e-5.
+    // Measured with bf16 activations (a GPU's): bf16 projector 0.044, logits 0.18, taps 3.7e-4 to
+    // 5.3e-4 (a change of the last bit anywhere moves bf16's result that much on these sharp
+    // heads); f16 0.0077, 0.014, 7.3e-5. On the CPU (weights and cached frame features in the dtype,
+    // f32 activations): bf16 0.020, 0.089, 1.3e-4; f16 0.0029, 0.0081, 2.4e-5.
     let cases = [
         Tolerance {
             dtype: DType::BF16,
@@ -385,9 +387,14 @@ fn reduced_precision_agrees_with_f32_within_stated_tolerances() {
         let name = |what: &str| format!("{:?} {what}", tol.dtype);
         let (layout, frames, embeddings) = spliced(&f);
         assert_eq!(
+            f.model.summary().dtype,
+            format!("{:?}", tol.dtype).to_lowercase(),
+            "weights in the dtype"
+        );
+        assert_eq!(
             frames[0].tensor().dtype(),
             tol.dtype,
-            "weights and activations in the dtype"
+            "frame features cached in the dtype"
         );
         let projected: Vec<Tensor> = frames
             .iter()

@@ -134,7 +134,7 @@ impl VisionTower {
         let patches = cfg.grid() * cfg.grid();
         let conv_w = emb
             .pp("patch_embedding")
-            .get((h, cfg.num_channels, p, p), "weight")?;
+            .get_stored((h, cfg.num_channels, p, p), "weight")?;
         let conv_b = emb.pp("patch_embedding").get(h, "bias")?;
         let patch_embedding = Linear::new(conv_w.flatten_from(1)?, Some(conv_b));
         let position_embedding = emb.pp("position_embedding").get((patches, h), "weight")?;
