@@ -25,9 +25,11 @@ pub struct ModelArgs {
     /// cuda`, else cpu. CUDA without a usable GPU is an error, never a silent fall-back.
     #[arg(long, value_name = "cpu|cuda")]
     device: Option<DeviceChoice>,
-    /// Precision of the weights and activations: `f32`, `bf16` or `f16` (attention probabilities,
-    /// taps and logits are f32 in every case). Default: bf16 on CUDA, f32 on the CPU.
-    #[arg(long, value_name = "f32|bf16|f16")]
+    /// Precision of the weights: `f32`, `bf16`, `f16`, or `q8_0` (the LLM's decoder-block linears
+    /// block-quantised as GGUF's Q8_0, the rest bf16). Activations are in it on CUDA and f32 on
+    /// the CPU; attention probabilities, taps and logits are f32 in every case. Default: bf16 on
+    /// CUDA, f32 on the CPU.
+    #[arg(long, value_name = "f32|bf16|f16|q8_0")]
     dtype: Option<Precision>,
 }
 

@@ -93,6 +93,8 @@ pub(crate) struct Weights {
     /// The dtype of everything but the products' weights and the embedding (norms, biases,
     /// position embeddings): the activations' ([`crate::linear::activation_dtype`]).
     compute: DType,
+    /// The decoder blocks' linears are block-quantised to Q8_0 (`--dtype q8_0`).
+    q8_0: bool,
 }
 
 impl Weights {
@@ -110,6 +112,7 @@ impl Weights {
             vb,
             component: format!("{component}/"),
             compute: crate::linear::activation_dtype(dtype, device),
+            q8_0: false,
         })
     }
 
@@ -123,7 +126,17 @@ impl Weights {
             vb: VarBuilder::from_tensors(tensors, dtype, device),
             component: format!("{component}/"),
             compute: crate::linear::activation_dtype(dtype, device),
+            q8_0: false,
         }
+    }
+
+    /// These weights with [`Self::block_linear`]s block-quantised to Q8_0 by [`Self::finish`].
+    pub fn with_q8_0(self, q8_0: bool) -> Self {
+        Self { q8_0, ..self }
+    }
+
+    pub fn is_q8_0(&self) -> bool {
+        self.q8_0
     }
 
     /// The activations' dtype for these weights.
@@ -136,6 +149,7 @@ impl Weights {
             vb: self.vb.pp(prefix),
             component: self.component.clone(),
             compute: self.compute,
+            q8_0: self.q8_0,
         }
     }
 
@@ -211,6 +225,35 @@ impl Weights {
             None
         };
         Ok(crate::linear::Linear::new(weight, bias))
+    }
+
+    /// A decoder block's linear before [`Self::finish`]: with Q8_0 chosen, its weight is read as
+    /// f32 from the file (quantised from the checkpoint's own values, not from a rounded copy), else
+    /// as [`Self::linear`].
+    pub fn block_linear(&self, in_dim: usize, out_dim: usize) -> Result<crate::linear::Linear> {
+        if !self.q8_0 {
+            return self.linear(in_dim, out_dim, false);
+        }
+        let weight = self.checked((out_dim, in_dim).into(), "weight", DType::F32)?;
+        Ok(crate::linear::Linear::new(weight, None))
+    }
+
+    /// A block linear (fused or not) as it is kept: quantised to Q8_0 when that is chosen, its
+    /// error naming the layer and the flag.
+    pub fn finish(
+        &self,
+        layer: crate::linear::Linear,
+        name: &str,
+    ) -> Result<crate::linear::Linear> {
+        if !self.q8_0 {
+            return Ok(layer);
+        }
+        layer
+            .to_q8_0()
+            .map_err(|e| ModelError::PrecisionUnsupported {
+                precision: "q8_0",
+                message: format!("{}{}: {e}", self.component, self.full_name(name)),
+            })
     }
 
     pub fn layer_norm(&self, dim: usize, eps: f64) -> Result<crate::norm::Norm> {

@@ -61,6 +61,11 @@ pub enum ModelError {
         #[source]
         source: Option<candle_core::Error>,
     },
+    #[error("--dtype {precision}: {message}")]
+    PrecisionUnsupported {
+        precision: &'static str,
+        message: String,
+    },
     #[error("invalid request: {0}")]
     InvalidRequest(String),
     #[error("tensor computation: {0}")]

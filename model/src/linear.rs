@@ -11,20 +11,71 @@
 //! a 24 GiB machine) and the arithmetic is f32, as a bf16 GPU kernel accumulates it. Other devices
 //! use candle's matmul.
 
+use std::sync::Arc;
+
+use candle_core::quantized::{GgmlDType, QTensor};
 use candle_core::{CpuStorage, DType, Device, Module, Storage, Tensor};
 use rayon::prelude::*;
 
 #[derive(Debug, Clone)]
 pub(crate) struct Linear {
-    /// `[out, in]`, as checkpoints store it.
-    weight: Tensor,
+    weight: Weight,
     bias: Option<Tensor>,
 }
 
+/// A layer's `[out, in]` weight, as checkpoints store it.
+#[derive(Clone)]
+enum Weight {
+    Dense(Tensor),
+    /// GGUF's Q8_0: blocks of 32 consecutive inputs of one output, each 32 signed bytes and one
+    /// f16 scale (34 bytes for 32 values, 8.5 bits a weight).
+    Q8_0(Arc<QTensor>),
+}
+
+impl std::fmt::Debug for Weight {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Dense(w) => write!(f, "Dense({:?}, {:?})", w.dims(), w.dtype()),
+            Self::Q8_0(q) => write!(f, "Q8_0({:?})", q.shape().dims()),
+        }
+    }
+}
+
+/// The values per Q8_0 block: a quantised layer's inputs must be a multiple of it.
+pub(crate) const Q8_0_BLOCK: usize = 32;
+
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
+        Self {
+            weight: Weight::Dense(weight),
+            bias,
+        }
     }
+
+    /// The layer with its weight block-quantised to Q8_0 (the bias, if any, kept as it is). The
+    /// input size must be a multiple of 32; the caller names the layer in its error.
+    pub fn to_q8_0(&self) -> std::result::Result<Self, Q8_0Error> {
+        let Weight::Dense(w) = &self.weight else {
+            return Ok(self.clone());
+        };
+        let (_, k) = w.dims2()?;
+        if k % Q8_0_BLOCK != 0 {
+            return Err(Q8_0Error::Inputs(k));
+        }
+        Ok(Self {
+            weight: Weight::Q8_0(Arc::new(QTensor::quantize(w, GgmlDType::Q8_0)?)),
+            bias: self.bias.clone(),
+        })
+    }
+}
+
+/// Why a layer cannot be quantised to Q8_0.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum Q8_0Error {
+    #[error("{0} inputs are not a multiple of Q8_0's 32-value blocks")]
+    Inputs(usize),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
 }
 
 /// The activations' dtype for weights stored in `weights`: f32 on the CPU for bf16 and f16 (the
@@ -49,11 +100,18 @@ pub(crate) fn matmul_dtype(t: &Tensor) -> DType {
 impl Linear {
     /// One layer whose outputs are those of `parts` side by side (fused Q, K, V projections: one
     /// product reads the input once).
+    /// The parts must be dense (fuse first, then quantise).
     pub fn concat(parts: &[Linear]) -> candle_core::Result<Self> {
-        let weights: Vec<&Tensor> = parts.iter().map(|p| &p.weight).collect();
+        let weights = parts
+            .iter()
+            .map(|p| match &p.weight {
+                Weight::Dense(w) => Ok(w),
+                Weight::Q8_0(_) => candle_core::bail!("linear: quantised layers cannot be fused"),
+            })
+            .collect::<candle_core::Result<Vec<&Tensor>>>()?;
         let biases: Option<Vec<&Tensor>> = parts.iter().map(|p| p.bias.as_ref()).collect();
         Ok(Self {
-            weight: Tensor::cat(&weights, 0)?,
+            weight: Weight::Dense(Tensor::cat(&weights, 0)?),
             bias: biases.map(|b| Tensor::cat(&b, 0)).transpose()?,
         })
     }
@@ -121,15 +179,25 @@ impl Linear {
         residual: Option<&Tensor>,
         with_bias: bool,
     ) -> candle_core::Result<Option<(Vec<f32>, Vec<usize>)>> {
-        // f32 activations; the weight f32 or half precision (widened in the product), the bias
-        // in any precision (read as f32 once).
+        // f32 activations; the weight f32 or half precision (widened in the product) or Q8_0, the
+        // bias in any precision (read as f32 once).
         let f32_cpu = |t: &Tensor| t.dtype() == DType::F32 && t.device().is_cpu();
-        let weight_ok = self.weight.device().is_cpu()
-            && matches!(self.weight.dtype(), DType::F32 | DType::BF16 | DType::F16);
-        if !(f32_cpu(x) && residual.is_none_or(f32_cpu) && weight_ok) {
+        if !(f32_cpu(x) && residual.is_none_or(f32_cpu)) {
             return Ok(None);
         }
-        let (n, k) = self.weight.dims2()?;
+        let weight = match &self.weight {
+            Weight::Dense(w)
+                if w.device().is_cpu()
+                    && matches!(w.dtype(), DType::F32 | DType::BF16 | DType::F16) =>
+            {
+                w
+            }
+            Weight::Q8_0(q) if q.device().is_cpu() => {
+                return self.q8_0_product(q, x, residual, with_bias).map(Some);
+            }
+            _ => return Ok(None),
+        };
+        let (n, k) = weight.dims2()?;
         let dims = x.dims().to_vec();
         if dims.last() != Some(&k) {
             candle_core::bail!("linear: input {dims:?} does not end in the weight's {k} inputs");
@@ -165,7 +233,7 @@ impl Linear {
             (None, None) => vec![0f32; m * n],
         };
         let x = x.contiguous()?;
-        let weight = self.weight.contiguous()?;
+        let weight = weight.contiguous()?;
         let (storage, layout) = weight.storage_and_layout();
         let w = WeightValues::of(&storage, layout)?;
         with_f32(&x, |xs| {
@@ -227,6 +295,69 @@ impl Linear {
             Ok(())
         })?;
         Ok(Some((y, out_dims)))
+    }
+}
+
+impl Linear {
+    /// The CPU product with a Q8_0 weight: candle's kernel (it rounds each input row to Q8_0 too
+    /// and takes integer dot products per block), then bias and residual added in one pass.
+    fn q8_0_product(
+        &self,
+        q: &QTensor,
+        x: &Tensor,
+        residual: Option<&Tensor>,
+        with_bias: bool,
+    ) -> candle_core::Result<(Vec<f32>, Vec<usize>)> {
+        let (n, k) = q.shape().dims2()?;
+        let dims = x.dims().to_vec();
+        if dims.last() != Some(&k) {
+            candle_core::bail!("linear: input {dims:?} does not end in the weight's {k} inputs");
+        }
+        let m: usize = dims[..dims.len() - 1].iter().product();
+        let mut out_dims = dims;
+        *out_dims.last_mut().expect("checked above") = n;
+        let mut y: Vec<f32> = x
+            .contiguous()?
+            .reshape((m, k))?
+            .apply_op1_no_bwd(q)?
+            .flatten_all()?
+            .to_vec1()?;
+        let bias = match &self.bias {
+            Some(b) if with_bias => Some(b.to_dtype(DType::F32)?.to_vec1::<f32>()?),
+            _ => None,
+        };
+        let residual = residual
+            .map(|r| {
+                if r.dims() != out_dims {
+                    candle_core::bail!(
+                        "linear: residual {:?} is not the output's {out_dims:?}",
+                        r.dims()
+                    );
+                }
+                r.contiguous()
+            })
+            .transpose()?;
+        if bias.is_some() || residual.is_some() {
+            let mut add = |r: Option<&[f32]>| {
+                y.par_chunks_mut(n.max(1)).enumerate().for_each(|(i, row)| {
+                    if let Some(b) = &bias {
+                        row.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+                    }
+                    if let Some(r) = r {
+                        let r = &r[i * n..(i + 1) * n];
+                        row.iter_mut().zip(r).for_each(|(v, r)| *v += r);
+                    }
+                })
+            };
+            match &residual {
+                Some(r) => with_f32(r, |r| {
+                    add(Some(r));
+                    Ok(())
+                })?,
+                None => add(None),
+            }
+        }
+        Ok((y, out_dims))
     }
 }
 
@@ -428,24 +559,38 @@ impl Module for Linear {
         // One 2-D product over all leading positions: a broadcast batched matmul is much slower.
         let rows: usize = lead.iter().product();
         let x2 = x.contiguous()?.reshape((rows, k))?;
-        let y = if matmul_dtype(&self.weight) != self.weight.dtype() {
+        let weight = match &self.weight {
+            Weight::Dense(w) => w,
+            Weight::Q8_0(q) => {
+                // The quantised kernels take f32 input on every device.
+                let y = x2.to_dtype(DType::F32)?.apply_op1_no_bwd(q.as_ref())?;
+                let y = match &self.bias {
+                    Some(b) => y.broadcast_add(&b.to_dtype(DType::F32)?)?,
+                    None => y,
+                };
+                let mut out = lead.to_vec();
+                out.push(q.shape().dims2()?.0);
+                return y.to_dtype(x.dtype())?.reshape(out);
+            }
+        };
+        let y = if matmul_dtype(weight) != weight.dtype() {
             let y = x2
                 .to_dtype(DType::F32)?
-                .matmul(&self.weight.to_dtype(DType::F32)?.t()?)?;
+                .matmul(&weight.to_dtype(DType::F32)?.t()?)?;
             let y = match &self.bias {
                 Some(b) => y.broadcast_add(&b.to_dtype(DType::F32)?)?,
                 None => y,
             };
             y.to_dtype(x.dtype())?
         } else {
-            let y = x2.matmul(&self.weight.t()?)?;
+            let y = x2.matmul(&weight.t()?)?;
             match &self.bias {
                 Some(b) => y.broadcast_add(b)?,
                 None => y,
             }
         };
         let mut out = lead.to_vec();
-        out.push(self.weight.dim(0)?);
+        out.push(weight.dim(0)?);
         y.reshape(out)
     }
 }
@@ -572,5 +717,50 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// A Q8_0 layer against the f32 layer it was quantised from: each output within Q8_0's
+    /// rounding of weights and inputs (measured up to 0.021 here, outputs of spread ≈ 1.3),
+    /// on the few-row and the many-row shapes, with bias, residual and the fused activations; an
+    /// input size off Q8_0's blocks is an error naming it.
+    #[test]
+    fn q8_0_layers_match_f32_to_the_blocks_rounding() {
+        let dev = Device::Cpu;
+        let (n, k) = (96, 320);
+        let w = Tensor::randn(0f32, 0.05, (n, k), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+        let f32_layer = Linear::new(w, Some(b));
+        let q = f32_layer.to_q8_0().unwrap();
+        assert!(matches!(q.weight, Weight::Q8_0(_)));
+        let max_diff = crate::testing::max_abs_diff;
+        for rows in [1, 4, 5, 40] {
+            let x = Tensor::randn(0f32, 1.0, (1, rows, k), &dev).unwrap();
+            let r = Tensor::randn(0f32, 1.0, (1, rows, n), &dev).unwrap();
+            let (got, want) = (q.forward(&x).unwrap(), f32_layer.forward(&x).unwrap());
+            assert_eq!(got.dims(), want.dims());
+            let diff = max_diff(&got, &want);
+            assert!(diff < 0.05, "{rows} rows: {diff}");
+            let got = q.forward_residual(&x, &r).unwrap();
+            let want = f32_layer.forward_residual(&x, &r).unwrap();
+            assert!(max_diff(&got, &want) < 0.05, "{rows} rows, residual");
+            let got = q.forward_gelu_tanh(&x).unwrap();
+            let want = f32_layer.forward_gelu_tanh(&x).unwrap();
+            assert!(max_diff(&got, &want) < 0.05, "{rows} rows, GELU");
+            let got = q.forward_swiglu(&q, &x).unwrap();
+            let want = f32_layer.forward_swiglu(&f32_layer, &x).unwrap();
+            // silu(g)·g squares the outputs' scale, and so their error: relative to the largest.
+            let scale = want.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+            let scale = scale.to_scalar::<f32>().unwrap();
+            let diff = max_diff(&got, &want);
+            assert!(
+                diff < 0.03 * scale,
+                "{rows} rows, SwiGLU: {diff} of {scale}"
+            );
+        }
+        let off = Linear::new(Tensor::zeros((4, 70), DType::F32, &dev).unwrap(), None);
+        let err = off.to_q8_0().unwrap_err().to_string();
+        assert!(err.contains("70 inputs"), "{err}");
+        // Quantised layers are fused before quantising, never after.
+        assert!(Linear::concat(&[q.clone(), q]).is_err());
     }
 }

@@ -46,14 +46,15 @@ struct Attention {
 impl Attention {
     fn load(w: &Weights, d: &LlamaDims) -> Result<Self> {
         let (q_out, kv_out) = (d.heads * d.head_dim, d.kv_heads * d.head_dim);
-        let part = |name: &str, out: usize| w.pp(name).linear(d.hidden, out, false);
+        let part = |name: &str, out: usize| w.pp(name).block_linear(d.hidden, out);
+        let qkv = Linear::concat(&[
+            part("q_proj", q_out)?,
+            part("k_proj", kv_out)?,
+            part("v_proj", kv_out)?,
+        ])?;
         Ok(Self {
-            qkv_proj: Linear::concat(&[
-                part("q_proj", q_out)?,
-                part("k_proj", kv_out)?,
-                part("v_proj", kv_out)?,
-            ])?,
-            o_proj: w.pp("o_proj").linear(q_out, d.hidden, false)?,
+            qkv_proj: w.finish(qkv, "{q,k,v}_proj")?,
+            o_proj: w.finish(w.pp("o_proj").block_linear(q_out, d.hidden)?, "o_proj")?,
             heads: d.heads,
             kv_heads: d.kv_heads,
             head_dim: d.head_dim,
@@ -286,14 +287,17 @@ impl Block {
             ))
         };
         let mw = w.pp("mlp");
+        let linear = |name: &str, i: usize, o: usize| -> Result<Linear> {
+            mw.finish(mw.pp(name).block_linear(i, o)?, name)
+        };
         Ok(Self {
             input_layernorm: norm("input_layernorm")?,
             self_attn: Attention::load(&w.pp("self_attn"), d)?,
             post_attention_layernorm: norm("post_attention_layernorm")?,
             mlp: Mlp {
-                gate_proj: mw.pp("gate_proj").linear(d.hidden, d.intermediate, false)?,
-                up_proj: mw.pp("up_proj").linear(d.hidden, d.intermediate, false)?,
-                down_proj: mw.pp("down_proj").linear(d.intermediate, d.hidden, false)?,
+                gate_proj: linear("gate_proj", d.hidden, d.intermediate)?,
+                up_proj: linear("up_proj", d.hidden, d.intermediate)?,
+                down_proj: linear("down_proj", d.intermediate, d.hidden)?,
             },
         })
     }

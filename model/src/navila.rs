@@ -55,20 +55,25 @@ impl std::str::FromStr for DeviceChoice {
     }
 }
 
-/// Precision of the weights and of the activations between layers. Attention probabilities (and so
-/// the taps) and logits are f32 in every case.
+/// Precision of the weights and, on a GPU, of the activations between layers (the CPU computes in
+/// f32 whatever the weights' precision). Attention probabilities (and so the taps) and logits are
+/// f32 in every case.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Precision {
     F32,
     Bf16,
     F16,
+    /// The LLM's decoder-block linears (Q/K/V, O, gate, up, down) block-quantised as GGUF's Q8_0;
+    /// the rest (vision tower, projector, embedding, `lm_head`, norms) in bf16.
+    Q8_0,
 }
 
 impl Precision {
+    /// The dtype of the weights that are not quantised.
     pub fn dtype(self) -> DType {
         match self {
             Self::F32 => DType::F32,
-            Self::Bf16 => DType::BF16,
+            Self::Bf16 | Self::Q8_0 => DType::BF16,
             Self::F16 => DType::F16,
         }
     }
@@ -90,7 +95,8 @@ impl std::str::FromStr for Precision {
             "f32" => Ok(Self::F32),
             "bf16" => Ok(Self::Bf16),
             "f16" => Ok(Self::F16),
-            other => Err(format!("unknown dtype `{other}` (f32, bf16 or f16)")),
+            "q8_0" => Ok(Self::Q8_0),
+            other => Err(format!("unknown dtype `{other}` (f32, bf16, f16 or q8_0)")),
         }
     }
 }
@@ -102,6 +108,8 @@ pub struct LoadOptions {
     pub device: Device,
     /// Default: f32. Weights are converted to it as they are read, so bf16 halves their memory.
     pub dtype: DType,
+    /// The LLM's decoder-block linears block-quantised to Q8_0 as they are loaded ([`Precision::Q8_0`]).
+    pub q8_0: bool,
     /// Hub cache and network settings for hub ids. Default: from the environment.
     pub hub: HubSettings,
 }
@@ -111,6 +119,7 @@ impl Default for LoadOptions {
         Self {
             device: Device::Cpu,
             dtype: DType::F32,
+            q8_0: false,
             hub: HubSettings::from_env(),
         }
     }
@@ -120,7 +129,8 @@ impl LoadOptions {
     /// Opens the chosen device, in `precision` or the device's default. CUDA never falls back to
     /// the CPU: without the feature `cuda` or a usable GPU it is an error that says `--device cpu`.
     pub fn new(device: DeviceChoice, precision: Option<Precision>) -> Result<Self> {
-        let dtype = precision.unwrap_or(Precision::default_for(device)).dtype();
+        let precision = precision.unwrap_or(Precision::default_for(device));
+        let dtype = precision.dtype();
         let device = match device {
             DeviceChoice::Cpu => Device::Cpu,
             DeviceChoice::Cuda if !cfg!(feature = "cuda") => {
@@ -142,6 +152,7 @@ impl LoadOptions {
         Ok(Self {
             device,
             dtype,
+            q8_0: precision == Precision::Q8_0,
             hub: HubSettings::from_env(),
         })
     }
@@ -247,8 +258,10 @@ pub struct Navila {
     action_word_ids: Vec<u32>,
     black: OnceLock<FrameFeatures>,
     name: String,
-    /// The weights' precision.
+    /// The precision of the weights that are not quantised.
     dtype: DType,
+    /// The decoder blocks' linears are Q8_0.
+    q8_0: bool,
     /// The activations' ([`crate::linear::activation_dtype`]): f32 on the CPU for every precision.
     compute: DType,
     parameters: usize,
@@ -279,7 +292,7 @@ impl Navila {
         let config = NavilaConfig::from_dir(dir)?;
         let (dev, dt) = (&opts.device, opts.dtype);
         let parts = Parts {
-            llm: Weights::open(dir, "llm", dt, dev)?,
+            llm: Weights::open(dir, "llm", dt, dev)?.with_q8_0(opts.q8_0),
             vision: Weights::open(dir, "vision_tower", dt, dev)?,
             projector: Weights::open(dir, "mm_projector", dt, dev)?,
         };
@@ -308,6 +321,7 @@ impl Navila {
         )?;
         let llm = Llama::load(&parts.llm, &config.llm, config.rope)?;
         let compute = parts.llm.compute_dtype();
+        let q8_0 = parts.llm.is_q8_0();
         let answer_ids = ANSWERS
             .iter()
             .map(|a| tokenizer.encode_plain(a))
@@ -343,6 +357,7 @@ impl Navila {
             black: OnceLock::new(),
             name,
             dtype,
+            q8_0,
             compute,
             parameters,
         })
@@ -377,7 +392,11 @@ impl Navila {
             image_size: self.config.vision.image_size,
             frames_per_step: self.config.top.num_video_frames,
             tokens_per_frame: self.config.tokens_per_frame(),
-            dtype: format!("{:?}", self.dtype).to_lowercase(),
+            dtype: if self.q8_0 {
+                "q8_0".into()
+            } else {
+                format!("{:?}", self.dtype).to_lowercase()
+            },
             device: if self.device().is_cpu() {
                 "cpu".into()
             } else {

@@ -10,7 +10,7 @@ use serde::Deserialize;
 
 use crate::decode::Decoding;
 use crate::image::{ImageLimits, decode_image, resize_bicubic};
-use crate::navila::{LoadOptions, Navila, StepOptions};
+use crate::navila::{LoadOptions, Navila, Precision, StepOptions};
 
 fn fixture_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity")
@@ -37,10 +37,10 @@ struct Fixture {
 }
 
 fn fixture() -> Fixture {
-    fixture_in(DType::F32)
+    fixture_in(Precision::F32)
 }
 
-fn fixture_in(dtype: DType) -> Fixture {
+fn fixture_in(precision: Precision) -> Fixture {
     let dir = fixture_dir();
     let text = std::fs::read_to_string(dir.join("expected.json")).unwrap();
     let expected: Expected = serde_json::from_str(&text).unwrap();
@@ -51,7 +51,7 @@ fn fixture_in(dtype: DType) -> Fixture {
         Ok("cuda") => crate::navila::DeviceChoice::Cuda,
         _ => crate::navila::DeviceChoice::Cpu,
     };
-    let opts = LoadOptions::new(device, Some(precision_of(dtype))).unwrap();
+    let opts = LoadOptions::new(device, Some(precision)).unwrap();
     let model = Navila::load(dir.join("checkpoint").to_str().unwrap(), &opts).unwrap();
     let frames = expected
         .images
@@ -69,15 +69,6 @@ fn fixture_in(dtype: DType) -> Fixture {
         tensors,
         model,
         frames,
-    }
-}
-
-fn precision_of(dtype: DType) -> crate::navila::Precision {
-    use crate::navila::Precision;
-    match dtype {
-        DType::BF16 => Precision::Bf16,
-        DType::F16 => Precision::F16,
-        _ => Precision::F32,
     }
 }
 
@@ -352,7 +343,7 @@ fn constrained_decoding_matches_transformers_both_walks() {
 /// here (its weights are scaled for sharp attention, so this is a hard case for 8 mantissa bits).
 /// The fixture's largest tapped value is 5.0e-3 and a uniform row gives 4.8e-4.
 struct Tolerance {
-    dtype: DType,
+    precision: Precision,
     projector: f32,
     logits: f32,
     taps: f32,
@@ -365,35 +356,45 @@ fn reduced_precision_agrees_with_f32_within_stated_tolerances() {
     // Measured with bf16 activations (a GPU's): bf16 projector 0.044, logits 0.18, taps 3.7e-4 to
     // 5.3e-4 (a change of the last bit anywhere moves bf16's result that much on these sharp
     // heads); f16 0.0077, 0.014, 7.3e-5. On the CPU (weights and cached frame features in the dtype,
-    // f32 activations): bf16 0.020, 0.089, 1.3e-4; f16 0.0029, 0.0081, 2.4e-5.
+    // f32 activations): bf16 0.020, 0.089, 1.3e-4; f16 0.0029, 0.0081, 2.4e-5; q8_0 (bf16 but for
+    // the decoder blocks' Q8_0 linears) 0.020, 0.18, 3.8e-4, and the same 19-token answer.
     let cases = [
         Tolerance {
-            dtype: DType::BF16,
+            precision: Precision::Bf16,
             projector: 0.1,
             logits: 0.3,
             taps: 1e-3,
             gap: 0.6,
         },
         Tolerance {
-            dtype: DType::F16,
+            precision: Precision::F16,
             projector: 0.02,
             logits: 0.05,
             taps: 1e-4,
             gap: 0.1,
         },
+        // The decoder blocks in Q8_0, the rest bf16 (so the projector is bf16's): each product's
+        // input rows are rounded to Q8_0 too, 8 bits per value against bf16's 8-bit mantissa.
+        Tolerance {
+            precision: Precision::Q8_0,
+            projector: 0.1,
+            logits: 0.3,
+            taps: 1e-3,
+            gap: 0.6,
+        },
     ];
     for tol in cases {
-        let f = fixture_in(tol.dtype);
-        let name = |what: &str| format!("{:?} {what}", tol.dtype);
+        let f = fixture_in(tol.precision);
+        let name = |what: &str| format!("{:?} {what}", tol.precision);
         let (layout, frames, embeddings) = spliced(&f);
         assert_eq!(
             f.model.summary().dtype,
-            format!("{:?}", tol.dtype).to_lowercase(),
+            format!("{:?}", tol.precision).to_lowercase(),
             "weights in the dtype"
         );
         assert_eq!(
             frames[0].tensor().dtype(),
-            tol.dtype,
+            tol.precision.dtype(),
             "frame features cached in the dtype"
         );
         let projected: Vec<Tensor> = frames
@@ -410,6 +411,15 @@ fn reduced_precision_agrees_with_f32_within_stated_tolerances() {
             0.0,
         );
         let out = free_step(&f, &layout, &frames);
+        if tol.precision == Precision::Q8_0 {
+            // 8-bit weights must not change what the model says on the fixture.
+            assert_eq!(
+                out.generated_token_ids,
+                f.expected.generated_token_ids,
+                "{}",
+                name("free-run answer")
+            );
+        }
         let a = &out.attention;
         let taps = Tensor::from_vec(
             a.values.clone(),

@@ -794,7 +794,8 @@ impl Navila {
         let tokenizer = PromptTokenizer::new(tokenizer, bos, &[]);
         let (dev, dt) = (&opts.device, opts.dtype);
         let parts = Parts {
-            llm: Weights::from_tensors(tensors(&ckpt.llm_specs, spec.seed)?, "llm", dt, dev),
+            llm: Weights::from_tensors(tensors(&ckpt.llm_specs, spec.seed)?, "llm", dt, dev)
+                .with_q8_0(opts.q8_0),
             vision: Weights::from_tensors(
                 tensors(&ckpt.vision_specs, spec.seed)?,
                 "vision_tower",
