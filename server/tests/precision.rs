@@ -1,5 +1,6 @@
 //! `--dtype` reaches the model: a server started in bf16 serves it and says so in /v1/model, with
-//! half the frame-feature bytes of f32.
+//! half the frame-feature bytes of f32; in q8_0 (the LLM's block linears quantised, the rest bf16)
+//! it says q8_0, with bf16's frame features.
 
 mod common;
 
@@ -33,6 +34,12 @@ fn v1_model_reports_the_dtype_and_device_the_server_runs() {
         bf16_model["frame_bytes"].as_u64().unwrap() * 2,
         f32_model["frame_bytes"].as_u64().unwrap()
     );
+    let q8_model = model_info(Precision::Q8_0);
+    assert_eq!(
+        (&q8_model["dtype"], &q8_model["device"]),
+        (&"q8_0".into(), &"cpu".into())
+    );
+    assert_eq!(q8_model["frame_bytes"], bf16_model["frame_bytes"]);
 }
 
 #[test]
