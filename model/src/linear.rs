@@ -1,15 +1,16 @@
 //! `y = x Wᵀ + b (+ residual)` over the last dimension, with the weights kept in the model's
 //! precision.
 //!
-//! On the CPU in f32 the product is one call into gemm (the kernels candle uses) writing into a
-//! buffer that already holds the bias, and the residual when there is one, so neither needs a pass
-//! and a buffer of its own; for a handful of rows (decoding) the weights are streamed once through a
-//! dot product per output instead, since that shape is bound by reading W and gemm reaches half the
-//! bandwidth there. candle's CPU matmul has kernels for f16, f32 and f64 but none for bf16, so on
-//! the CPU a bf16 layer widens its input and weight to f32 for the product and rounds the result back
-//! to bf16: the weights stay stored in bf16 (half the memory of f32, what lets an 8B-shaped model fit
-//! a 24 GiB machine) and the arithmetic is f32, as a bf16 GPU kernel accumulates it. Other devices
-//! use candle's matmul.
+//! On the CPU the activations are f32 in every precision and the product is one call into gemm
+//! (the kernels candle uses) writing into a buffer that already holds the bias, and the residual
+//! when there is one, so neither needs a pass and a buffer of its own; for a handful of rows
+//! (decoding) the weights are streamed once through a dot product per output instead, since that
+//! shape is bound by reading W and gemm reaches half the bandwidth there. A bf16 or f16 weight
+//! stays stored in its precision (half the memory of f32, what lets an 8B-shaped model fit a
+//! 24 GiB machine) and is widened to f32 inside the product: 8 MiB tiles of rows for gemm, 16 rows
+//! at a time in each thread's dot products, so no f32 copy of a whole layer is ever made. A Q8_0
+//! weight (`--dtype q8_0`) runs candle's quantised kernel. Other devices use candle's matmul and
+//! quantised matmul.
 
 use std::sync::Arc;
 
