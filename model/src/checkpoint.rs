@@ -90,10 +90,16 @@ pub(crate) fn shard_names(index_path: &Path) -> Result<Vec<String>> {
 pub(crate) struct Weights {
     vb: VarBuilder<'static>,
     component: String,
+    /// The dtype of everything but the products' weights and the embedding (norms, biases,
+    /// position embeddings): the activations' ([`crate::linear::activation_dtype`]).
+    compute: DType,
+    /// The decoder blocks' linears are block-quantised to Q8_0 (`--dtype q8_0`).
+    q8_0: bool,
 }
 
 impl Weights {
-    /// Memory-maps the component's safetensors; tensors are converted to `dtype` as they are read.
+    /// Memory-maps the component's safetensors; the products' weights and the embedding are
+    /// converted to `dtype` as they are read, the rest to the activations' dtype for `dtype`.
     pub fn open(root: &Path, component: &str, dtype: DType, device: &Device) -> Result<Self> {
         let files = component_files(&root.join(component))?;
         // SAFETY: the files are opened read-only and must not be modified while the model is loaded,
@@ -105,6 +111,8 @@ impl Weights {
         Ok(Self {
             vb,
             component: format!("{component}/"),
+            compute: crate::linear::activation_dtype(dtype, device),
+            q8_0: false,
         })
     }
 
@@ -117,13 +125,31 @@ impl Weights {
         Self {
             vb: VarBuilder::from_tensors(tensors, dtype, device),
             component: format!("{component}/"),
+            compute: crate::linear::activation_dtype(dtype, device),
+            q8_0: false,
         }
+    }
+
+    /// These weights with [`Self::block_linear`]s block-quantised to Q8_0 by [`Self::finish`].
+    pub fn with_q8_0(self, q8_0: bool) -> Self {
+        Self { q8_0, ..self }
+    }
+
+    pub fn is_q8_0(&self) -> bool {
+        self.q8_0
+    }
+
+    /// The activations' dtype for these weights.
+    pub fn compute_dtype(&self) -> DType {
+        self.compute
     }
 
     pub fn pp(&self, prefix: impl ToString) -> Self {
         Self {
             vb: self.vb.pp(prefix),
             component: self.component.clone(),
+            compute: self.compute,
+            q8_0: self.q8_0,
         }
     }
 
@@ -136,10 +162,18 @@ impl Weights {
         }
     }
 
-    /// A tensor that must exist with exactly this shape.
+    /// A tensor that must exist with exactly this shape, in the activations' dtype.
     pub fn get(&self, shape: impl Into<Shape>, name: &str) -> Result<Tensor> {
-        let shape: Shape = shape.into();
-        let tensor = self.get_any(name, shape.dims())?;
+        self.checked(shape.into(), name, self.compute)
+    }
+
+    /// [`Self::get`] in the weights' own dtype (a product's weight matrix).
+    pub fn get_stored(&self, shape: impl Into<Shape>, name: &str) -> Result<Tensor> {
+        self.checked(shape.into(), name, self.vb.dtype())
+    }
+
+    fn checked(&self, shape: Shape, name: &str, dtype: DType) -> Result<Tensor> {
+        let tensor = self.get_any_as(name, shape.dims(), dtype)?;
         if tensor.dims() != shape.dims() {
             return Err(ModelError::TensorShape {
                 component: self.component.clone(),
@@ -151,9 +185,14 @@ impl Weights {
         Ok(tensor)
     }
 
-    /// A tensor whose shape the caller checks itself (e.g. the embedding, which defines the vocabulary);
-    /// `expected` is only used in the error when the tensor is missing.
+    /// A tensor whose shape the caller checks itself (e.g. the embedding, which defines the
+    /// vocabulary), in the weights' own dtype; `expected` is only used in the error when the
+    /// tensor is missing.
     pub fn get_any(&self, name: &str, expected: &[usize]) -> Result<Tensor> {
+        self.get_any_as(name, expected, self.vb.dtype())
+    }
+
+    fn get_any_as(&self, name: &str, expected: &[usize], dtype: DType) -> Result<Tensor> {
         if !self.vb.contains_tensor(name) {
             return Err(ModelError::MissingTensor {
                 component: self.component.clone(),
@@ -161,7 +200,7 @@ impl Weights {
                 expected: expected.to_vec(),
             });
         }
-        Ok(self.vb.get_unchecked(name)?)
+        Ok(self.vb.get_unchecked_dtype(name, dtype)?)
     }
 
     pub fn shape_error(&self, name: &str, expected: Vec<usize>, found: Vec<usize>) -> ModelError {
@@ -179,13 +218,42 @@ impl Weights {
         out_dim: usize,
         bias: bool,
     ) -> Result<crate::linear::Linear> {
-        let weight = self.get((out_dim, in_dim), "weight")?;
+        let weight = self.get_stored((out_dim, in_dim), "weight")?;
         let bias = if bias {
             Some(self.get(out_dim, "bias")?)
         } else {
             None
         };
         Ok(crate::linear::Linear::new(weight, bias))
+    }
+
+    /// A decoder block's linear before [`Self::finish`]: with Q8_0 chosen, its weight is read as
+    /// f32 from the file (quantised from the checkpoint's own values, not from a rounded copy), else
+    /// as [`Self::linear`].
+    pub fn block_linear(&self, in_dim: usize, out_dim: usize) -> Result<crate::linear::Linear> {
+        if !self.q8_0 {
+            return self.linear(in_dim, out_dim, false);
+        }
+        let weight = self.checked((out_dim, in_dim).into(), "weight", DType::F32)?;
+        Ok(crate::linear::Linear::new(weight, None))
+    }
+
+    /// A block linear (fused or not) as it is kept: quantised to Q8_0 when that is chosen, its
+    /// error naming the layer and the flag.
+    pub fn finish(
+        &self,
+        layer: crate::linear::Linear,
+        name: &str,
+    ) -> Result<crate::linear::Linear> {
+        if !self.q8_0 {
+            return Ok(layer);
+        }
+        layer
+            .to_q8_0()
+            .map_err(|e| ModelError::PrecisionUnsupported {
+                precision: "q8_0",
+                message: format!("{}{}: {e}", self.component, self.full_name(name)),
+            })
     }
 
     pub fn layer_norm(&self, dim: usize, eps: f64) -> Result<crate::norm::Norm> {
