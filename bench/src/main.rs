@@ -40,7 +40,8 @@ enum Command {
     Policy(policy::PolicyArgs),
     /// The full 9,000-configuration (K, W, P, τ) sweep over generated episodes.
     Sweep(sweep::SweepArgs),
-    /// N concurrent simulated robots against the HTTP API: throughput, p50/p99 latency, errors.
+    /// N concurrent simulated robots against the HTTP API: throughput, p50/p99 latency, errors;
+    /// sweeps robot counts, batching off vs on and models.
     Server(server::ServerArgs),
 }
 

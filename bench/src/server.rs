@@ -655,12 +655,9 @@ fn print_tables(sweep: &SweepReport, args: &ServerArgs) {
     );
     // Throughput against the first --max-batch value's run at the same model and robot count.
     let baseline = |r: &Report| {
+        let served = r.server.as_ref()?;
         sweep.runs.iter().find(|b| {
-            b.clients == r.clients
-                && match (&b.server, &r.server) {
-                    (Some(bs), Some(rs)) => bs.config == rs.config,
-                    _ => true,
-                }
+            b.clients == r.clients && b.server.as_ref().is_some_and(|s| s.config == served.config)
         })
     };
     let rows: Vec<Vec<String>> = sweep

@@ -66,8 +66,9 @@ pub struct ServeConfig {
     /// Inference jobs that may wait behind the running batch; more are answered 429. Default 8.
     pub queue: usize,
     /// Most jobs the worker runs as one batch (one `encode_frames`, one `step_batch`). Default 8: the
-    /// default queue drains in one batch, and at 8 robots batching gives the tiny and `small` models
-    /// most of what larger batches give (`bench/README.md#server`). 1 turns batching off.
+    /// default queue drains in one batch; a batch holds all its steps' KV caches at once (at
+    /// NaVILA-8B shapes ≈ 220 MiB a step, so 1.7 GiB for 8); and on the CPU a batch of 64 gained
+    /// nothing over 8 (`server/README.md#batching-and-throughput`). 1 turns batching off.
     pub max_batch: usize,
     /// How long the worker waits for more jobs once it holds one, when the queue has fewer than
     /// `max_batch` waiting. Default 0: a batch is what is already queued, so a lone robot never
