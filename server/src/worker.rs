@@ -283,8 +283,11 @@ impl Queue {
                 Ok(envelope) => Some(envelope),
                 Err(TryRecvError::Disconnected) => None,
                 Err(TryRecvError::Empty) => match &self.timer {
+                    // The timeout's timer is created inside the runtime, which drives it.
                     Some(timer) => timer
-                        .block_on(tokio::time::timeout_at(until.into(), self.rx.recv()))
+                        .block_on(async {
+                            tokio::time::timeout_at(until.into(), self.rx.recv()).await
+                        })
                         .ok()
                         .flatten(),
                     None => None,

@@ -252,3 +252,46 @@ fn steps_of_eight_episodes_batched_together_answer_as_each_alone() {
         "every job of the unbatched server ran alone ({ones}):\n{text}"
     );
 }
+
+#[test]
+fn batch_wait_holds_a_step_for_company_that_comes_and_a_lone_step_no_longer() {
+    let t = TestServer::start(ServeConfig {
+        max_batch: 8,
+        batch_wait: Duration::from_millis(500),
+        ..test_config()
+    });
+    let (_, model) = t.get("/v1/model");
+    assert_eq!(model["batching"]["batch_wait_ms"], 500, "{model}");
+    let ids: Vec<String> = ["Go left.", "Go right and stop."]
+        .iter()
+        .map(|i| t.create(json!({"instruction": i})))
+        .collect();
+
+    // Alone: it waits the whole 500 ms for company that never comes, then runs by itself.
+    let lone = t.step_ok(&ids[0], 1, 0.0, json!({}));
+    let waited = lone["timing_ms"]["queue"].as_f64().unwrap();
+    assert!((490.0..5000.0).contains(&waited), "queued {waited} ms");
+    assert_eq!(
+        (
+            metric(&t, "navheads_batches_total"),
+            metric(&t, "navheads_batch_size_sum")
+        ),
+        (1.0, 1.0)
+    );
+
+    // A second step posted 100 ms after the first joins its batch.
+    let answers: Vec<Value> = std::thread::scope(|s| {
+        let first = s.spawn(|| t.step_ok(&ids[0], 2, 0.0, json!({})));
+        std::thread::sleep(Duration::from_millis(100));
+        let second = s.spawn(|| t.step_ok(&ids[1], 3, 0.0, json!({})));
+        vec![first.join().unwrap(), second.join().unwrap()]
+    });
+    assert_eq!(
+        (
+            metric(&t, "navheads_batches_total"),
+            metric(&t, "navheads_batch_size_sum")
+        ),
+        (2.0, 3.0),
+        "the two steps ran as one batch: {answers:?}"
+    );
+}
