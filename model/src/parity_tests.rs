@@ -12,8 +12,14 @@ use crate::decode::Decoding;
 use crate::image::{ImageLimits, decode_image, resize_bicubic};
 use crate::navila::{LoadOptions, Navila, Precision, StepOptions};
 
+/// `NAVHEADS_PARITY_FIXTURE` points the tests at another copy of the fixture: the GPU bundle's
+/// runner compares against transformers run on the GPU machine itself, written there by
+/// `make_parity_fixture.py --device cuda --out DIR` (the same checkpoint and frames, byte for byte).
 fn fixture_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity")
+    match std::env::var_os("NAVHEADS_PARITY_FIXTURE") {
+        Some(dir) => PathBuf::from(dir),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity"),
+    }
 }
 
 #[derive(Deserialize)]
