@@ -52,7 +52,7 @@ fn fixture_in(precision: Precision) -> Fixture {
     let expected: Expected = serde_json::from_str(&text).unwrap();
     let tensors =
         candle_core::safetensors::load(dir.join("expected.safetensors"), &Device::Cpu).unwrap();
-    // NAVHEADS_TEST_DEVICE=cuda runs the comparisons on the GPU (scripts/gpu-report.sh).
+    // NAVHEADS_TEST_DEVICE=cuda runs the comparisons on the GPU (the GPU bundle, scripts/gpu-bundle.sh).
     let device = match std::env::var("NAVHEADS_TEST_DEVICE").as_deref() {
         Ok("cuda") => crate::navila::DeviceChoice::Cuda,
         _ => crate::navila::DeviceChoice::Cpu,
