@@ -29,6 +29,7 @@ import argparse
 import glob
 import hashlib
 import json
+import lzma
 import os
 import shutil
 import subprocess
@@ -160,6 +161,8 @@ class Check:
         self.work = Path(args.work)
         self.logs = Path(args.report).with_suffix(".logs")
         self.env = dict(os.environ)
+        self.bin = HERE / "bin"
+        self.gpu = args.device == "cuda"
         self.report = {
             "bundle": {k: BUILD[k] for k in ("commit", "built", "nvcc", "ptx_isa", "compute_cap", "cudarc_cuda_version")},
             "budget_s": args.budget_s,
@@ -182,7 +185,7 @@ class Check:
         self.logs.mkdir(parents=True, exist_ok=True)
         log = self.logs / f"{name}.log"
         say(f"{name}: {' '.join(str(c) for c in cmd)} (up to {timeout:.0f} s)")
-        peak = PeakMemory() if memory else None
+        peak = PeakMemory() if memory and self.gpu else None
         t0 = time.monotonic()
         try:
             out = subprocess.run(
@@ -218,11 +221,14 @@ class Check:
         for soname, path in found.items():
             say(f"  {soname}: {path or 'NOT FOUND'}")
         problems = []
-        try:
-            section["gpus"] = gpus()
-        except Unusable as e:
-            problems.append(str(e))
-        missing = [s for s, p in found.items() if p is None]
+        if self.gpu:
+            try:
+                section["gpus"] = gpus()
+            except Unusable as e:
+                problems.append(str(e))
+        else:
+            section["gpus"] = ["none: --device cpu, a dry run of the runner"]
+        missing = [s for s, p in found.items() if p is None] if self.gpu else []
         if "libcuda.so.1" in missing:
             problems.append("libcuda.so.1 not found: it comes with the NVIDIA driver")
         wheels = [s for s in missing if s != "libcuda.so.1"]
@@ -236,63 +242,92 @@ class Check:
         self.env["LD_LIBRARY_PATH"] = ":".join(dirs + [p for p in [os.environ.get("LD_LIBRARY_PATH")] if p])
         self.env["NAVHEADS_LLAMA3_TOKENIZER"] = str(HERE / "llama3-tokenizer.json")
         self.env.setdefault("RAYON_NUM_THREADS", str(os.cpu_count() or 1))
+        self.unpack()
         for b in ("navheads", "navheads-bench"):
-            out = subprocess.run([HERE / "bin" / b, "--version"], capture_output=True, text=True, env=self.env, timeout=60)
+            out = subprocess.run([self.bin / b, "--version"], capture_output=True, text=True, env=self.env, timeout=60)
             if out.returncode != 0:
                 raise Unusable(f"bin/{b} does not start: {out.stderr.strip()[-500:]}")
         self.save()
 
+    def unpack(self):
+        """The bundle's binaries are xz-compressed: unpacked once into the scratch folder, checked
+        against the sha256 the build recorded."""
+        packed = sorted((HERE / "bin").glob("*.xz"))
+        if not packed:
+            return
+        self.bin = self.work / "bin"
+        self.bin.mkdir(parents=True, exist_ok=True)
+        for xz in packed:
+            name = xz.name.removesuffix(".xz")
+            want = BUILD.get("binaries_sha256", {}).get(name)
+            out = self.bin / name
+            if not (out.exists() and want and sha256(out) == want):
+                with lzma.open(xz) as src, open(out, "wb") as dst:
+                    shutil.copyfileobj(src, dst)
+                out.chmod(0o755)
+            if want and sha256(out) != want:
+                raise Unusable(f"bin/{xz.name} unpacks to a file whose sha256 is not the build's")
+
     def parity(self):
-        ref = self.work / "parity-cuda"
+        ref = self.work / f"parity-{self.args.device}"
         py = self.args.python
         instruction = json.loads((HERE / "parity" / "expected.json").read_text())["instruction"]
         env = dict(self.env, PYTHONDONTWRITEBYTECODE="1")
         ok, _ = self.run(
             "parity_reference",
-            [py, HERE / "reference" / "make_parity_fixture.py", "--device", "cuda", "--out", ref, "--instruction", instruction],
+            [py, HERE / "reference" / "make_parity_fixture.py", "--device", self.args.device, "--out", ref, "--instruction", instruction],
             180,
             env=env,
         )
         if ok:
             ok, _ = self.run(
                 "parity_reference_constrained",
-                [py, HERE / "reference" / "make_constrained_fixture.py", "--device", "cuda", "--dir", ref],
+                [py, HERE / "reference" / "make_constrained_fixture.py", "--device", self.args.device, "--dir", ref],
                 120,
                 env=env,
             )
         section = self.report["sections"].setdefault("parity", {})
         if ok:
             section["reference_inputs_identical"] = same_inputs(HERE / "parity", ref)
-            section["gpu_reference_vs_cpu_reference"] = compare_references(py, HERE / "parity", ref, env)
-        for which, fixture in (("against_gpu_transformers", ref if ok else None), ("against_cpu_fixture", HERE / "parity")):
+            section["device_reference_vs_committed_reference"] = compare_references(py, HERE / "parity", ref, env)
+        for which, fixture in (("against_transformers_on_this_device", ref if ok else None), ("against_committed_cpu_reference", HERE / "parity")):
             if fixture is None:
-                section[which] = "skipped: the GPU reference was not computed"
+                section[which] = "skipped: the reference on this device was not computed"
                 continue
-            env_t = dict(self.env, NAVHEADS_TEST_DEVICE="cuda", NAVHEADS_PARITY_FIXTURE=str(fixture))
-            _, out = self.run(f"parity_tests_{which}", [HERE / "bin" / "navheads-model-tests", "parity_tests", "--test-threads", "1"], 240, env=env_t)
+            env_t = dict(self.env, NAVHEADS_TEST_DEVICE=self.args.device, NAVHEADS_PARITY_FIXTURE=str(fixture))
+            _, out = self.run(f"parity_tests_{which}", [self.bin / "navheads-model-tests", "parity_tests", "--test-threads", "1"], 240, env=env_t)
             section[which] = [l for l in out.splitlines() if l.startswith("test ") or "test result" in l]
         self.save()
 
     def checkpoint(self):
-        ckpt = self.work / "navila-8b"
+        ckpt = self.work / self.args.preset
         if (ckpt / "llm" / "model.safetensors.index.json").exists():
             self.report["sections"]["checkpoint"] = {"reused": str(ckpt)}
             return ckpt
         ok, _ = self.run(
             "checkpoint",
-            [HERE / "bin" / "navheads", "make-tiny", "--preset", "navila-8b", "--tokenizer", HERE / "llama3-tokenizer.json", "--out", ckpt],
+            [self.bin / "navheads", "make-tiny", "--preset", self.args.preset, "--tokenizer", HERE / "llama3-tokenizer.json", "--out", ckpt],
             240,
         )
         return ckpt if ok else None
 
     def benches(self, ckpt):
-        bench = HERE / "bin" / "navheads-bench"
-        common = ["--model", ckpt, "--device", "cuda", "--json"]
+        bench = self.bin / "navheads-bench"
+        common = ["--model", ckpt, "--device", self.args.device, "--json"]
         runs = str(self.args.runs)
         self.run("step", [bench, "step", *common, "--dtype", "bf16", "--runs", runs], 150, stdout_json=True, memory=True)
         self.run("batch", [bench, "batch", *common, "--dtype", "bf16", "--robots", self.args.robots, "--runs", "2"], 180, stdout_json=True, memory=True)
-        self.run("overhead", [bench, "overhead", *common, "--dtype", "bf16", "--runs", runs], 120, stdout_json=True, memory=True)
+        # The overhead's interval needs pairs: 4 per step run (20 by default, the bench's own default).
+        self.run("overhead", [bench, "overhead", *common, "--dtype", "bf16", "--runs", str(max(2, 4 * self.args.runs))], 120, stdout_json=True, memory=True)
         self.run("step_q8_0", [bench, "step", *common, "--dtype", "q8_0", "--runs", "3"], 150, stdout_json=True, memory=True)
+
+
+def sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def same_inputs(ours, theirs):
@@ -334,6 +369,8 @@ def main():
     ap.add_argument("--runs", type=int, default=5, help="measured runs of the step and overhead benches (default 5)")
     ap.add_argument("--robots", default="1,4,16,32", help="robot counts of the batch bench (default 1,4,16,32)")
     ap.add_argument("--driver-lib-dir", action="append", default=[], metavar="DIR", help="a folder holding the driver's libcuda.so.1 where it is not in the usual places (repeatable)")
+    ap.add_argument("--device", choices=["cuda", "cpu"], default="cuda", help="cpu: a dry run of the whole check on the CPU with CPU binaries, to test the runner (its figures are not GPU figures)")
+    ap.add_argument("--preset", choices=["navila-8b", "small"], default="navila-8b", help="the checkpoint the benches run (small: for a dry run)")
     ap.add_argument("--preflight", action="store_true", help="find the GPU and the libraries, then stop")
     args = ap.parse_args()
     if args.budget_s <= 0 or args.runs <= 0:
