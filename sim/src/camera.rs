@@ -1,7 +1,8 @@
 //! A first-person ray-cast RGB camera (384 × 384 by default) so the VLA loop gets real frames:
-//! a pinhole looking along the robot's heading, obstacles in distinct colours shaded by
-//! distance, a checkered floor and a sky gradient. Each image column walks the spatial grid
-//! once; its pixels resolve against the collected obstacle intervals.
+//! a pinhole looking along the robot's heading, obstacles in distinct colours (or each in its own
+//! colour, [`Terrain::with_colours`]) shaded by distance, a checkered floor and a sky gradient.
+//! Each image column walks the spatial grid once; its pixels resolve against the collected
+//! obstacle intervals.
 
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
@@ -112,9 +113,10 @@ impl Camera {
                     .filter(|&s| s <= self.cfg.max_range_m);
                 let colour = match (hit, ground) {
                     (Some((s, k)), g) if g.is_none_or(|g| s <= g) => {
-                        let base = match obstacles[k].kind {
-                            ObstacleKind::Cylinder => CYLINDER_COLOURS[k % 3],
-                            ObstacleKind::Box => BOX_COLOURS[k % 3],
+                        let base = match (terrain.colour(k), obstacles[k].kind) {
+                            (Some(c), _) => c.map(f32::from),
+                            (None, ObstacleKind::Cylinder) => CYLINDER_COLOURS[k % 3],
+                            (None, ObstacleKind::Box) => BOX_COLOURS[k % 3],
                         };
                         shade(base, s, self.cfg.max_range_m)
                     }

@@ -7,6 +7,9 @@
 //! - [`terrain`]: the procedural 60 m obstacle tiles ([`Terrain`], [`TerrainConfig`]);
 //! - [`grid`]: the spatial index that lets a ray or a footprint test only the obstacles on its way.
 //!
+//! - [`landmarks`]: walled arenas with coloured landmarks for instruction following
+//!   ([`LandmarkWorld`], [`LandmarkConfig`]).
+//!
 //! The sensors:
 //! - [`lidar`]: the 32-channel LiDAR against the ground and the obstacle prisms ([`Lidar`]);
 //! - [`camera`]: the first-person RGB camera that gives the VLA loop its frames ([`Camera`]).
@@ -21,6 +24,7 @@
 //! ([`SimRobot`]), so the control loop that drives the real robot drives a simulated one.
 
 pub mod grid;
+pub mod landmarks;
 pub mod shapes;
 pub mod terrain;
 
@@ -36,6 +40,7 @@ pub mod sim_robot;
 
 pub use camera::{Camera, CameraConfig};
 pub use env::{EnvConfig, NavEnv, Outcome, StepResult};
+pub use landmarks::{Colour, Landmark, LandmarkConfig, LandmarkWorld, Shape};
 pub use lidar::{Lidar, LidarConfig, ScanMode};
 pub use shapes::Polygon;
 pub use sim_robot::SimRobot;

@@ -147,6 +147,8 @@ pub struct Terrain {
     shapes: Vec<Polygon>,
     grid: SpatialGrid,
     origins: Vec<Vector2<f64>>,
+    /// Per-obstacle colour overrides for the camera (empty: the palette by kind).
+    colours: Vec<Option<[u8; 3]>>,
 }
 
 impl Terrain {
@@ -189,7 +191,20 @@ impl Terrain {
             shapes,
             grid,
             origins,
+            colours: Vec::new(),
         }
+    }
+
+    /// The same terrain with obstacle `k` rendered in `colours[k]` where it is `Some` (a landmark's
+    /// own colour); obstacles past the end of the list keep the palette by kind.
+    pub fn with_colours(mut self, colours: Vec<Option<[u8; 3]>>) -> Self {
+        self.colours = colours;
+        self
+    }
+
+    /// The colour override of obstacle `k`, if any.
+    pub fn colour(&self, k: usize) -> Option<[u8; 3]> {
+        self.colours.get(k).copied().flatten()
     }
 
     /// The configuration it was generated from.
