@@ -4,6 +4,9 @@
 //!   expert, checkpoints and the learning-curve log, on `navheads-sim`.
 //! - [`planners`]: APF, DWA, MPPI and TEB on the same costmap and goal as the policy.
 //! - [`eval`]: the Table 9 protocol for the policy and every planner.
+//! - [`vla`]: instruction-following data for a NaVILA-architecture model: landmark routes and
+//!   their instructions, the A* expert in NaVILA's action vocabulary, recovery data, splits and
+//!   injected deviations.
 //!
 //! The binary `navheads-lab` runs `train`, `eval` and the end-to-end `demo` (server, simulator and
 //! robot runtime in one process).
@@ -11,3 +14,4 @@
 pub mod eval;
 pub mod planners;
 pub mod train;
+pub mod vla;
