@@ -23,6 +23,7 @@ enum Command {
     Eval(cli::eval::Args),
     Train(cli::train::Args),
     Demo(cli::demo::Args),
+    VlaData(cli::vla_data::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -30,5 +31,6 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(args) => cli::eval::run(&args),
         Command::Train(args) => cli::train::run(&args),
         Command::Demo(args) => cli::demo::run(&args),
+        Command::VlaData(args) => cli::vla_data::run(&args),
     }
 }

@@ -107,10 +107,31 @@ fn the_expert_succeeds_on_validation_worlds() {
         );
     }
     assert!(success >= 48, "{success} of 50");
-    // Success means the stop was issued within 1.0 m of the goal, facing it.
+    // Success means the stop was issued within 1.0 m of the goal, facing it; on the way the
+    // robot went by every landmark the instruction names within 1.5 m.
     for r in episodes.iter().filter(|r| r.success) {
         let last = r.steps.last().unwrap();
         assert!(last.answer == Move::Stop.answer() && r.final_distance_m <= 1.0);
+        let world = LandmarkWorld::generate(r.world.clone()).unwrap();
+        let goal = world.find(r.route.goal()).unwrap();
+        let to_goal = goal.center() - nalgebra::Vector2::new(r.final_pose[0], r.final_pose[1]);
+        let facing =
+            navheads_controller::geometry::wrap_angle(to_goal.y.atan2(to_goal.x) - r.final_pose[2]);
+        assert!(facing.abs().to_degrees() <= 25.0 + 1e-6);
+        for c in &r.route.clauses {
+            let l = world.find(&c.landmark).unwrap();
+            let nearest = r
+                .steps
+                .iter()
+                .map(|s| l.distance(nalgebra::Vector2::new(s.pose[0], s.pose[1])))
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                nearest <= 1.5,
+                "{}: {nearest:.2} m from the {}",
+                r.instruction,
+                c.landmark
+            );
+        }
     }
 }
 
@@ -276,51 +297,49 @@ fn deviations_take_the_robot_off_the_route() {
 }
 
 #[test]
-#[ignore]
-fn debug_episode() {
-    let r = expert_episode(Split::Val, 22, 0.0);
-    println!("{} {:?}", r.instruction, r.route.clauses);
-    for s in &r.steps[12..24] {
-        println!(
-            "{:?} {} | {} stage {} geo {:?} coll {}",
-            s.pose, s.answer, s.executed, s.stage, s.geodesic_m, s.collided
-        );
+fn the_command_writes_a_manifest_and_a_preview() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, preview) = (dir.path().join("val.jsonl"), dir.path().join("preview"));
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_navheads-lab"))
+        .args([
+            "vla-data",
+            "--split",
+            "val",
+            "--episodes",
+            "3",
+            "--first",
+            "5",
+        ])
+        .args([
+            "--noise",
+            "0.1",
+            "--deviation",
+            "push",
+            "--deviation-step",
+            "3",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .arg("--preview")
+        .arg(&preview)
+        .output()
+        .unwrap();
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    let ds = VlaDataset::open(&out).unwrap();
+    assert_eq!(ds.len(), 3);
+    for (k, r) in ds.episodes().iter().enumerate() {
+        assert_eq!((r.split, r.index, r.noise), (Split::Val, 5 + k as u64, 0.1));
+        assert!(matches!(
+            r.deviation,
+            Some(Deviation::Push { at_step: 3, .. })
+        ));
+        assert!(r.steps.len() <= 3 || r.steps[3].injected);
     }
-    for index in 0..20 {
-        let spec = EpisodeSpec::new(Split::Val, index);
-        let cfg = EpisodeConfig::default();
-        let clean = run_episode(&cfg, spec, &mut Policy::Expert { noise: 0.0 }, None).unwrap();
-        if clean.steps.len() < 12 {
-            continue;
-        }
-        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(index);
-        for dev in [Deviation::wrong_turn(4), Deviation::push(4, &mut rng)] {
-            let r = run_episode(&cfg, spec, &mut Policy::Expert { noise: 0.0 }, Some(dev)).unwrap();
-            let d: Vec<String> = r
-                .steps
-                .iter()
-                .take(14)
-                .map(|s| {
-                    format!(
-                        "{:.1}{}",
-                        s.route_distance_m,
-                        if s.collided { "c" } else { "" }
-                    )
-                })
-                .collect();
-            let c: Vec<String> = clean
-                .steps
-                .iter()
-                .take(14)
-                .map(|s| format!("{:.1}", s.route_distance_m))
-                .collect();
-            println!(
-                "{index}: clean {} {:?}\n   {:?} {:?}",
-                clean.steps.len(),
-                c,
-                r.deviation,
-                d
-            );
-        }
-    }
+    assert!(preview.join("episode0.txt").exists() && preview.join("episode0_step00.png").exists());
+    let strip = image::open(preview.join("episode0_step00.png")).unwrap();
+    assert_eq!((strip.width(), strip.height()), (8 * (256 + 2), 256));
 }
