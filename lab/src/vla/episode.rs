@@ -208,7 +208,7 @@ impl EpisodeSpec {
     /// The seed of the route and of every random choice while driving (ChaCha8, distinct from
     /// the world's stream).
     pub fn episode_seed(&self) -> u64 {
-        self.world_seed() ^ 0x5EED_0F_E915_0DE5
+        self.world_seed() ^ 0x005E_ED0F_E915_0DE5
     }
 }
 
