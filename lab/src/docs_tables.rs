@@ -1,5 +1,5 @@
-//! The flag tables of `lab/README.md`, rendered from the clap definitions of `train`, `eval` and
-//! `demo` and checked against the file (`NAVHEADS_BLESS=1` rewrites them).
+//! The flag tables of `lab/README.md`, rendered from the clap definitions of `train`, `eval`,
+//! `demo` and `vla-data` and checked against the file (`NAVHEADS_BLESS=1` rewrites them).
 
 use std::path::Path;
 
@@ -24,6 +24,12 @@ fn lab_flag_tables_match_the_code() {
         (
             "demo-flags",
             flag_table(&cli::demo::Args::augment_args(clap::Command::new("demo"))),
+        ),
+        (
+            "vla-data-flags",
+            flag_table(&cli::vla_data::Args::augment_args(clap::Command::new(
+                "vla-data",
+            ))),
         ),
     ] {
         assert!(table.lines().count() > 5, "{marker}: {table}");

@@ -5,7 +5,7 @@
 use image::RgbImage;
 use navheads_lab::vla::{
     ClauseKind, Deviation, EpisodeConfig, EpisodeRecord, EpisodeSpec, Learner, Move, NUM_FRAMES,
-    Policy, Source, Split, VlaDataset, dagger_round, run_episode, write_manifest,
+    Policy, Source, Split, VlaDataset, dagger_iteration, run_episode, write_manifest,
 };
 use navheads_model::parse_action;
 use navheads_sim::{LandmarkConfig, LandmarkWorld};
@@ -107,7 +107,7 @@ fn the_expert_succeeds_on_validation_worlds() {
         );
     }
     assert!(success >= 48, "{success} of 50");
-    // Success means the stop was issued within 1.0 m of the goal, facing it; on the way the
+    // Success means the stop came within 1.0 m of the goal, facing it; on the way the
     // robot went by every landmark the instruction names within 1.5 m.
     for r in episodes.iter().filter(|r| r.success) {
         let last = r.steps.last().unwrap();
@@ -215,7 +215,7 @@ fn dagger_lets_the_learner_drive_and_the_expert_label() {
     };
     let specs: Vec<_> = (0..3).map(|i| EpisodeSpec::new(Split::Train, i)).collect();
     let mut learner = Spinner { calls: 0 };
-    let records = dagger_round(&cfg, &specs, &mut learner, 0.0).unwrap();
+    let records = dagger_iteration(&cfg, &specs, &mut learner, 0.0).unwrap();
     assert_eq!(learner.calls, 36);
     for r in &records {
         assert_eq!(r.steps.len(), 12);
@@ -229,7 +229,8 @@ fn dagger_lets_the_learner_drive_and_the_expert_label() {
         assert!(r.steps.iter().any(|s| s.answer != s.executed));
     }
     // With β = 1 the expert drives the whole episode, as an expert episode does.
-    let mixed = dagger_round(&EpisodeConfig::default(), &specs[..1], &mut learner, 1.0).unwrap();
+    let mixed =
+        dagger_iteration(&EpisodeConfig::default(), &specs[..1], &mut learner, 1.0).unwrap();
     let expert = expert_episode(Split::Train, 0, 0.0);
     assert_eq!(mixed[0].steps, expert.steps);
     assert_eq!(learner.calls, 36);

@@ -169,15 +169,21 @@ fn report_render_speed(dataset: &VlaDataset) -> anyhow::Result<()> {
         .take(100)
         .collect();
     let started = Instant::now();
+    let mut rendered = 0;
     for &&(e, t) in &picked {
         dataset.sample(e, t)?;
+        rendered += navheads_model::select_frames(t + 1, navheads_lab::vla::NUM_FRAMES)
+            .iter()
+            .filter(|slot| slot.is_some())
+            .count();
     }
     let s = started.elapsed().as_secs_f64().max(1e-9);
     println!(
-        "rendering: {} samples of 8 frames in {:.3} s on one thread, {:.0} samples/s (black pads included)",
+        "rendering: {} samples ({rendered} frames rendered, the rest black pads) in {:.3} s on one thread: {:.0} samples/s, {:.0} frames/s",
         picked.len(),
         s,
-        picked.len() as f64 / s
+        picked.len() as f64 / s,
+        rendered as f64 / s
     );
     Ok(())
 }

@@ -212,7 +212,7 @@ impl EpisodeSpec {
     }
 }
 
-/// The learner of DAgger rounds: frames (NaVILA's 8, oldest first, black where the history is
+/// The learner of DAgger iterations: frames (NaVILA's 8, oldest first, black where the history is
 /// short) and the instruction in, an answer sentence out.
 pub trait Learner {
     fn answer(
@@ -489,9 +489,9 @@ fn push(
         .map_or(*pose, |(q, _)| *q)
 }
 
-/// One DAgger pass: every episode of `specs` driven by `learner` mixed with the expert at `beta`,
-/// labelled by the expert, in order.
-pub fn dagger_round(
+/// One DAgger iteration: every episode of `specs` driven by `learner` mixed with the expert at
+/// `beta`, labelled by the expert, in order.
+pub fn dagger_iteration(
     cfg: &EpisodeConfig,
     specs: &[EpisodeSpec],
     learner: &mut dyn Learner,

@@ -368,7 +368,7 @@ impl<'a> VlaExpert<'a> {
     }
 
     /// The turn for `err_deg` if the footprint can make it, else the largest smaller turn to
-    /// the same side that it can, else 25 cm ahead to get room, else the other way round, else
+    /// the same side that it can, else 25 cm ahead to get room, else the other way, else
     /// the turn anyway (the executor flags it).
     fn free_turn(&self, pose: &Pose2, err_deg: f64) -> Move {
         let wanted = turn_for(err_deg);

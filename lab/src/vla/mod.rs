@@ -19,7 +19,7 @@ pub mod route;
 pub use dataset::{DatasetError, VlaDataset, VlaSample, write_manifest};
 pub use episode::{
     Deviation, EpisodeConfig, EpisodeError, EpisodeRecord, EpisodeSpec, Learner, Policy, Source,
-    StepRecord, dagger_round, run_episode,
+    StepRecord, dagger_iteration, run_episode,
 };
 pub use expert::{Executor, Move, VlaExpert, VlaExpertConfig};
 pub use route::{Clause, ClauseKind, Route, RouteConfig, Side};

@@ -159,7 +159,7 @@ fn a(p: Vector2<f64>) -> [f64; 2] {
     [quantize(p.x), quantize(p.y)]
 }
 
-/// `x` rounded to 1e-9: the shortest decimal of such a value has at most 9 decimals, which
+/// `x` snapped to a multiple of 1e-9: the shortest decimal of such a value has at most 9 decimals, which
 /// serde_json's default parser reads back exactly, so a manifest reproduces every pose bit for
 /// bit.
 pub fn quantize(x: f64) -> f64 {
