@@ -126,6 +126,12 @@ impl Executor {
         )
     }
 
+    /// Distance from the footprint's centre to its corners (m): with this much clearance every
+    /// turn on the spot is free.
+    pub fn half_diagonal(&self) -> f64 {
+        self.robot_length_m.hypot(self.robot_width_m) / 2.0
+    }
+
     /// True when the footprint at `pose` touches an obstacle.
     pub fn collides(&self, terrain: &Terrain, pose: &Pose2) -> bool {
         terrain.overlaps(&self.footprint(pose))
@@ -317,16 +323,24 @@ impl<'a> VlaExpert<'a> {
             Self::error_deg(pose, self.goal.center())
         };
         let want = (remaining.min(0.75) / 0.25).round().clamp(1.0, 3.0) as u32 * 25;
+        // The longest free move up to `want`, preferring one that ends with room to turn on the
+        // spot (clearance above the footprint's half-diagonal), so the expert never drives
+        // itself into a pocket it can only wiggle in.
+        let room = self.executor.half_diagonal() + 0.02;
         let forward_from = |from: &Pose2| {
-            [want, 50, 25]
+            let free: Vec<(u32, Pose2)> = [want, 50, 25]
                 .into_iter()
                 .filter(|&cm| cm <= want)
-                .find(|&cm| {
-                    !self
-                        .executor
-                        .execute(self.terrain, from, Move::Forward(cm))
-                        .1
+                .filter_map(|cm| {
+                    let (to, blocked) =
+                        self.executor.execute(self.terrain, from, Move::Forward(cm));
+                    (!blocked).then_some((cm, to))
                 })
+                .collect();
+            free.iter()
+                .find(|(_, to)| self.terrain.clearance(to.translation.vector, room) >= room)
+                .or(free.first())
+                .map(|&(cm, _)| cm)
         };
         if err.abs() > self.cfg.deadband_deg {
             let turn = self.free_turn(pose, err);
@@ -368,8 +382,8 @@ impl<'a> VlaExpert<'a> {
     }
 
     /// The turn for `err_deg` if the footprint can make it, else the largest smaller turn to
-    /// the same side that it can, else 25 cm ahead to get room, else the other way, else
-    /// the turn anyway (the executor flags it).
+    /// the same side that it can, else 25 cm ahead to get room, else the other way (facing more
+    /// than 90° away: the other way first), else the turn anyway (the executor flags it).
     fn free_turn(&self, pose: &Pose2, err_deg: f64) -> Move {
         let wanted = turn_for(err_deg);
         let (left, size) = match wanted {
@@ -378,13 +392,21 @@ impl<'a> VlaExpert<'a> {
             _ => return wanted,
         };
         let side = |l: bool, d: u32| if l { Move::Left(d) } else { Move::Right(d) };
-        [15, 30, 45]
+        let same: Vec<Move> = [45, 30, 15]
             .into_iter()
-            .rev()
             .filter(|&d| d <= size)
             .map(|d| side(left, d))
-            .chain([Move::Forward(25)])
-            .chain([45, 30, 15].map(|d| side(!left, d)))
+            .collect();
+        let other = [45, 30, 15].map(|d| side(!left, d));
+        // Facing away, turning the other way is hardly longer, and small turns to the blocked side
+        // would only swing back and forth.
+        let order: Vec<Move> = if err_deg.abs() >= 90.0 {
+            [&same[..1], &other[..], &same[1..], &[Move::Forward(25)]].concat()
+        } else {
+            [&same[..], &[Move::Forward(25)], &other[..]].concat()
+        };
+        order
+            .into_iter()
             .find(|&mv| !self.executor.execute(self.terrain, pose, mv).1)
             .unwrap_or(wanted)
     }
