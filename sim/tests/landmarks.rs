@@ -145,3 +145,38 @@ fn every_landmark_is_visible_from_8_m_at_64_px() {
     }
     assert!(checked >= 20, "{checked} views checked");
 }
+
+#[test]
+fn shapes_stand_apart_by_height_from_8_m() {
+    use navheads_sim::Shape;
+    let cam = Camera::new(LandmarkWorld::camera_config(DEFAULT_IMAGE_SIZE)).unwrap();
+    let mut heights: Vec<(Shape, usize)> = Vec::new();
+    for seed in 0..10 {
+        let w = world(seed);
+        for (k, l) in w.landmarks().iter().enumerate() {
+            let Some(pose) = looking_at(&w, k, 8.0) else {
+                continue;
+            };
+            let frame = cam.render(w.terrain(), &pose);
+            // Rows showing the landmark's colour in the middle columns, where it stands.
+            let rows = (0..64)
+                .filter(|v| {
+                    (28..36).any(|u| {
+                        let i = (v * 64 + u) * 3;
+                        let px = [frame.rgb[i], frame.rgb[i + 1], frame.rgb[i + 2]];
+                        classify(px) == Some(l.colour)
+                    })
+                })
+                .count();
+            heights.push((l.shape, rows));
+        }
+    }
+    let range = |s: Shape| {
+        let h: Vec<usize> = heights.iter().filter(|x| x.0 == s).map(|x| x.1).collect();
+        (h.iter().min().copied(), h.iter().max().copied(), h.len())
+    };
+    let (pillar, wall, boxes) = (range(Shape::Pillar), range(Shape::Wall), range(Shape::Box));
+    println!("rows at 8 m (min, max, views): pillar {pillar:?}, wall {wall:?}, box {boxes:?}");
+    // A pillar stands taller than any wall, a wall taller than any box.
+    assert!(pillar.0 > wall.1 && wall.0 > boxes.1, "{heights:?}");
+}
