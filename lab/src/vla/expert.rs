@@ -316,7 +316,7 @@ impl<'a> VlaExpert<'a> {
             .plan(p, target_wp)
             .unwrap_or_else(|| vec![p, target_wp]);
         let remaining = super::route::polyline_length(&plan);
-        let target = point_along(&plan, self.cfg.lookahead_m.min(remaining));
+        let target = super::route::point_at(&plan, self.cfg.lookahead_m.min(remaining));
         let err = if (target - p).norm() > 1e-9 {
             Self::error_deg(pose, target)
         } else {
@@ -410,19 +410,6 @@ impl<'a> VlaExpert<'a> {
             .find(|&mv| !self.executor.execute(self.terrain, pose, mv).1)
             .unwrap_or(wanted)
     }
-}
-
-/// The point at arc length `s` along `path` (clamped to its end).
-fn point_along(path: &[Vector2<f64>], s: f64) -> Vector2<f64> {
-    let mut left = s;
-    for w in path.windows(2) {
-        let len = (w[1] - w[0]).norm();
-        if left <= len && len > 0.0 {
-            return w[0] + (w[1] - w[0]) * (left / len);
-        }
-        left -= len;
-    }
-    *path.last().expect("a plan has its start")
 }
 
 /// The planner the expert uses in `terrain`.

@@ -191,7 +191,7 @@ pub fn distance_to_polyline(p: Vector2<f64>, path: &[[f64; 2]]) -> f64 {
 }
 
 /// The point at arc length `s` along a polyline (clamped to its ends).
-fn point_at(path: &[Vector2<f64>], s: f64) -> Vector2<f64> {
+pub(crate) fn point_at(path: &[Vector2<f64>], s: f64) -> Vector2<f64> {
     let mut left = s.max(0.0);
     for w in path.windows(2) {
         let len = (w[1] - w[0]).norm();
