@@ -30,7 +30,9 @@
 #
 # The toolkit comes from PyPI's NVIDIA wheels in a venv under target-cuda/; the driver's libcuda
 # is not on PyPI, so the link uses a stub with every `cu*` symbol cudarc binds and the SONAME
-# libcuda.so.1: at run time the real driver's library is the one loaded. The release build from
+# libcuda.so.1: at run time the real driver's library is the one loaded. Each stub function
+# returns CUDA_ERROR_NO_DEVICE (100), so the check below, which loads the binaries against it,
+# sees what a machine with a driver and no GPU would answer. The release build from
 # an empty target dir takes ~20 min on 2 cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -68,7 +70,7 @@ import json, os, sys
 pkgs = json.load(sys.stdin)["packages"]
 print(next(os.path.dirname(p["manifest_path"]) for p in pkgs if p["name"] == "cudarc"))')"
     grep -ohE '^\s+fn cu[A-Za-z0-9_]+\(' "$CUDARC/src/driver/sys/mod.rs" \
-        | sed -E 's/^\s+fn (cu[A-Za-z0-9_]+)\(/void \1(void) {}/' | sort -u > "$TOOLKIT/libcuda_stub.c"
+        | sed -E 's/^\s+fn (cu[A-Za-z0-9_]+)\(/int \1(void) { return 100; }/' | sort -u > "$TOOLKIT/libcuda_stub.c"
     cc -shared -fPIC -Wl,-soname,libcuda.so.1 -o "$TOOLKIT/lib64/libcuda.so" "$TOOLKIT/libcuda_stub.c"
 
     export CUDA_ROOT="$TOOLKIT" CUDA_PATH="$TOOLKIT"
@@ -193,7 +195,9 @@ if [ -x "$VENV/bin/python" ] && [ -f "$TOOLKIT/lib64/libcuda.so" ]; then
     echo "the test harness holds $TESTS_LISTED parity tests"
     set +e
     out="$("$LOADS/navheads-bench" step --device cuda --runs 1 2>&1)"
+    code=$?
     set -e
+    [ "$code" = 1 ] || fail "--device cuda without a GPU exited $code (a clean error is 1): $out"
     echo "$out" | grep -q "CUDA device 0 is not usable" || fail "--device cuda without a GPU: $out"
     echo "--device cuda without a GPU: $(echo "$out" | tail -n 1 | sed 's/^ *//')"
     unset LD_LIBRARY_PATH LD_BIND_NOW
