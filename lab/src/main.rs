@@ -24,6 +24,7 @@ enum Command {
     Train(cli::train::Args),
     Demo(cli::demo::Args),
     VlaData(cli::vla_data::Args),
+    VlaEval(cli::vla_eval::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -32,5 +33,6 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => cli::train::run(&args),
         Command::Demo(args) => cli::demo::run(&args),
         Command::VlaData(args) => cli::vla_data::run(&args),
+        Command::VlaEval(args) => cli::vla_eval::run(&args),
     }
 }

@@ -4,3 +4,4 @@ pub mod demo;
 pub mod eval;
 pub mod train;
 pub mod vla_data;
+pub mod vla_eval;

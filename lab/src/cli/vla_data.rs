@@ -7,27 +7,13 @@ use std::time::Instant;
 use anyhow::Context;
 use image::{RgbImage, imageops};
 use indicatif::{ProgressBar, ProgressStyle};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use navheads_lab::vla::eval::{DeviationChoice, deviation_for};
 use navheads_lab::vla::{
-    Deviation, EpisodeConfig, EpisodeRecord, EpisodeSpec, Policy, Split, VlaDataset, run_episode,
+    EpisodeConfig, EpisodeRecord, EpisodeSpec, Policy, Split, VlaDataset, run_episode,
     write_manifest,
 };
-
-/// Which deviation an episode gets.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum DeviationChoice {
-    /// Clean episodes.
-    None,
-    /// A forced wrong turn: 2 × 45° to one side, then 3 × 75 cm.
-    WrongTurn,
-    /// The robot pushed 2 m off the route and turned 60°.
-    Push,
-    /// Each episode one of none, wrong-turn and push, drawn from its seed.
-    Mixed,
-}
 
 /// Generate instruction-following episodes (world seeds from the split's range: train 0..,
 /// val 1,000,000.., test 2,000,000..) and write them as a JSONL manifest, one episode a line.
@@ -96,7 +82,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         .into_par_iter()
         .map(|index| {
             let spec = EpisodeSpec::new(args.split, index);
-            let deviation = deviation_for(args, spec);
+            let deviation = deviation_for(args.deviation, args.deviation_step, spec);
             let r = run_episode(
                 &cfg,
                 spec,
@@ -136,27 +122,6 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         println!("preview → {}", dir.display());
     }
     Ok(())
-}
-
-/// The episode's deviation: chosen kind and step, from its own seed.
-fn deviation_for(args: &Args, spec: EpisodeSpec) -> Option<Deviation> {
-    let mut rng = ChaCha8Rng::seed_from_u64(spec.episode_seed().wrapping_add(2));
-    let at = args
-        .deviation_step
-        .unwrap_or_else(|| rng.random_range(3..=10));
-    let kind = match args.deviation {
-        DeviationChoice::Mixed => [
-            DeviationChoice::None,
-            DeviationChoice::WrongTurn,
-            DeviationChoice::Push,
-        ][rng.random_range(0..3)],
-        k => k,
-    };
-    match kind {
-        DeviationChoice::None | DeviationChoice::Mixed => None,
-        DeviationChoice::WrongTurn => Some(Deviation::wrong_turn(at)),
-        DeviationChoice::Push => Some(Deviation::push(at, &mut rng)),
-    }
 }
 
 /// Renders the samples of up to 100 steps (8 frames each) and prints the rate, so the cost of

@@ -213,7 +213,8 @@ impl EpisodeSpec {
 }
 
 /// The learner of DAgger iterations: frames (NaVILA's 8, oldest first, black where the history is
-/// short) and the instruction in, an answer sentence out.
+/// short) and the instruction in, an answer sentence out. It is asked on every step it drives and
+/// on every step of a forced wrong turn (its answer then overridden).
 pub trait Learner {
     fn answer(
         &mut self,
@@ -364,6 +365,15 @@ pub fn run_episode(
         poses.push(pose);
         let (executed, source) = if let Some(mv) = forced.pop() {
             injected = true;
+            // A learner still sees the frame and answers, as a deployed model does while the
+            // robot is steered away; the forced move overrides its answer.
+            if let Policy::Learner { learner, .. } = policy {
+                let camera = camera.as_ref().expect("made for a learner");
+                let frames = frames_at(&world, camera, cfg.image_size, &poses, t);
+                learner
+                    .answer(&frames, &route.instruction)
+                    .map_err(|source| EpisodeError::Learner { step: t, source })?;
+            }
             (mv, Source::Injected)
         } else {
             match policy {

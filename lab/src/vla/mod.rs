@@ -7,13 +7,18 @@
 //! - [`episode`]: episodes driven by the expert (optionally with DART noise) or a [`Learner`]
 //!   (DAgger), with injected deviations and the study's per-step ground truth;
 //! - [`dataset`]: the JSONL manifest (poses, not pixels) and the trainer's samples, frames
-//!   rendered on demand ([`VlaDataset`], [`VlaSample`]).
+//!   rendered on demand ([`VlaDataset`], [`VlaSample`]);
+//! - [`learner`]: a NaVILA checkpoint as a [`Learner`] ([`NavilaLearner`], blind or not);
+//! - [`eval`]: closed-loop evaluation of a driver, its metrics, and the episode logs and R2R files
+//!   the attention study reads.
 //!
 //! World seeds come in disjoint ranges per [`Split`].
 
 pub mod dataset;
 pub mod episode;
+pub mod eval;
 pub mod expert;
+pub mod learner;
 pub mod route;
 
 pub use dataset::{DatasetError, VlaDataset, VlaSample, write_manifest};
@@ -21,7 +26,9 @@ pub use episode::{
     Deviation, EpisodeConfig, EpisodeError, EpisodeRecord, EpisodeSpec, Learner, Policy, Source,
     StepRecord, dagger_iteration, run_episode,
 };
+pub use eval::{Driver, EpisodeResult, Summary, evaluate_episode};
 pub use expert::{Executor, Move, VlaExpert, VlaExpertConfig};
+pub use learner::{BLIND_INSTRUCTION, LearnerOptions, NavilaLearner};
 pub use route::{Clause, ClauseKind, Route, RouteConfig, Side};
 
 use image::RgbImage;
