@@ -299,26 +299,32 @@ pub const REFERENCE_SPACING_M: f64 = 2.0;
 /// The route's path resampled every [`REFERENCE_SPACING_M`] (start and end kept), in the
 /// simulator's frame.
 pub fn reference_points(path: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    reference_points_every(path, REFERENCE_SPACING_M)
+}
+
+/// The path resampled every `spacing` m (start and end kept; a point closer than half the spacing
+/// to the end is replaced by the end).
+pub fn reference_points_every(path: &[[f64; 2]], spacing: f64) -> Vec<[f64; 2]> {
     let Some(&first) = path.first() else {
         return Vec::new();
     };
     let dist = |a: [f64; 2], b: [f64; 2]| ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
     let mut out = vec![first];
     // Arc length of the next waypoint, and of the current segment's start.
-    let (mut next, mut s0) = (REFERENCE_SPACING_M, 0.0);
+    let (mut next, mut s0) = (spacing, 0.0);
     for w in path.windows(2) {
         let (a, b) = (w[0], w[1]);
         let len = dist(a, b);
         while len > 0.0 && next <= s0 + len {
             let f = (next - s0) / len;
             out.push([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])]);
-            next += REFERENCE_SPACING_M;
+            next += spacing;
         }
         s0 += len;
     }
     // The end is a waypoint; one closer than half the spacing to it is replaced by it.
     let last = *path.last().expect("not empty");
-    if out.len() > 1 && dist(*out.last().expect("not empty"), last) < 0.5 * REFERENCE_SPACING_M {
+    if out.len() > 1 && dist(*out.last().expect("not empty"), last) < 0.5 * spacing {
         out.pop();
     }
     if dist(*out.last().expect("not empty"), last) > 1e-9 {
