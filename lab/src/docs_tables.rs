@@ -1,5 +1,5 @@
 //! The flag tables of `lab/README.md`, rendered from the clap definitions of `train`, `eval`,
-//! `demo` and `vla-data` and checked against the file (`NAVHEADS_BLESS=1` rewrites them).
+//! `demo`, `vla-data` and `vla-eval` and checked against the file (`NAVHEADS_BLESS=1` rewrites them).
 
 use std::path::Path;
 
@@ -29,6 +29,12 @@ fn lab_flag_tables_match_the_code() {
             "vla-data-flags",
             flag_table(&cli::vla_data::Args::augment_args(clap::Command::new(
                 "vla-data",
+            ))),
+        ),
+        (
+            "vla-eval-flags",
+            flag_table(&cli::vla_eval::Args::augment_args(clap::Command::new(
+                "vla-eval",
             ))),
         ),
     ] {
