@@ -160,7 +160,10 @@ fn the_blind_driver_gets_the_fixed_text_instead_of_the_instruction() {
         model.tokenizer().decode(&ids).unwrap()
     };
     let (seen, blank) = (text(&a.prompt_token_ids), text(&b.prompt_token_ids));
-    assert!(seen.contains(&format!("Your assigned task is: \"{}\"", expert.instruction)));
+    assert!(seen.contains(&format!(
+        "Your assigned task is: \"{}\"",
+        expert.instruction
+    )));
     assert!(blank.contains(&format!("Your assigned task is: \"{BLIND_INSTRUCTION}\"")));
     assert!(!blank.contains(&expert.instruction));
     // Whatever the episode's instruction, the blind driver sees the same prompt.
@@ -186,8 +189,8 @@ fn a_tiny_random_checkpoint_drives_whole_episodes_reproducibly() {
             .map(|i| {
                 let spec = EpisodeSpec::new(Split::Test, i);
                 let dev = Some(Deviation::wrong_turn(4));
-                let e = evaluate_episode(&cfg, spec, Driver::Model, Some(&mut learner), dev)
-                    .unwrap();
+                let e =
+                    evaluate_episode(&cfg, spec, Driver::Model, Some(&mut learner), dev).unwrap();
                 assert_eq!(e.outputs.len(), e.record.steps.len());
                 assert!(e.record.stopped || e.record.steps.len() == 25);
                 // Forced steps still ran the model (its answer overridden).
@@ -196,7 +199,10 @@ fn a_tiny_random_checkpoint_drives_whole_episodes_reproducibly() {
                 assert!(e.outputs.iter().all(|o| o.attention.heads.len() == heads
                     && o.attention.frames == 8
                     && o.attention.values.len() == heads * 8 * o.attention.tokens));
-                (e.result, e.outputs.iter().map(|o| o.text.clone()).collect::<Vec<_>>())
+                (
+                    e.result,
+                    e.outputs.iter().map(|o| o.text.clone()).collect::<Vec<_>>(),
+                )
             })
             .collect::<Vec<_>>()
     };
@@ -242,11 +248,25 @@ fn bad_flags_are_refused_with_a_reason() {
         ),
         (&["--episodes", "2", "--driver", "robot"], "robot"),
         (
-            &["--episodes", "1", "--model", "/no/such/dir", "--driver", "blind"],
+            &[
+                "--episodes",
+                "1",
+                "--model",
+                "/no/such/dir",
+                "--driver",
+                "blind",
+            ],
             "loading the model",
         ),
         (
-            &["--episodes", "1", "--driver", "expert", "--deviation", "sideways"],
+            &[
+                "--episodes",
+                "1",
+                "--driver",
+                "expert",
+                "--deviation",
+                "sideways",
+            ],
             "sideways",
         ),
     ];
@@ -302,23 +322,18 @@ fn the_labeler_finds_injected_deviations_in_the_written_episodes() {
                 })
                 .collect();
             let labels =
-                label_episode(&reference.reference_path, &traj, &LabelerConfig::default())
-                    .unwrap();
+                label_episode(&reference.reference_path, &traj, &LabelerConfig::default()).unwrap();
             match dev {
                 None => {
                     clean += 1;
-                    clean_anomalous +=
-                        usize::from(labels.labels.contains(&GtLabel::Anomaly));
+                    clean_anomalous += usize::from(labels.labels.contains(&GtLabel::Anomaly));
                 }
                 Some(_) => {
                     deviated += 1;
                     // Anomalous within the wrong leg or the steps right after it.
                     let window = 5..(5 + 10).min(labels.labels.len());
-                    deviated_flagged += usize::from(
-                        window
-                            .clone()
-                            .any(|t| labels.labels[t] == GtLabel::Anomaly),
-                    );
+                    deviated_flagged +=
+                        usize::from(window.clone().any(|t| labels.labels[t] == GtLabel::Anomaly));
                 }
             }
         }
@@ -335,7 +350,10 @@ fn the_labeler_finds_injected_deviations_in_the_written_episodes() {
     // Measured: 5 of 40 clean episodes (routes that double back, where the labeler's nearest
     // waypoint jumps ahead), 29 of 40 wrong turns (the rest turned toward the next waypoint).
     assert!(clean_anomalous * 4 <= clean, "{clean_anomalous} of {clean}");
-    assert!(deviated_flagged * 5 >= deviated * 3, "{deviated_flagged} of {deviated}");
+    assert!(
+        deviated_flagged * 5 >= deviated * 3,
+        "{deviated_flagged} of {deviated}"
+    );
     assert!(deviated_flagged >= 3 * clean_anomalous);
 }
 
@@ -411,12 +429,9 @@ fn the_study_reads_the_logged_episodes() {
         )
         .unwrap()
     };
-    let labelled = navheads_study::study::label(
-        &r2r,
-        read(Some(BTreeSet::new())),
-        &LabelerConfig::default(),
-    )
-    .unwrap();
+    let labelled =
+        navheads_study::study::label(&r2r, read(Some(BTreeSet::new())), &LabelerConfig::default())
+            .unwrap();
     assert!(labelled.missing.is_empty());
     assert_eq!(
         labelled.rows.len(),
@@ -440,12 +455,9 @@ fn the_study_reads_the_logged_episodes() {
         &order,
     )
     .unwrap();
-    let swept = navheads_study::study::sweep(
-        &set,
-        &navheads_study::sweep::SweepGrid::default(),
-        &|_| {},
-    )
-    .unwrap();
+    let swept =
+        navheads_study::study::sweep(&set, &navheads_study::sweep::SweepGrid::default(), &|_| {})
+            .unwrap();
     let config = swept.best.detector_config();
     let set = navheads_study::study::study_set(
         read(Some(config.heads.iter().copied().collect())),
@@ -474,17 +486,51 @@ fn the_study_reads_the_logged_episodes() {
             .current_dir(d)
             .output()
             .unwrap();
-        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
     };
-    study(&["label", "--episodes", "logs/sim.json.gz", "--logs", "logs", "--out", "labels.jsonl"]);
-    study(&["select", "--logs", "logs", "--labels", "labels.jsonl", "--out", "heads.json"]);
     study(&[
-        "sweep", "--logs", "logs", "--labels", "labels.jsonl", "--heads", "heads.json", "--out",
+        "label",
+        "--episodes",
+        "logs/sim.json.gz",
+        "--logs",
+        "logs",
+        "--out",
+        "labels.jsonl",
+    ]);
+    study(&[
+        "select",
+        "--logs",
+        "logs",
+        "--labels",
+        "labels.jsonl",
+        "--out",
+        "heads.json",
+    ]);
+    study(&[
+        "sweep",
+        "--logs",
+        "logs",
+        "--labels",
+        "labels.jsonl",
+        "--heads",
+        "heads.json",
+        "--out",
         "best.json",
     ]);
     study(&[
-        "compare", "--logs", "logs", "--labels", "labels.jsonl", "--config", "best.json",
-        "--out-md", "compare.md",
+        "compare",
+        "--logs",
+        "logs",
+        "--labels",
+        "labels.jsonl",
+        "--config",
+        "best.json",
+        "--out-md",
+        "compare.md",
     ]);
     assert!(d.join("compare.md").exists());
 }
@@ -514,13 +560,18 @@ fn reference_spacing_scan() {
                     .map(|(t, s)| {
                         let next = r.steps.get(t + 1).map_or(r.final_pose, |n| n.pose);
                         let p = log_pose(next);
-                        (navheads_model::answer_action(&s.executed).kind, [p.x, p.y, p.z])
+                        (
+                            navheads_model::answer_action(&s.executed).kind,
+                            [p.x, p.y, p.z],
+                        )
                     })
                     .collect();
                 let l = label_episode(&reference, &traj, &LabelerConfig::default()).unwrap();
                 if wrong {
                     n += 1;
-                    df += usize::from((5..15.min(l.labels.len())).any(|t| l.labels[t] == GtLabel::Anomaly));
+                    df += usize::from(
+                        (5..15.min(l.labels.len())).any(|t| l.labels[t] == GtLabel::Anomaly),
+                    );
                 } else {
                     ca += usize::from(l.labels.contains(&GtLabel::Anomaly));
                 }
@@ -529,4 +580,3 @@ fn reference_spacing_scan() {
         eprintln!("spacing {spacing}: clean with anomaly {ca}/{n}, wrong turns flagged {df}/{n}");
     }
 }
-

@@ -160,7 +160,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         let evaluated = evaluate_episode(&cfg, spec, args.driver, learner.as_mut(), deviation)
             .with_context(|| format!("episode {index} (world seed {})", spec.world_seed()))?;
         if let (Some(dir), Some(l)) = (&args.log_heads, &learner) {
-            let seen = l.prompt_instruction(&evaluated.record.instruction).to_string();
+            let seen = l
+                .prompt_instruction(&evaluated.record.instruction)
+                .to_string();
             HeadLog::write(
                 dir,
                 &evaluated,

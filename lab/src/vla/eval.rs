@@ -254,9 +254,8 @@ impl Summary {
     pub fn of(results: &[EpisodeResult]) -> Self {
         let n = results.len();
         let nf = n.max(1) as f64;
-        let mean = |f: &dyn Fn(&EpisodeResult) -> f64| {
-            quantize(results.iter().map(f).sum::<f64>() / nf)
-        };
+        let mean =
+            |f: &dyn Fn(&EpisodeResult) -> f64| quantize(results.iter().map(f).sum::<f64>() / nf);
         let successes = results.iter().filter(|r| r.success).count();
         let (lo, hi) = wilson(successes, n, 1.96);
         let collisions = results.iter().map(|r| r.collisions).sum();
