@@ -439,13 +439,11 @@ fn the_study_reads_the_logged_episodes() {
     );
     let labels = Labels::from_rows(&labelled.rows);
     let ranking = navheads_study::study::select(read(None), &labels, None, 20);
-    // Random weights may leave a stage without two classes to compare; the stages must then say
-    // so, and otherwise run through.
+    // These seeds give both classes (the random model drives off its route): select has
+    // something to rank.
     let c = labelled.counts;
-    if c.normal_steps == 0 || c.anomaly_steps == 0 {
-        assert!(ranking.is_err());
-        return;
-    }
+    eprintln!("{c:?}");
+    assert!(c.normal_steps > 0 && c.anomaly_steps > 0, "{c:?}");
     let ranking = ranking.unwrap();
     assert!(!ranking.ranking.is_empty() && ranking.k >= 1);
     let order = ranking.head_order();
@@ -579,4 +577,76 @@ fn reference_spacing_scan() {
         }
         eprintln!("spacing {spacing}: clean with anomaly {ca}/{n}, wrong turns flagged {df}/{n}");
     }
+}
+
+#[test]
+fn the_command_gives_the_same_results_and_logs_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = tiny_checkpoint(dir.path());
+    let run = |name: &str| {
+        let logs = dir.path().join(format!("{name}-logs"));
+        let out = dir.path().join(format!("{name}.json"));
+        let o = lab(&[
+            "vla-eval",
+            "--model",
+            ckpt.to_str().unwrap(),
+            "--split",
+            "val",
+            "--first",
+            "7",
+            "--episodes",
+            "2",
+            "--driver",
+            "blind",
+            "--deviation",
+            "push",
+            "--max-steps",
+            "12",
+            "--log-heads",
+            logs.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(&logs)
+            .unwrap()
+            .map(|e| {
+                let e = e.unwrap();
+                (
+                    e.file_name().to_string_lossy().into_owned(),
+                    std::fs::read(e.path()).unwrap(),
+                )
+            })
+            .collect();
+        files.sort();
+        let episodes = std::fs::read(dir.path().join(format!("{name}.episodes.jsonl"))).unwrap();
+        (episodes, files)
+    };
+    let (a, b) = (run("a"), run("b"));
+    assert_eq!(a.0, b.0);
+    assert_eq!(
+        a.1.iter().map(|f| &f.0).collect::<Vec<_>>(),
+        [
+            "1000007.heads.safetensors",
+            "1000007.jsonl",
+            "1000008.heads.safetensors",
+            "1000008.jsonl",
+            "sim.json.gz",
+            "sim_gt.json.gz"
+        ]
+    );
+    for (x, y) in a.1.iter().zip(&b.1) {
+        if x.0.ends_with(".safetensors") {
+            // The sidecar's metadata map is written in hash order: compare what it holds.
+            let read = |run: &str| {
+                read_sidecar(dir.path().join(format!("{run}-logs")).join(&x.0)).unwrap()
+            };
+            assert_eq!(read("a"), read("b"), "{}", x.0);
+        } else {
+            assert!(x.1 == y.1, "{} differs between two runs", x.0);
+        }
+    }
+    // The blind log's header names the text the model saw.
+    let header = String::from_utf8_lossy(&a.1[1].1);
+    assert!(header.contains(&format!("\"instruction\":\"{BLIND_INSTRUCTION}\"")));
 }
