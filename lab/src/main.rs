@@ -22,6 +22,8 @@ struct Cli {
 enum Command {
     Eval(cli::eval::Args),
     Train(cli::train::Args),
+    /// Train the small NaVILA-architecture VLA and write it in VILA's checkpoint layout.
+    TrainVla(cli::train_vla::Args),
     Demo(cli::demo::Args),
 }
 
@@ -29,6 +31,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Eval(args) => cli::eval::run(&args),
         Command::Train(args) => cli::train::run(&args),
+        Command::TrainVla(args) => cli::train_vla::run(&args),
         Command::Demo(args) => cli::demo::run(&args),
     }
 }

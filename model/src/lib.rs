@@ -46,11 +46,13 @@ mod testing;
 
 pub use action::{ANSWERS, ParseError, answer_action, answer_sentence, parse_action};
 pub use checkpoint::{ModelSource, component_files};
-pub use config::{LlamaConfig, NavilaConfig, Rope, SiglipVisionConfig, TopConfig};
+pub use config::{
+    LlamaConfig, NavilaConfig, ProjectorConfig, Rope, SiglipVisionConfig, TokenIds, TopConfig,
+};
 pub use decode::Decoding;
 pub use error::{ModelError, Result};
 pub use hub::{HubSettings, resolve as resolve_hub};
-pub use image::{ImageLimits, decode_image, resize_bicubic};
+pub use image::{ImageLimits, decode_image, preprocess, resize_bicubic};
 pub use llama::LlamaDims;
 /// The one action type, the wire's: what [`parse_action`] and [`StepOutput::action`] give.
 pub use navheads_api::{Action, ActionKind};
@@ -60,7 +62,10 @@ pub use navila::{
 };
 pub use prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, prompt_text, select_frames};
 pub use taps::{TapPlan, TappedAttention};
-pub use tiny::{TinyPreset, TinySpec, TinyTokenizer, make_tiny};
+pub use tiny::{
+    CheckpointParts, TinyPreset, TinySpec, TinyTokenizer, generated_tokenizer, make_tiny,
+    navila_top_config, write_checkpoint,
+};
 
 /// Re-exported so callers can choose a device and precision without depending on candle directly.
 pub use candle_core::{DType, Device};

@@ -3,3 +3,4 @@
 pub mod demo;
 pub mod eval;
 pub mod train;
+pub mod train_vla;

@@ -1,0 +1,199 @@
+//! `train-vla`: train the small NaVILA-architecture model and write it in VILA's layout.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use navheads_lab::vla::train::{RunFiles, append_log, truncate_log, write_model};
+use navheads_lab::vla::{
+    ManifestSource, SampleSource, SyntheticSource, VlaSize, VlaTrainConfig, VlaTrainer,
+};
+use sha2::{Digest, Sha256};
+
+/// Train the VLA. `--out` holds `state.safetensors` + `state.json` (the resumable checkpoint),
+/// `log.csv`, `model/` (the VILA-layout checkpoint in f16, for `navheads serve --model`) and
+/// `train.json` (command, seed, sizes, data hash, metrics).
+#[derive(clap::Args)]
+pub struct Args {
+    /// Training samples: a JSONL manifest (`{"frames": [png or null ×8], "instruction", "answer"}`
+    /// per line, paths relative to the file) or `synthetic:N[:SEED]`.
+    #[arg(long)]
+    data: String,
+    /// Validation samples, as `--data`; default for synthetic data: `synthetic:64:SEED+1000`.
+    #[arg(long)]
+    val: Option<String>,
+    /// Run directory (created).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run saved in `--out` (its configuration; `--steps` may extend it).
+    #[arg(long)]
+    resume: bool,
+    /// Optimiser steps in total. Default 2000.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Samples per step. Default 8.
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Peak learning rate. Default 1e-3.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Warmup steps. Default 100.
+    #[arg(long)]
+    warmup: Option<usize>,
+    /// Seed of the weights and the sample order. Default 0.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Model size: tiny or base. Default tiny.
+    #[arg(long)]
+    size: Option<String>,
+    /// Validation every N steps. Default 200.
+    #[arg(long)]
+    val_every: Option<usize>,
+    /// Checkpoint every N steps. Default 200.
+    #[arg(long)]
+    checkpoint_every: Option<usize>,
+}
+
+fn source(spec: &str, size: u32) -> Result<Box<dyn SampleSource>> {
+    if spec.starts_with("synthetic:") {
+        return SyntheticSource::parse(spec, size)
+            .map(|s| Box::new(s) as Box<dyn SampleSource>)
+            .with_context(|| format!("`{spec}`: expected synthetic:N[:SEED]"));
+    }
+    Ok(Box::new(ManifestSource::open(Path::new(spec))?))
+}
+
+/// SHA-256 of the data file (or of the synthetic spec).
+fn data_hash(spec: &str) -> Result<String> {
+    let bytes = if spec.starts_with("synthetic:") {
+        spec.as_bytes().to_vec()
+    } else {
+        std::fs::read(spec).with_context(|| format!("reading {spec}"))?
+    };
+    Ok(format!("{:x}", Sha256::digest(&bytes)))
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let files = RunFiles {
+        out: args.out.clone(),
+    };
+    let mut trainer = if args.resume {
+        let t = VlaTrainer::resume(&args.out)?;
+        if args.seed.is_some() || args.size.is_some() || args.batch.is_some() || args.lr.is_some()
+        {
+            bail!("--resume continues the saved run: only --steps may change");
+        }
+        t
+    } else {
+        let mut cfg = VlaTrainConfig::default();
+        if let Some(s) = &args.size {
+            cfg.size = VlaSize::named(s).with_context(|| format!("--size {s}: tiny or base"))?;
+        }
+        macro_rules! set {
+            ($($field:ident),*) => { $(if let Some(v) = args.$field { cfg.$field = v; })* };
+        }
+        set!(batch, lr, warmup, seed, val_every, checkpoint_every);
+        if args.out.join("state.json").exists() {
+            bail!(
+                "{} already holds a run: --resume it or choose another --out",
+                args.out.display()
+            );
+        }
+        std::fs::create_dir_all(&args.out)?;
+        VlaTrainer::new(cfg)?
+    };
+    if let Some(steps) = args.steps {
+        trainer.cfg.steps = steps;
+    }
+    let cfg = trainer.cfg.clone();
+    let size = cfg.size.image_size as u32;
+    let train = source(&args.data, size)?;
+    let val_spec = match (&args.val, args.data.starts_with("synthetic:")) {
+        (Some(v), _) => v.clone(),
+        (None, true) => format!("synthetic:64:{}", cfg.seed + 1000),
+        (None, false) => bail!("--val is needed with a data file (a held-out split)"),
+    };
+    let val = source(&val_spec, size)?;
+    truncate_log(&files.log(), trainer.step())?;
+    println!(
+        "VLA {} parameters ({:?}); {} training samples, {} validation; step {} of {}",
+        trainer.net.parameter_count(),
+        cfg.size,
+        train.len(),
+        val.len(),
+        trainer.step(),
+        cfg.steps
+    );
+    let bar = ProgressBar::new(cfg.steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template("[{bar:30}] {pos}/{len} steps {elapsed}<{eta} {msg}")?
+            .progress_chars("=> "),
+    );
+    bar.set_position(trainer.step() as u64);
+    let started = Instant::now();
+    let mut last_val = None;
+    let mut ema: Option<f32> = None;
+    let mut trained_seconds = 0f64;
+    let first_step = trainer.step();
+    while trainer.step() < cfg.steps {
+        let r = trainer.train_step(train.as_ref())?;
+        trained_seconds += r.seconds;
+        let step = trainer.step();
+        ema = Some(ema.map_or(r.loss, |e| 0.95 * e + 0.05 * r.loss));
+        let sps = cfg.batch as f64 / r.seconds;
+        let mut val_cols = ",".to_string();
+        if step % cfg.val_every == 0 || step == cfg.steps {
+            let v = trainer.validate(val.as_ref())?;
+            val_cols = format!("{:.5},{:.4}", v.loss, v.answer_accuracy);
+            bar.suspend(|| {
+                println!(
+                    "step {step}: train loss {:.4}, val loss {:.4}, val answers {:.1}%",
+                    ema.unwrap_or(r.loss),
+                    v.loss,
+                    100.0 * v.answer_accuracy
+                )
+            });
+            last_val = Some(v);
+        }
+        append_log(
+            &files.log(),
+            &format!(
+                "{step},{:.6e},{:.5},{:.4},{sps:.3},{val_cols}",
+                r.lr, r.loss, r.grad_norm
+            ),
+        )?;
+        if step % cfg.checkpoint_every == 0 || step == cfg.steps {
+            trainer.save(&args.out)?;
+        }
+        bar.set_position(step as u64);
+        bar.set_message(format!(
+            "loss {:.4} · {sps:.2} samples/s",
+            ema.unwrap_or(r.loss)
+        ));
+    }
+    bar.finish();
+    write_model(&trainer, &files.model())?;
+    let done = trainer.step() - first_step;
+    let summary = serde_json::json!({
+        "command": std::env::args().collect::<Vec<_>>(),
+        "seed": cfg.seed,
+        "config": cfg,
+        "parameters": trainer.net.parameter_count(),
+        "tokens_per_frame": cfg.size.tokens_per_frame(),
+        "data": {"train": args.data, "train_sha256": data_hash(&args.data)?,
+                 "train_samples": train.len(), "val": val_spec, "val_samples": val.len()},
+        "metrics": {
+            "steps": trainer.step(),
+            "final_train_loss_ema": ema,
+            "val_loss": last_val.map(|v| v.loss),
+            "val_answer_accuracy": last_val.map(|v| v.answer_accuracy),
+            "samples_per_s": if trained_seconds > 0.0 { (done * cfg.batch) as f64 / trained_seconds } else { 0.0 },
+            "wall_s_this_invocation": started.elapsed().as_secs_f64(),
+        },
+        "model": "model/ (VILA layout, f16)",
+    });
+    std::fs::write(files.summary(), serde_json::to_string_pretty(&summary)?)?;
+    println!("model written to {}", files.model().display());
+    Ok(())
+}

@@ -1,0 +1,204 @@
+//! Training samples: NaVILA's 8 frame slots, the instruction and the answer the model must give.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use image::{Rgb, RgbImage};
+use navheads_model::select_frames;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Deserialize;
+
+/// One step to learn: the frames the model sees, the instruction, the answer text it must generate.
+#[derive(Debug, Clone)]
+pub struct VlaSample {
+    /// One image per frame slot (8 for NaVILA), oldest first, the current frame last; `None` is
+    /// NaVILA's black pad frame. Any size: frames are resized as the inference model resizes them.
+    pub frames: Vec<Option<RgbImage>>,
+    pub instruction: String,
+    /// The assistant's reply, e.g. one of [`navheads_model::ANSWERS`] (the stop token is added).
+    pub answer: String,
+}
+
+impl VlaSample {
+    /// The slots NaVILA fills from an episode's frame history (black pads in front when the
+    /// history is short; [`select_frames`]).
+    pub fn from_history(
+        history: &[RgbImage],
+        num_frames: usize,
+        instruction: impl Into<String>,
+        answer: impl Into<String>,
+    ) -> Self {
+        let frames = select_frames(history.len(), num_frames)
+            .into_iter()
+            .map(|slot| slot.map(|i| history[i].clone()))
+            .collect();
+        Self {
+            frames,
+            instruction: instruction.into(),
+            answer: answer.into(),
+        }
+    }
+}
+
+/// Where samples come from: a dataset on disk, a simulator, a synthetic task.
+pub trait SampleSource: Send + Sync {
+    fn len(&self) -> usize;
+    fn sample(&self, i: usize) -> Result<VlaSample>;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// One line of a JSONL manifest: frame paths relative to the manifest (`null` = black pad).
+#[derive(Deserialize)]
+struct ManifestLine {
+    frames: Vec<Option<PathBuf>>,
+    instruction: String,
+    answer: String,
+}
+
+/// A JSONL file of samples, one per line:
+/// `{"frames": ["f0.png", null, …], "instruction": "…", "answer": "The next action is …"}`.
+pub struct ManifestSource {
+    root: PathBuf,
+    lines: Vec<ManifestLine>,
+}
+
+impl ManifestSource {
+    pub fn open(path: &Path) -> Result<Self> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let lines = text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+            .map(|(n, l)| {
+                serde_json::from_str(l)
+                    .with_context(|| format!("{} line {}: not a sample", path.display(), n + 1))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            root: path.parent().unwrap_or(Path::new(".")).to_path_buf(),
+            lines,
+        })
+    }
+}
+
+impl SampleSource for ManifestSource {
+    fn len(&self) -> usize {
+        self.lines.len()
+    }
+
+    fn sample(&self, i: usize) -> Result<VlaSample> {
+        let Some(line) = self.lines.get(i) else {
+            bail!("sample {i} of {}", self.lines.len());
+        };
+        let frames = line
+            .frames
+            .iter()
+            .map(|f| {
+                f.as_ref()
+                    .map(|p| {
+                        let path = self.root.join(p);
+                        image::open(&path)
+                            .map(|img| img.to_rgb8())
+                            .with_context(|| format!("reading frame {}", path.display()))
+                    })
+                    .transpose()
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(VlaSample {
+            frames,
+            instruction: line.instruction.clone(),
+            answer: line.answer.clone(),
+        })
+    }
+}
+
+/// A task that needs both the frames and the instruction: the current frame is mostly red, blue
+/// or green, and the instruction names which colour means which answer, so neither alone decides.
+/// Used by the tests and `train-vla --data synthetic:N[:SEED]`.
+pub struct SyntheticSource {
+    seed: u64,
+    len: usize,
+    size: u32,
+}
+
+/// The synthetic task's answers: red → left, blue → forward, green → stop.
+pub const SYNTHETIC_ANSWERS: [&str; 3] = [
+    "The next action is turn left 30 degree.",
+    "The next action is move forward 75 cm.",
+    "I think I should stop because I have finished the instruction.",
+];
+
+/// Instructions of the synthetic task (the answer depends on the frames only; the instruction
+/// varies the prompt length, as real instructions do).
+const SYNTHETIC_INSTRUCTIONS: [&str; 3] = [
+    "Walk past the red pillar.",
+    "Go forward to the blue wall, then turn left.",
+    "Stop at the green box at the end of the hall.",
+];
+
+impl SyntheticSource {
+    pub fn new(seed: u64, len: usize, size: u32) -> Self {
+        Self { seed, len, size }
+    }
+
+    /// `synthetic:N[:SEED]`.
+    pub fn parse(spec: &str, size: u32) -> Option<Self> {
+        let mut parts = spec.strip_prefix("synthetic:")?.split(':');
+        let len = parts.next()?.parse().ok()?;
+        let seed = parts.next().map_or(Some(0), |s| s.parse().ok())?;
+        Some(Self::new(seed, len, size))
+    }
+
+    /// The class (index into [`SYNTHETIC_ANSWERS`]) of sample `i`.
+    pub fn class(&self, i: usize) -> usize {
+        (self.rng(i).random::<u64>() % 3) as usize
+    }
+
+    fn rng(&self, i: usize) -> ChaCha8Rng {
+        ChaCha8Rng::seed_from_u64(self.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ i as u64)
+    }
+
+    fn frame(&self, rng: &mut ChaCha8Rng, class: usize) -> RgbImage {
+        let base: [u8; 3] = match class {
+            0 => [200, 40, 40],
+            1 => [40, 40, 200],
+            _ => [40, 190, 60],
+        };
+        RgbImage::from_fn(self.size, self.size, |_, _| {
+            let mut n = |c: u8| c.saturating_add(rng.random_range(0..40));
+            Rgb([n(base[0]), n(base[1]), n(base[2])])
+        })
+    }
+}
+
+impl SampleSource for SyntheticSource {
+    fn len(&self) -> usize {
+        self.len
+    }
+
+    fn sample(&self, i: usize) -> Result<VlaSample> {
+        let class = self.class(i);
+        let mut rng = self.rng(i);
+        let _ = rng.random::<u64>();
+        let history_len = rng.random_range(1..=12usize);
+        // Older frames of any colour; the current frame decides.
+        let mut history: Vec<RgbImage> = (1..history_len)
+            .map(|_| {
+                let c = rng.random_range(0..3usize);
+                self.frame(&mut rng, c)
+            })
+            .collect();
+        history.push(self.frame(&mut rng, class));
+        let instruction = SYNTHETIC_INSTRUCTIONS[rng.random_range(0..SYNTHETIC_INSTRUCTIONS.len())];
+        Ok(VlaSample::from_history(
+            &history,
+            8,
+            instruction,
+            SYNTHETIC_ANSWERS[class],
+        ))
+    }
+}

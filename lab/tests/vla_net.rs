@@ -1,0 +1,214 @@
+//! The trainable VLA against the inference model: a net written in VILA's layout and loaded by
+//! `Navila::load` computes what the training forward computes, and training a few hundred steps
+//! makes the loaded model answer a task it could not answer before.
+
+use candle_core::{DType, IndexOp, Tensor};
+use navheads_lab::vla::data::SYNTHETIC_ANSWERS;
+use navheads_lab::vla::{SampleSource, SyntheticSource, VlaNet, VlaSize, VlaTrainConfig, VlaTrainer};
+use navheads_model::{Decoding, LoadOptions, Navila, StepOptions};
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// A small size so the test runs in seconds: 32 × 32 frames of 8-pixel patches (16 → 4 tokens),
+/// then an odd grid (40 / 8 = 5, padded to 6) to cover the projector's padding.
+fn sizes() -> [VlaSize; 2] {
+    let small = VlaSize {
+        image_size: 32,
+        patch_size: 8,
+        vision_hidden: 32,
+        vision_intermediate: 64,
+        vision_layers: 2,
+        vision_heads: 4,
+        hidden: 64,
+        intermediate: 128,
+        layers: 2,
+        heads: 4,
+        kv_heads: 2,
+    };
+    [
+        small,
+        VlaSize {
+            image_size: 40,
+            ..small
+        },
+    ]
+}
+
+#[test]
+fn loaded_checkpoint_computes_the_training_forward() {
+    for (k, size) in sizes().into_iter().enumerate() {
+        let net = VlaNet::new(size, 7 + k as u64, true).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        net.write_vila(dir.path(), DType::F32).unwrap();
+        let model = Navila::load(dir.path().to_str().unwrap(), &LoadOptions::default()).unwrap();
+        assert_eq!(
+            model.config().tokens_per_frame(),
+            size.tokens_per_frame()
+        );
+        let data = SyntheticSource::new(3, 8, size.image_size as u32);
+        // Two samples with different instructions (and histories shorter than 8: black pads).
+        let a = data.sample(0).unwrap();
+        let b = (1..8)
+            .map(|i| data.sample(i).unwrap())
+            .find(|s| s.instruction != a.instruction)
+            .unwrap();
+        for sample in [&a, &b] {
+            // The frames: each slot's features equal the training forward's projected tokens.
+            let pixels = Tensor::stack(
+                &sample
+                    .frames
+                    .iter()
+                    .map(|f| net.pixels(f.as_ref()).unwrap())
+                    .collect::<Vec<_>>(),
+                0,
+            )
+            .unwrap();
+            let ours = net.encode_pixels(&pixels).unwrap();
+            let mut history = Vec::new();
+            for (i, f) in sample.frames.iter().enumerate() {
+                let feat = match f {
+                    Some(img) => model.encode_frame(img).unwrap(),
+                    None => model.black_frame().unwrap(),
+                };
+                let d = max_diff(feat.tensor(), &ours.i(i).unwrap());
+                assert!(d < 1e-4, "size {k} frame {i}: features differ by {d}");
+                history.push(feat);
+            }
+            // The LLM: free greedy decoding of the loaded model is the training forward's argmax
+            // at every position, with the same probability of its first token.
+            let opts = StepOptions {
+                decoding: Decoding::Free,
+                max_new_tokens: 12,
+                ..StepOptions::default()
+            };
+            let out = model.step(&sample.instruction, &history, &opts).unwrap();
+            let logits = net
+                .continuation_logits(sample, &out.generated_token_ids)
+                .unwrap();
+            let probs = candle_nn::ops::softmax_last_dim(&logits).unwrap();
+            let argmax: Vec<u32> = logits.argmax(1).unwrap().to_vec1().unwrap();
+            assert_eq!(
+                &argmax[..out.generated_token_ids.len()],
+                out.generated_token_ids.as_slice(),
+                "size {k}: greedy tokens"
+            );
+            assert_eq!(
+                net.greedy(sample, 12).unwrap(),
+                out.generated_token_ids,
+                "size {k}: the net's own greedy walk"
+            );
+            let first = out.generated_token_ids[0] as usize;
+            let p: f32 = probs.i((0, first)).unwrap().to_scalar().unwrap();
+            // With no action word in a random reply, action_prob is the first token's probability.
+            if out.action.is_err() {
+                assert!(
+                    (p - out.action_prob).abs() < 1e-4,
+                    "size {k}: first-token probability {p} vs {}",
+                    out.action_prob
+                );
+            }
+            assert_eq!(out.sequence_len, {
+                let layout = net
+                    .tokenizer()
+                    .layout(&sample.instruction, 8, size.tokens_per_frame())
+                    .unwrap();
+                layout.expanded_len
+            });
+        }
+    }
+}
+
+/// Training a few hundred steps teaches the synthetic task (answer by the current frame's
+/// colour), the loaded f16 checkpoint answers it through `Navila::step`, and a run resumed from
+/// its checkpoint is the run that never stopped.
+#[test]
+fn training_teaches_the_loaded_model_and_resumes_exactly() {
+    let size = sizes()[0];
+    let cfg = VlaTrainConfig {
+        size,
+        steps: 240,
+        batch: 6,
+        lr: 3e-3,
+        warmup: 20,
+        val_every: 1000,
+        val_samples: 12,
+        checkpoint_every: 1000,
+        ..VlaTrainConfig::default()
+    };
+    let train = SyntheticSource::new(11, 600, 32);
+    let held_out = SyntheticSource::new(12, 12, 32);
+    let mut trainer = VlaTrainer::new(cfg.clone()).unwrap();
+    let before = trainer.validate(&held_out).unwrap();
+    let mut first = Vec::new();
+    let mut last = Vec::new();
+    // Resume check on the way: 3 steps, save, 2 more; a resumed copy makes the same 2 steps.
+    let dir = tempfile::tempdir().unwrap();
+    for _ in 0..3 {
+        first.push(trainer.train_step(&train).unwrap().loss);
+    }
+    trainer.save(dir.path()).unwrap();
+    let mut resumed = VlaTrainer::resume(dir.path()).unwrap();
+    for _ in 0..2 {
+        let a = trainer.train_step(&train).unwrap().loss;
+        let b = resumed.train_step(&train).unwrap().loss;
+        assert_eq!(a.to_bits(), b.to_bits(), "resumed loss");
+    }
+    for (name, t) in trainer.net.tensors() {
+        let r = &resumed.net.tensors()[&name];
+        assert_eq!(max_diff(&t, r), 0.0, "resumed parameter {name}");
+    }
+    drop(resumed);
+    while trainer.step() < cfg.steps {
+        let r = trainer.train_step(&train).unwrap();
+        if trainer.step() > cfg.steps - 20 {
+            last.push(r.loss);
+        }
+    }
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    let after = trainer.validate(&held_out).unwrap();
+    assert!(
+        mean(&last) < 0.2 * mean(&first),
+        "loss {} → {}",
+        mean(&first),
+        mean(&last)
+    );
+    assert!(after.loss < 0.2 * before.loss, "{before:?} → {after:?}");
+    assert!(after.answer_accuracy >= 0.9, "{after:?}");
+    // The loaded f16 checkpoint answers held-out samples correctly (constrained decoding, as served).
+    let out = tempfile::tempdir().unwrap();
+    trainer.net.write_vila(out.path(), DType::F16).unwrap();
+    let model = Navila::load(out.path().to_str().unwrap(), &LoadOptions::default()).unwrap();
+    let mut right = 0;
+    for i in 0..held_out.len() {
+        let s = held_out.sample(i).unwrap();
+        let history = s
+            .frames
+            .iter()
+            .map(|f| match f {
+                Some(img) => model.encode_frame(img).unwrap(),
+                None => model.black_frame().unwrap(),
+            })
+            .collect::<Vec<_>>();
+        let step = model
+            .step(&s.instruction, &history, &StepOptions::default())
+            .unwrap();
+        assert!(SYNTHETIC_ANSWERS.contains(&s.answer.as_str()));
+        right += usize::from(step.text == s.answer);
+    }
+    assert!(
+        right * 10 >= held_out.len() * 9,
+        "{right}/{} held-out answers",
+        held_out.len()
+    );
+}
