@@ -136,6 +136,8 @@ pub struct VlaNet {
     eos: Option<u32>,
     vocab: usize,
     device: Device,
+    /// Run the prompt's text before the first frame once per batch (see [`Self::llm_hidden`]).
+    shared_prefix: bool,
 }
 
 /// Box–Muller normals from a seeded ChaCha stream.
@@ -154,6 +156,8 @@ fn normals(rng: &mut ChaCha8Rng, n: usize, mean: f32, std: f32) -> Vec<f32> {
 /// A sample laid out for the LLM: unexpanded prompt ids, its expanded length, the answer ids.
 struct Laid {
     token_ids: Vec<i64>,
+    /// Ids before the first frame: the same for every instruction.
+    prefix_len: usize,
     prompt_len: usize,
     answer: Vec<u32>,
 }
@@ -200,6 +204,7 @@ impl VlaNet {
             eos,
             vocab,
             device,
+            shared_prefix: true,
         })
     }
 
@@ -265,6 +270,12 @@ impl VlaNet {
         add("llm/model.norm.weight".into(), &[h], Kind::Norm);
         add("llm/lm_head.weight".into(), &[vocab, h], Kind::Weight);
         out
+    }
+
+    /// Whether the prompt's text before the first frame runs once per batch (default) or in
+    /// every sample; the values are the same, the cost is not.
+    pub fn set_shared_prefix(&mut self, on: bool) {
+        self.shared_prefix = on;
     }
 
     pub fn size(&self) -> &VlaSize {
@@ -433,7 +444,13 @@ impl VlaNet {
         let layout =
             self.tokenizer
                 .layout(instruction, NUM_FRAMES, self.size.tokens_per_frame())?;
+        let prefix_len = layout
+            .token_ids
+            .iter()
+            .position(|&id| id == IMAGE_TOKEN_INDEX)
+            .context("a prompt without frames")?;
         Ok(Laid {
+            prefix_len,
             token_ids: layout.token_ids,
             prompt_len: layout.expanded_len,
             answer: answer.to_vec(),
@@ -447,14 +464,16 @@ impl VlaNet {
         Ok(ids)
     }
 
-    fn rope_tables(&self, len: usize) -> Result<(Tensor, Tensor)> {
+    /// `[len, head_dim]` cos and sin of positions `pos..pos + len` (f32 angles, as the
+    /// inference model's tables).
+    fn rope_tables(&self, pos: usize, len: usize) -> Result<(Tensor, Tensor)> {
         let d = self.size.head_dim();
         let base = ROPE_THETA as f32;
         let freqs: Vec<f32> = (0..d / 2)
             .map(|i| 1.0 / base.powf((2 * i) as f32 / d as f32))
             .collect();
         let (mut cos, mut sin) = (Vec::with_capacity(len * d), Vec::with_capacity(len * d));
-        for p in 0..len {
+        for p in pos..pos + len {
             // Each half of the head sees the same angles (`rotate_half`'s layout).
             for _ in 0..2 {
                 for f in &freqs {
@@ -470,17 +489,21 @@ impl VlaNet {
         ))
     }
 
-    /// Final hidden states `[B, L, hidden]` of right-padded sequences `[B, L, hidden]`.
-    fn llm_hidden(&self, x: Tensor) -> Result<Tensor> {
+    /// One decoder layer over `x` `[B, n, hidden]` at positions `pos..pos + n`, whose rows also see
+    /// `past` keys and values `[B, kv_heads, p, head_dim]` (the shared prefix) before their own
+    /// causal keys. Returns the layer's output and this segment's keys and values.
+    fn layer(
+        &self,
+        layer: usize,
+        x: &Tensor,
+        pos: usize,
+        past: Option<&(Tensor, Tensor)>,
+    ) -> Result<(Tensor, (Tensor, Tensor))> {
         let s = &self.size;
-        let (b, l, h) = x.dims3()?;
+        let (b, n, _) = x.dims3()?;
         let (hd, heads, kvh) = (s.head_dim(), s.heads, s.kv_heads);
         let rep = heads / kvh;
-        let (cos, sin) = self.rope_tables(l)?;
-        let mask: Vec<f32> = (0..l)
-            .flat_map(|i| (0..l).map(move |j| if j > i { f32::NEG_INFINITY } else { 0.0 }))
-            .collect();
-        let mask = Tensor::from_vec(mask, (l, l), &self.device)?;
+        let (cos, sin) = self.rope_tables(pos, n)?;
         let rope = |t: &Tensor| -> Result<Tensor> {
             let half = hd / 2;
             let x1 = t.narrow(D::Minus1, 0, half)?;
@@ -488,63 +511,102 @@ impl VlaNet {
             let rotated = Tensor::cat(&[&x2.neg()?, &x1], D::Minus1)?;
             Ok((t.broadcast_mul(&cos)? + rotated.broadcast_mul(&sin)?)?)
         };
-        let mut x = x;
-        for layer in 0..s.layers {
-            let pre = format!("llm/model.layers.{layer}");
-            let n = self.rms_norm(&x, &format!("{pre}.input_layernorm.weight"))?;
-            let split = |name: &str, nh: usize| -> Result<Tensor> {
-                Ok(self
-                    .linear(&n, &format!("{pre}.self_attn.{name}.weight"), None)?
-                    .reshape((b, l, nh, hd))?
-                    .transpose(1, 2)?
-                    .contiguous()?)
-            };
-            let q = rope(&split("q_proj", heads)?)?;
-            let k = rope(&split("k_proj", kvh)?)?;
-            let v = split("v_proj", kvh)?;
-            // Query head j reads KV head j / rep (HF's `repeat_kv`).
-            let expand = |t: Tensor| -> Result<Tensor> {
-                Ok(t.unsqueeze(2)?
-                    .broadcast_as((b, kvh, rep, l, hd))?
-                    .contiguous()?
-                    .reshape((b, heads, l, hd))?)
-            };
-            let (k, v) = (expand(k)?, expand(v)?);
-            let scores = (q.matmul(&k.t()?)? * (hd as f64).powf(-0.5))?.broadcast_add(&mask)?;
-            let probs = candle_nn::ops::softmax(&scores, D::Minus1)?;
-            let out = probs
-                .matmul(&v)?
+        let pre = format!("llm/model.layers.{layer}");
+        let h = self.rms_norm(x, &format!("{pre}.input_layernorm.weight"))?;
+        let split = |name: &str, nh: usize| -> Result<Tensor> {
+            Ok(self
+                .linear(&h, &format!("{pre}.self_attn.{name}.weight"), None)?
+                .reshape((b, n, nh, hd))?
                 .transpose(1, 2)?
-                .reshape((b, l, heads * hd))?;
-            x = (x + self.linear(&out, &format!("{pre}.self_attn.o_proj.weight"), None)?)?;
-            let n = self.rms_norm(&x, &format!("{pre}.post_attention_layernorm.weight"))?;
-            let gate = self
-                .linear(&n, &format!("{pre}.mlp.gate_proj.weight"), None)?
-                .silu()?;
-            let up = self.linear(&n, &format!("{pre}.mlp.up_proj.weight"), None)?;
-            x = (x + self.linear(&(gate * up)?, &format!("{pre}.mlp.down_proj.weight"), None)?)?;
+                .contiguous()?)
+        };
+        let q = rope(&split("q_proj", heads)?)?;
+        let k = rope(&split("k_proj", kvh)?)?;
+        let v = split("v_proj", kvh)?;
+        let p = past.map_or(Ok(0), |(pk, _)| pk.dim(2))?;
+        let (keys, values) = match past {
+            Some((pk, pv)) => (
+                Tensor::cat(&[&pk.broadcast_as((b, kvh, p, hd))?, &k], 2)?,
+                Tensor::cat(&[&pv.broadcast_as((b, kvh, p, hd))?, &v], 2)?,
+            ),
+            None => (k.clone(), v.clone()),
+        };
+        let total = p + n;
+        // Query head j reads KV head j / rep (HF's `repeat_kv`).
+        let expand = |t: &Tensor| -> Result<Tensor> {
+            Ok(t.unsqueeze(2)?
+                .broadcast_as((b, kvh, rep, total, hd))?
+                .contiguous()?
+                .reshape((b, heads, total, hd))?)
+        };
+        let mask: Vec<f32> = (0..n)
+            .flat_map(|i| (0..total).map(move |j| if j > p + i { f32::NEG_INFINITY } else { 0.0 }))
+            .collect();
+        let mask = Tensor::from_vec(mask, (n, total), &self.device)?;
+        let scores = (q.matmul(&expand(&keys)?.t()?)? * (hd as f64).powf(-0.5))?
+            .broadcast_add(&mask)?;
+        let probs = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let out = probs
+            .matmul(&expand(&values)?)?
+            .transpose(1, 2)?
+            .reshape((b, n, heads * hd))?;
+        let x = (x + self.linear(&out, &format!("{pre}.self_attn.o_proj.weight"), None)?)?;
+        let h = self.rms_norm(&x, &format!("{pre}.post_attention_layernorm.weight"))?;
+        let gate = self
+            .linear(&h, &format!("{pre}.mlp.gate_proj.weight"), None)?
+            .silu()?;
+        let up = self.linear(&h, &format!("{pre}.mlp.up_proj.weight"), None)?;
+        let x = (&x + self.linear(&(gate * up)?, &format!("{pre}.mlp.down_proj.weight"), None)?)?;
+        Ok((x, (k, v)))
+    }
+
+    /// Final hidden states `[B, n, hidden]` of right-padded sequences `suffix` `[B, n, hidden]`
+    /// that all follow the same `prefix` `[1, p, hidden]`. The prefix runs once for the batch
+    /// (its rows see only the prefix, so they are the same in every sample) and the suffix rows
+    /// attend to its keys; with `shared_prefix` off the prefix is run in every row of the batch,
+    /// which computes the same values.
+    fn llm_hidden(&self, prefix: &Tensor, suffix: &Tensor) -> Result<Tensor> {
+        let p = prefix.dim(1)?;
+        let mut x = suffix.clone();
+        if !self.shared_prefix || p == 0 {
+            let b = suffix.dim(0)?;
+            let full = Tensor::cat(&[&prefix.broadcast_as((b, p, self.size.hidden))?, suffix], 1)?;
+            let mut y = full;
+            for layer in 0..self.size.layers {
+                y = self.layer(layer, &y, 0, None)?.0;
+            }
+            let n = suffix.dim(1)?;
+            return self.rms_norm(&y.narrow(1, p, n)?, "llm/model.norm.weight");
         }
-        debug_assert_eq!(h, s.hidden);
+        let mut xp = prefix.clone();
+        for layer in 0..self.size.layers {
+            let (yp, kv) = self.layer(layer, &xp, 0, None)?;
+            x = self.layer(layer, &x, p, Some(&kv))?.0;
+            xp = yp;
+        }
         self.rms_norm(&x, "llm/model.norm.weight")
     }
 
-    /// Input embeddings of one sample: text runs embedded, each placeholder replaced by its frame's
-    /// tokens, then the answer tokens fed (all but the last).
+    fn embed(&self, ids: &[u32]) -> Result<Tensor> {
+        if let Some(bad) = ids.iter().find(|&&id| id as usize >= self.vocab) {
+            bail!("token id {bad} is outside the vocabulary of {}", self.vocab);
+        }
+        Ok(self
+            .w("llm/model.embed_tokens.weight")?
+            .index_select(&Tensor::new(ids, &self.device)?, 0)?)
+    }
+
+    /// Input embeddings of one sample after the shared prefix (the text before the first frame):
+    /// text runs embedded, each placeholder replaced by its frame's tokens, then the answer tokens
+    /// fed (all but the last).
     fn splice(&self, laid: &Laid, frames: &Tensor) -> Result<Tensor> {
-        let embed = self.w("llm/model.embed_tokens.weight")?;
-        let take = |ids: &[u32]| -> Result<Tensor> {
-            if let Some(bad) = ids.iter().find(|&&id| id as usize >= self.vocab) {
-                bail!("token id {bad} is outside the vocabulary of {}", self.vocab);
-            }
-            Ok(embed.index_select(&Tensor::new(ids, &self.device)?, 0)?)
-        };
         let mut pieces = Vec::new();
         let mut run: Vec<u32> = Vec::new();
         let mut frame = 0;
-        for &id in &laid.token_ids {
+        for &id in &laid.token_ids[laid.prefix_len..] {
             if id == IMAGE_TOKEN_INDEX {
                 if !run.is_empty() {
-                    pieces.push(take(&run)?);
+                    pieces.push(self.embed(&run)?);
                     run.clear();
                 }
                 pieces.push(frames.i(frame)?);
@@ -555,32 +617,49 @@ impl VlaNet {
         }
         run.extend_from_slice(&laid.answer[..laid.answer.len().saturating_sub(1)]);
         if !run.is_empty() {
-            pieces.push(take(&run)?);
+            pieces.push(self.embed(&run)?);
         }
         Ok(Tensor::cat(&pieces, 0)?)
     }
 
-    /// Logits `[Σ answer tokens, vocab]` of the positions that predict each sample's answer tokens,
-    /// and the targets. The samples are right-padded to one length (causal attention: padding at
-    /// the end changes nothing before it) and run as one batch.
+    /// Logits `[Σ answer tokens, vocab]` of the positions that predict each sample's answer tokens.
+    /// After the shared prefix, the samples are right-padded to one length (causal attention:
+    /// padding at the end changes nothing before it) and run as one batch.
     fn answer_logits(&self, samples: &[&VlaSample], answers: &[Vec<u32>]) -> Result<Tensor> {
         let frames = self.encode_pixels(&self.batch_pixels(samples)?)?;
         let (tpf, h) = (self.size.tokens_per_frame(), self.size.hidden);
         let frames = frames.reshape((samples.len(), NUM_FRAMES, tpf, h))?;
         let mut seqs = Vec::with_capacity(samples.len());
-        let mut rows: Vec<u32> = Vec::new();
         let mut lens = Vec::with_capacity(samples.len());
+        let mut prefix_ids: Option<Vec<i64>> = None;
         for (i, (s, ans)) in samples.iter().zip(answers).enumerate() {
             if ans.is_empty() {
                 bail!("an empty answer");
             }
             let laid = self.lay_out(&s.instruction, ans)?;
-            let seq = self.splice(&laid, &frames.i(i)?)?;
-            lens.push((laid.prompt_len, ans.len()));
-            seqs.push(seq);
+            let own = &laid.token_ids[..laid.prefix_len];
+            match &prefix_ids {
+                None => prefix_ids = Some(own.to_vec()),
+                Some(p) if p.as_slice() != own => bail!("the prompts differ before the first frame"),
+                Some(_) => {}
+            }
+            seqs.push(self.splice(&laid, &frames.i(i)?)?);
+            lens.push((laid.prompt_len - laid.prefix_len, ans.len()));
         }
-        let l = seqs.iter().map(|t| t.dim(0)).collect::<candle_core::Result<Vec<_>>>()?;
-        let max = *l.iter().max().context("an empty batch")?;
+        let prefix_ids = prefix_ids.context("an empty batch")?;
+        let prefix_ids: Vec<u32> = prefix_ids
+            .iter()
+            .map(|&id| u32::try_from(id))
+            .collect::<std::result::Result<_, _>>()
+            .context("negative token id in the prompt")?;
+        let prefix = self.embed(&prefix_ids)?.unsqueeze(0)?;
+        let max = seqs
+            .iter()
+            .map(|t| t.dim(0))
+            .collect::<candle_core::Result<Vec<_>>>()?
+            .into_iter()
+            .max()
+            .context("an empty batch")?;
         let padded = seqs
             .iter()
             .map(|t| {
@@ -593,10 +672,11 @@ impl VlaNet {
                 }
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
+        let mut rows: Vec<u32> = Vec::new();
         for (i, &(prompt, n)) in lens.iter().enumerate() {
             rows.extend((0..n).map(|k| (i * max + prompt - 1 + k) as u32));
         }
-        let hidden = self.llm_hidden(Tensor::stack(&padded, 0)?)?;
+        let hidden = self.llm_hidden(&prefix, &Tensor::stack(&padded, 0)?)?;
         let picked = hidden
             .reshape((samples.len() * max, h))?
             .index_select(&Tensor::new(rows.as_slice(), &self.device)?, 0)?;
