@@ -1,5 +1,5 @@
-//! The flag tables of `lab/README.md`, rendered from the clap definitions of `train`, `eval` and
-//! `demo` and checked against the file (`NAVHEADS_BLESS=1` rewrites them).
+//! The flag tables of `lab/README.md`, rendered from the clap definitions of `train`, `train-vla`,
+//! `eval` and `demo` and checked against the file (`NAVHEADS_BLESS=1` rewrites them).
 
 use std::path::Path;
 
@@ -16,6 +16,12 @@ fn lab_flag_tables_match_the_code() {
         (
             "train-flags",
             flag_table(&cli::train::Args::augment_args(clap::Command::new("train"))),
+        ),
+        (
+            "train-vla-flags",
+            flag_table(&cli::train_vla::Args::augment_args(clap::Command::new(
+                "train-vla",
+            ))),
         ),
         (
             "eval-flags",

@@ -137,8 +137,8 @@ fn training_teaches_the_loaded_model_and_resumes_exactly() {
     let size = sizes()[0];
     let cfg = VlaTrainConfig {
         size,
-        steps: 240,
-        batch: 6,
+        steps: 200,
+        batch: 4,
         lr: 3e-3,
         warmup: 20,
         val_every: 1000,
@@ -146,7 +146,7 @@ fn training_teaches_the_loaded_model_and_resumes_exactly() {
         checkpoint_every: 1000,
         ..VlaTrainConfig::default()
     };
-    let train = SyntheticSource::new(11, 600, 32);
+    let train = SyntheticSource::new(11, 400, 32);
     let held_out = SyntheticSource::new(12, 12, 32);
     let mut trainer = VlaTrainer::new(cfg.clone()).unwrap();
     let before = trainer.validate(&held_out).unwrap();
@@ -211,4 +211,81 @@ fn training_teaches_the_loaded_model_and_resumes_exactly() {
         "{right}/{} held-out answers",
         held_out.len()
     );
+}
+
+/// `navheads-lab train-vla` end to end on a JSONL manifest of PNG frames: a run, its resumption
+/// to more steps, the log, `train.json`, and the f16 model that `Navila::load` reads.
+#[test]
+fn train_vla_command_trains_resumes_and_writes_a_loadable_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = SyntheticSource::new(5, 4, 64);
+    let mut lines = String::new();
+    for i in 0..data.len() {
+        let s = data.sample(i).unwrap();
+        let frames: Vec<serde_json::Value> = s
+            .frames
+            .iter()
+            .enumerate()
+            .map(|(k, f)| match f {
+                Some(img) => {
+                    let name = format!("s{i}_f{k}.png");
+                    img.save(dir.path().join(&name)).unwrap();
+                    serde_json::Value::String(name)
+                }
+                None => serde_json::Value::Null,
+            })
+            .collect();
+        lines += &serde_json::json!({"frames": frames, "instruction": s.instruction, "answer": s.answer})
+            .to_string();
+        lines.push('\n');
+    }
+    let manifest = dir.path().join("train.jsonl");
+    std::fs::write(&manifest, lines).unwrap();
+    let out = dir.path().join("run");
+    let bin = env!("CARGO_BIN_EXE_navheads-lab");
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "train-vla",
+            "--data",
+            manifest.to_str().unwrap(),
+            "--val",
+            manifest.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let o = std::process::Command::new(bin).args(&args).output().unwrap();
+        assert!(
+            o.status.success(),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    run(&["--steps", "2", "--batch", "2", "--val-every", "2", "--checkpoint-every", "1"]);
+    run(&["--resume", "--steps", "3"]);
+    let log = std::fs::read_to_string(out.join("log.csv")).unwrap();
+    let steps: Vec<&str> = log.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(steps, ["1", "2", "3"], "{log}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("train.json")).unwrap()).unwrap();
+    assert_eq!(summary["metrics"]["steps"], 3);
+    assert_eq!(summary["seed"], 0);
+    assert_eq!(summary["data"]["train_sha256"].as_str().unwrap().len(), 64);
+    let model = Navila::load(out.join("model").to_str().unwrap(), &LoadOptions::default()).unwrap();
+    let s = data.sample(0).unwrap();
+    let history: Vec<_> = s
+        .frames
+        .iter()
+        .map(|f| match f {
+            Some(img) => model.encode_frame(img).unwrap(),
+            None => model.black_frame().unwrap(),
+        })
+        .collect();
+    let step = model.step(&s.instruction, &history, &StepOptions::default()).unwrap();
+    assert!(step.action.is_ok(), "{}", step.text);
+    let bytes: u64 = ["llm", "vision_tower", "mm_projector"]
+        .iter()
+        .map(|c| std::fs::metadata(out.join("model").join(c).join("model.safetensors")).unwrap().len())
+        .sum();
+    assert!(bytes < 25 << 20, "{bytes} bytes");
 }

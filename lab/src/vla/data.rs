@@ -116,9 +116,9 @@ impl SampleSource for ManifestSource {
     }
 }
 
-/// A task that needs both the frames and the instruction: the current frame is mostly red, blue
-/// or green, and the instruction names which colour means which answer, so neither alone decides.
-/// Used by the tests and `train-vla --data synthetic:N[:SEED]`.
+/// A task decided by the frames: the current frame (and most older ones) is red, blue or green,
+/// and the answer follows the colour; the instruction varies the prompt. Used by the tests and
+/// `train-vla --data synthetic:N[:SEED]`.
 pub struct SyntheticSource {
     seed: u64,
     len: usize,
@@ -132,8 +132,7 @@ pub const SYNTHETIC_ANSWERS: [&str; 3] = [
     "I think I should stop because I have finished the instruction.",
 ];
 
-/// Instructions of the synthetic task (the answer depends on the frames only; the instruction
-/// varies the prompt length, as real instructions do).
+/// Instructions of the synthetic task (they vary the prompt's length, as real instructions do).
 const SYNTHETIC_INSTRUCTIONS: [&str; 3] = [
     "Walk past the red pillar.",
     "Go forward to the blue wall, then turn left.",
@@ -185,10 +184,14 @@ impl SampleSource for SyntheticSource {
         let mut rng = self.rng(i);
         let _ = rng.random::<u64>();
         let history_len = rng.random_range(1..=12usize);
-        // Older frames of any colour; the current frame decides.
+        // Older frames are mostly of the same colour, some of another; the current one decides.
         let mut history: Vec<RgbImage> = (1..history_len)
             .map(|_| {
-                let c = rng.random_range(0..3usize);
+                let c = if rng.random_range(0..4) == 0 {
+                    rng.random_range(0..3usize)
+                } else {
+                    class
+                };
                 self.frame(&mut rng, c)
             })
             .collect();

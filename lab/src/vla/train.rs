@@ -91,7 +91,7 @@ impl VlaTrainConfig {
         if self.batch == 0 || self.steps == 0 {
             bail!("--batch and --steps must be at least 1");
         }
-        if !(self.lr > 0.0) {
+        if self.lr.is_nan() || self.lr <= 0.0 {
             bail!("--lr must be > 0");
         }
         Ok(())
