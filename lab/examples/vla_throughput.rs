@@ -28,9 +28,7 @@ fn main() -> anyhow::Result<()> {
         ];
     }
     let data = SyntheticSource::new(0, 4096, 64);
-    println!(
-        "| size | parameters | batch | prefix | sequence (tokens) | s/step | samples/s |"
-    );
+    println!("| size | parameters | batch | prefix | sequence (tokens) | s/step | samples/s |");
     println!("|---|---|---|---|---|---|---|");
     for (name, batch, shared) in rows {
         let size = VlaSize::named(&name).ok_or_else(|| anyhow::anyhow!("size {name}"))?;
@@ -54,7 +52,11 @@ fn main() -> anyhow::Result<()> {
         println!(
             "| {name} | {} | {batch} | {} | {} + answer | {per:.3} | {:.2} |",
             t.net.parameter_count(),
-            if shared { "once per batch" } else { "per sample" },
+            if shared {
+                "once per batch"
+            } else {
+                "per sample"
+            },
             layout.expanded_len,
             batch as f64 / per
         );

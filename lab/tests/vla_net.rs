@@ -4,7 +4,9 @@
 
 use candle_core::{DType, IndexOp, Tensor};
 use navheads_lab::vla::data::SYNTHETIC_ANSWERS;
-use navheads_lab::vla::{SampleSource, SyntheticSource, VlaNet, VlaSize, VlaTrainConfig, VlaTrainer};
+use navheads_lab::vla::{
+    SampleSource, SyntheticSource, VlaNet, VlaSize, VlaTrainConfig, VlaTrainer,
+};
 use navheads_model::{Decoding, LoadOptions, Navila, StepOptions};
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -52,10 +54,7 @@ fn loaded_checkpoint_computes_the_training_forward() {
         let dir = tempfile::tempdir().unwrap();
         net.write_vila(dir.path(), DType::F32).unwrap();
         let model = Navila::load(dir.path().to_str().unwrap(), &LoadOptions::default()).unwrap();
-        assert_eq!(
-            model.config().tokens_per_frame(),
-            size.tokens_per_frame()
-        );
+        assert_eq!(model.config().tokens_per_frame(), size.tokens_per_frame());
         let data = SyntheticSource::new(3, 8, size.image_size as u32);
         // Two samples with different instructions (and histories shorter than 8: black pads).
         let a = data.sample(0).unwrap();
@@ -254,17 +253,29 @@ fn train_vla_command_trains_resumes_and_writes_a_loadable_model() {
             out.to_str().unwrap(),
         ];
         args.extend_from_slice(extra);
-        let o = std::process::Command::new(bin).args(&args).output().unwrap();
-        assert!(
-            o.status.success(),
-            "{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+        let o = std::process::Command::new(bin)
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     };
-    run(&["--steps", "2", "--batch", "2", "--val-every", "2", "--checkpoint-every", "1"]);
+    run(&[
+        "--steps",
+        "2",
+        "--batch",
+        "2",
+        "--val-every",
+        "2",
+        "--checkpoint-every",
+        "1",
+    ]);
     run(&["--resume", "--steps", "3"]);
     let log = std::fs::read_to_string(out.join("log.csv")).unwrap();
-    let steps: Vec<&str> = log.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    let steps: Vec<&str> = log
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
     assert_eq!(steps, ["1", "2", "3"], "{log}");
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("train.json")).unwrap()).unwrap();
@@ -281,11 +292,17 @@ fn train_vla_command_trains_resumes_and_writes_a_loadable_model() {
             None => model.black_frame().unwrap(),
         })
         .collect();
-    let step = model.step(&s.instruction, &history, &StepOptions::default()).unwrap();
+    let step = model
+        .step(&s.instruction, &history, &StepOptions::default())
+        .unwrap();
     assert!(step.action.is_ok(), "{}", step.text);
     let bytes: u64 = ["llm", "vision_tower", "mm_projector"]
         .iter()
-        .map(|c| std::fs::metadata(out.join("model").join(c).join("model.safetensors")).unwrap().len())
+        .map(|c| {
+            std::fs::metadata(out.join("model").join(c).join("model.safetensors"))
+                .unwrap()
+                .len()
+        })
         .sum();
     assert!(bytes < 25 << 20, "{bytes} bytes");
 }

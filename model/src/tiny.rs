@@ -818,9 +818,8 @@ pub fn write_checkpoint(dir: &Path, parts: &CheckpointParts<'_>) -> Result<()> {
             .iter()
             .map(|(name, t)| Ok((name.clone(), t.to_dtype(parts.dtype)?.contiguous()?)))
             .collect::<Result<HashMap<String, Tensor>>>()?;
-        candle_core::safetensors::save(&converted, &path).map_err(|e| {
-            ModelError::invalid_config(&path, format!("writing safetensors: {e}"))
-        })?;
+        candle_core::safetensors::save(&converted, &path)
+            .map_err(|e| ModelError::invalid_config(&path, format!("writing safetensors: {e}")))?;
     }
     Ok(())
 }

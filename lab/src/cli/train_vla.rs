@@ -29,7 +29,7 @@ pub struct Args {
     /// Continue the run saved in `--out` (its configuration; `--steps` may extend it).
     #[arg(long)]
     resume: bool,
-    /// Optimiser steps in total. Default 2000.
+    /// Optimiser steps in total. Default 1000.
     #[arg(long)]
     steps: Option<usize>,
     /// Samples per step. Default 8.
@@ -80,8 +80,7 @@ pub fn run(args: &Args) -> Result<()> {
     };
     let mut trainer = if args.resume {
         let t = VlaTrainer::resume(&args.out)?;
-        if args.seed.is_some() || args.size.is_some() || args.batch.is_some() || args.lr.is_some()
-        {
+        if args.seed.is_some() || args.size.is_some() || args.batch.is_some() || args.lr.is_some() {
             bail!("--resume continues the saved run: only --steps may change");
         }
         t

@@ -111,7 +111,11 @@ impl VlaSize {
 
     fn check(&self) -> Result<()> {
         if self.image_size < self.patch_size || self.patch_size == 0 {
-            bail!("image_size {} gives no patches of {}", self.image_size, self.patch_size);
+            bail!(
+                "image_size {} gives no patches of {}",
+                self.image_size,
+                self.patch_size
+            );
         }
         if !self.vision_hidden.is_multiple_of(self.vision_heads)
             || !self.hidden.is_multiple_of(self.heads)
@@ -221,7 +225,11 @@ impl VlaNet {
             &[vh, 3 * p * p],
             Kind::Weight,
         );
-        add(format!("{v}.embeddings.patch_embedding.bias"), &[vh], Kind::Bias);
+        add(
+            format!("{v}.embeddings.patch_embedding.bias"),
+            &[vh],
+            Kind::Bias,
+        );
         add(
             format!("{v}.embeddings.position_embedding.weight"),
             &[s.grid() * s.grid(), vh],
@@ -231,7 +239,11 @@ impl VlaNet {
         for l in 0..=s.vision_layers {
             let pre = format!("{v}.encoder.layers.{l}");
             for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-                add(format!("{pre}.self_attn.{proj}.weight"), &[vh, vh], Kind::Weight);
+                add(
+                    format!("{pre}.self_attn.{proj}.weight"),
+                    &[vh, vh],
+                    Kind::Weight,
+                );
                 add(format!("{pre}.self_attn.{proj}.bias"), &[vh], Kind::Bias);
             }
             for norm in ["layer_norm1", "layer_norm2"] {
@@ -248,21 +260,49 @@ impl VlaNet {
         let (h, merged) = (s.hidden, 4 * vh);
         add("mm_projector/layers.1.weight".into(), &[merged], Kind::Norm);
         add("mm_projector/layers.1.bias".into(), &[merged], Kind::Bias);
-        add("mm_projector/layers.2.weight".into(), &[h, merged], Kind::Weight);
+        add(
+            "mm_projector/layers.2.weight".into(),
+            &[h, merged],
+            Kind::Weight,
+        );
         add("mm_projector/layers.2.bias".into(), &[h], Kind::Bias);
         add("mm_projector/layers.4.weight".into(), &[h, h], Kind::Weight);
         add("mm_projector/layers.4.bias".into(), &[h], Kind::Bias);
         let hd = s.head_dim();
         let (q, kv, i) = (s.heads * hd, s.kv_heads * hd, s.intermediate);
-        add("llm/model.embed_tokens.weight".into(), &[vocab, h], Kind::Weight);
+        add(
+            "llm/model.embed_tokens.weight".into(),
+            &[vocab, h],
+            Kind::Weight,
+        );
         for l in 0..s.layers {
             let pre = format!("llm/model.layers.{l}");
             add(format!("{pre}.input_layernorm.weight"), &[h], Kind::Norm);
-            add(format!("{pre}.post_attention_layernorm.weight"), &[h], Kind::Norm);
-            add(format!("{pre}.self_attn.q_proj.weight"), &[q, h], Kind::Weight);
-            add(format!("{pre}.self_attn.k_proj.weight"), &[kv, h], Kind::Weight);
-            add(format!("{pre}.self_attn.v_proj.weight"), &[kv, h], Kind::Weight);
-            add(format!("{pre}.self_attn.o_proj.weight"), &[h, q], Kind::Weight);
+            add(
+                format!("{pre}.post_attention_layernorm.weight"),
+                &[h],
+                Kind::Norm,
+            );
+            add(
+                format!("{pre}.self_attn.q_proj.weight"),
+                &[q, h],
+                Kind::Weight,
+            );
+            add(
+                format!("{pre}.self_attn.k_proj.weight"),
+                &[kv, h],
+                Kind::Weight,
+            );
+            add(
+                format!("{pre}.self_attn.v_proj.weight"),
+                &[kv, h],
+                Kind::Weight,
+            );
+            add(
+                format!("{pre}.self_attn.o_proj.weight"),
+                &[h, q],
+                Kind::Weight,
+            );
             add(format!("{pre}.mlp.gate_proj.weight"), &[i, h], Kind::Weight);
             add(format!("{pre}.mlp.up_proj.weight"), &[i, h], Kind::Weight);
             add(format!("{pre}.mlp.down_proj.weight"), &[h, i], Kind::Weight);
@@ -322,8 +362,7 @@ impl VlaNet {
         let x = x.broadcast_sub(&mean)?;
         let var = x.sqr()?.mean_keepdim(D::Minus1)?;
         let x = x.broadcast_div(&(var + eps)?.sqrt()?)?;
-        Ok(x
-            .broadcast_mul(self.w(&format!("{prefix}.weight"))?)?
+        Ok(x.broadcast_mul(self.w(&format!("{prefix}.weight"))?)?
             .broadcast_add(self.w(&format!("{prefix}.bias"))?)?)
     }
 
@@ -543,8 +582,8 @@ impl VlaNet {
             .flat_map(|i| (0..total).map(move |j| if j > p + i { f32::NEG_INFINITY } else { 0.0 }))
             .collect();
         let mask = Tensor::from_vec(mask, (n, total), &self.device)?;
-        let scores = (q.matmul(&expand(&keys)?.t()?)? * (hd as f64).powf(-0.5))?
-            .broadcast_add(&mask)?;
+        let scores =
+            (q.matmul(&expand(&keys)?.t()?)? * (hd as f64).powf(-0.5))?.broadcast_add(&mask)?;
         let probs = candle_nn::ops::softmax(&scores, D::Minus1)?;
         let out = probs
             .matmul(&expand(&values)?)?
@@ -570,7 +609,10 @@ impl VlaNet {
         let mut x = suffix.clone();
         if !self.shared_prefix || p == 0 {
             let b = suffix.dim(0)?;
-            let full = Tensor::cat(&[&prefix.broadcast_as((b, p, self.size.hidden))?, suffix], 1)?;
+            let full = Tensor::cat(
+                &[&prefix.broadcast_as((b, p, self.size.hidden))?, suffix],
+                1,
+            )?;
             let mut y = full;
             for layer in 0..self.size.layers {
                 y = self.layer(layer, &y, 0, None)?.0;
@@ -640,7 +682,9 @@ impl VlaNet {
             let own = &laid.token_ids[..laid.prefix_len];
             match &prefix_ids {
                 None => prefix_ids = Some(own.to_vec()),
-                Some(p) if p.as_slice() != own => bail!("the prompts differ before the first frame"),
+                Some(p) if p.as_slice() != own => {
+                    bail!("the prompts differ before the first frame")
+                }
                 Some(_) => {}
             }
             seqs.push(self.splice(&laid, &frames.i(i)?)?);

@@ -57,7 +57,7 @@ impl Default for VlaTrainConfig {
     fn default() -> Self {
         Self {
             size: VlaSize::TINY,
-            steps: 2000,
+            steps: 1000,
             batch: 8,
             lr: 1e-3,
             warmup: 100,
@@ -143,13 +143,7 @@ impl VlaTrainer {
             .iter()
             .map(|(k, v)| {
                 let z = v.as_tensor().zeros_like()?;
-                Ok((
-                    k.clone(),
-                    Moments {
-                        m: z.clone(),
-                        v: z,
-                    },
-                ))
+                Ok((k.clone(), Moments { m: z.clone(), v: z }))
             })
             .collect::<Result<_>>()?;
         Ok(Self {
@@ -217,7 +211,10 @@ impl VlaTrainer {
                 continue;
             };
             let g = (g * scale)?;
-            let mo = self.moments.get_mut(name).context("moments of a parameter")?;
+            let mo = self
+                .moments
+                .get_mut(name)
+                .context("moments of a parameter")?;
             mo.m = ((&mo.m * b1)? + (&g * (1.0 - b1))?)?;
             mo.v = ((&mo.v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let update = ((&mo.m / c1)? / ((&mo.v / c2)?.sqrt()? + self.cfg.eps)?)?;
@@ -286,7 +283,8 @@ impl VlaTrainer {
     pub fn resume(dir: &Path) -> Result<Self> {
         let path = dir.join("state.json");
         let state: SavedState = serde_json::from_str(
-            &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
+            &std::fs::read_to_string(&path)
+                .with_context(|| format!("reading {}", path.display()))?,
         )
         .with_context(|| format!("parsing {}", path.display()))?;
         let mut trainer = Self::new(state.config)?;
