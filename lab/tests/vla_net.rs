@@ -280,6 +280,7 @@ fn train_vla_command_trains_resumes_and_writes_a_loadable_model() {
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("train.json")).unwrap()).unwrap();
     assert_eq!(summary["metrics"]["steps"], 3);
+    assert!(image::open(out.join("curve.png")).is_ok());
     assert_eq!(summary["seed"], 0);
     assert_eq!(summary["data"]["train_sha256"].as_str().unwrap().len(), 64);
     let model = Navila::load(out.join("model").to_str().unwrap(), &LoadOptions::default()).unwrap();

@@ -5,14 +5,14 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use navheads_lab::vla::train::{RunFiles, append_log, truncate_log, write_model};
+use navheads_lab::vla::train::{RunFiles, append_log, plot_curve, truncate_log, write_model};
 use navheads_lab::vla::{
     ManifestSource, SampleSource, SyntheticSource, VlaSize, VlaTrainConfig, VlaTrainer,
 };
 use sha2::{Digest, Sha256};
 
 /// Train the VLA. `--out` holds `state.safetensors` + `state.json` (the resumable checkpoint),
-/// `log.csv`, `model/` (the VILA-layout checkpoint in f16, for `navheads serve --model`) and
+/// `log.csv`, `curve.png`, `model/` (the VILA-layout checkpoint in f16, for `navheads serve --model`) and
 /// `train.json` (command, seed, sizes, data hash, metrics).
 #[derive(clap::Args)]
 pub struct Args {
@@ -173,6 +173,7 @@ pub fn run(args: &Args) -> Result<()> {
     }
     bar.finish();
     write_model(&trainer, &files.model())?;
+    plot_curve(&files.log(), &files.curve())?;
     let done = trainer.step() - first_step;
     let summary = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>(),

@@ -318,7 +318,7 @@ fn fetch(source: &dyn SampleSource, idx: &[usize]) -> Result<Vec<VlaSample>> {
 }
 
 /// What a run writes and reads, in `out`: `state.*` (the training checkpoint), `log.csv`,
-/// `model/` (VILA layout, f16) and `train.json`.
+/// `curve.png`, `model/` (VILA layout, f16) and `train.json`.
 pub struct RunFiles {
     pub out: PathBuf,
 }
@@ -332,6 +332,9 @@ impl RunFiles {
     }
     pub fn summary(&self) -> PathBuf {
         self.out.join("train.json")
+    }
+    pub fn curve(&self) -> PathBuf {
+        self.out.join("curve.png")
     }
 }
 
@@ -375,4 +378,91 @@ pub fn append_log(path: &Path, row: &str) -> Result<()> {
 /// Writes the trained model in VILA's layout, in f16 (what `navheads serve --model` loads).
 pub fn write_model(trainer: &VlaTrainer, dir: &Path) -> Result<()> {
     trainer.net.write_vila(dir, DType::F16)
+}
+
+/// Draws `log.csv`'s training loss (every step, light), its validation loss (points) and the
+/// validation answer accuracy (right-hand scale, ×100 on the same axis) against the step.
+pub fn plot_curve(log: &Path, png: &Path) -> Result<()> {
+    use plotters::prelude::*;
+    let text =
+        std::fs::read_to_string(log).with_context(|| format!("reading {}", log.display()))?;
+    let (mut train, mut val, mut acc) = (Vec::new(), Vec::new(), Vec::new());
+    for line in text.lines().skip(1) {
+        let cols: Vec<&str> = line.split(',').collect();
+        let num = |i: usize| cols.get(i).and_then(|c| c.parse::<f64>().ok());
+        let Some(step) = num(0) else { continue };
+        if let Some(l) = num(2) {
+            train.push((step, l));
+        }
+        if let (Some(l), Some(a)) = (num(5), num(6)) {
+            val.push((step, l));
+            acc.push((step, a));
+        }
+    }
+    navheads_study::font::register_font().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let x_max = train.last().map_or(1.0, |p| p.0).max(1.0);
+    let y_max = train.iter().chain(&val).map(|p| p.1).fold(1.0f64, f64::max);
+    let (w, h) = (900u32, 520u32);
+    let mut buf = vec![0u8; (w * h * 3) as usize];
+    let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("curve {}: {e}", png.display());
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(&e))?;
+        let font = navheads_study::font::FONT_FAMILY;
+        let mut chart = ChartBuilder::on(&root)
+            .caption("navheads VLA: answer-token loss", (font, 22))
+            .margin(12)
+            .x_label_area_size(45)
+            .y_label_area_size(60)
+            .right_y_label_area_size(60)
+            .build_cartesian_2d(0.0..x_max, (1e-3f64..y_max).log_scale())
+            .map_err(|e| err(&e))?
+            .set_secondary_coord(0.0..x_max, 0.0..100.0f64);
+        chart
+            .configure_mesh()
+            .x_desc("step")
+            .y_desc("cross-entropy (nats per answer token)")
+            .label_style((font, 13))
+            .draw()
+            .map_err(|e| err(&e))?;
+        chart
+            .configure_secondary_axes()
+            .y_desc("validation answers right (%)")
+            .label_style((font, 13))
+            .draw()
+            .map_err(|e| err(&e))?;
+        chart
+            .draw_series(LineSeries::new(
+                train.iter().map(|&(x, y)| (x, y.max(1e-3))),
+                BLUE.mix(0.5),
+            ))
+            .map_err(|e| err(&e))?
+            .label("training loss")
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], BLUE));
+        chart
+            .draw_series(
+                val.iter()
+                    .map(|&(x, y)| Circle::new((x, y.max(1e-3)), 4, RED.filled())),
+            )
+            .map_err(|e| err(&e))?
+            .label("validation loss")
+            .legend(|(x, y)| Circle::new((x + 9, y), 4, RED.filled()));
+        chart
+            .draw_secondary_series(LineSeries::new(
+                acc.iter().map(|&(x, a)| (x, 100.0 * a)),
+                GREEN.stroke_width(2),
+            ))
+            .map_err(|e| err(&e))?
+            .label("validation answers right (%)")
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], GREEN));
+        chart
+            .configure_series_labels()
+            .label_font((font, 14))
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(&e))?;
+        root.present().map_err(|e| err(&e))?;
+    }
+    image::save_buffer(png, &buf, w, h, image::ExtendedColorType::Rgb8).map_err(|e| err(&e))
 }
