@@ -457,6 +457,7 @@ pub fn plot_curve(log: &Path, png: &Path) -> Result<()> {
             .legend(|(x, y)| PathElement::new([(x, y), (x + 18, y)], GREEN));
         chart
             .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
             .label_font((font, 14))
             .background_style(WHITE.mix(0.8))
             .border_style(BLACK)
