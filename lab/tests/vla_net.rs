@@ -68,7 +68,7 @@ fn loaded_checkpoint_computes_the_training_forward() {
                 &sample
                     .frames
                     .iter()
-                    .map(|f| net.pixels(f.as_ref()).unwrap())
+                    .map(|f| net.pixels(f).unwrap())
                     .collect::<Vec<_>>(),
                 0,
             )
@@ -76,10 +76,7 @@ fn loaded_checkpoint_computes_the_training_forward() {
             let ours = net.encode_pixels(&pixels).unwrap();
             let mut history = Vec::new();
             for (i, f) in sample.frames.iter().enumerate() {
-                let feat = match f {
-                    Some(img) => model.encode_frame(img).unwrap(),
-                    None => model.black_frame().unwrap(),
-                };
+                let feat = model.encode_frame(f).unwrap();
                 let d = max_diff(feat.tensor(), &ours.i(i).unwrap());
                 assert!(d < 1e-4, "size {k} frame {i}: features differ by {d}");
                 history.push(feat);
@@ -194,10 +191,7 @@ fn training_teaches_the_loaded_model_and_resumes_exactly() {
         let history = s
             .frames
             .iter()
-            .map(|f| match f {
-                Some(img) => model.encode_frame(img).unwrap(),
-                None => model.black_frame().unwrap(),
-            })
+            .map(|f| model.encode_frame(f).unwrap())
             .collect::<Vec<_>>();
         let step = model
             .step(&s.instruction, &history, &StepOptions::default())
@@ -225,13 +219,14 @@ fn train_vla_command_trains_resumes_and_writes_a_loadable_model() {
             .frames
             .iter()
             .enumerate()
-            .map(|(k, f)| match f {
-                Some(img) => {
-                    let name = format!("s{i}_f{k}.png");
-                    img.save(dir.path().join(&name)).unwrap();
-                    serde_json::Value::String(name)
+            .map(|(k, img)| {
+                // Black pads as `null`, the rest as PNGs.
+                if img.pixels().all(|p| p.0 == [0, 0, 0]) {
+                    return serde_json::Value::Null;
                 }
-                None => serde_json::Value::Null,
+                let name = format!("s{i}_f{k}.png");
+                img.save(dir.path().join(&name)).unwrap();
+                serde_json::Value::String(name)
             })
             .collect();
         lines += &serde_json::json!({"frames": frames, "instruction": s.instruction, "answer": s.answer})
@@ -288,10 +283,7 @@ fn train_vla_command_trains_resumes_and_writes_a_loadable_model() {
     let history: Vec<_> = s
         .frames
         .iter()
-        .map(|f| match f {
-            Some(img) => model.encode_frame(img).unwrap(),
-            None => model.black_frame().unwrap(),
-        })
+        .map(|f| model.encode_frame(f).unwrap())
         .collect();
     let step = model
         .step(&s.instruction, &history, &StepOptions::default())

@@ -10,28 +10,30 @@ use rand_chacha::ChaCha8Rng;
 use serde::Deserialize;
 
 /// One step to learn: the frames the model sees, the instruction, the answer text it must generate.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct VlaSample {
-    /// One image per frame slot (8 for NaVILA), oldest first, the current frame last; `None` is
-    /// NaVILA's black pad frame. Any size: frames are resized as the inference model resizes them.
-    pub frames: Vec<Option<RgbImage>>,
+    /// One image per frame slot (8 for NaVILA), oldest first, the current frame last; a slot
+    /// before the history starts is a black frame, as the model pads. Any size: frames are
+    /// resized as the inference model resizes them.
+    pub frames: Vec<RgbImage>,
     pub instruction: String,
     /// The assistant's reply, e.g. one of [`navheads_model::ANSWERS`] (the stop token is added).
     pub answer: String,
 }
 
 impl VlaSample {
-    /// The slots NaVILA fills from an episode's frame history (black pads in front when the
-    /// history is short; [`select_frames`]).
+    /// The slots NaVILA fills from a non-empty frame history (black pads of the current frame's
+    /// size in front when the history is short; [`select_frames`]).
     pub fn from_history(
         history: &[RgbImage],
         num_frames: usize,
         instruction: impl Into<String>,
         answer: impl Into<String>,
     ) -> Self {
+        let (w, h) = history.last().map_or((1, 1), |f| f.dimensions());
         let frames = select_frames(history.len(), num_frames)
             .into_iter()
-            .map(|slot| slot.map(|i| history[i].clone()))
+            .map(|slot| slot.map_or_else(|| RgbImage::new(w, h), |i| history[i].clone()))
             .collect();
         Self {
             frames,
@@ -108,6 +110,16 @@ impl SampleSource for ManifestSource {
                     .transpose()
             })
             .collect::<Result<Vec<_>>>()?;
+        // A black pad (`null`) takes the size of the sample's frames.
+        let (w, h) = frames
+            .iter()
+            .flatten()
+            .next()
+            .map_or((1, 1), |f| f.dimensions());
+        let frames = frames
+            .into_iter()
+            .map(|f| f.unwrap_or_else(|| RgbImage::new(w, h)))
+            .collect();
         Ok(VlaSample {
             frames,
             instruction: line.instruction.clone(),

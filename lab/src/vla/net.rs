@@ -447,19 +447,13 @@ impl VlaNet {
         )
     }
 
-    /// `[3, S, S]` normalised pixels of a frame slot, as the inference model prepares them
-    /// (`None` is the black pad frame).
-    pub fn pixels(&self, frame: Option<&RgbImage>) -> Result<Tensor> {
-        let size = self.size.image_size as u32;
-        let black;
-        let image = match frame {
-            Some(f) => f,
-            None => {
-                black = RgbImage::new(size, size);
-                &black
-            }
-        };
-        Ok(preprocess(image, size, &self.device)?)
+    /// `[3, S, S]` normalised pixels of a frame, as the inference model prepares them.
+    pub fn pixels(&self, frame: &RgbImage) -> Result<Tensor> {
+        Ok(preprocess(
+            frame,
+            self.size.image_size as u32,
+            &self.device,
+        )?)
     }
 
     /// `[F, 3, S, S]` pixels of every slot of every sample.
@@ -473,7 +467,7 @@ impl VlaNet {
                 );
             }
             for f in &s.frames {
-                all.push(self.pixels(f.as_ref())?);
+                all.push(self.pixels(f)?);
             }
         }
         Ok(Tensor::stack(&all, 0)?)
