@@ -1,5 +1,6 @@
 //! The flag tables of `lab/README.md`, rendered from the clap definitions of `train`, `eval`,
-//! `demo`, `vla-data` and `vla-eval` and checked against the file (`NAVHEADS_BLESS=1` rewrites them).
+//! `demo`, `vla-data`, `vla-eval` and `train-vla` and checked against the file (`NAVHEADS_BLESS=1`
+//! rewrites them).
 
 use std::path::Path;
 

@@ -6,7 +6,8 @@
 //! - [`eval`]: the Table 9 protocol for the policy and every planner.
 //! - [`vla`]: instruction-following data for a NaVILA-architecture model: landmark routes and
 //!   their instructions, the A* expert in NaVILA's action vocabulary, recovery data, splits and
-//!   injected deviations.
+//!   injected deviations; a small model of NaVILA's architecture trained on them with candle's
+//!   autograd and written in VILA's checkpoint layout; its closed-loop evaluation.
 //!
 //! The binary `navheads-lab` runs `train`, `eval` and the end-to-end `demo` (server, simulator and
 //! robot runtime in one process).

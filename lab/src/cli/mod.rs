@@ -3,5 +3,6 @@
 pub mod demo;
 pub mod eval;
 pub mod train;
+pub mod train_vla;
 pub mod vla_data;
 pub mod vla_eval;

@@ -7,6 +7,7 @@ use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
+use navheads_model::select_frames;
 use navheads_sim::{Camera, LandmarkWorld};
 
 use super::episode::{EpisodeRecord, pose2};
@@ -20,6 +21,28 @@ pub struct VlaSample {
     pub instruction: String,
     /// The expert's answer sentence: the label.
     pub answer: String,
+}
+
+impl VlaSample {
+    /// The slots NaVILA fills from a non-empty frame history (black pads of the current frame's
+    /// size in front when the history is short; [`select_frames`]).
+    pub fn from_history(
+        history: &[RgbImage],
+        num_frames: usize,
+        instruction: impl Into<String>,
+        answer: impl Into<String>,
+    ) -> Self {
+        let (w, h) = history.last().map_or((1, 1), |f| f.dimensions());
+        let frames = select_frames(history.len(), num_frames)
+            .into_iter()
+            .map(|slot| slot.map_or_else(|| RgbImage::new(w, h), |i| history[i].clone()))
+            .collect();
+        Self {
+            frames,
+            instruction: instruction.into(),
+            answer: answer.into(),
+        }
+    }
 }
 
 /// A manifest that cannot be read or a sample that does not exist.

@@ -10,17 +10,25 @@
 //!   rendered on demand ([`VlaDataset`], [`VlaSample`]);
 //! - [`learner`]: a NaVILA checkpoint as a [`Learner`] ([`NavilaLearner`], blind or not);
 //! - [`eval`]: closed-loop evaluation of a driver, its metrics, and the episode logs and R2R files
-//!   the attention study reads.
+//!   the attention study reads;
+//! - [`net`]: the trainable forward (the inference model's computation on candle `Var`s) and the
+//!   VILA-layout writer; [`train`]: AdamW with warmup and cosine decay, validation, resumable
+//!   checkpoints, the log; [`data`]: the [`SampleSource`] trait over these episodes, a JSONL
+//!   manifest of PNG frames and a synthetic task.
 //!
 //! World seeds come in disjoint ranges per [`Split`].
 
+pub mod data;
 pub mod dataset;
 pub mod episode;
 pub mod eval;
 pub mod expert;
 pub mod learner;
+pub mod net;
 pub mod route;
+pub mod train;
 
+pub use data::{EpisodeSource, ManifestSource, SampleSource, SyntheticSource};
 pub use dataset::{DatasetError, VlaDataset, VlaSample, write_manifest};
 pub use episode::{
     Deviation, EpisodeConfig, EpisodeError, EpisodeRecord, EpisodeSpec, Learner, Policy, Source,
@@ -29,7 +37,9 @@ pub use episode::{
 pub use eval::{Driver, EpisodeResult, Summary, evaluate_episode};
 pub use expert::{Executor, Move, VlaExpert, VlaExpertConfig};
 pub use learner::{BLIND_INSTRUCTION, LearnerOptions, NavilaLearner};
+pub use net::{VlaNet, VlaSize};
 pub use route::{Clause, ClauseKind, Route, RouteConfig, Side};
+pub use train::{VlaTrainConfig, VlaTrainer};
 
 use image::RgbImage;
 use navheads_controller::geometry::Pose2;
