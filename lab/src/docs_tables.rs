@@ -33,6 +33,12 @@ fn lab_flag_tables_match_the_code() {
             ))),
         ),
         (
+            "train-vla-flags",
+            flag_table(&cli::train_vla::Args::augment_args(clap::Command::new(
+                "train-vla",
+            ))),
+        ),
+        (
             "vla-eval-flags",
             flag_table(&cli::vla_eval::Args::augment_args(clap::Command::new(
                 "vla-eval",

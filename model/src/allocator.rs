@@ -10,6 +10,7 @@
 //! and calls [`keep_freed_pages`] first thing in `main`.
 
 use std::ffi::c_long;
+use std::sync::Mutex;
 
 /// The global allocator type for a model binary.
 pub use mimalloc::MiMalloc as Allocator;
@@ -23,6 +24,45 @@ pub fn keep_freed_pages() {
     const NEVER: c_long = -1;
     // SAFETY: setting an option is allowed at any time; mimalloc reads it when it next purges.
     unsafe { libmimalloc_sys::mi_option_set(PURGE_DELAY, NEVER) };
+}
+
+/// While it lives, freed memory goes back to the kernel at once (purge delay 0); dropped, the
+/// delay it found is restored. Loading wraps itself in one: with `--dtype q8_0` each decoder block's
+/// weights are widened to f32 before they are quantised (up to 470 MB a layer at NaVILA-8B's
+/// shapes), and kept rather than purged those buffers added up to 18 GB before the 8B's 10 GB of
+/// weights were loaded. Steps, which reuse the same buffers, keep their pages as before.
+///
+/// Loads in several threads at once nest: the first to start saves the delay, the last to end
+/// restores it.
+pub struct PurgeWhileLoading(());
+
+static LOADING: Mutex<(usize, c_long)> = Mutex::new((0, 0));
+
+impl PurgeWhileLoading {
+    pub fn start() -> Self {
+        let mut loading = LOADING.lock().unwrap_or_else(|e| e.into_inner());
+        if loading.0 == 0 {
+            // SAFETY: reading and setting an option is allowed at any time.
+            loading.1 = unsafe { libmimalloc_sys::mi_option_get(PURGE_DELAY) };
+            unsafe { libmimalloc_sys::mi_option_set(PURGE_DELAY, 0) };
+        }
+        loading.0 += 1;
+        Self(())
+    }
+}
+
+impl Drop for PurgeWhileLoading {
+    fn drop(&mut self) {
+        let mut loading = LOADING.lock().unwrap_or_else(|e| e.into_inner());
+        loading.0 -= 1;
+        if loading.0 == 0 {
+            // SAFETY: as above; collecting only frees what is already free.
+            unsafe {
+                libmimalloc_sys::mi_collect(true);
+                libmimalloc_sys::mi_option_set(PURGE_DELAY, loading.1);
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -48,5 +88,24 @@ mod tests {
         // SAFETY: `collect` matches mimalloc's output callback and `out` outlives the call.
         unsafe { mi_options_print_out(Some(collect), (&raw mut out).cast()) };
         assert!(out.contains("option 'purge_delay': -1"), "{out}");
+    }
+
+    #[test]
+    fn loading_purges_and_then_keeps_pages_again() {
+        keep_freed_pages();
+        let delay = || unsafe { libmimalloc_sys::mi_option_get(PURGE_DELAY) };
+        {
+            let _loading = PurgeWhileLoading::start();
+            assert_eq!(delay(), 0);
+            {
+                let _nested = PurgeWhileLoading::start();
+            }
+            assert_eq!(
+                delay(),
+                0,
+                "a nested load ending leaves the outer one purging"
+            );
+        }
+        assert_eq!(delay(), -1);
     }
 }

@@ -289,6 +289,7 @@ impl Navila {
     }
 
     pub fn load_dir(dir: &Path, opts: &LoadOptions) -> Result<Self> {
+        let _loading = crate::allocator::PurgeWhileLoading::start();
         let config = NavilaConfig::from_dir(dir)?;
         let (dev, dt) = (&opts.device, opts.dtype);
         let parts = Parts {

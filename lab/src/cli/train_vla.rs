@@ -71,7 +71,7 @@ fn source(spec: &str, size: u32) -> Result<Box<dyn SampleSource>> {
         .with_context(|| format!("reading {}", path.display()))?
         .lines()
         .find(|l| !l.trim().is_empty())
-        .map(|l| serde_json::from_str::<serde_json::Value>(l))
+        .map(serde_json::from_str::<serde_json::Value>)
         .transpose()
         .with_context(|| format!("{}: the first line is not JSON", path.display()))?;
     match first {
