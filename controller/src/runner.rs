@@ -47,6 +47,10 @@ pub const FINAL_ZERO_GAP: Duration = Duration::from_millis(30);
 pub const FINISH_PATIENCE: Duration = Duration::from_secs(5);
 /// The pause between two finish requests that found the episode busy.
 const FINISH_RETRY: Duration = Duration::from_millis(20);
+/// The first wait before a finish is sent again after no answer or a gateway error, doubling up
+/// to [`FINISH_BACKOFF_MAX`].
+const FINISH_BACKOFF: Duration = Duration::from_millis(250);
+const FINISH_BACKOFF_MAX: Duration = Duration::from_secs(2);
 
 /// How long the start may take.
 #[derive(Debug, Clone, PartialEq)]
@@ -578,8 +582,12 @@ impl Runner {
     }
 }
 
-/// `POST …/finish`, asked again every few milliseconds while the server answers `episode_busy`,
-/// until `patience` (wall time) has passed; then the last answer.
+/// `POST …/finish`, asked again every few milliseconds while the server answers `episode_busy`, and
+/// after a back-off while the link fails or a gateway finds no replica (the errors
+/// [`ClientError::is_retryable`] names: behind HAProxy a replica can die with the finish in
+/// flight), until `patience` (wall time) has passed; then the last answer. A finish that went out
+/// and got no answer may have been applied: its retry then answers `episode_finished`, which is
+/// returned as it is, for the caller to read as "finished earlier".
 pub fn finish_when_free(
     client: &PlannerClient,
     episode: &str,
@@ -587,12 +595,17 @@ pub fn finish_when_free(
     patience: Duration,
 ) -> Result<FinishResponse, ClientError> {
     let started = Instant::now();
+    let mut backoff = FINISH_BACKOFF;
     loop {
         match client.finish(episode, req) {
             Err(ClientError::Api {
                 code: ErrorCode::EpisodeBusy,
                 ..
             }) if started.elapsed() < patience => std::thread::sleep(FINISH_RETRY),
+            Err(e) if e.is_retryable() && started.elapsed() + backoff < patience => {
+                std::thread::sleep(backoff);
+                backoff = (backoff * 2).min(FINISH_BACKOFF_MAX);
+            }
             answer => return answer,
         }
     }

@@ -344,3 +344,53 @@ fn the_command_writes_a_manifest_and_a_preview() {
     let strip = image::open(preview.join("episode0_step00.png")).unwrap();
     assert_eq!((strip.width(), strip.height()), (8 * (256 + 2), 256));
 }
+
+#[test]
+fn the_trainer_reads_the_episodes_the_command_writes() {
+    use navheads_lab::vla::{EpisodeSource, SampleSource};
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dir.path().join("train.jsonl");
+    let records: Vec<EpisodeRecord> = (0..2)
+        .map(|i| expert_episode(Split::Train, i, 0.0))
+        .collect();
+    write_manifest(&manifest, &records).unwrap();
+
+    // Every step of every episode is a sample, in order, the dataset's own.
+    let source = EpisodeSource::open(&manifest).unwrap();
+    let dataset = VlaDataset::open(&manifest).unwrap();
+    let steps: usize = records.iter().map(|r| r.steps.len()).sum();
+    assert_eq!(source.len(), steps);
+    let last = records[0].steps.len() - 1;
+    assert_eq!(
+        source.sample(last).unwrap(),
+        dataset.sample(0, last).unwrap()
+    );
+    assert_eq!(
+        source.sample(last + 1).unwrap(),
+        dataset.sample(1, 0).unwrap()
+    );
+    assert!(source.sample(steps).is_err());
+
+    // `train-vla --data` tells this manifest from a PNG one by its first line and trains on it.
+    let out = dir.path().join("run");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_navheads-lab"))
+        .args([
+            "train-vla",
+            "--steps",
+            "1",
+            "--batch",
+            "2",
+            "--val-every",
+            "1",
+        ])
+        .arg("--data")
+        .arg(&manifest)
+        .arg("--val")
+        .arg(&manifest)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.join("model/llm/config.json").exists());
+}

@@ -14,9 +14,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-use navheads_api::{ActionKind, DetectorConfig, Direction, FinishRequest, TraceEvent};
+use navheads_api::{
+    ActionKind, DetectorConfig, Direction, EpisodeStatus, ErrorCode, FinishRequest, TraceEvent,
+};
 use navheads_controller::TickOutcome;
-use navheads_controller::client::episode_request;
+use navheads_controller::client::{ClientError, episode_request};
 use navheads_controller::geometry::Pose2;
 use navheads_controller::watchdog::LinkStats;
 use navheads_heads::log::{ReadOptions, read_logs};
@@ -105,23 +107,36 @@ fn drive_robot(
             _ => None,
         })
         .collect();
-    let finished = drive
-        .runner
-        .finish(
-            &FinishRequest {
-                success: true,
-                spl: 1.0,
-                extra: Default::default(),
-            },
-            WALL_LIMIT,
-        )
-        .unwrap();
+    let finished_steps = match drive.runner.finish(
+        &FinishRequest {
+            success: true,
+            spl: 1.0,
+            extra: Default::default(),
+        },
+        WALL_LIMIT,
+    ) {
+        Ok(finished) => finished.steps,
+        // The finish was applied by a replica killed before it answered; the runtime sent it
+        // again and the survivor refuses a second finish. The episode says what ran.
+        Err(ClientError::Api {
+            code: ErrorCode::EpisodeFinished,
+            ..
+        }) => {
+            let view = client(url).unwrap().episode(&episode).unwrap();
+            assert_eq!(view.status, EpisodeStatus::Finished);
+            view.trace
+                .iter()
+                .filter(|e| matches!(e, TraceEvent::Step { .. }))
+                .count() as u64
+        }
+        Err(e) => panic!("{instruction:?}: finish: {e}"),
+    };
     RobotRun {
         episode,
         steps,
         answered_at,
         link: last.link,
-        finished_steps: finished.steps,
+        finished_steps,
     }
 }
 
