@@ -19,11 +19,17 @@ pub use mimalloc::MiMalloc as Allocator;
 /// name; the test below reads the option back by name.
 const PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
-/// Never hand freed memory back to the kernel (purge delay −1).
+/// Never hand freed memory back to the kernel (purge delay −1). During a load
+/// ([`PurgeWhileLoading`]) the setting takes effect when the load ends.
 pub fn keep_freed_pages() {
     const NEVER: c_long = -1;
-    // SAFETY: setting an option is allowed at any time; mimalloc reads it when it next purges.
-    unsafe { libmimalloc_sys::mi_option_set(PURGE_DELAY, NEVER) };
+    let mut loading = LOADING.lock().unwrap_or_else(|e| e.into_inner());
+    if loading.0 > 0 {
+        loading.1 = NEVER;
+    } else {
+        // SAFETY: setting an option is allowed at any time; mimalloc reads it when it next purges.
+        unsafe { libmimalloc_sys::mi_option_set(PURGE_DELAY, NEVER) };
+    }
 }
 
 /// While it lives, freed memory goes back to the kernel at once (purge delay 0); dropped, the
@@ -84,6 +90,12 @@ mod tests {
     #[test]
     fn the_option_set_is_the_purge_delay() {
         keep_freed_pages();
+        // Loads in other tests change the option; holding the lock keeps them out meanwhile.
+        let loading = LOADING.lock().unwrap();
+        if loading.0 > 0 {
+            assert_eq!(loading.1, -1, "kept for when the loads end");
+            return;
+        }
         let mut out = String::new();
         // SAFETY: `collect` matches mimalloc's output callback and `out` outlives the call.
         unsafe { mi_options_print_out(Some(collect), (&raw mut out).cast()) };
@@ -100,12 +112,19 @@ mod tests {
             {
                 let _nested = PurgeWhileLoading::start();
             }
+            keep_freed_pages();
             assert_eq!(
                 delay(),
                 0,
-                "a nested load ending leaves the outer one purging"
+                "a nested load ending, or keeping pages asked for, leaves the load purging"
             );
         }
-        assert_eq!(delay(), -1);
+        // Other tests load models in parallel: once none is loading, the pages are kept.
+        let loading = LOADING.lock().unwrap();
+        if loading.0 == 0 {
+            assert_eq!(delay(), -1);
+        } else {
+            assert_eq!(loading.1, -1);
+        }
     }
 }
