@@ -60,6 +60,9 @@ pub use navila::{
     DeviceChoice, FrameFeatures, LoadOptions, ModelSummary, Navila, Precision, StepOptions,
     StepOutput, StepRequest, StepTiming,
 };
+/// `mlp_downsample`'s parameter-free 2 × 2 merge, in NaVILA's token order (plain tensor ops, so the
+/// trainer differentiates through the same code).
+pub use projector::downsample;
 pub use prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, prompt_text, select_frames};
 pub use taps::{TapPlan, TappedAttention};
 pub use tiny::{

@@ -44,18 +44,22 @@ pub struct LogRow {
 
 const HEADER: &str = "iteration,stage,timesteps,episodes,mean_return,success_rate,collision_rate,policy_loss,value_loss,entropy_loss,bc_loss,kl,learning_rate,curriculum,wall_s";
 
-/// Appends `row` to the CSV at `path`, writing the header into a new file.
-pub fn append(path: &Path, row: &LogRow) -> std::io::Result<()> {
+/// Appends one line to the CSV at `path`, writing `header` into a new file.
+pub fn append_line(path: &Path, header: &str, line: &str) -> std::io::Result<()> {
     let fresh = !path.exists();
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(path)?;
     if fresh {
-        writeln!(f, "{HEADER}")?;
+        writeln!(f, "{header}")?;
     }
-    writeln!(
-        f,
+    writeln!(f, "{line}")
+}
+
+/// Appends `row` to the CSV at `path`, writing the header into a new file.
+pub fn append(path: &Path, row: &LogRow) -> std::io::Result<()> {
+    let line = format!(
         "{},{},{},{},{:.4},{:.4},{:.4},{:.5},{:.5},{:.5},{:.5},{:.5},{:.3e},{:.3},{:.1}",
         row.iteration,
         row.stage,
@@ -72,7 +76,8 @@ pub fn append(path: &Path, row: &LogRow) -> std::io::Result<()> {
         row.learning_rate,
         row.curriculum,
         row.wall_s
-    )
+    );
+    append_line(path, HEADER, &line)
 }
 
 /// Reads the CSV back (for the plot).

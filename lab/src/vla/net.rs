@@ -431,7 +431,7 @@ impl VlaNet {
                 Some(&format!("{pre}.mlp.fc2.bias")),
             )?)?;
         }
-        let x = downsample(&x)?;
+        let x = navheads_model::downsample(&x)?;
         let x = self.layer_norm(&x, "mm_projector/layers.1", PROJECTOR_LN_EPS)?;
         let x = self
             .linear(
@@ -864,26 +864,4 @@ enum Kind {
     Weight,
     Norm,
     Bias,
-}
-
-/// `mlp_downsample`'s parameter-free block (`navheads_model`'s `projector::downsample`): zero
-/// padding to even sides, then token k·(g/2) + m holds the 2 × 2 block at column pair k, row pair
-/// m, features as (r, c), (r, c+1), (r+1, c), (r+1, c+1).
-fn downsample(x: &Tensor) -> Result<Tensor> {
-    let (b, n, c) = x.dims3()?;
-    let g = (n as f64).sqrt() as usize;
-    let mut grid = x.reshape((b, g, g, c))?;
-    if g % 2 == 1 {
-        let row = Tensor::zeros((b, 1, g, c), x.dtype(), x.device())?;
-        grid = Tensor::cat(&[&grid, &row], 1)?;
-        let col = Tensor::zeros((b, g + 1, 1, c), x.dtype(), x.device())?;
-        grid = Tensor::cat(&[&grid, &col], 2)?;
-    }
-    let side = grid.dim(1)?;
-    let half = side / 2;
-    Ok(grid
-        .reshape((b, side, half, 2 * c))?
-        .transpose(1, 2)?
-        .contiguous()?
-        .reshape((b, half * half, 4 * c))?)
 }

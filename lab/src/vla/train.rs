@@ -8,7 +8,6 @@
 //! (`tests/vla_net.rs` checks it).
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -364,15 +363,7 @@ pub fn truncate_log(path: &Path, step: usize) -> Result<()> {
 }
 
 pub fn append_log(path: &Path, row: &str) -> Result<()> {
-    let fresh = !path.exists();
-    let mut f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)?;
-    if fresh {
-        writeln!(f, "{LOG_HEADER}")?;
-    }
-    writeln!(f, "{row}")?;
+    crate::train::log::append_line(path, LOG_HEADER, row)?;
     Ok(())
 }
 
