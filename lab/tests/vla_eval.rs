@@ -650,3 +650,100 @@ fn the_command_gives_the_same_results_and_logs_twice() {
     let header = String::from_utf8_lossy(&a.1[1].1);
     assert!(header.contains(&format!("\"instruction\":\"{BLIND_INSTRUCTION}\"")));
 }
+
+/// `vla-data --learner`: the checkpoint drives about 1 − β of the steps, the expert labels every
+/// step, and a replay of the executed answers retraces the poses (the manifest trains as any
+/// other). β = 1 is the expert alone.
+#[test]
+fn dagger_collection_through_the_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = tiny_checkpoint(dir.path());
+    let size = Navila::load(ckpt.to_str().unwrap(), &LoadOptions::default())
+        .unwrap()
+        .config()
+        .vision
+        .image_size
+        .to_string();
+    let run = |beta: &str, name: &str| {
+        let out = dir.path().join(name);
+        let o = lab(&[
+            "vla-data",
+            "--split",
+            "train",
+            "--first",
+            "500",
+            "--episodes",
+            "3",
+            "--max-steps",
+            "12",
+            "--learner",
+            ckpt.to_str().unwrap(),
+            "--image-size",
+            &size,
+            "--beta",
+            beta,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        navheads_lab::vla::VlaDataset::open(&out).unwrap()
+    };
+    let mixed = run("0.5", "dagger.jsonl");
+    let steps: Vec<_> = mixed.episodes().iter().flat_map(|e| &e.steps).collect();
+    let learner = steps
+        .iter()
+        .filter(|s| s.source == navheads_lab::vla::Source::Learner)
+        .count();
+    assert!(
+        learner > 0 && learner < steps.len(),
+        "{learner} of {} steps by the learner",
+        steps.len()
+    );
+    assert!(mixed.episodes().iter().all(|e| e.beta == Some(0.5)));
+    assert!(
+        steps
+            .iter()
+            .all(|s| s.answer.starts_with("The next action is")
+                || s.answer.starts_with("I think I should stop"))
+    );
+    let expert = run("1", "expert.jsonl");
+    assert!(
+        expert
+            .episodes()
+            .iter()
+            .flat_map(|e| &e.steps)
+            .all(|s| s.source == navheads_lab::vla::Source::Expert)
+    );
+    mixed.sample(0, 0).unwrap();
+
+    let refused = lab(&[
+        "vla-data",
+        "--split",
+        "train",
+        "--episodes",
+        "1",
+        "--learner",
+        ckpt.to_str().unwrap(),
+        "--noise",
+        "0.2",
+        "--out",
+        dir.path().join("x.jsonl").to_str().unwrap(),
+    ]);
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--noise"));
+    let wrong_size = lab(&[
+        "vla-data",
+        "--split",
+        "train",
+        "--episodes",
+        "1",
+        "--learner",
+        ckpt.to_str().unwrap(),
+        "--image-size",
+        "32",
+        "--out",
+        dir.path().join("y.jsonl").to_str().unwrap(),
+    ]);
+    assert!(!wrong_size.status.success());
+    assert!(String::from_utf8_lossy(&wrong_size.stderr).contains("--image-size"));
+}

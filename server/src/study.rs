@@ -148,6 +148,11 @@ pub struct SelectArgs {
     /// How many heads the ranking keeps.
     #[arg(long, default_value_t = navheads_study::select::TOP_HEADS)]
     top: usize,
+    /// The shuffled-label control: rank on the labels permuted among the labelled steps with
+    /// this seed (the same numbers of normal and anomaly steps), so d shows what selection finds
+    /// by chance.
+    #[arg(long, value_name = "SEED")]
+    shuffle_labels: Option<u64>,
     /// Output JSON.
     #[arg(long)]
     out: PathBuf,
@@ -305,7 +310,11 @@ fn htmp(a: HtmpArgs) -> Result<()> {
 }
 
 fn select(a: SelectArgs) -> Result<()> {
-    let labels = Labels::read(&a.labels)?;
+    let mut labels = Labels::read(&a.labels)?;
+    if let Some(seed) = a.shuffle_labels {
+        labels = labels.shuffled(seed);
+        println!("labels permuted among the labelled steps (seed {seed}): a chance control");
+    }
     let candidates: Option<BTreeSet<_>> = match &a.candidates {
         Some(p) => Some(
             read_json::<HtmpRanking>(p)?

@@ -334,6 +334,31 @@ impl Labels {
         }
     }
 
+    /// The control for head selection: the same labelled steps with their labels permuted among
+    /// them (a ChaCha shuffle seeded by `seed`), so the counts of normal and anomaly steps and the
+    /// categories stay and any link between a step's label and its attention is gone. Cohen's d of
+    /// heads ranked on these labels is what selection finds by chance.
+    pub fn shuffled(&self, seed: u64) -> Labels {
+        use rand::SeedableRng;
+        use rand::seq::SliceRandom;
+        let mut keys: Vec<(&String, usize)> = self
+            .steps
+            .iter()
+            .flat_map(|(e, steps)| steps.keys().map(move |&t| (e, t)))
+            .collect();
+        keys.sort();
+        let mut values: Vec<GtLabel> = keys.iter().map(|&(e, t)| self.steps[e][&t]).collect();
+        values.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+        let mut out = Labels {
+            steps: HashMap::new(),
+            categories: self.categories.clone(),
+        };
+        for ((e, t), label) in keys.into_iter().zip(values) {
+            out.steps.entry(e.clone()).or_default().insert(t, label);
+        }
+        out
+    }
+
     /// The label of a logged step, `None` when unlabelled or unknown.
     pub fn get(&self, episode_id: &str, step: usize) -> Option<GtLabel> {
         self.steps.get(episode_id)?.get(&step).copied()
@@ -342,5 +367,71 @@ impl Labels {
     /// The category of an episode.
     pub fn category(&self, episode_id: &str) -> Option<EpisodeCategory> {
         self.categories.get(episode_id).copied()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(episode: &str, step: usize, label: GtLabel) -> LabelRow {
+        LabelRow {
+            episode_id: episode.into(),
+            step,
+            gt_label: label,
+            category: EpisodeCategory::NormalToAnomaly,
+            progress: StepProgress {
+                target_wp: 1,
+                dist_to_target: 1.0,
+                dist_delta: 0.0,
+                advanced: false,
+                is_deviated: false,
+            },
+        }
+    }
+
+    #[test]
+    fn shuffled_labels_keep_the_counts_and_move_the_labels() {
+        let rows: Vec<_> = (0..200)
+            .map(|t| {
+                let label = match t % 10 {
+                    0..=2 => GtLabel::Anomaly,
+                    9 => GtLabel::Unlabelled,
+                    _ => GtLabel::Normal,
+                };
+                row(if t < 100 { "a" } else { "b" }, t, label)
+            })
+            .collect();
+        let labels = Labels::from_rows(&rows);
+        let count = |l: &Labels, want: GtLabel| {
+            rows.iter()
+                .filter(|r| l.get(&r.episode_id, r.step) == Some(want))
+                .count()
+        };
+        let shuffled = labels.shuffled(7);
+        for want in [GtLabel::Normal, GtLabel::Anomaly] {
+            assert_eq!(count(&labels, want), count(&shuffled, want));
+        }
+        // Unlabelled steps stay unlabelled; the labelled ones get other labels in places.
+        assert!(
+            rows.iter()
+                .all(|r| (labels.get(&r.episode_id, r.step).is_none())
+                    == (shuffled.get(&r.episode_id, r.step).is_none()))
+        );
+        let moved = rows
+            .iter()
+            .filter(|r| labels.get(&r.episode_id, r.step) != shuffled.get(&r.episode_id, r.step))
+            .count();
+        assert!(moved > 20, "{moved} labels moved");
+        assert_eq!(shuffled.category("a"), labels.category("a"));
+        // Seeded: the same seed, the same permutation; another seed, another.
+        let again = labels.shuffled(7);
+        let other = labels.shuffled(8);
+        let same = |x: &Labels, y: &Labels| {
+            rows.iter()
+                .all(|r| x.get(&r.episode_id, r.step) == y.get(&r.episode_id, r.step))
+        };
+        assert!(same(&shuffled, &again));
+        assert!(!same(&shuffled, &other));
     }
 }

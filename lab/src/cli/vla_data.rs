@@ -10,10 +10,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
 use navheads_lab::vla::eval::{DeviationChoice, deviation_for};
+use navheads_lab::vla::learner::{LearnerOptions, NavilaLearner};
 use navheads_lab::vla::{
     EpisodeConfig, EpisodeRecord, EpisodeSpec, Policy, Split, VlaDataset, run_episode,
     write_manifest,
 };
+use navheads_model::{LoadOptions, Navila};
 
 /// Generate instruction-following episodes (world seeds from the split's range: train 0..,
 /// val 1,000,000.., test 2,000,000..) and write them as a JSONL manifest, one episode a line.
@@ -44,6 +46,13 @@ pub struct Args {
     /// Steps before an episode ends without a stop.
     #[arg(long, default_value_t = 60)]
     max_steps: usize,
+    /// DAgger: a NaVILA checkpoint (VILA-layout directory or hub id) that drives each step with
+    /// probability 1 − β, the expert labelling every step. Frames are rendered at its image size.
+    #[arg(long)]
+    learner: Option<String>,
+    /// DAgger's β: the probability that the expert, not the --learner, drives a step.
+    #[arg(long, default_value_t = 0.5)]
+    beta: f64,
     /// The manifest to write (JSONL).
     #[arg(long)]
     out: PathBuf,
@@ -64,8 +73,36 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         "--first + --episodes past the split's {} world seeds",
         navheads_lab::vla::SPLIT_SEEDS
     );
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.beta),
+        "--beta must lie in [0, 1], not {}",
+        args.beta
+    );
+    anyhow::ensure!(
+        args.learner.is_none() || args.noise == 0.0,
+        "--noise is the expert's DART noise; with --learner the learner makes the mistakes (leave --noise at 0)"
+    );
+    let model = match &args.learner {
+        Some(source) => Some(
+            Navila::load(source, &LoadOptions::default())
+                .with_context(|| format!("loading the learner {source}"))?,
+        ),
+        None => None,
+    };
+    let image_size = match &model {
+        Some(m) => {
+            let size = m.config().vision.image_size as u32;
+            anyhow::ensure!(
+                size == args.image_size,
+                "--image-size {} differs from the learner's {size} × {size} frames (pass --image-size {size})",
+                args.image_size
+            );
+            size
+        }
+        None => args.image_size,
+    };
     let cfg = EpisodeConfig {
-        image_size: args.image_size,
+        image_size,
         max_steps: args.max_steps,
         ..EpisodeConfig::default()
     };
@@ -83,12 +120,22 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         .map(|index| {
             let spec = EpisodeSpec::new(args.split, index);
             let deviation = deviation_for(args.deviation, args.deviation_step, spec);
-            let r = run_episode(
-                &cfg,
-                spec,
-                &mut Policy::Expert { noise: args.noise },
-                deviation,
-            )
+            let r = match &model {
+                Some(m) => {
+                    let mut learner = NavilaLearner::new(m, LearnerOptions::default());
+                    let mut policy = Policy::Learner {
+                        learner: &mut learner,
+                        beta: args.beta,
+                    };
+                    run_episode(&cfg, spec, &mut policy, deviation)
+                }
+                None => run_episode(
+                    &cfg,
+                    spec,
+                    &mut Policy::Expert { noise: args.noise },
+                    deviation,
+                ),
+            }
             .with_context(|| format!("episode {index} (world seed {})", spec.world_seed()));
             bar.inc(1);
             r
@@ -101,10 +148,14 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let steps: usize = records.iter().map(|r| r.steps.len()).sum();
     let success = records.iter().filter(|r| r.success).count();
     println!(
-        "{} episodes ({} split, noise {}, deviation {:?}) in {:.1} s: {:.1} episodes/s, {:.1} steps per episode, success {:.1}% ({} of {}), {} samples → {}",
+        "{} episodes ({} split, noise {}, {}deviation {:?}) in {:.1} s: {:.1} episodes/s, {:.1} steps per episode, success {:.1}% ({} of {}), {} samples → {}",
         records.len(),
         format!("{:?}", args.split).to_lowercase(),
         args.noise,
+        match &args.learner {
+            Some(l) => format!("learner {l} at β {}, ", args.beta),
+            None => String::new(),
+        },
         args.deviation,
         generate_s,
         n / generate_s.max(1e-9),
