@@ -9,6 +9,7 @@
 # driver, 200 episodes per study split (deviation `mixed`: each episode clean, a forced wrong turn
 # or a push, drawn from its seed). Selection and the sweep see only validation seeds; the test
 # seeds are read once, by `compare` and `report`. Release binaries are built first.
+# Environment: STUDY_DRIVERS (default "model watch"), CONTROLS (shuffled-label seeds, default 5).
 set -euo pipefail
 
 model=${1:?usage: scripts/vla-study.sh MODEL_DIR OUT_DIR [NAV_EPISODES] [STUDY_EPISODES]}
@@ -32,40 +33,46 @@ for driver in model blind expert; do
     "$lab" vla-eval "${args[@]}" | tail -n 4
 done
 
-# 2. Logs of every head on deviated episodes: validation for selection, test for the comparison.
-for split in val test; do
-    stamp "vla-eval $split, mixed deviations, every head logged"
-    rm -rf "$out/logs-$split"
-    "$lab" vla-eval --model "$model" --split "$split" --episodes "$study_n" --deviation mixed \
-        --log-heads "$out/logs-$split" --out "$out/study-$split.json" | tail -n 4
-    stamp "study label $split"
-    "$navheads" study label --episodes "$out/logs-$split/sim.json.gz" --logs "$out/logs-$split" \
-        --out "$out/labels-$split.jsonl"
-done
+# 2. The study, once per driver of the logged episodes: `model` (the checkpoint drives, as in the
+# paper) and `watch` (the expert drives and the checkpoint answers every step unobeyed: its
+# attention on trajectories whose lost phases are only the injected ones).
+for driver in ${STUDY_DRIVERS:-model watch}; do
+    d="$out/$driver"
+    mkdir -p "$d"
+    for split in val test; do
+        stamp "vla-eval $split, $driver, mixed deviations, every head logged"
+        rm -rf "$d/logs-$split"
+        "$lab" vla-eval --model "$model" --driver "$driver" --split "$split" --episodes "$study_n" \
+            --deviation mixed --log-heads "$d/logs-$split" --out "$d/episodes-$split.json" | tail -n 4
+        stamp "study label $split ($driver)"
+        "$navheads" study label --episodes "$d/logs-$split/sim.json.gz" --logs "$d/logs-$split" \
+            --out "$d/labels-$split.jsonl"
+    done
 
-v=(--logs "$out/logs-val" --labels "$out/labels-val.jsonl")
-stamp "study htmp (validation)"
-RUST_BACKTRACE=0 "$navheads" study htmp --logs "$out/logs-val" --out "$out/htmp.json" ||
-    echo "htmp: no I_diag ranking (see above)" >&2
-stamp "study select (validation)"
-"$navheads" study select "${v[@]}" --out "$out/heads.json"
-for seed in $(seq 1 "$controls"); do
-    stamp "study select, shuffled labels, seed $seed"
-    "$navheads" study select "${v[@]}" --shuffle-labels "$seed" --out "$out/heads-shuffled-$seed.json" |
-        tail -n 1
-done
-stamp "study sweep (validation)"
-"$navheads" study sweep "${v[@]}" --heads "$out/heads.json" --out "$out/best_config.json" \
-    --table "$out/sweep.csv"
-stamp "study compare (validation, the sweep's own episodes)"
-"$navheads" study compare "${v[@]}" --config "$out/best_config.json" --out-md "$out/compare-val.md" \
-    --out-json "$out/compare-val.json"
+    v=(--logs "$d/logs-val" --labels "$d/labels-val.jsonl")
+    stamp "study htmp (validation, $driver)"
+    RUST_BACKTRACE=0 "$navheads" study htmp --logs "$d/logs-val" --out "$d/htmp.json" ||
+        echo "htmp: no I_diag ranking (see above)" >&2
+    stamp "study select (validation, $driver)"
+    "$navheads" study select "${v[@]}" --out "$d/heads.json"
+    for seed in $(seq 1 "$controls"); do
+        stamp "study select, shuffled labels, seed $seed ($driver)"
+        "$navheads" study select "${v[@]}" --shuffle-labels "$seed" \
+            --out "$d/heads-shuffled-$seed.json" | tail -n 1
+    done
+    stamp "study sweep (validation, $driver)"
+    "$navheads" study sweep "${v[@]}" --heads "$d/heads.json" --out "$d/best_config.json" \
+        --table "$d/sweep.csv"
+    stamp "study compare (validation, the sweep's own episodes, $driver)"
+    "$navheads" study compare "${v[@]}" --config "$d/best_config.json" \
+        --out-md "$d/compare-val.md" --out-json "$d/compare-val.json"
 
-t=(--logs "$out/logs-test" --labels "$out/labels-test.jsonl")
-stamp "study compare (test)"
-"$navheads" study compare "${t[@]}" --config "$out/best_config.json" --out-md "$out/compare-test.md" \
-    --out-json "$out/compare-test.json"
-stamp "study report (test)"
-"$navheads" study report "${t[@]}" --heads "$out/heads.json" --config "$out/best_config.json" \
-    --out "$out/report"
+    t=(--logs "$d/logs-test" --labels "$d/labels-test.jsonl")
+    stamp "study compare (test, $driver)"
+    "$navheads" study compare "${t[@]}" --config "$d/best_config.json" \
+        --out-md "$d/compare-test.md" --out-json "$d/compare-test.json"
+    stamp "study report (test, $driver)"
+    "$navheads" study report "${t[@]}" --heads "$d/heads.json" --config "$d/best_config.json" \
+        --out "$d/report"
+done
 stamp "done: $out"

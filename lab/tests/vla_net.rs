@@ -256,25 +256,66 @@ fn train_vla_command_trains_resumes_and_writes_a_loadable_model() {
     };
     run(&[
         "--steps",
-        "2",
+        "3",
+        "--stop-at",
+        "1",
         "--batch",
         "2",
         "--val-every",
         "2",
         "--checkpoint-every",
-        "1",
+        "2",
     ]);
-    run(&["--resume", "--steps", "3"]);
+    // Paused at step 1: the checkpoint and a loadable model are there, the schedule is still 3's.
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("state.json")).unwrap()).unwrap();
+    assert_eq!(
+        (state["step"].as_u64(), state["config"]["steps"].as_u64()),
+        (Some(1), Some(3))
+    );
+    assert!(Navila::load(out.join("model").to_str().unwrap(), &LoadOptions::default()).is_ok());
+    run(&["--resume", "--stop-at", "2"]);
+    run(&["--resume", "--steps", "4"]);
     let log = std::fs::read_to_string(out.join("log.csv")).unwrap();
     let steps: Vec<&str> = log
         .lines()
         .skip(1)
         .map(|l| l.split(',').next().unwrap())
         .collect();
-    assert_eq!(steps, ["1", "2", "3"], "{log}");
+    assert_eq!(steps, ["1", "2", "3", "4"], "{log}");
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("train.json")).unwrap()).unwrap();
-    assert_eq!(summary["metrics"]["steps"], 3);
+    assert_eq!(summary["metrics"]["steps"], 4);
+    let spans: Vec<(u64, u64)> = summary["invocations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| {
+            (
+                i["from_step"].as_u64().unwrap(),
+                i["to_step"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(spans, [(0, 1), (1, 2), (2, 4)]);
+    // A pause that is not ahead of the run is refused.
+    let o = std::process::Command::new(bin)
+        .args([
+            "train-vla",
+            "--data",
+            manifest.to_str().unwrap(),
+            "--val",
+            manifest.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--resume",
+            "--stop-at",
+            "4",
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--stop-at"));
     assert!(image::open(out.join("curve.png")).is_ok());
     assert_eq!(summary["seed"], 0);
     assert_eq!(summary["data"]["train_sha256"].as_str().unwrap().len(), 64);

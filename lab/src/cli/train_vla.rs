@@ -56,6 +56,11 @@ pub struct Args {
     /// Checkpoint every N steps. Default 200.
     #[arg(long)]
     checkpoint_every: Option<usize>,
+    /// Pause at this step: save the checkpoint, `model/` and the curve, and exit. The schedule
+    /// stays that of `--steps`, so a later `--resume` continues the same run (e.g. after
+    /// collecting DAgger data with `vla-data --learner OUT/model`).
+    #[arg(long, value_name = "STEP")]
+    stop_at: Option<usize>,
 }
 
 fn source(spec: &str, size: u32) -> Result<Box<dyn SampleSource>> {
@@ -141,6 +146,15 @@ pub fn run(args: &Args) -> Result<()> {
         trainer.step(),
         cfg.steps
     );
+    let end = args.stop_at.unwrap_or(cfg.steps);
+    if end < trainer.step() || end > cfg.steps || (args.stop_at.is_some() && end == trainer.step())
+    {
+        bail!(
+            "--stop-at {end} must lie after the run's step {} and at most --steps {}",
+            trainer.step(),
+            cfg.steps
+        );
+    }
     let bar = ProgressBar::new(cfg.steps as u64);
     bar.set_style(
         ProgressStyle::with_template("[{bar:30}] {pos}/{len} steps {elapsed}<{eta} {msg}")?
@@ -152,14 +166,14 @@ pub fn run(args: &Args) -> Result<()> {
     let mut ema: Option<f32> = None;
     let mut trained_seconds = 0f64;
     let first_step = trainer.step();
-    while trainer.step() < cfg.steps {
+    while trainer.step() < end {
         let r = trainer.train_step(train.as_ref())?;
         trained_seconds += r.seconds;
         let step = trainer.step();
         ema = Some(ema.map_or(r.loss, |e| 0.95 * e + 0.05 * r.loss));
         let sps = cfg.batch as f64 / r.seconds;
         let mut val_cols = ",".to_string();
-        if step % cfg.val_every == 0 || step == cfg.steps {
+        if step % cfg.val_every == 0 || step == end {
             let v = trainer.validate(val.as_ref())?;
             val_cols = format!("{:.5},{:.4}", v.loss, v.answer_accuracy);
             bar.suspend(|| {
@@ -179,7 +193,7 @@ pub fn run(args: &Args) -> Result<()> {
                 r.lr, r.loss, r.grad_norm
             ),
         )?;
-        if step % cfg.checkpoint_every == 0 || step == cfg.steps {
+        if step % cfg.checkpoint_every == 0 || step == end {
             trainer.save(&args.out)?;
         }
         bar.set_position(step as u64);
@@ -192,13 +206,31 @@ pub fn run(args: &Args) -> Result<()> {
     write_model(&trainer, &files.model())?;
     plot_curve(&files.log(), &files.curve())?;
     let done = trainer.step() - first_step;
+    let train_sha256 = data_hash(&args.data)?;
+    // Each invocation of the run, in order: a paused and resumed run (DAgger rounds between)
+    // keeps its whole history here.
+    let mut invocations: Vec<serde_json::Value> = std::fs::read_to_string(files.summary())
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .filter(|_| args.resume)
+        .and_then(|v| v.get("invocations")?.as_array().cloned())
+        .unwrap_or_default();
+    invocations.push(serde_json::json!({
+        "command": std::env::args().collect::<Vec<_>>(),
+        "from_step": first_step,
+        "to_step": trainer.step(),
+        "train": args.data,
+        "train_sha256": train_sha256,
+        "wall_s": started.elapsed().as_secs_f64(),
+    }));
     let summary = serde_json::json!({
+        "invocations": invocations,
         "command": std::env::args().collect::<Vec<_>>(),
         "seed": cfg.seed,
         "config": cfg,
         "parameters": trainer.net.parameter_count(),
         "tokens_per_frame": cfg.size.tokens_per_frame(),
-        "data": {"train": args.data, "train_sha256": data_hash(&args.data)?,
+        "data": {"train": args.data, "train_sha256": train_sha256,
                  "train_samples": train.len(), "val": val_spec, "val_samples": val.len()},
         "metrics": {
             "steps": trainer.step(),

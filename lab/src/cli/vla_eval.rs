@@ -139,6 +139,10 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let heads = model.as_ref().map(all_heads).unwrap_or_default();
     let model_name = model.as_ref().map(|m| m.summary().name);
 
+    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
+    }
     let episodes_file = episodes_path(&args.out);
     let mut jsonl = std::io::BufWriter::new(
         std::fs::File::create(&episodes_file)

@@ -234,6 +234,9 @@ pub enum Policy<'l> {
         learner: &'l mut dyn Learner,
         beta: f64,
     },
+    /// The expert drives; the learner answers every step from the frames it sees and is not
+    /// obeyed, so its attention can be read on the expert's own trajectory.
+    Watched { learner: &'l mut dyn Learner },
 }
 
 /// Why an episode could not run.
@@ -303,7 +306,9 @@ pub fn run_episode(
     let expert = VlaExpert::new(&cfg.expert, terrain, &map, &cfg.executor, &route, goal);
     let goal_point = *expert.waypoints().last().expect("a route has a goal");
     let camera = match policy {
-        Policy::Learner { .. } => Some(Camera::new(LandmarkWorld::camera_config(cfg.image_size))?),
+        Policy::Learner { .. } | Policy::Watched { .. } => {
+            Some(Camera::new(LandmarkWorld::camera_config(cfg.image_size))?)
+        }
         Policy::Expert { .. } => None,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(spec.episode_seed().wrapping_add(1));
@@ -320,7 +325,7 @@ pub fn run_episode(
                 Deviation::Push {
                     left_m, yaw_deg, ..
                 } => {
-                    pose = canonical(&push(
+                    pose = canonical(&pushed_pose(
                         &cfg.executor,
                         terrain,
                         &route.path,
@@ -335,28 +340,7 @@ pub fn run_episode(
                     forward_steps,
                     ..
                 } => {
-                    // Either side is wrong (the expert goes straight on or turns the
-                    // other way); take the one with more room, so the wrong leg is driven.
-                    let yaw = pose.rotation.angle() + turn_steps as f64 * 45f64.to_radians();
-                    let room = |sign: f64| {
-                        let a = pose.rotation.angle() + sign * (yaw - pose.rotation.angle());
-                        terrain
-                            .cast(
-                                pose.translation.vector,
-                                Vector2::new(a.cos(), a.sin()),
-                                20.0,
-                            )
-                            .map_or(20.0, |h| h.0)
-                    };
-                    let wrong = if room(1.0) >= room(-1.0) {
-                        Move::Left(45)
-                    } else {
-                        Move::Right(45)
-                    };
-                    forced = std::iter::repeat_n(wrong, turn_steps)
-                        .chain(std::iter::repeat_n(Move::Forward(75), forward_steps))
-                        .collect();
-                    forced.reverse();
+                    forced = wrong_turn_moves(terrain, &pose, turn_steps, forward_steps);
                 }
             }
         }
@@ -367,7 +351,7 @@ pub fn run_episode(
             injected = true;
             // A learner still sees the frame and answers, as a deployed model does while the
             // robot is steered away; the forced move overrides its answer.
-            if let Policy::Learner { learner, .. } = policy {
+            if let Policy::Learner { learner, .. } | Policy::Watched { learner } = policy {
                 let camera = camera.as_ref().expect("made for a learner");
                 let frames = frames_at(&world, camera, cfg.image_size, &poses, t);
                 learner
@@ -396,6 +380,14 @@ pub fn run_episode(
                             .map_err(|source| EpisodeError::Learner { step: t, source })?;
                         (Move::from_answer(&text), Source::Learner)
                     }
+                }
+                Policy::Watched { learner } => {
+                    let camera = camera.as_ref().expect("made for a learner");
+                    let frames = frames_at(&world, camera, cfg.image_size, &poses, t);
+                    learner
+                        .answer(&frames, &route.instruction)
+                        .map_err(|source| EpisodeError::Learner { step: t, source })?;
+                    (label, Source::Expert)
                 }
             }
         };
@@ -429,6 +421,8 @@ pub fn run_episode(
     let (noise, beta) = match policy {
         Policy::Expert { noise } => (*noise, None),
         Policy::Learner { beta, .. } => (0.0, Some(*beta)),
+        // The expert drives every step.
+        Policy::Watched { .. } => (0.0, Some(1.0)),
     };
     Ok(EpisodeRecord {
         split: spec.split,
@@ -450,8 +444,40 @@ pub fn run_episode(
     })
 }
 
+/// The moves a [`Deviation::WrongTurn`] forces from `pose`, last first (a stack to pop): either
+/// side is wrong (the expert goes straight on or turns the other way), so the one with more room
+/// after the turn is taken and the wrong leg is driven.
+pub fn wrong_turn_moves(
+    terrain: &navheads_sim::Terrain,
+    pose: &Pose2,
+    turn_steps: usize,
+    forward_steps: usize,
+) -> Vec<Move> {
+    let yaw = pose.rotation.angle() + turn_steps as f64 * 45f64.to_radians();
+    let room = |sign: f64| {
+        let a = pose.rotation.angle() + sign * (yaw - pose.rotation.angle());
+        terrain
+            .cast(
+                pose.translation.vector,
+                Vector2::new(a.cos(), a.sin()),
+                20.0,
+            )
+            .map_or(20.0, |h| h.0)
+    };
+    let wrong = if room(1.0) >= room(-1.0) {
+        Move::Left(45)
+    } else {
+        Move::Right(45)
+    };
+    let mut forced: Vec<Move> = std::iter::repeat_n(wrong, turn_steps)
+        .chain(std::iter::repeat_n(Move::Forward(75), forward_steps))
+        .collect();
+    forced.reverse();
+    forced
+}
+
 /// The pushed pose ([`Deviation::Push`]); unchanged when no displacement is free.
-fn push(
+pub fn pushed_pose(
     executor: &Executor,
     terrain: &navheads_sim::Terrain,
     path: &[[f64; 2]],

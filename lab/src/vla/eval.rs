@@ -41,6 +41,9 @@ pub enum Driver {
     Blind,
     /// The A* expert (no model needed).
     Expert,
+    /// The A* expert drives; the checkpoint, given the instruction, answers every step and is not
+    /// obeyed (for the study: its attention on the expert's own trajectories).
+    Watch,
 }
 
 /// Which deviation an episode gets.
@@ -177,18 +180,20 @@ pub fn evaluate_episode(
             };
             (record, Vec::new())
         }
-        Driver::Model | Driver::Blind => {
+        Driver::Model | Driver::Blind | Driver::Watch => {
             let learner = learner.ok_or(EvalError::NoModel(driver))?;
             learner.reset();
-            let record = run_episode(
-                cfg,
-                spec,
-                &mut Policy::Learner {
+            let mut policy = if driver == Driver::Watch {
+                Policy::Watched {
+                    learner: &mut *learner,
+                }
+            } else {
+                Policy::Learner {
                     learner: &mut *learner,
                     beta: 0.0,
-                },
-                deviation,
-            )?;
+                }
+            };
+            let record = run_episode(cfg, spec, &mut policy, deviation)?;
             let outputs = learner.take_outputs();
             if !outputs.is_empty() && outputs.len() != record.steps.len() {
                 return Err(EvalError::Outputs {

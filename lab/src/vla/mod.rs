@@ -32,7 +32,7 @@ pub use data::{EpisodeSource, ManifestSource, SampleSource, SyntheticSource};
 pub use dataset::{DatasetError, VlaDataset, VlaSample, write_manifest};
 pub use episode::{
     Deviation, EpisodeConfig, EpisodeError, EpisodeRecord, EpisodeSpec, Learner, Policy, Source,
-    StepRecord, dagger_iteration, run_episode,
+    StepRecord, dagger_iteration, pushed_pose, run_episode, wrong_turn_moves,
 };
 pub use eval::{Driver, EpisodeResult, Summary, evaluate_episode};
 pub use expert::{Executor, Move, VlaExpert, VlaExpertConfig};

@@ -32,12 +32,14 @@ use navheads_controller::{
     PlannerClient, PolicyConfig, RollbackConfig, RollbackPath, Runner, Simulated,
 };
 use navheads_heads::Detector;
+use navheads_lab::vla::eval::DeviationChoice;
 use navheads_server::{ModelChoice, RunningServer, ServeConfig};
 use navheads_sim::{Camera, CameraConfig, Lidar, LidarConfig, SimRobot, Terrain, TerrainConfig};
 use serde_json::json;
 
 mod figures;
 mod follow;
+mod landmarks;
 mod trace;
 
 use figures::{draw_map, draw_r_t, font};
@@ -108,6 +110,28 @@ pub struct Args {
     /// Output folder (created); the in-process server logs the episode into its `logs/`.
     #[arg(long, default_value = "demo-out")]
     out: PathBuf,
+    /// Run an episode of the trained VLA's landmark worlds instead (`navheads-lab vla-data`'s
+    /// simulator): the world, start and instruction of episode INDEX of SPLIT (e.g. `test:17`),
+    /// NaVILA's answers carried out exactly as in its training data, the server's detector
+    /// watching, and on its alarm a rollback that returns the robot to the checkpoint along the
+    /// poses it passed. Give --model a checkpoint trained there (lab/models/vla-tiny) and
+    /// --detector the study's best_config.json.
+    #[arg(long, value_name = "SPLIT:INDEX", value_parser = landmarks::parse_vla_episode,
+          conflicts_with_all = ["force_anomaly_at", "policy", "rollback_path", "record", "instruction"])]
+    vla_episode: Option<landmarks::VlaEpisode>,
+    /// With --vla-episode: the deviation injected, as `vla-eval`'s (`push`: 2 m square to the
+    /// route and turned 60°; `wrong-turn`: 2 × 45° then 3 × 75 cm forced; `mixed`: drawn from
+    /// the episode's seed).
+    #[arg(long, value_enum, default_value_t = DeviationChoice::None, requires = "vla_episode")]
+    deviation: DeviationChoice,
+    /// With --vla-episode: the step the deviation starts at; by default drawn from the episode's
+    /// seed in 3..=10.
+    #[arg(long, requires = "vla_episode")]
+    deviation_step: Option<usize>,
+    /// With --vla-episode: the episode's detector config (the wire form or `navheads study
+    /// sweep`'s best_config.json); default: the server's.
+    #[arg(long, requires = "vla_episode")]
+    detector: Option<PathBuf>,
     /// Record the episode into this MCAP file (poses, camera frames, costmap, actions, R_t/E_t,
     /// anomalies, rollbacks; time stamps on the simulated clock from the demo's start), for
     /// Foxglove, ROS 2 bag tools or the `mcap` Python package.
@@ -134,6 +158,29 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     check(args)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating --out {}", args.out.display()))?;
+    if let Some(episode) = args.vla_episode {
+        let (server, url, client) = connect(args)?;
+        wait_until_ready(&client, &url)?;
+        landmarks::run(
+            &client,
+            &url,
+            &landmarks::LandmarkRun {
+                episode,
+                deviation: args.deviation,
+                deviation_step: args.deviation_step,
+                detector: args.detector.as_deref(),
+                max_steps: args.max_steps,
+                max_rollbacks: args.max_rollbacks,
+                out: &args.out,
+            },
+        )?;
+        if let Some(server) = server {
+            server
+                .shutdown()
+                .context("stopping the in-process server")?;
+        }
+        return Ok(());
+    }
     let started = Instant::now();
     let (server, url, client) = connect(args)?;
     let (terrain, start, sim) = simulator(args.terrain_seed)?;
@@ -269,6 +316,21 @@ fn connect(args: &Args) -> anyhow::Result<(Option<RunningServer>, String, Planne
         ..ClientConfig::default()
     })?;
     Ok((server, url, client))
+}
+
+/// Waits for the server's first forward pass (the landmark mode has no station to idle).
+fn wait_until_ready(client: &PlannerClient, url: &str) -> anyhow::Result<()> {
+    let started = Instant::now();
+    loop {
+        match client.ready() {
+            Ok(true) => return Ok(()),
+            Ok(false) if started.elapsed() < READY_TIMEOUT => {}
+            Err(_) if started.elapsed() < UNREACHABLE_AFTER => {}
+            Ok(false) => bail!("{url} was not ready after {READY_TIMEOUT:?}"),
+            Err(e) => bail!("{url} does not answer: {e}"),
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
 }
 
 /// The runner's end with the watch's failure, if it failed, taken out.
