@@ -59,6 +59,8 @@ for driver in ${STUDY_DRIVERS:-model watch}; do
         stamp "study select, shuffled labels, seed $seed ($driver)"
         "$navheads" study select "${v[@]}" --shuffle-labels "$seed" \
             --out "$d/heads-shuffled-$seed.json" | tail -n 1
+        "$navheads" study select "${v[@]}" --shuffle-labels "$seed" --within-step \
+            --out "$d/heads-within-step-$seed.json" | tail -n 1
     done
     stamp "study sweep (validation, $driver)"
     "$navheads" study sweep "${v[@]}" --heads "$d/heads.json" --out "$d/best_config.json" \
@@ -74,5 +76,7 @@ for driver in ${STUDY_DRIVERS:-model watch}; do
     stamp "study report (test, $driver)"
     "$navheads" study report "${t[@]}" --heads "$d/heads.json" --config "$d/best_config.json" \
         --out "$d/report"
+    python3 "$root/scripts/vla_study_summary.py" "$d" > "$d/summary.md"
+    cat "$d/summary.md"
 done
 stamp "done: $out"

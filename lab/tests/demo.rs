@@ -171,6 +171,17 @@ fn demo_names_bad_arguments() {
             &["demo", "--policy", "/nonexistent.safetensors"][..],
             "/nonexistent.safetensors",
         ),
+        (&["demo", "--vla-episode", "test"][..], "SPLIT:INDEX"),
+        (
+            &["demo", "--vla-episode", "dev:3"][..],
+            "train, val or test",
+        ),
+        (&["demo", "--vla-episode", "test:x"][..], "whole number"),
+        (&["demo", "--deviation", "push"][..], "--vla-episode"),
+        (
+            &["demo", "--vla-episode", "test:1", "--force-anomaly-at", "3"][..],
+            "--force-anomaly-at",
+        ),
     ] {
         let out = tempfile::tempdir().unwrap();
         let run = Command::new(BIN)
@@ -183,4 +194,70 @@ fn demo_names_bad_arguments() {
         assert!(!run.status.success(), "{args:?}");
         assert!(stderr.contains(says), "{args:?}: {stderr}");
     }
+}
+
+fn landmark_demo(index: u32, out: &std::path::Path) -> (String, serde_json::Value) {
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/vla-tiny");
+    let run = Command::new(BIN)
+        .args(["demo", "--vla-episode", &format!("test:{index}")])
+        .args([
+            "--deviation",
+            "mixed",
+            "--expert-drives",
+            "--max-steps",
+            "40",
+            "--model",
+        ])
+        .arg(&model)
+        .arg("--detector")
+        .arg(model.join("detector.json"))
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout).into_owned();
+    assert!(
+        run.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let outcome =
+        serde_json::from_str(&std::fs::read_to_string(out.join("outcome.json")).unwrap()).unwrap();
+    (stdout, outcome)
+}
+
+/// The landmark mode on the committed VLA (`lab/models/vla-tiny`) with the study's detector
+/// (`detector.json`, the sweep's K = 9, W = 10, P = 10, τ = 1.00107 below) on fixed test seeds,
+/// the expert driving and the model's attention watched, as in the study's `watch` logs. A
+/// pushed episode (test 3, push before step 9) raises the alarm at step 25, 16 steps after the
+/// push (the study's mean delay on the test split is 17.9 steps), and the rollback returns it to
+/// the checkpoint of step 15; a clean short episode (test 4) ends at the goal with no alarm. A
+/// clean long episode (test 2) is alarmed at the same step 25: what the detector keys on is how
+/// long the episode has run (study/README.md#the-trained-vla), and this test keeps that on record.
+#[test]
+fn the_landmark_mode_runs_the_studys_detector_on_the_trained_vla() {
+    let out = tempfile::tempdir().unwrap();
+    let pushed = out.path().join("pushed");
+    let (stdout, outcome) = landmark_demo(3, &pushed);
+    assert!(stdout.contains("deviation: Push { at_step: 9"), "{stdout}");
+    assert!(stdout.contains("pushed to"), "{stdout}");
+    assert!(stdout.contains("the expert drives"), "{stdout}");
+    assert_eq!(outcome["fired_at"][0], 25, "{outcome}");
+    assert!(outcome["rollbacks"].as_u64().unwrap() >= 1, "{outcome}");
+    assert!(
+        stdout.contains("ALARM at step 25: rolled back to the checkpoint of step 15"),
+        "{stdout}"
+    );
+    for file in ["map.png", "r_t.png", "trace.json"] {
+        assert!(pushed.join(file).exists(), "{file}");
+    }
+
+    let (stdout, outcome) = landmark_demo(4, &out.path().join("clean"));
+    assert!(stdout.contains("no deviation, no alarm"), "{stdout}");
+    assert_eq!(outcome["success"], true, "{outcome}");
+    assert_eq!(outcome["rollbacks"], 0, "{outcome}");
+
+    let (_, outcome) = landmark_demo(2, &out.path().join("clean-long"));
+    assert!(outcome["deviation"].is_null(), "{outcome}");
+    assert_eq!(outcome["fired_at"][0], 25, "{outcome}");
 }

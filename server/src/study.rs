@@ -153,6 +153,10 @@ pub struct SelectArgs {
     /// by chance.
     #[arg(long, value_name = "SEED")]
     shuffle_labels: Option<u64>,
+    /// With --shuffle-labels: permute only among steps of the same index (in different
+    /// episodes), the control for attention that drifts with the step while anomalies come late.
+    #[arg(long, requires = "shuffle_labels")]
+    within_step: bool,
     /// Output JSON.
     #[arg(long)]
     out: PathBuf,
@@ -312,8 +316,19 @@ fn htmp(a: HtmpArgs) -> Result<()> {
 fn select(a: SelectArgs) -> Result<()> {
     let mut labels = Labels::read(&a.labels)?;
     if let Some(seed) = a.shuffle_labels {
-        labels = labels.shuffled(seed);
-        println!("labels permuted among the labelled steps (seed {seed}): a chance control");
+        labels = if a.within_step {
+            labels.shuffled_within_step(seed)
+        } else {
+            labels.shuffled(seed)
+        };
+        println!(
+            "labels permuted among the labelled steps{} (seed {seed}): a chance control",
+            if a.within_step {
+                " of each step index"
+            } else {
+                ""
+            }
+        );
     }
     let candidates: Option<BTreeSet<_>> = match &a.candidates {
         Some(p) => Some(

@@ -339,22 +339,39 @@ impl Labels {
     /// categories stay and any link between a step's label and its attention is gone. Cohen's d of
     /// heads ranked on these labels is what selection finds by chance.
     pub fn shuffled(&self, seed: u64) -> Labels {
+        self.permuted(seed, |_| 0)
+    }
+
+    /// [`Labels::shuffled`] within each step index: labels move only between steps of the same
+    /// index in different episodes, so a head whose attention merely drifts with the step (as the
+    /// history fills, while anomalies come late in episodes) keeps its d, and what d the real
+    /// labels add beyond that is the heads' own.
+    pub fn shuffled_within_step(&self, seed: u64) -> Labels {
+        self.permuted(seed, |step| step)
+    }
+
+    fn permuted(&self, seed: u64, stratum: impl Fn(usize) -> usize) -> Labels {
         use rand::SeedableRng;
         use rand::seq::SliceRandom;
-        let mut keys: Vec<(&String, usize)> = self
+        let mut keys: Vec<(usize, &String, usize)> = self
             .steps
             .iter()
-            .flat_map(|(e, steps)| steps.keys().map(move |&t| (e, t)))
+            .flat_map(|(e, steps)| steps.keys().map(move |&t| (t, e, t)))
+            .map(|(t, e, step)| (stratum(t), e, step))
             .collect();
         keys.sort();
-        let mut values: Vec<GtLabel> = keys.iter().map(|&(e, t)| self.steps[e][&t]).collect();
-        values.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let mut out = Labels {
             steps: HashMap::new(),
             categories: self.categories.clone(),
         };
-        for ((e, t), label) in keys.into_iter().zip(values) {
-            out.steps.entry(e.clone()).or_default().insert(t, label);
+        for group in keys.chunk_by(|a, b| a.0 == b.0) {
+            let mut values: Vec<GtLabel> =
+                group.iter().map(|&(_, e, t)| self.steps[e][&t]).collect();
+            values.shuffle(&mut rng);
+            for (&(_, e, t), label) in group.iter().zip(values) {
+                out.steps.entry(e.clone()).or_default().insert(t, label);
+            }
         }
         out
     }
@@ -433,5 +450,37 @@ mod tests {
         };
         assert!(same(&shuffled, &again));
         assert!(!same(&shuffled, &other));
+
+        // Within a step: every step index keeps its own counts of each label.
+        let rows: Vec<_> = (0..40)
+            .flat_map(|e| {
+                (0..6).map(move |t| {
+                    let label = if t >= 3 && e % 2 == 0 {
+                        GtLabel::Anomaly
+                    } else {
+                        GtLabel::Normal
+                    };
+                    row(&format!("e{e}"), t, label)
+                })
+            })
+            .collect();
+        let labels = Labels::from_rows(&rows);
+        let within = labels.shuffled_within_step(3);
+        for t in 0..6 {
+            let at = |l: &Labels| {
+                rows.iter()
+                    .filter(|r| {
+                        r.step == t && l.get(&r.episode_id, r.step) == Some(GtLabel::Anomaly)
+                    })
+                    .count()
+            };
+            assert_eq!(at(&labels), at(&within), "step {t}");
+        }
+        assert!(!same_rows(&rows, &labels, &within));
+    }
+
+    fn same_rows(rows: &[LabelRow], x: &Labels, y: &Labels) -> bool {
+        rows.iter()
+            .all(|r| x.get(&r.episode_id, r.step) == y.get(&r.episode_id, r.step))
     }
 }

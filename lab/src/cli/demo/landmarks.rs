@@ -20,8 +20,8 @@ use navheads_lab::vla::eval::{DeviationChoice, deviation_for, spl};
 use navheads_lab::vla::expert::clearance_map;
 use navheads_lab::vla::route::STOP_WITHIN_M;
 use navheads_lab::vla::{
-    Deviation, EpisodeConfig, EpisodeSpec, Move, Policy, Route, Split, pushed_pose, render,
-    run_episode, wrong_turn_moves,
+    Deviation, EpisodeConfig, EpisodeSpec, Move, Policy, Route, Split, VlaExpert, pushed_pose,
+    render, run_episode, wrong_turn_moves,
 };
 use navheads_sim::{Camera, LandmarkConfig, LandmarkWorld};
 use serde_json::json;
@@ -64,6 +64,9 @@ pub struct LandmarkRun<'a> {
     pub deviation: DeviationChoice,
     pub deviation_step: Option<usize>,
     pub detector: Option<&'a Path>,
+    /// The A* expert drives and the model's answers are not obeyed: the detector then reads the
+    /// model's attention on the expert's trajectory (the study's `watch` logs).
+    pub expert_drives: bool,
     pub max_steps: usize,
     pub max_rollbacks: u64,
     pub out: &'a Path,
@@ -105,6 +108,7 @@ pub fn run(
         .find(route.goal())
         .with_context(|| format!("the route's goal {} is not in the world", route.goal()))?;
     let camera = Camera::new(LandmarkWorld::camera_config(cfg.image_size))?;
+    let driver = VlaExpert::new(&cfg.expert, terrain, &map, &cfg.executor, &route, goal);
     // The clean expert's length, for SPL.
     let expert = run_episode(&cfg, spec, &mut Policy::Expert { noise: 0.0 }, None)?;
     let deviation = deviation_for(run.deviation, run.deviation_step, spec);
@@ -121,7 +125,12 @@ pub fn run(
     let id = created.episode_id.clone();
     let spec_d = &created.detector;
     println!(
-        "server {url}: episode {id}\nworld seed {} ({:?} episode {}), instruction: {}\ndetector: heads {:?}, W = {}, P = {}, τ = {} ({:?}){}",
+        "server {url}: episode {id}{}\nworld seed {} ({:?} episode {}), instruction: {}\ndetector: heads {:?}, W = {}, P = {}, τ = {} ({:?}){}",
+        if run.expert_drives {
+            " (the expert drives; the model's answers are not obeyed)"
+        } else {
+            ""
+        },
         spec.world_seed(),
         run.episode.split,
         run.episode.index,
@@ -154,6 +163,10 @@ pub fn run(
     let (mut fired_at, mut rollbacks, mut stopped, mut answers) = (Vec::new(), 0u64, false, 0);
     let mut path_m = 0.0;
     let mut step = 0usize;
+    // The expert's progress along the route at each server step, restored on a rollback.
+    let mut stages: Vec<usize> = Vec::new();
+    let mut stage = 0usize;
+    let mut repeated = false;
     while answers < run.max_steps {
         if let Some(d) = deviation.filter(|d| !deviated && d.at_step() == step) {
             deviated = true;
@@ -187,15 +200,31 @@ pub fn run(
             posted.resize(resp.step as usize + 1, pose);
         }
         posted[resp.step as usize] = pose;
+        driver.advance(&pose, &mut stage);
+        if stages.len() <= resp.step as usize {
+            stages.resize(resp.step as usize + 1, stage);
+        }
+        stages[resp.step as usize] = stage;
         let action = resp
             .action
             .as_ref()
             .context("the server answered the step with no action")?;
         let mv = forced.pop();
-        let executed = mv.unwrap_or_else(|| Move::from_action(action));
+        let executed = mv.unwrap_or_else(|| {
+            if run.expert_drives {
+                driver.act(&pose, stage).0
+            } else {
+                Move::from_action(action)
+            }
+        });
         let anomaly = resp.anomaly.as_ref();
+        let said = if run.expert_drives {
+            format!(" (model: {})", describe(Move::from_action(action)))
+        } else {
+            String::new()
+        };
         println!(
-            "{:>4}  ({:6.2}, {:6.2}, {:5.0}°)  {:<28} {:>8} {:>7}  {:<8} {:>5}",
+            "{:>4}  ({:6.2}, {:6.2}, {:5.0}°)  {:<28} {:>8} {:>7}  {:<8} {:>5}{said}",
             resp.step,
             pose.translation.x,
             pose.translation.y,
@@ -219,6 +248,7 @@ pub fn run(
             fired_at.push(resp.step);
             if rollbacks >= run.max_rollbacks {
                 println!("      the detector fired again after {rollbacks} rollback(s): ending");
+                repeated = true;
                 break;
             }
             let rb = client
@@ -241,6 +271,8 @@ pub fn run(
             }
             pose = checkpoint;
             posted.truncate(back + 1);
+            stage = stages.get(back).copied().unwrap_or(0);
+            stages.truncate(back + 1);
             forced.clear();
             step = rb.next_step as usize;
             println!(

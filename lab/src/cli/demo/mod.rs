@@ -132,6 +132,10 @@ pub struct Args {
     /// sweep`'s best_config.json); default: the server's.
     #[arg(long, requires = "vla_episode")]
     detector: Option<PathBuf>,
+    /// With --vla-episode: the A* expert drives and the model only answers (unobeyed), so the
+    /// detector reads the model's attention on the expert's path (the study's `watch` driver).
+    #[arg(long, requires = "vla_episode")]
+    expert_drives: bool,
     /// Record the episode into this MCAP file (poses, camera frames, costmap, actions, R_t/E_t,
     /// anomalies, rollbacks; time stamps on the simulated clock from the demo's start), for
     /// Foxglove, ROS 2 bag tools or the `mcap` Python package.
@@ -169,6 +173,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
                 deviation: args.deviation,
                 deviation_step: args.deviation_step,
                 detector: args.detector.as_deref(),
+                expert_drives: args.expert_drives,
                 max_steps: args.max_steps,
                 max_rollbacks: args.max_rollbacks,
                 out: &args.out,
