@@ -338,10 +338,11 @@ pub fn run(
     };
     println!(
         "\nended: {} after {} answers, {} rollback(s); {:.2} m driven, {:.2} m from the goal ({}){}",
-        if stopped {
-            "the model said stop"
-        } else {
-            "--max-steps reached or the alarm repeated"
+        match (stopped, repeated) {
+            (true, _) if run.expert_drives => "the expert said stop",
+            (true, _) => "the model said stop",
+            (false, true) => "the alarm came again after --max-rollbacks rollbacks",
+            (false, false) => "--max-steps reached",
         },
         outcome.answers,
         outcome.rollbacks,
