@@ -716,34 +716,22 @@ fn dagger_collection_through_the_command() {
     );
     mixed.sample(0, 0).unwrap();
 
-    let refused = lab(&[
-        "vla-data",
-        "--split",
-        "train",
-        "--episodes",
-        "1",
-        "--learner",
-        ckpt.to_str().unwrap(),
-        "--noise",
-        "0.2",
-        "--out",
-        dir.path().join("x.jsonl").to_str().unwrap(),
-    ]);
-    assert!(!refused.status.success());
-    assert!(String::from_utf8_lossy(&refused.stderr).contains("--noise"));
-    let wrong_size = lab(&[
-        "vla-data",
-        "--split",
-        "train",
-        "--episodes",
-        "1",
-        "--learner",
-        ckpt.to_str().unwrap(),
-        "--image-size",
-        "32",
-        "--out",
-        dir.path().join("y.jsonl").to_str().unwrap(),
-    ]);
-    assert!(!wrong_size.status.success());
-    assert!(String::from_utf8_lossy(&wrong_size.stderr).contains("--image-size"));
+    let out = dir.path().join("refused.jsonl");
+    for (flag, value) in [("--noise", "0.2"), ("--image-size", "32")] {
+        let refused = lab(&[
+            "vla-data",
+            "--split",
+            "train",
+            "--episodes",
+            "1",
+            "--learner",
+            ckpt.to_str().unwrap(),
+            flag,
+            value,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(!refused.status.success(), "{flag} {value}");
+        assert!(String::from_utf8_lossy(&refused.stderr).contains(flag));
+    }
 }

@@ -237,21 +237,21 @@ fn train_vla_command_trains_resumes_and_writes_a_loadable_model() {
     std::fs::write(&manifest, lines).unwrap();
     let out = dir.path().join("run");
     let bin = env!("CARGO_BIN_EXE_navheads-lab");
-    let run = |extra: &[&str]| {
-        let mut args = vec![
-            "train-vla",
-            "--data",
-            manifest.to_str().unwrap(),
-            "--val",
-            manifest.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        let o = std::process::Command::new(bin)
-            .args(&args)
+    let train_vla = |extra: &[&str]| {
+        std::process::Command::new(bin)
+            .args(["train-vla", "--data", manifest.to_str().unwrap()])
+            .args([
+                "--val",
+                manifest.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ])
+            .args(extra)
             .output()
-            .unwrap();
+            .unwrap()
+    };
+    let run = |extra: &[&str]| {
+        let o = train_vla(extra);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     };
     run(&[
@@ -299,21 +299,7 @@ fn train_vla_command_trains_resumes_and_writes_a_loadable_model() {
         .collect();
     assert_eq!(spans, [(0, 1), (1, 2), (2, 4)]);
     // A pause that is not ahead of the run is refused.
-    let o = std::process::Command::new(bin)
-        .args([
-            "train-vla",
-            "--data",
-            manifest.to_str().unwrap(),
-            "--val",
-            manifest.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--resume",
-            "--stop-at",
-            "4",
-        ])
-        .output()
-        .unwrap();
+    let o = train_vla(&["--resume", "--stop-at", "4"]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--stop-at"));
     assert!(image::open(out.join("curve.png")).is_ok());

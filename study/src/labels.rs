@@ -356,8 +356,8 @@ impl Labels {
         let mut keys: Vec<(usize, &String, usize)> = self
             .steps
             .iter()
-            .flat_map(|(e, steps)| steps.keys().map(move |&t| (t, e, t)))
-            .map(|(t, e, step)| (stratum(t), e, step))
+            .flat_map(|(e, steps)| steps.keys().map(move |&t| (e, t)))
+            .map(|(e, t)| (stratum(t), e, t))
             .collect();
         keys.sort();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);

@@ -13,13 +13,14 @@ use serde::{Deserialize, Serialize};
 use navheads_controller::config::{Check, ConfigError};
 use navheads_controller::geometry::{Pose2, wrap_angle};
 use navheads_sim::landmarks::DEFAULT_IMAGE_SIZE;
-use navheads_sim::{Camera, LandmarkConfig, LandmarkWorld};
+use navheads_sim::{Camera, Landmark, LandmarkConfig, LandmarkWorld};
 
 use super::expert::{Executor, Move, VlaExpert, VlaExpertConfig, clearance_map};
 use super::route::{
     NoRoute, Route, RouteConfig, STOP_WITHIN_M, distance_to_polyline, polyline_length, quantize,
 };
 use super::{Split, frames_at};
+use crate::train::expert::ClearanceMap;
 
 /// Minimum clearance of the ground-truth geodesic distance (m): the robot's half-width.
 pub const GEODESIC_CLEARANCE_M: f64 = 0.45;
@@ -274,6 +275,44 @@ pub fn pose2(p: [f64; 3]) -> Pose2 {
     Pose2::new(Vector2::new(p[0], p[1]), p[2])
 }
 
+/// What an episode's seeds make before anyone drives: the landmark world, the expert's clearance
+/// map of it and the route with its instruction (`run_episode`'s start, and the demo's).
+pub struct EpisodeSetup {
+    pub world_cfg: LandmarkConfig,
+    pub world: LandmarkWorld,
+    pub map: ClearanceMap,
+    pub route: Route,
+}
+
+impl EpisodeSetup {
+    pub fn new(cfg: &EpisodeConfig, spec: EpisodeSpec) -> Result<Self, EpisodeError> {
+        let world_cfg = LandmarkConfig {
+            seed: spec.world_seed(),
+            ..cfg.world.clone()
+        };
+        let world = LandmarkWorld::generate(world_cfg.clone())?;
+        let map = clearance_map(world.terrain(), &cfg.expert)?;
+        let route = Route::generate(&world, &map, &cfg.route, spec.episode_seed())?;
+        Ok(Self {
+            world_cfg,
+            world,
+            map,
+            route,
+        })
+    }
+
+    /// The landmark the route ends at.
+    pub fn goal(&self) -> Result<&Landmark, EpisodeError> {
+        find_goal(&self.world, &self.route)
+    }
+}
+
+fn find_goal<'w>(world: &'w LandmarkWorld, route: &Route) -> Result<&'w Landmark, EpisodeError> {
+    world
+        .find(route.goal())
+        .ok_or_else(|| EpisodeError::MissingGoal(route.goal().into()))
+}
+
 /// Runs one episode.
 pub fn run_episode(
     cfg: &EpisodeConfig,
@@ -283,26 +322,23 @@ pub fn run_episode(
 ) -> Result<EpisodeRecord, EpisodeError> {
     cfg.validate()?;
     let world_seed = spec.world_seed();
-    let world_cfg = LandmarkConfig {
-        seed: world_seed,
-        ..cfg.world.clone()
-    };
-    let world = LandmarkWorld::generate(world_cfg.clone())?;
+    let EpisodeSetup {
+        world_cfg,
+        world,
+        map,
+        route,
+    } = EpisodeSetup::new(cfg, spec)?;
     let terrain = world.terrain();
-    let map = clearance_map(terrain, &cfg.expert)?;
     // Ground truth for the study: A* for the footprint's half-width alone, so that a pose the
     // expert would not plan through (pushed against a wall) still has a distance to go.
-    let geodesic = crate::train::expert::ClearanceMap::new(
+    let geodesic = ClearanceMap::new(
         terrain,
         crate::train::expert::ExpertConfig {
             min_clearance_m: GEODESIC_CLEARANCE_M,
             ..cfg.expert.planner.clone()
         },
     )?;
-    let route = Route::generate(&world, &map, &cfg.route, spec.episode_seed())?;
-    let goal = world
-        .find(route.goal())
-        .ok_or_else(|| EpisodeError::MissingGoal(route.goal().into()))?;
+    let goal = find_goal(&world, &route)?;
     let expert = VlaExpert::new(&cfg.expert, terrain, &map, &cfg.executor, &route, goal);
     let goal_point = *expert.waypoints().last().expect("a route has a goal");
     let camera = match policy {

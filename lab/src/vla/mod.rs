@@ -31,8 +31,8 @@ pub mod train;
 pub use data::{EpisodeSource, ManifestSource, SampleSource, SyntheticSource};
 pub use dataset::{DatasetError, VlaDataset, VlaSample, write_manifest};
 pub use episode::{
-    Deviation, EpisodeConfig, EpisodeError, EpisodeRecord, EpisodeSpec, Learner, Policy, Source,
-    StepRecord, dagger_iteration, pushed_pose, run_episode, wrong_turn_moves,
+    Deviation, EpisodeConfig, EpisodeError, EpisodeRecord, EpisodeSetup, EpisodeSpec, Learner,
+    Policy, Source, StepRecord, dagger_iteration, pushed_pose, run_episode, wrong_turn_moves,
 };
 pub use eval::{Driver, EpisodeResult, Summary, evaluate_episode};
 pub use expert::{Executor, Move, VlaExpert, VlaExpertConfig};

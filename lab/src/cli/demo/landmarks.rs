@@ -8,25 +8,22 @@
 
 use std::path::Path;
 
-use anyhow::{Context, bail};
-use image::RgbImage;
-use navheads_api::{DetectorConfig, FinishRequest, Pose, StepRequest, TraceEvent};
-use navheads_controller::PlannerClient;
-use navheads_controller::RollbackPhase;
-use navheads_controller::client::{episode_request, planar_pose};
+use anyhow::Context;
+use nalgebra::{Isometry3, Vector3};
+use navheads_api::{DetectorConfig, FinishRequest};
+use navheads_controller::client::{episode_request, planar_pose, step_request};
 use navheads_controller::geometry::Pose2;
+use navheads_controller::{PlannerClient, RollbackPhase};
 use navheads_heads::config::DetectorConfigFile;
 use navheads_lab::vla::eval::{DeviationChoice, deviation_for, spl};
-use navheads_lab::vla::expert::clearance_map;
 use navheads_lab::vla::route::STOP_WITHIN_M;
 use navheads_lab::vla::{
-    Deviation, EpisodeConfig, EpisodeSpec, Move, Policy, Route, Split, VlaExpert, pushed_pose,
-    render, run_episode, wrong_turn_moves,
+    Deviation, EpisodeConfig, EpisodeSetup, EpisodeSpec, Move, Policy, Split, VlaExpert,
+    pushed_pose, run_episode, wrong_turn_moves,
 };
-use navheads_sim::{Camera, LandmarkConfig, LandmarkWorld};
+use navheads_sim::{Camera, LandmarkWorld};
 use serde_json::json;
 
-use super::figures::{draw_map, draw_r_t, font};
 use super::follow::{Attempt, Tick};
 
 /// Which episode: `test:17` is the 18th episode of the test split (world seed 2,000,017).
@@ -40,12 +37,8 @@ pub fn parse_vla_episode(text: &str) -> Result<VlaEpisode, String> {
     let (split, index) = text
         .split_once(':')
         .ok_or_else(|| format!("`{text}`: SPLIT:INDEX, e.g. test:17"))?;
-    let split = match split {
-        "train" => Split::Train,
-        "val" => Split::Val,
-        "test" => Split::Test,
-        other => return Err(format!("`{other}`: the split is train, val or test")),
-    };
+    let split = <Split as clap::ValueEnum>::from_str(split, false)
+        .map_err(|_| format!("`{split}`: the split is train, val or test"))?;
     let index: u64 = index
         .parse()
         .map_err(|_| format!("`{index}`: the index is a whole number"))?;
@@ -97,18 +90,12 @@ pub fn run(
 ) -> anyhow::Result<LandmarkOutcome> {
     let spec = EpisodeSpec::new(run.episode.split, run.episode.index);
     let cfg = EpisodeConfig::default();
-    let world = LandmarkWorld::generate(LandmarkConfig {
-        seed: spec.world_seed(),
-        ..cfg.world.clone()
-    })?;
+    let setup = EpisodeSetup::new(&cfg, spec)?;
+    let (world, map, route) = (&setup.world, &setup.map, &setup.route);
     let terrain = world.terrain();
-    let map = clearance_map(terrain, &cfg.expert)?;
-    let route = Route::generate(&world, &map, &cfg.route, spec.episode_seed())?;
-    let goal = world
-        .find(route.goal())
-        .with_context(|| format!("the route's goal {} is not in the world", route.goal()))?;
+    let goal = setup.goal()?;
     let camera = Camera::new(LandmarkWorld::camera_config(cfg.image_size))?;
-    let driver = VlaExpert::new(&cfg.expert, terrain, &map, &cfg.executor, &route, goal);
+    let driver = VlaExpert::new(&cfg.expert, terrain, map, &cfg.executor, route, goal);
     // The clean expert's length, for SPL.
     let expert = run_episode(&cfg, spec, &mut Policy::Expert { noise: 0.0 }, None)?;
     let deviation = deviation_for(run.deviation, run.deviation_step, spec);
@@ -151,8 +138,9 @@ pub fn run(
     );
 
     let mut pose = navheads_lab::vla::episode::pose2(route.start);
-    // The pose each server step was posted from (rolled-back steps are overwritten).
-    let mut posted: Vec<Pose2> = Vec::new();
+    // Per server step: the pose its frame was posted from and the expert's progress along the
+    // route there (a rollback truncates both to the checkpoint's step).
+    let mut posted: Vec<(Pose2, usize)> = Vec::new();
     let mut ticks = vec![Tick {
         pose,
         phase: RollbackPhase::Navigating,
@@ -163,8 +151,6 @@ pub fn run(
     let (mut fired_at, mut rollbacks, mut stopped, mut answers) = (Vec::new(), 0u64, false, 0);
     let mut path_m = 0.0;
     let mut step = 0usize;
-    // The expert's progress along the route at each server step, restored on a rollback.
-    let mut stages: Vec<usize> = Vec::new();
     let mut stage = 0usize;
     let mut repeated = false;
     while answers < run.max_steps {
@@ -191,20 +177,19 @@ pub fn run(
                 } => forced = wrong_turn_moves(terrain, &pose, turn_steps, forward_steps),
             }
         }
-        let frame = render(&world, &camera, &pose);
+        let frame = camera.render(terrain, &pose);
+        let odometry = Isometry3::new(
+            Vector3::new(pose.translation.x, pose.translation.y, 0.0),
+            Vector3::z() * pose.rotation.angle(),
+        );
         let resp = client
-            .step(&id, &step_request(&frame, &pose)?)
+            .step(&id, &step_request(&frame, &odometry)?)
             .with_context(|| format!("step {step} of episode {id}"))?;
         answers += 1;
-        if posted.len() <= resp.step as usize {
-            posted.resize(resp.step as usize + 1, pose);
-        }
-        posted[resp.step as usize] = pose;
         driver.advance(&pose, &mut stage);
-        if stages.len() <= resp.step as usize {
-            stages.resize(resp.step as usize + 1, stage);
-        }
-        stages[resp.step as usize] = stage;
+        // The server numbers steps on from the last one it kept (after a rollback, the checkpoint).
+        posted.truncate(resp.step as usize);
+        posted.push((pose, stage));
         let action = resp
             .action
             .as_ref()
@@ -263,16 +248,15 @@ pub fn run(
             });
             // Back along the poses posted since the checkpoint, as the runtime's retrace does.
             let back = rb.checkpoint.step as usize;
-            for p in posted[back..].iter().rev() {
+            for &(p, _) in posted[back..].iter().rev() {
                 ticks.push(Tick {
-                    pose: *p,
+                    pose: p,
                     phase: RollbackPhase::Recovering,
                 });
             }
             pose = checkpoint;
             posted.truncate(back + 1);
-            stage = stages.get(back).copied().unwrap_or(0);
-            stages.truncate(back + 1);
+            stage = posted.last().map_or(0, |&(_, s)| s);
             forced.clear();
             step = rb.next_step as usize;
             println!(
@@ -360,15 +344,17 @@ pub fn run(
             (None, None) => "; no deviation, no alarm".into(),
         }
     );
-    write_outputs(
+    super::write_figures(
         run.out,
         terrain,
         &ticks,
         &attempts,
         &trace,
         spec_d.threshold,
-        &outcome,
     )?;
+    let path = run.out.join("outcome.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&outcome)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(outcome)
 }
 
@@ -379,65 +365,4 @@ fn describe(mv: Move) -> String {
         Move::Right(deg) => format!("turn right {deg}°"),
         Move::Stop => "stop".into(),
     }
-}
-
-fn step_request(frame: &RgbImage, pose: &Pose2) -> anyhow::Result<StepRequest> {
-    use base64::Engine;
-    let mut png = std::io::Cursor::new(Vec::new());
-    frame.write_to(&mut png, image::ImageFormat::Png)?;
-    Ok(StepRequest {
-        image: base64::engine::general_purpose::STANDARD.encode(png.into_inner()),
-        pose: Pose {
-            x: pose.translation.x,
-            y: pose.translation.y,
-            z: 0.0,
-            yaw: pose.rotation.angle(),
-        },
-        infer: true,
-        decoding: navheads_api::Decoding::Constrained,
-        return_attention: false,
-        seq: None,
-    })
-}
-
-/// `trace.json`, `outcome.json`, `map.png` and `r_t.png` in --out.
-fn write_outputs(
-    out: &Path,
-    terrain: &navheads_sim::Terrain,
-    ticks: &[Tick],
-    attempts: &[Attempt],
-    trace: &[TraceEvent],
-    tau: f64,
-    outcome: &LandmarkOutcome,
-) -> anyhow::Result<()> {
-    let write = |name: &str, text: String| -> anyhow::Result<()> {
-        let path = out.join(name);
-        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
-    };
-    write("trace.json", serde_json::to_string_pretty(trace)?)?;
-    write(
-        "outcome.json",
-        serde_json::to_string_pretty(outcome)? + "\n",
-    )?;
-    let text = font();
-    if !text {
-        eprintln!("note: no TrueType font found (set NAVHEADS_FONT); the PNGs have no text");
-    }
-    let map_path = out.join("map.png");
-    draw_map(&map_path, terrain, ticks, attempts, trace, text)
-        .with_context(|| format!("drawing {}", map_path.display()))?;
-    let r_t_path = out.join("r_t.png");
-    draw_r_t(&r_t_path, trace, tau, text)
-        .with_context(|| format!("drawing {}", r_t_path.display()))?;
-    println!(
-        "wrote {}, {}, {}/trace.json, {}/outcome.json",
-        map_path.display(),
-        r_t_path.display(),
-        out.display(),
-        out.display()
-    );
-    if trace.is_empty() {
-        bail!("the server's trace is empty");
-    }
-    Ok(())
 }

@@ -243,7 +243,14 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         collided,
     };
     report(args, &ran, &follow);
-    write_figures(args, &terrain, &follow, &view.trace, spec.threshold)?;
+    write_figures(
+        &args.out,
+        &terrain,
+        &follow.ticks,
+        &follow.attempts,
+        &view.trace,
+        spec.threshold,
+    )?;
     if let Some(log) = &finished.log_path {
         println!("episode log: {log}");
     }
@@ -517,32 +524,26 @@ fn report(args: &Args, ran: &Ran, follow: &Follow) {
     }
 }
 
-/// `trace.json`, `map.png` and `r_t.png` in --out.
+/// `trace.json`, `map.png` and `r_t.png` in `out`.
 fn write_figures(
-    args: &Args,
+    out: &Path,
     terrain: &Terrain,
-    follow: &Follow,
+    ticks: &[follow::Tick],
+    attempts: &[Attempt],
     trace: &[TraceEvent],
     tau: f64,
 ) -> anyhow::Result<()> {
-    let trace_path = args.out.join("trace.json");
+    let trace_path = out.join("trace.json");
     std::fs::write(&trace_path, serde_json::to_string_pretty(trace)?)
         .with_context(|| format!("writing {}", trace_path.display()))?;
     let text = font();
     if !text {
         eprintln!("note: no TrueType font found (set NAVHEADS_FONT); the PNGs have no text");
     }
-    let map_path = args.out.join("map.png");
-    draw_map(
-        &map_path,
-        terrain,
-        &follow.ticks,
-        &follow.attempts,
-        trace,
-        text,
-    )
-    .with_context(|| format!("drawing {}", map_path.display()))?;
-    let r_t_path = args.out.join("r_t.png");
+    let map_path = out.join("map.png");
+    draw_map(&map_path, terrain, ticks, attempts, trace, text)
+        .with_context(|| format!("drawing {}", map_path.display()))?;
+    let r_t_path = out.join("r_t.png");
     draw_r_t(&r_t_path, trace, tau, text)
         .with_context(|| format!("drawing {}", r_t_path.display()))?;
     println!(
