@@ -9,7 +9,9 @@
 # driver, 200 episodes per study split (deviation `mixed`: each episode clean, a forced wrong turn
 # or a push, drawn from its seed). Selection and the sweep see only validation seeds; the test
 # seeds are read once, by `compare` and `report`. Release binaries are built first.
-# Environment: STUDY_DRIVERS (default "model watch"), CONTROLS (shuffled-label seeds, default 5).
+# Environment: STUDY_DRIVERS (default "model watch"), CONTROLS (shuffled-label seeds, default 5),
+# ROUTE_LANDMARKS and WORLD_LANDMARKS (the episodes, as the model was trained on them: defaults 3
+# and 6-9, those of lab/models/vla-tiny; see `vla-data --route-landmarks --world-landmarks`).
 set -euo pipefail
 
 model=${1:?usage: scripts/vla-study.sh MODEL_DIR OUT_DIR [NAV_EPISODES] [STUDY_EPISODES]}
@@ -17,6 +19,7 @@ out=${2:?usage: scripts/vla-study.sh MODEL_DIR OUT_DIR [NAV_EPISODES] [STUDY_EPI
 nav=${3:-200}
 study_n=${4:-200}
 controls=${CONTROLS:-5}
+route=(--route-landmarks "${ROUTE_LANDMARKS:-3}" --world-landmarks "${WORLD_LANDMARKS:-6-9}")
 
 root=$(cd "$(dirname "$0")/.." && pwd)
 cargo build --release --locked -p navheads-server -p navheads-lab --manifest-path "$root/Cargo.toml" >&2
@@ -28,7 +31,7 @@ stamp() { echo "== $(date -u +%H:%M:%S) $*" >&2; }
 # 1. Navigation on held-out test worlds: the model, the same model blind, the expert.
 for driver in model blind expert; do
     stamp "vla-eval test, $driver"
-    args=(--split test --episodes "$nav" --driver "$driver" --out "$out/nav-$driver.json")
+    args=(--split test --episodes "$nav" --driver "$driver" "${route[@]}" --out "$out/nav-$driver.json")
     [ "$driver" = expert ] || args+=(--model "$model")
     "$lab" vla-eval "${args[@]}" | tail -n 4
 done
@@ -42,7 +45,7 @@ for driver in ${STUDY_DRIVERS:-model watch}; do
     for split in val test; do
         stamp "vla-eval $split, $driver, mixed deviations, every head logged"
         rm -rf "$d/logs-$split"
-        "$lab" vla-eval --model "$model" --driver "$driver" --split "$split" --episodes "$study_n" \
+        "$lab" vla-eval --model "$model" --driver "$driver" --split "$split" --episodes "$study_n" "${route[@]}" \
             --deviation mixed --log-heads "$d/logs-$split" --out "$d/episodes-$split.json" | tail -n 4
         stamp "study label $split ($driver)"
         "$navheads" study label --episodes "$d/logs-$split/sim.json.gz" --logs "$d/logs-$split" \

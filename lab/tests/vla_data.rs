@@ -345,6 +345,49 @@ fn the_command_writes_a_manifest_and_a_preview() {
     assert_eq!((strip.width(), strip.height()), (8 * (256 + 2), 256));
 }
 
+/// `--world-landmarks` and `--route-landmarks` set the worlds and routes (a single goal among at
+/// most two landmarks here); bad ranges are refused by name.
+#[test]
+fn the_command_draws_the_worlds_and_routes_it_is_told() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("small.jsonl");
+    let run = |extra: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_navheads-lab"))
+            .args(["vla-data", "--split", "train", "--episodes", "6"])
+            .args(extra)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let ok = run(&["--world-landmarks", "1-2", "--route-landmarks", "1"]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let ds = VlaDataset::open(&out).unwrap();
+    assert_eq!(ds.len(), 6);
+    for r in ds.episodes() {
+        assert_eq!((r.world.min_landmarks, r.world.max_landmarks), (1, 2));
+        let world = LandmarkWorld::generate(r.world.clone()).unwrap();
+        assert!((1..=2).contains(&world.landmarks().len()));
+        assert_eq!(r.route.clauses.len(), 1, "{}", r.instruction);
+    }
+    for (flag, value) in [
+        ("--world-landmarks", "3-1"),
+        ("--world-landmarks", "0"),
+        ("--route-landmarks", "4"),
+    ] {
+        let bad = run(&[flag, value]);
+        let stderr = String::from_utf8_lossy(&bad.stderr);
+        assert!(
+            !bad.status.success() && stderr.contains(flag),
+            "{flag} {value}: {stderr}"
+        );
+    }
+}
+
 #[test]
 fn the_trainer_reads_the_episodes_the_command_writes() {
     use navheads_lab::vla::{EpisodeSource, SampleSource};

@@ -5,9 +5,41 @@
 use candle_core::{DType, IndexOp, Tensor};
 use navheads_lab::vla::data::SYNTHETIC_ANSWERS;
 use navheads_lab::vla::{
-    SampleSource, SyntheticSource, VlaNet, VlaSize, VlaTrainConfig, VlaTrainer,
+    NUM_FRAMES, NetInit, PositionInit, SampleSource, SyntheticSource, VlaNet, VlaSize,
+    VlaTokenizer, VlaTrainConfig, VlaTrainer,
 };
 use navheads_model::{Decoding, LoadOptions, Navila, StepOptions};
+
+/// The VLA's tokenizer: every instruction the route generator can write, inside NaVILA's prompt,
+/// takes at most a fifth of the byte-level tokens, and decodes back to its text.
+#[test]
+fn the_vla_tokenizer_shortens_every_prompt_it_was_built_for() {
+    use navheads_lab::vla::net::{TOKENIZER_VOCAB, vla_tokenizer};
+    use navheads_model::{generated_tokenizer, prompt_text};
+    let load = |json: serde_json::Value| {
+        tokenizers::Tokenizer::from_bytes(json.to_string().as_bytes()).unwrap()
+    };
+    let ours = load(vla_tokenizer().unwrap());
+    let bytes = load(generated_tokenizer());
+    assert!(ours.get_vocab_size(true) <= TOKENIZER_VOCAB);
+    let clauses = navheads_lab::vla::route::clause_corpus();
+    assert_eq!(
+        clauses.len(),
+        7 * 3 * 12 * 3,
+        "every clause, first and after each joiner"
+    );
+    for clause in clauses.iter().step_by(7) {
+        let (text, _) = prompt_text(clause, NUM_FRAMES);
+        let ids = ours.encode(text.as_str(), false).unwrap();
+        let n_bytes = bytes.encode(text.as_str(), false).unwrap().len();
+        assert!(
+            ids.len() * 5 <= n_bytes,
+            "{clause}: {} vs {n_bytes}",
+            ids.len()
+        );
+        assert_eq!(ours.decode(ids.get_ids(), false).unwrap(), text);
+    }
+}
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b)
@@ -50,7 +82,20 @@ fn sizes() -> [VlaSize; 2] {
 #[test]
 fn loaded_checkpoint_computes_the_training_forward() {
     for (k, size) in sizes().into_iter().enumerate() {
-        let net = VlaNet::new(size, 7 + k as u64, true).unwrap();
+        // Both tokenizers and both position starts, one size each.
+        let init = [
+            NetInit {
+                tokenizer: VlaTokenizer::Prompt,
+                position: PositionInit::Sincos,
+                jitter: true,
+            },
+            NetInit {
+                tokenizer: VlaTokenizer::Bytes,
+                position: PositionInit::Normal,
+                jitter: true,
+            },
+        ][k % 2];
+        let net = VlaNet::new(size, 7 + k as u64, init).unwrap();
         let dir = tempfile::tempdir().unwrap();
         net.write_vila(dir.path(), DType::F32).unwrap();
         let model = Navila::load(dir.path().to_str().unwrap(), &LoadOptions::default()).unwrap();

@@ -67,7 +67,7 @@ pub use prompt::{IMAGE_TOKEN_INDEX, PromptLayout, PromptTokenizer, prompt_text, 
 pub use taps::{TapPlan, TappedAttention};
 pub use tiny::{
     CheckpointParts, TinyPreset, TinySpec, TinyTokenizer, generated_tokenizer, make_tiny,
-    navila_top_config, write_checkpoint,
+    navila_top_config, trained_tokenizer, write_checkpoint,
 };
 
 /// Re-exported so callers can choose a device and precision without depending on candle directly.

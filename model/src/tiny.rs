@@ -321,6 +321,46 @@ pub fn generated_tokenizer() -> Value {
     })
 }
 
+/// [`generated_tokenizer`] with byte-pair merges learned from `corpus` (the library's BPE
+/// trainer, Llama-3's byte-level pre-tokenizer), up to `vocab_size` entries, the special tokens
+/// included. Every byte keeps its symbol, so any text still encodes; the corpus's frequent words
+/// become single tokens, which shortens a prompt several times over.
+pub fn trained_tokenizer<I, S>(corpus: I, vocab_size: usize) -> Result<Value>
+where
+    I: Iterator<Item = S> + Send,
+    S: AsRef<str> + Send,
+{
+    use tokenizers::models::TrainerWrapper;
+    use tokenizers::models::bpe::BpeTrainerBuilder;
+    use tokenizers::pre_tokenizers::byte_level::ByteLevel;
+    let min = 256 + SPECIALS.len();
+    if vocab_size < min {
+        return Err(ModelError::InvalidRequest(format!(
+            "a byte-level vocabulary holds at least {min} entries, not {vocab_size}"
+        )));
+    }
+    let fail =
+        |e: tokenizers::Error| ModelError::InvalidRequest(format!("tokenizer training: {e}"));
+    let mut tokenizer =
+        Tokenizer::from_bytes(generated_tokenizer().to_string().as_bytes()).map_err(fail)?;
+    let specials = SPECIALS
+        .iter()
+        .map(|t| tokenizers::AddedToken::from(t.to_string(), true))
+        .collect();
+    let mut trainer: TrainerWrapper = BpeTrainerBuilder::new()
+        .vocab_size(vocab_size)
+        .min_frequency(2)
+        .show_progress(false)
+        .special_tokens(specials)
+        .initial_alphabet(ByteLevel::alphabet().into_iter().collect())
+        .build()
+        .into();
+    tokenizer.train(&mut trainer, corpus).map_err(fail)?;
+    serde_json::from_str(&tokenizer.to_string(false).map_err(fail)?).map_err(|e| {
+        ModelError::InvalidRequest(format!("the trained tokenizer does not serialise: {e}"))
+    })
+}
+
 fn llama3_with_pad(path: &Path) -> Result<Value> {
     let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
     let mut json: Value = serde_json::from_str(&text).map_err(|source| ModelError::Config {
@@ -936,6 +976,43 @@ impl Navila {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_trained_tokenizer_shortens_its_corpus_and_still_encodes_every_text() {
+        let corpus = [
+            "Walk past the red pillar, then stop at the green box.",
+            "Go past the blue wall, then stop at the red box.",
+            "The next action is turn left 45 degree.",
+        ];
+        let json = trained_tokenizer(corpus.iter().cycle().take(30), 400).unwrap();
+        assert_eq!(
+            json,
+            trained_tokenizer(corpus.iter().cycle().take(30), 400).unwrap(),
+            "training is deterministic"
+        );
+        let tok = Tokenizer::from_bytes(json.to_string().as_bytes()).unwrap();
+        assert!(tok.get_vocab_size(true) <= 400);
+        for special in SPECIALS {
+            assert!(tok.token_to_id(special).is_some(), "{special} kept");
+        }
+        let bytes = Tokenizer::from_bytes(generated_tokenizer().to_string().as_bytes()).unwrap();
+        for text in corpus.iter().chain(&["Zebra crossing: ünïcode ✓ 42!"]) {
+            let ids = tok.encode(*text, false).unwrap();
+            assert_eq!(
+                tok.decode(ids.get_ids(), true).unwrap(),
+                *text,
+                "round trip"
+            );
+            let n_bytes = bytes.encode(*text, false).unwrap().len();
+            if corpus.contains(text) {
+                assert!(ids.len() * 3 < n_bytes, "{text}: {} tokens", ids.len());
+            }
+        }
+        assert!(
+            trained_tokenizer(corpus.iter(), 100).is_err(),
+            "too small for the bytes"
+        );
+    }
 
     #[test]
     fn streamed_files_hold_the_generated_values_in_f32_and_bf16() {

@@ -6,3 +6,4 @@ pub mod train;
 pub mod train_vla;
 pub mod vla_data;
 pub mod vla_eval;
+pub mod vla_task;

@@ -7,8 +7,8 @@ use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use navheads_lab::vla::train::{RunFiles, append_log, plot_curve, truncate_log, write_model};
 use navheads_lab::vla::{
-    EpisodeSource, ManifestSource, SampleSource, SyntheticSource, VlaSize, VlaTrainConfig,
-    VlaTrainer,
+    EpisodeSource, ManifestSource, PositionInit, SampleSource, SideSource, SyntheticSource,
+    VlaSize, VlaTokenizer, VlaTrainConfig, VlaTrainer,
 };
 use sha2::{Digest, Sha256};
 
@@ -61,9 +61,23 @@ pub struct Args {
     /// collecting DAgger data with `vla-data --learner OUT/model`).
     #[arg(long, value_name = "STEP")]
     stop_at: Option<usize>,
+    /// The tokenizer: `prompt` (byte-level BPE whose merges are learned from NaVILA's prompt and
+    /// answers: a step's prompt in a fifth of the tokens) or `bytes` (a token per byte). Default
+    /// prompt.
+    #[arg(long, value_enum)]
+    tokenizer: Option<VlaTokenizer>,
+    /// How the vision tower's position embeddings start: `sincos` (the patch grid's 2-D
+    /// sine-cosine table) or `normal` (N(0, 0.02)). Default sincos.
+    #[arg(long, value_enum)]
+    position_init: Option<PositionInit>,
 }
 
 fn source(spec: &str, size: u32) -> Result<Box<dyn SampleSource>> {
+    if spec.starts_with("synthetic-side:") {
+        return SideSource::parse(spec, size)
+            .map(|s| Box::new(s) as Box<dyn SampleSource>)
+            .with_context(|| format!("`{spec}`: expected synthetic-side:N[:SEED]"));
+    }
     if spec.starts_with("synthetic:") {
         return SyntheticSource::parse(spec, size)
             .map(|s| Box::new(s) as Box<dyn SampleSource>)
@@ -88,7 +102,7 @@ fn source(spec: &str, size: u32) -> Result<Box<dyn SampleSource>> {
 
 /// SHA-256 of the data file (or of the synthetic spec).
 fn data_hash(spec: &str) -> Result<String> {
-    let bytes = if spec.starts_with("synthetic:") {
+    let bytes = if spec.starts_with("synthetic") {
         spec.as_bytes().to_vec()
     } else {
         std::fs::read(spec).with_context(|| format!("reading {spec}"))?
@@ -102,7 +116,13 @@ pub fn run(args: &Args) -> Result<()> {
     };
     let mut trainer = if args.resume {
         let t = VlaTrainer::resume(&args.out)?;
-        if args.seed.is_some() || args.size.is_some() || args.batch.is_some() || args.lr.is_some() {
+        if args.seed.is_some()
+            || args.size.is_some()
+            || args.batch.is_some()
+            || args.lr.is_some()
+            || args.tokenizer.is_some()
+            || args.position_init.is_some()
+        {
             bail!("--resume continues the saved run: only --steps may change");
         }
         t
@@ -114,7 +134,16 @@ pub fn run(args: &Args) -> Result<()> {
         macro_rules! set {
             ($($field:ident),*) => { $(if let Some(v) = args.$field { cfg.$field = v; })* };
         }
-        set!(batch, lr, warmup, seed, val_every, checkpoint_every);
+        set!(
+            batch,
+            lr,
+            warmup,
+            seed,
+            val_every,
+            checkpoint_every,
+            tokenizer,
+            position_init
+        );
         if args.out.join("state.json").exists() {
             bail!(
                 "{} already holds a run: --resume it or choose another --out",
@@ -130,10 +159,12 @@ pub fn run(args: &Args) -> Result<()> {
     let cfg = trainer.cfg.clone();
     let size = cfg.size.image_size as u32;
     let train = source(&args.data, size)?;
-    let val_spec = match (&args.val, args.data.starts_with("synthetic:")) {
+    let val_spec = match (&args.val, args.data.split_once(':')) {
         (Some(v), _) => v.clone(),
-        (None, true) => format!("synthetic:64:{}", cfg.seed + 1000),
-        (None, false) => bail!("--val is needed with a data file (a held-out split)"),
+        (None, Some((kind @ ("synthetic" | "synthetic-side"), _))) => {
+            format!("{kind}:64:{}", cfg.seed + 1000)
+        }
+        (None, _) => bail!("--val is needed with a data file (a held-out split)"),
     };
     let val = source(&val_spec, size)?;
     truncate_log(&files.log(), trainer.step())?;

@@ -43,6 +43,8 @@ pub struct Args {
     /// Camera frames are N × N pixels.
     #[arg(long, default_value_t = navheads_sim::landmarks::DEFAULT_IMAGE_SIZE)]
     image_size: u32,
+    #[command(flatten)]
+    task: super::vla_task::TaskArgs,
     /// Steps before an episode ends without a stop.
     #[arg(long, default_value_t = 60)]
     max_steps: usize,
@@ -101,11 +103,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         }
         None => args.image_size,
     };
-    let cfg = EpisodeConfig {
+    let cfg = args.task.apply(EpisodeConfig {
         image_size,
         max_steps: args.max_steps,
         ..EpisodeConfig::default()
-    };
+    });
     cfg.validate().context("episode parameters")?;
     let bar = ProgressBar::new(args.episodes);
     bar.set_style(

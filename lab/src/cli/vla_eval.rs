@@ -46,6 +46,8 @@ pub struct Args {
     /// Step at which the deviation starts; by default drawn per episode in 3..=10.
     #[arg(long)]
     deviation_step: Option<usize>,
+    #[command(flatten)]
+    task: super::vla_task::TaskArgs,
     /// Steps before an episode ends without a stop.
     #[arg(long, default_value_t = 60)]
     max_steps: usize,
@@ -71,6 +73,10 @@ struct Report<'a> {
     deviation_step: Option<usize>,
     max_steps: usize,
     image_size: u32,
+    /// Most landmarks a route visits.
+    route_landmarks: u8,
+    /// Landmarks per world, [min, max].
+    world_landmarks: (usize, usize),
     summary: Summary,
     wall_s: f64,
     steps_per_s: f64,
@@ -117,11 +123,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         .map_or(navheads_sim::landmarks::DEFAULT_IMAGE_SIZE, |m| {
             m.config().vision.image_size as u32
         });
-    let cfg = EpisodeConfig {
+    let cfg = args.task.apply(EpisodeConfig {
         image_size,
         max_steps: args.max_steps,
         ..EpisodeConfig::default()
-    };
+    });
     cfg.validate().context("episode parameters")?;
     if let Some(dir) = &args.log_heads {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -203,6 +209,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         deviation_step: args.deviation_step,
         max_steps: args.max_steps,
         image_size,
+        route_landmarks: args.task.route_landmarks,
+        world_landmarks: args.task.world_landmarks,
         summary: summary.clone(),
         wall_s,
         steps_per_s: steps as f64 / wall_s.max(1e-9),

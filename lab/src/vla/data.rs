@@ -212,3 +212,86 @@ impl SampleSource for SyntheticSource {
         ))
     }
 }
+
+/// A task decided by where the named colour is: each frame holds two blocks of different colours
+/// (red, blue, green) on a sky-and-ground background, the instruction names one ("Go to the red
+/// box."), and the answer turns toward it (left third: turn left 30, middle: forward 75 cm, right
+/// third: turn right 30). Only the current frame counts; the older slots are black. This is the
+/// perception a landmark episode needs, without the episode: `train-vla --data
+/// synthetic-side:N[:SEED]`.
+pub struct SideSource {
+    seed: u64,
+    len: usize,
+    size: u32,
+}
+
+/// The side task's answers: left, middle, right.
+pub const SIDE_ANSWERS: [&str; 3] = [
+    "The next action is turn left 30 degree.",
+    "The next action is move forward 75 cm.",
+    "The next action is turn right 30 degree.",
+];
+
+const SIDE_COLOURS: [(&str, [u8; 3]); 3] = [
+    ("red", [210, 40, 40]),
+    ("blue", [40, 60, 220]),
+    ("green", [40, 180, 60]),
+];
+
+impl SideSource {
+    pub fn new(seed: u64, len: usize, size: u32) -> Self {
+        Self { seed, len, size }
+    }
+
+    /// `synthetic-side:N[:SEED]`.
+    pub fn parse(spec: &str, size: u32) -> Option<Self> {
+        let mut parts = spec.strip_prefix("synthetic-side:")?.split(':');
+        let len = parts.next()?.parse().ok()?;
+        let seed = parts.next().map_or(Some(0), |s| s.parse().ok())?;
+        Some(Self::new(seed, len, size))
+    }
+}
+
+impl SampleSource for SideSource {
+    fn len(&self) -> usize {
+        self.len
+    }
+
+    fn sample(&self, i: usize) -> Result<VlaSample> {
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(self.seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ i as u64);
+        let s = self.size;
+        let w = (s / 6).max(1);
+        let target = rng.random_range(0..3usize);
+        let other = (target + rng.random_range(1..3usize)) % 3;
+        // Two non-overlapping blocks; the target's third of the frame decides the answer.
+        let (tx, ox) = loop {
+            let (a, b) = (rng.random_range(0..=s - w), rng.random_range(0..=s - w));
+            if a.abs_diff(b) >= w {
+                break (a, b);
+            }
+        };
+        let (top, bottom) = (s * 3 / 8, s * 5 / 8);
+        let frame = RgbImage::from_fn(s, s, |x, y| {
+            let block = |x0: u32| (x0..x0 + w).contains(&x) && (top..bottom).contains(&y);
+            if block(tx) {
+                Rgb(SIDE_COLOURS[target].1)
+            } else if block(ox) {
+                Rgb(SIDE_COLOURS[other].1)
+            } else if y < s / 2 {
+                Rgb([150, 190, 230])
+            } else {
+                Rgb([150, 140, 120])
+            }
+        });
+        let centre = tx + w / 2;
+        let side = ((centre * 3) / s).min(2) as usize;
+        let instruction = format!("Go to the {} box.", SIDE_COLOURS[target].0);
+        Ok(VlaSample::from_history(
+            &[frame],
+            8,
+            &instruction,
+            SIDE_ANSWERS[side],
+        ))
+    }
+}

@@ -57,6 +57,13 @@ impl Default for EpisodeConfig {
 }
 
 impl EpisodeConfig {
+    /// Routes of 1 to `n` landmarks, the goal included.
+    pub fn with_route_landmarks(mut self, n: usize) -> Self {
+        self.route.max_landmarks = n;
+        self.route.min_landmarks = self.route.min_landmarks.min(n);
+        self
+    }
+
     /// Checks every field; the error names the first bad one.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.world.validate()?;

@@ -28,7 +28,7 @@ pub mod net;
 pub mod route;
 pub mod train;
 
-pub use data::{EpisodeSource, ManifestSource, SampleSource, SyntheticSource};
+pub use data::{EpisodeSource, ManifestSource, SampleSource, SideSource, SyntheticSource};
 pub use dataset::{DatasetError, VlaDataset, VlaSample, write_manifest};
 pub use episode::{
     Deviation, EpisodeConfig, EpisodeError, EpisodeRecord, EpisodeSetup, EpisodeSpec, Learner,
@@ -37,7 +37,7 @@ pub use episode::{
 pub use eval::{Driver, EpisodeResult, Summary, evaluate_episode};
 pub use expert::{Executor, Move, VlaExpert, VlaExpertConfig};
 pub use learner::{BLIND_INSTRUCTION, LearnerOptions, NavilaLearner};
-pub use net::{VlaNet, VlaSize};
+pub use net::{NetInit, PositionInit, VlaNet, VlaSize, VlaTokenizer};
 pub use route::{Clause, ClauseKind, Route, RouteConfig, Side};
 pub use train::{VlaTrainConfig, VlaTrainer};
 

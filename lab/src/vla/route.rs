@@ -258,6 +258,32 @@ const TEMPLATES_STOP: [&str; 3] = [
 ];
 const JOINERS: [&str; 2] = [", ", ", then "];
 
+/// Every clause an instruction can hold, for every landmark and side, as an instruction's first
+/// clause (capitalised) and after each joiner: the words a tokenizer for these instructions needs.
+pub fn clause_corpus() -> Vec<String> {
+    let mut out = Vec::new();
+    for colour in navheads_sim::landmarks::Colour::ALL {
+        for shape in navheads_sim::landmarks::Shape::ALL {
+            let l = format!("{} {}", colour.name(), shape.name());
+            let filled = TEMPLATES_PAST
+                .iter()
+                .chain(&TEMPLATES_STOP)
+                .map(|t| t.replace("{l}", &l))
+                .chain(TEMPLATES_TURN.iter().flat_map(|t| {
+                    [Side::Left, Side::Right].map(|s| t.replace("{l}", &l).replace("{s}", s.name()))
+                }));
+            for clause in filled {
+                let mut chars = clause.chars();
+                if let Some(f) = chars.next() {
+                    out.push(format!("{}{}.", f.to_uppercase(), chars.as_str()));
+                }
+                out.extend(JOINERS.iter().map(|j| format!("{j}{clause}.")));
+            }
+        }
+    }
+    out
+}
+
 fn clause_text(kind: ClauseKind, landmark: &str, rng: &mut ChaCha8Rng) -> String {
     let (templates, side) = match kind {
         ClauseKind::Past => (&TEMPLATES_PAST, ""),

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::data::SampleSource;
 use super::dataset::VlaSample;
-use super::net::{VlaNet, VlaSize};
+use super::net::{NetInit, PositionInit, VlaNet, VlaSize, VlaTokenizer};
 
 /// Everything that decides a run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -51,6 +51,20 @@ pub struct VlaTrainConfig {
     pub val_samples: usize,
     /// Training checkpoint every this many steps (and at the end).
     pub checkpoint_every: usize,
+    /// The tokenizer the net is built with (runs saved before this field: bytes).
+    #[serde(default = "bytes_tokenizer")]
+    pub tokenizer: VlaTokenizer,
+    /// How the vision position embeddings start (runs saved before this field: normal).
+    #[serde(default = "normal_positions")]
+    pub position_init: PositionInit,
+}
+
+fn bytes_tokenizer() -> VlaTokenizer {
+    VlaTokenizer::Bytes
+}
+
+fn normal_positions() -> PositionInit {
+    PositionInit::Normal
 }
 
 impl Default for VlaTrainConfig {
@@ -71,6 +85,8 @@ impl Default for VlaTrainConfig {
             val_every: 200,
             val_samples: 64,
             checkpoint_every: 200,
+            tokenizer: VlaTokenizer::Prompt,
+            position_init: PositionInit::Sincos,
         }
     }
 }
@@ -137,7 +153,15 @@ fn decays(name: &str, t: &Tensor) -> bool {
 impl VlaTrainer {
     pub fn new(cfg: VlaTrainConfig) -> Result<Self> {
         cfg.check()?;
-        let net = VlaNet::new(cfg.size, cfg.seed, false)?;
+        let net = VlaNet::new(
+            cfg.size,
+            cfg.seed,
+            NetInit {
+                tokenizer: cfg.tokenizer,
+                position: cfg.position_init,
+                jitter: false,
+            },
+        )?;
         let moments = net
             .vars()
             .iter()

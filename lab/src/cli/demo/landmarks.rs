@@ -60,6 +60,8 @@ pub struct LandmarkRun<'a> {
     /// The A* expert drives and the model's answers are not obeyed: the detector then reads the
     /// model's attention on the expert's trajectory (the study's `watch` logs).
     pub expert_drives: bool,
+    /// The worlds and routes.
+    pub task: crate::cli::vla_task::TaskArgs,
     pub max_steps: usize,
     pub max_rollbacks: u64,
     pub out: &'a Path,
@@ -89,7 +91,7 @@ pub fn run(
     run: &LandmarkRun,
 ) -> anyhow::Result<LandmarkOutcome> {
     let spec = EpisodeSpec::new(run.episode.split, run.episode.index);
-    let cfg = EpisodeConfig::default();
+    let cfg = run.task.apply(EpisodeConfig::default());
     let setup = EpisodeSetup::new(&cfg, spec)?;
     let (world, map, route) = (&setup.world, &setup.map, &setup.route);
     let terrain = world.terrain();

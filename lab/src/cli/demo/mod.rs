@@ -136,6 +136,9 @@ pub struct Args {
     /// detector reads the model's attention on the expert's path (the study's `watch` driver).
     #[arg(long, requires = "vla_episode")]
     expert_drives: bool,
+    /// With --vla-episode: the worlds and routes, as `vla-data`'s.
+    #[command(flatten)]
+    task: crate::cli::vla_task::TaskArgs,
     /// Record the episode into this MCAP file (poses, camera frames, costmap, actions, R_t/E_t,
     /// anomalies, rollbacks; time stamps on the simulated clock from the demo's start), for
     /// Foxglove, ROS 2 bag tools or the `mcap` Python package.
@@ -172,6 +175,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
                 episode,
                 deviation: args.deviation,
                 deviation_step: args.deviation_step,
+                task: args.task,
                 detector: args.detector.as_deref(),
                 expert_drives: args.expert_drives,
                 max_steps: args.max_steps,
