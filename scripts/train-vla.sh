@@ -26,8 +26,8 @@ train() {
     "$lab" train-vla --val val.jsonl --out run "$@"
 }
 # The first leg: the expert's episodes with DART noise, schedule of 1,800 steps, paused at 600.
-# The checkpoint was trained with the byte-level tokenizer and N(0, 0.02) position embeddings,
-# before `--tokenizer prompt` and `--position-init sincos` became the defaults.
+# The checkpoint was trained with the byte-level tokenizer, before `--tokenizer prompt` became the
+# default.
 train --data train.jsonl --size tiny --steps 1800 --batch 8 --lr 2e-3 --warmup 100 --seed 0 \
     --tokenizer bytes --position-init normal --val-every 100 --checkpoint-every 100 --stop-at 600
 # DAgger: the step-600 model drives half the steps, the expert labels every step.

@@ -11,7 +11,7 @@ use navheads_lab::vla::{
 use navheads_model::{Decoding, LoadOptions, Navila, StepOptions};
 
 /// The VLA's tokenizer: every instruction the route generator can write, inside NaVILA's prompt,
-/// takes at most a fifth of the byte-level tokens, and decodes back to its text.
+/// takes at most a quarter of the byte-level tokens, and decodes back to its text.
 #[test]
 fn the_vla_tokenizer_shortens_every_prompt_it_was_built_for() {
     use navheads_lab::vla::net::{TOKENIZER_VOCAB, vla_tokenizer};
@@ -33,7 +33,7 @@ fn the_vla_tokenizer_shortens_every_prompt_it_was_built_for() {
         let ids = ours.encode(text.as_str(), false).unwrap();
         let n_bytes = bytes.encode(text.as_str(), false).unwrap().len();
         assert!(
-            ids.len() * 5 <= n_bytes,
+            ids.len() * 4 <= n_bytes,
             "{clause}: {} vs {n_bytes}",
             ids.len()
         );

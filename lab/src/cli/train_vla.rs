@@ -19,11 +19,13 @@ use sha2::{Digest, Sha256};
 pub struct Args {
     /// Training samples: the episodes `navheads-lab vla-data` writes (every step of every
     /// episode, frames rendered on demand), a JSONL manifest of PNG samples (`{"frames": [png or
-    /// null ×8], "instruction", "answer"}` per line, paths relative to the file), or
-    /// `synthetic:N[:SEED]`.
+    /// null ×8], "instruction", "answer"}` per line, paths relative to the file),
+    /// `synthetic:N[:SEED]` (the current frame's colour decides the answer) or
+    /// `synthetic-side:N[:SEED]` (where the named colour is in the frame decides it).
     #[arg(long)]
     data: String,
-    /// Validation samples, as `--data`; default for synthetic data: `synthetic:64:SEED+1000`.
+    /// Validation samples, as `--data`; default for synthetic data: 64 samples of the same task
+    /// with seed SEED+1000.
     #[arg(long)]
     val: Option<String>,
     /// Run directory (created).
@@ -62,12 +64,12 @@ pub struct Args {
     #[arg(long, value_name = "STEP")]
     stop_at: Option<usize>,
     /// The tokenizer: `prompt` (byte-level BPE whose merges are learned from NaVILA's prompt and
-    /// answers: a step's prompt in a fifth of the tokens) or `bytes` (a token per byte). Default
+    /// answers: a step's prompt text in about a quarter of the tokens) or `bytes` (a token per byte). Default
     /// prompt.
     #[arg(long, value_enum)]
     tokenizer: Option<VlaTokenizer>,
-    /// How the vision tower's position embeddings start: `sincos` (the patch grid's 2-D
-    /// sine-cosine table) or `normal` (N(0, 0.02)). Default sincos.
+    /// How the vision tower's position embeddings start: `normal` (N(0, 0.02), as every other
+    /// weight) or `sincos` (the patch grid's 2-D sine-cosine table). Default normal.
     #[arg(long, value_enum)]
     position_init: Option<PositionInit>,
 }

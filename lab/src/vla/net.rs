@@ -186,7 +186,7 @@ pub const TOKENIZER_VOCAB: usize = 1024;
 
 /// The VLA's tokenizer: Llama-3's byte-level BPE kind, its merges learned from NaVILA's prompt
 /// around every clause the route generator can write and from every answer. The prompt's words
-/// become single tokens (a step's prompt is about a fifth of its byte count), and any other text
+/// become single tokens (a step's prompt text is about a quarter of its byte count), and any other text
 /// still encodes byte by byte.
 pub fn vla_tokenizer() -> Result<serde_json::Value> {
     let corpus = super::route::clause_corpus()
@@ -198,10 +198,10 @@ pub fn vla_tokenizer() -> Result<serde_json::Value> {
 
 /// 2-D sine-cosine position embeddings of a `side` × `side` patch grid in row-major order (as
 /// MAE initialises a ViT's): a quarter of the `dim` channels each for sin and cos of the row and of
-/// the column, at frequencies 1 / 10000^(k / (dim / 4)). They stay trainable; starting from them
-/// rather than from N(0, 0.02) gives every patch token its place in the frame from the first step,
-/// which the frame's left-right layout (where the named landmark is) needs, while a random start
-/// leaves the position signal 14 times weaker than a patch's colour.
+/// the column, at frequencies 1 / 10000^(k / (dim / 4)). They stay trainable. A start that gives
+/// every patch token its place in the frame from the first step, where N(0, 0.02) leaves the
+/// position signal about 14 times weaker than a patch's colour; measured, it does not help
+/// (lab/README.md#what-the-model-does-not-learn).
 pub fn grid_sincos(side: usize, dim: usize) -> Vec<f32> {
     let quarter = dim / 4;
     let mut out = vec![0.0f32; side * side * dim];

@@ -86,7 +86,7 @@ impl Default for VlaTrainConfig {
             val_samples: 64,
             checkpoint_every: 200,
             tokenizer: VlaTokenizer::Prompt,
-            position_init: PositionInit::Sincos,
+            position_init: PositionInit::Normal,
         }
     }
 }
