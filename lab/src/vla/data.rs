@@ -123,6 +123,15 @@ impl SampleSource for ManifestSource {
     }
 }
 
+/// `N[:SEED]` of a synthetic source's spec (seed 0 by default); `None` when either is not a number
+/// or more follows.
+fn length_and_seed(rest: &str) -> Option<(usize, u64)> {
+    let mut parts = rest.split(':');
+    let len = parts.next()?.parse().ok()?;
+    let seed = parts.next().map_or(Some(0), |s| s.parse().ok())?;
+    parts.next().is_none().then_some((len, seed))
+}
+
 /// A task decided by the frames: the current frame (and most older ones) is red, blue or green,
 /// and the answer follows the colour; the instruction varies the prompt. Used by the tests and
 /// `train-vla --data synthetic:N[:SEED]`.
@@ -153,9 +162,7 @@ impl SyntheticSource {
 
     /// `synthetic:N[:SEED]`.
     pub fn parse(spec: &str, size: u32) -> Option<Self> {
-        let mut parts = spec.strip_prefix("synthetic:")?.split(':');
-        let len = parts.next()?.parse().ok()?;
-        let seed = parts.next().map_or(Some(0), |s| s.parse().ok())?;
+        let (len, seed) = length_and_seed(spec.strip_prefix("synthetic:")?)?;
         Some(Self::new(seed, len, size))
     }
 
@@ -245,9 +252,7 @@ impl SideSource {
 
     /// `synthetic-side:N[:SEED]`.
     pub fn parse(spec: &str, size: u32) -> Option<Self> {
-        let mut parts = spec.strip_prefix("synthetic-side:")?.split(':');
-        let len = parts.next()?.parse().ok()?;
-        let seed = parts.next().map_or(Some(0), |s| s.parse().ok())?;
+        let (len, seed) = length_and_seed(spec.strip_prefix("synthetic-side:")?)?;
         Some(Self::new(seed, len, size))
     }
 }
