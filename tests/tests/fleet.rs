@@ -68,6 +68,21 @@ struct RobotRun {
     finished_steps: u64,
 }
 
+/// The episode as the fleet serves it, read as a robot would: a read in flight when a replica is
+/// killed gets HAProxy's 502 (docs/deployment.md), and is sent again, for at most 10 s.
+fn episode_view(url: &str, episode: &str) -> navheads_api::EpisodeResponse {
+    let started = Instant::now();
+    loop {
+        match client(url).unwrap().episode(episode) {
+            Ok(view) => return view,
+            Err(e) if e.is_retryable() && started.elapsed() < Duration::from_secs(10) => {
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e) => panic!("reading episode {episode}: {e}"),
+        }
+    }
+}
+
 fn drive_robot(
     url: &str,
     instruction: &str,
@@ -93,7 +108,7 @@ fn drive_robot(
         s.outcome == TickOutcome::Stopped
     });
     let last = last.unwrap_or_else(|e| panic!("{instruction:?}: {e}"));
-    let view = client(url).unwrap().episode(&episode).unwrap();
+    let view = episode_view(url, &episode);
     let steps = view
         .trace
         .iter()
@@ -122,7 +137,7 @@ fn drive_robot(
             code: ErrorCode::EpisodeFinished,
             ..
         }) => {
-            let view = client(url).unwrap().episode(&episode).unwrap();
+            let view = episode_view(url, &episode);
             assert_eq!(view.status, EpisodeStatus::Finished);
             view.trace
                 .iter()
