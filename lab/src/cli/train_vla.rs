@@ -74,16 +74,23 @@ pub struct Args {
     position_init: Option<PositionInit>,
 }
 
+/// The synthetic task a spec names (`synthetic` or `synthetic-side`), if it names one.
+fn synthetic_kind(spec: &str) -> Option<&'static str> {
+    ["synthetic-side", "synthetic"].into_iter().find(|kind| {
+        spec.strip_prefix(kind)
+            .is_some_and(|rest| rest.starts_with(':'))
+    })
+}
+
 fn source(spec: &str, size: u32) -> Result<Box<dyn SampleSource>> {
-    if spec.starts_with("synthetic-side:") {
-        return SideSource::parse(spec, size)
-            .map(|s| Box::new(s) as Box<dyn SampleSource>)
-            .with_context(|| format!("`{spec}`: expected synthetic-side:N[:SEED]"));
-    }
-    if spec.starts_with("synthetic:") {
-        return SyntheticSource::parse(spec, size)
-            .map(|s| Box::new(s) as Box<dyn SampleSource>)
-            .with_context(|| format!("`{spec}`: expected synthetic:N[:SEED]"));
+    if let Some(kind) = synthetic_kind(spec) {
+        let parsed = match kind {
+            "synthetic-side" => {
+                SideSource::parse(spec, size).map(|s| Box::new(s) as Box<dyn SampleSource>)
+            }
+            _ => SyntheticSource::parse(spec, size).map(|s| Box::new(s) as Box<dyn SampleSource>),
+        };
+        return parsed.with_context(|| format!("`{spec}`: expected {kind}:N[:SEED]"));
     }
     let path = Path::new(spec);
     // Two manifests share the .jsonl extension: `vla-data`'s episodes (poses, a line per
@@ -104,7 +111,7 @@ fn source(spec: &str, size: u32) -> Result<Box<dyn SampleSource>> {
 
 /// SHA-256 of the data file (or of the synthetic spec).
 fn data_hash(spec: &str) -> Result<String> {
-    let bytes = if spec.starts_with("synthetic") {
+    let bytes = if synthetic_kind(spec).is_some() {
         spec.as_bytes().to_vec()
     } else {
         std::fs::read(spec).with_context(|| format!("reading {spec}"))?
@@ -161,12 +168,10 @@ pub fn run(args: &Args) -> Result<()> {
     let cfg = trainer.cfg.clone();
     let size = cfg.size.image_size as u32;
     let train = source(&args.data, size)?;
-    let val_spec = match (&args.val, args.data.split_once(':')) {
+    let val_spec = match (&args.val, synthetic_kind(&args.data)) {
         (Some(v), _) => v.clone(),
-        (None, Some((kind @ ("synthetic" | "synthetic-side"), _))) => {
-            format!("{kind}:64:{}", cfg.seed + 1000)
-        }
-        (None, _) => bail!("--val is needed with a data file (a held-out split)"),
+        (None, Some(kind)) => format!("{kind}:64:{}", cfg.seed + 1000),
+        (None, None) => bail!("--val is needed with a data file (a held-out split)"),
     };
     let val = source(&val_spec, size)?;
     truncate_log(&files.log(), trainer.step())?;

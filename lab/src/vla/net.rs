@@ -255,7 +255,7 @@ impl VlaNet {
             VlaTokenizer::Prompt => vla_tokenizer()?,
         };
         let tokenizer = tokenizers::Tokenizer::from_bytes(tokenizer_json.to_string().as_bytes())
-            .map_err(|e| anyhow::anyhow!("the generated tokenizer: {e}"))?;
+            .map_err(|e| anyhow::anyhow!("the {:?} tokenizer: {e}", init.tokenizer))?;
         let vocab = tokenizer.get_vocab_size(true);
         let id = |t: &str| tokenizer.token_to_id(t);
         let (bos, eos, eot) = (

@@ -273,15 +273,22 @@ pub fn clause_corpus() -> Vec<String> {
                     [Side::Left, Side::Right].map(|s| t.replace("{l}", &l).replace("{s}", s.name()))
                 }));
             for clause in filled {
-                let mut chars = clause.chars();
-                if let Some(f) = chars.next() {
-                    out.push(format!("{}{}.", f.to_uppercase(), chars.as_str()));
-                }
+                out.push(sentence(&clause));
                 out.extend(JOINERS.iter().map(|j| format!("{j}{clause}.")));
             }
         }
     }
     out
+}
+
+/// Joined clauses as an instruction reads: the first letter capitalised, a full stop at the end
+/// (an empty text stays empty).
+fn sentence(text: &str) -> String {
+    let mut chars = text.chars();
+    match chars.next() {
+        Some(f) => format!("{}{}.", f.to_uppercase(), chars.as_str()),
+        None => String::new(),
+    }
 }
 
 fn clause_text(kind: ClauseKind, landmark: &str, rng: &mut ChaCha8Rng) -> String {
@@ -406,11 +413,7 @@ impl Route {
             }
             instruction.push_str(&c.text);
         }
-        let mut chars = instruction.chars();
-        let instruction = match chars.next() {
-            Some(f) => format!("{}{}.", f.to_uppercase(), chars.as_str()),
-            None => instruction,
-        };
+        let instruction = sentence(&instruction);
         Some(Self {
             start: [start.x, start.y, yaw],
             instruction,
