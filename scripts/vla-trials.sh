@@ -14,7 +14,11 @@
 #      1,300;
 #   side-*  the synthetic side task (`synthetic-side:20000`): 400 steps with sine-cosine position
 #      embeddings at three learning rates and with N(0, 0.02) ones at 2e-3, and a 3,000-step
-#      schedule paused at 1,200.
+#      schedule paused at 1,200;
+#   side-p16, side-p32, side-single-p32, colour-p32  the synthetic tasks at 4 and 1 tokens per
+#      frame;
+#   nav, dagger, curriculum  single-landmark worlds at 1 token per frame: the run of
+#      lab/models/vla-nav, the same with three DAgger rounds, and after the single-block side task.
 # Seed 0 everywhere, batch 8, peak learning rate 2e-3 and 100 warmup steps unless named. The
 # runs are bit for bit reproducible at a fixed RAYON_NUM_THREADS (default 2 here); the figures in
 # the README came from runs whose legs ran at 2 and then 1 thread, so the last digits may differ.
@@ -63,17 +67,80 @@ stamp "c: 1-4 worlds from scratch, sine-cosine position embeddings"
     --position-init sincos --steps 5000 --stop-at 1300
 closed_loop c 1-4 1300
 
-side() {
-    stamp "side task: $*"
-    "$lab" train-vla --data synthetic-side:20000 --size tiny --batch 8 --warmup 50 --val-every 50 \
-        --checkpoint-every 400 "$@"
+# A synthetic task DATA at size SIZE, then train-vla's other flags.
+synthetic() {
+    stamp "synthetic task: $*"
+    "$lab" train-vla --data "$1" --size "$2" --batch 8 --warmup 50 --val-every 50 \
+        --checkpoint-every 400 "${@:3}"
 }
 for lr in 6e-4 2e-3 6e-3; do
-    side --out "side-sincos-$lr" --lr "$lr" --steps 400 --position-init sincos
+    synthetic synthetic-side:20000 tiny --out "side-sincos-$lr" --lr "$lr" --steps 400 \
+        --position-init sincos
 done
-side --out side-normal --lr 2e-3 --steps 400
-side --out side-sincos-long --lr 2e-3 --steps 3000 --position-init sincos --val-every 100 \
-    --checkpoint-every 100 --stop-at 1200
+synthetic synthetic-side:20000 tiny --out side-normal --lr 2e-3 --steps 400
+synthetic synthetic-side:20000 tiny --out side-sincos-long --lr 2e-3 --steps 3000 \
+    --position-init sincos --val-every 100 --checkpoint-every 100 --stop-at 1200
+
+# Fewer tokens per frame (lab/README.md#one-token-per-frame): the side task at 4 and 1 tokens,
+# the single-block side task and the colour task at 1, one thread each.
+export RAYON_NUM_THREADS=1
+synthetic synthetic-side:20000 tiny-p16 --out side-p16 --lr 2e-3 --steps 1000 --stop-at 650
+synthetic synthetic-side:20000 tiny-p32 --out side-p32 --lr 2e-3 --steps 1000
+synthetic synthetic-side-single:20000 tiny-p32 --out side-single-p32 --lr 2e-3 --steps 1000 \
+    --stop-at 500
+synthetic synthetic:4000 tiny-p32 --out colour-p32 --lr 2e-3 --steps 300 --val-every 25 \
+    --stop-at 225
+
+# Single-landmark worlds at one token per frame: the run of lab/models/vla-nav
+# (scripts/train-vla-nav.sh, here with its DAgger data collected at step 2,750 and its state at
+# 4,000 kept) and two variants. Closed loop on N validation episodes of RUN/model at STEP.
+nav_loop() {
+    "$lab" vla-eval --model "$1/model" --split val --episodes "$3" "${one[@]}" \
+        --out "$1/closed-loop-$2.json" | tail -n 1
+}
+one=(--route-landmarks 1 --world-landmarks 1-1)
+stamp "data, single-landmark worlds"
+"$lab" vla-data --split train --episodes 4000 --noise 0.2 "${one[@]}" --out train-1.jsonl | tail -n 1
+"$lab" vla-data --split val --episodes 100 "${one[@]}" --out val-1.jsonl | tail -n 1
+nav=(--data train-1.jsonl --val val-1.jsonl)
+p32=(--size tiny-p32 --batch 8 --lr 2e-3 --warmup 100 --seed 0 --tokenizer prompt
+    --position-init normal --steps 12000)
+"$lab" train-vla "${nav[@]}" --out nav "${p32[@]}" --val-every 250 --checkpoint-every 250 \
+    --stop-at 2750
+nav_loop nav 2750 20
+dagger() { # FIRST BETA OUT, the learner RUN/model
+    "$lab" vla-data --split train --first "$1" --episodes 600 "${one[@]}" --learner "$4/model" \
+        --beta "$2" --out "$3" | tail -n 1
+}
+dagger 10000 0.5 dagger1.jsonl nav
+dagger 20000 0.2 dagger2.jsonl nav
+"$lab" train-vla "${nav[@]}" --out nav --resume --stop-at 4000
+cp -r nav dagger
+for step in 7000 9250; do
+    "$lab" train-vla "${nav[@]}" --out nav --resume --stop-at "$step"
+    nav_loop nav "$step" 40
+done
+"$lab" train-vla "${nav[@]}" --out nav --resume
+nav_loop nav 12000 100
+"$lab" vla-eval --model nav/model --split val --episodes 100 --driver blind "${one[@]}" \
+    --out nav/closed-loop-blind.json | tail -n 1
+
+stamp "nav variant: three DAgger rounds"
+cat train-1.jsonl dagger1.jsonl dagger1.jsonl dagger2.jsonl dagger2.jsonl > mix1.jsonl
+"$lab" train-vla --data mix1.jsonl --val val-1.jsonl --out dagger --resume --stop-at 9000
+nav_loop dagger 9000 40
+dagger 30000 0.2 dagger3.jsonl dagger
+"$lab" train-vla --data mix1.jsonl --val val-1.jsonl --out dagger --resume --stop-at 9750
+cat mix1.jsonl dagger3.jsonl dagger3.jsonl > mix2.jsonl
+"$lab" train-vla --data mix2.jsonl --val val-1.jsonl --out dagger --resume --steps 14000
+nav_loop dagger 14000 100
+
+stamp "nav variant: the single-block side task first"
+"$lab" train-vla --data synthetic-side-single:20000 --out curriculum "${p32[@]}" \
+    --val-every 100 --checkpoint-every 100 --stop-at 700
+"$lab" train-vla "${nav[@]}" --out curriculum --resume --stop-at 2900
+nav_loop curriculum 2900 20
+python3 "$root/scripts/answer_marginal.py" train-1.jsonl val-1.jsonl nav/model
 
 for w in 6-9 1-4; do
     python3 "$root/scripts/answer_marginal.py" "train-$w.jsonl" "val-$w.jsonl" c/model

@@ -1,10 +1,14 @@
-//! The committed checkpoint `lab/models/vla-tiny` (the run of `scripts/train-vla.sh`): it loads as
-//! any VILA-layout checkpoint, and driving three test episodes closed loop gives exactly what
-//! `lab/models/vla-tiny/eval/test3.episodes.jsonl` recorded when it was trained:
+//! The committed checkpoints `lab/models/vla-tiny` (the run of `scripts/train-vla.sh`) and
+//! `lab/models/vla-nav` (`scripts/train-vla-nav.sh`): each loads as any VILA-layout checkpoint, and
+//! driving three test episodes closed loop gives exactly what its `eval/test3.episodes.jsonl`
+//! recorded when it was trained, in the worlds its `eval/test3.json` names:
 //!
 //! ```sh
 //! navheads-lab vla-eval --model lab/models/vla-tiny --split test --episodes 3 --max-steps 20 \
 //!     --out lab/models/vla-tiny/eval/test3.json
+//! navheads-lab vla-eval --model lab/models/vla-nav --split test --first 20 --episodes 3 \
+//!     --max-steps 20 --route-landmarks 1 --world-landmarks 1-1 \
+//!     --out lab/models/vla-nav/eval/test3.json
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -13,8 +17,10 @@ use std::process::Command;
 use navheads_lab::vla::EpisodeResult;
 use navheads_model::{LoadOptions, Navila};
 
-fn model_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("models/vla-tiny")
+fn model_dir(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models")
+        .join(name)
 }
 
 fn episodes(path: &Path) -> Vec<EpisodeResult> {
@@ -25,9 +31,34 @@ fn episodes(path: &Path) -> Vec<EpisodeResult> {
         .collect()
 }
 
+/// The episodes a recording drove: its `--first`, `--route-landmarks` and `--world-landmarks` (the
+/// last two absent from recordings made before the flags, which ran the defaults).
+fn world_flags(recorded: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(recorded).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let mut flags = vec!["--first".to_string(), json["first"].to_string()];
+    if let Some(n) = json["route_landmarks"].as_u64() {
+        flags.extend(["--route-landmarks".to_string(), n.to_string()]);
+    }
+    if let Some(range) = json["world_landmarks"].as_array() {
+        let (lo, hi) = (range[0].as_u64().unwrap(), range[1].as_u64().unwrap());
+        flags.extend(["--world-landmarks".to_string(), format!("{lo}-{hi}")]);
+    }
+    flags
+}
+
 #[test]
 fn the_committed_checkpoint_loads_and_drives_as_recorded() {
-    let dir = model_dir();
+    drives_as_recorded("vla-tiny");
+}
+
+#[test]
+fn the_navigating_checkpoint_loads_and_drives_as_recorded() {
+    drives_as_recorded("vla-nav");
+}
+
+fn drives_as_recorded(name: &str) {
+    let dir = model_dir(name);
     let model = Navila::load(dir.to_str().unwrap(), &LoadOptions::default()).unwrap();
     let summary = model.summary();
     assert_eq!(model.config().vision.image_size, 64, "{summary:?}");
@@ -46,15 +77,9 @@ fn the_committed_checkpoint_loads_and_drives_as_recorded() {
     let run = Command::new(env!("CARGO_BIN_EXE_navheads-lab"))
         .args(["vla-eval", "--model"])
         .arg(&dir)
-        .args([
-            "--split",
-            "test",
-            "--episodes",
-            "3",
-            "--max-steps",
-            "20",
-            "--out",
-        ])
+        .args(["--split", "test", "--episodes", "3", "--max-steps", "20"])
+        .args(world_flags(&dir.join("eval/test3.json")))
+        .arg("--out")
         .arg(&json)
         .output()
         .unwrap();

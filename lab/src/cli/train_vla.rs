@@ -20,8 +20,10 @@ pub struct Args {
     /// Training samples: the episodes `navheads-lab vla-data` writes (every step of every
     /// episode, frames rendered on demand), a JSONL manifest of PNG samples (`{"frames": [png or
     /// null ×8], "instruction", "answer"}` per line, paths relative to the file),
-    /// `synthetic:N[:SEED]` (the current frame's colour decides the answer) or
-    /// `synthetic-side:N[:SEED]` (where the named colour is in the frame decides it).
+    /// `synthetic:N[:SEED]` (the current frame's colour decides the answer),
+    /// `synthetic-side:N[:SEED]` (where the named colour is in the frame decides it) or
+    /// `synthetic-side-single:N[:SEED]` (the same with the named block alone, the frame in all 8
+    /// slots). A resumed run may change its data (a curriculum, DAgger rounds).
     #[arg(long)]
     data: String,
     /// Validation samples, as `--data`; default for synthetic data: 64 samples of the same task
@@ -49,7 +51,7 @@ pub struct Args {
     /// Seed of the weights and the sample order. Default 0.
     #[arg(long)]
     seed: Option<u64>,
-    /// Model size: tiny or base. Default tiny.
+    /// Model size: tiny (patch 8, 16 tokens per frame), tiny-p16 (4 tokens), tiny-p32 (1 token) or base. Default tiny.
     #[arg(long)]
     size: Option<String>,
     /// Validation every N steps. Default 200.
@@ -74,18 +76,21 @@ pub struct Args {
     position_init: Option<PositionInit>,
 }
 
-/// The synthetic task a spec names (`synthetic` or `synthetic-side`), if it names one.
+/// The synthetic task a spec names (`synthetic`, `synthetic-side` or `synthetic-side-single`), if
+/// it names one.
 fn synthetic_kind(spec: &str) -> Option<&'static str> {
-    ["synthetic-side", "synthetic"].into_iter().find(|kind| {
-        spec.strip_prefix(kind)
-            .is_some_and(|rest| rest.starts_with(':'))
-    })
+    ["synthetic-side-single", "synthetic-side", "synthetic"]
+        .into_iter()
+        .find(|kind| {
+            spec.strip_prefix(kind)
+                .is_some_and(|rest| rest.starts_with(':'))
+        })
 }
 
 fn source(spec: &str, size: u32) -> Result<Box<dyn SampleSource>> {
     if let Some(kind) = synthetic_kind(spec) {
         let parsed = match kind {
-            "synthetic-side" => {
+            "synthetic-side" | "synthetic-side-single" => {
                 SideSource::parse(spec, size).map(|s| Box::new(s) as Box<dyn SampleSource>)
             }
             _ => SyntheticSource::parse(spec, size).map(|s| Box::new(s) as Box<dyn SampleSource>),
@@ -138,7 +143,8 @@ pub fn run(args: &Args) -> Result<()> {
     } else {
         let mut cfg = VlaTrainConfig::default();
         if let Some(s) = &args.size {
-            cfg.size = VlaSize::named(s).with_context(|| format!("--size {s}: tiny or base"))?;
+            cfg.size = VlaSize::named(s)
+                .with_context(|| format!("--size {s}: tiny, tiny-p16, tiny-p32 or base"))?;
         }
         macro_rules! set {
             ($($field:ident),*) => { $(if let Some(v) = args.$field { cfg.$field = v; })* };

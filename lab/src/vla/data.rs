@@ -225,12 +225,18 @@ impl SampleSource for SyntheticSource {
 /// box."), and the answer turns toward it (left third: turn left 30, middle: forward 75 cm, right
 /// third: turn right 30). Only the current frame counts; the older slots are black. This is the
 /// perception a landmark episode needs, without the episode: `train-vla --data
-/// synthetic-side:N[:SEED]`.
+/// synthetic-side:N[:SEED]`. The single-block form (`synthetic-side-single:N[:SEED]`) draws only
+/// the named block and puts the frame in all 8 slots: where a block is, without telling it from
+/// another, and eight times the signal.
 pub struct SideSource {
     seed: u64,
     len: usize,
     size: u32,
+    distractor: bool,
 }
+
+/// NaVILA's frame slots.
+const NUM_SLOTS: usize = 8;
 
 /// The side task's answers: left, middle, right.
 pub const SIDE_ANSWERS: [&str; 3] = [
@@ -246,12 +252,30 @@ const SIDE_COLOURS: [(&str, [u8; 3]); 3] = [
 ];
 
 impl SideSource {
+    /// Two blocks, the current frame in the last slot.
     pub fn new(seed: u64, len: usize, size: u32) -> Self {
-        Self { seed, len, size }
+        Self {
+            seed,
+            len,
+            size,
+            distractor: true,
+        }
     }
 
-    /// `synthetic-side:N[:SEED]`.
+    /// The single-block form: the named block only, the frame in every slot.
+    pub fn single(seed: u64, len: usize, size: u32) -> Self {
+        Self {
+            distractor: false,
+            ..Self::new(seed, len, size)
+        }
+    }
+
+    /// `synthetic-side:N[:SEED]` or `synthetic-side-single:N[:SEED]`.
     pub fn parse(spec: &str, size: u32) -> Option<Self> {
+        if let Some(rest) = spec.strip_prefix("synthetic-side-single:") {
+            let (len, seed) = length_and_seed(rest)?;
+            return Some(Self::single(seed, len, size));
+        }
         let (len, seed) = length_and_seed(spec.strip_prefix("synthetic-side:")?)?;
         Some(Self::new(seed, len, size))
     }
@@ -281,7 +305,7 @@ impl SampleSource for SideSource {
             let block = |x0: u32| (x0..x0 + w).contains(&x) && (top..bottom).contains(&y);
             if block(tx) {
                 Rgb(SIDE_COLOURS[target].1)
-            } else if block(ox) {
+            } else if block(ox) && self.distractor {
                 Rgb(SIDE_COLOURS[other].1)
             } else if y < s / 2 {
                 Rgb([150, 190, 230])
@@ -292,11 +316,70 @@ impl SampleSource for SideSource {
         let centre = tx + w / 2;
         let side = ((centre * 3) / s).min(2) as usize;
         let instruction = format!("Go to the {} box.", SIDE_COLOURS[target].0);
+        // Every slot the current frame in the single-block form (a stronger signal to start from).
+        let history = vec![frame; if self.distractor { 1 } else { NUM_SLOTS }];
         Ok(VlaSample::from_history(
-            &[frame],
-            8,
+            &history,
+            NUM_SLOTS,
             &instruction,
             SIDE_ANSWERS[side],
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Pixels of each side colour in a frame, and the mean column of the named one.
+    fn blocks(frame: &RgbImage, named: usize) -> ([usize; 3], f64) {
+        let mut counts = [0; 3];
+        let mut column_sum = 0.0;
+        for (x, _, p) in frame.enumerate_pixels() {
+            if let Some(c) = SIDE_COLOURS.iter().position(|(_, rgb)| *rgb == p.0) {
+                counts[c] += 1;
+                if c == named {
+                    column_sum += f64::from(x);
+                }
+            }
+        }
+        (counts, column_sum / counts[named] as f64)
+    }
+
+    #[test]
+    fn the_side_answer_is_where_the_named_block_is() {
+        let size = 64;
+        for (spec, distractor) in [
+            ("synthetic-side:200:3", true),
+            ("synthetic-side-single:200:3", false),
+        ] {
+            let source = SideSource::parse(spec, size).expect(spec);
+            let mut seen = [0; 3];
+            for i in 0..source.len() {
+                let sample = source.sample(i).unwrap();
+                let current = sample.frames.last().unwrap();
+                let named = SIDE_COLOURS
+                    .iter()
+                    .position(|(name, _)| sample.instruction == format!("Go to the {name} box."))
+                    .expect(&sample.instruction);
+                let (counts, column) = blocks(current, named);
+                let side = SIDE_ANSWERS
+                    .iter()
+                    .position(|a| *a == sample.answer)
+                    .unwrap();
+                seen[side] += 1;
+                assert_eq!(
+                    side,
+                    ((column + 0.5) * 3.0 / f64::from(size)) as usize,
+                    "{spec} {i}"
+                );
+                let others = counts.iter().filter(|&&n| n > 0).count() - 1;
+                assert_eq!(others, usize::from(distractor), "{spec} {i}: {counts:?}");
+                let filled = sample.frames.iter().filter(|f| *f == current).count();
+                assert_eq!(filled, if distractor { 1 } else { NUM_SLOTS }, "{spec} {i}");
+            }
+            assert!(seen.iter().all(|&n| n > 40), "{spec}: answers {seen:?}");
+        }
+        assert!(SideSource::parse("synthetic-side-single:5:1:2", size).is_none());
     }
 }

@@ -118,9 +118,22 @@ impl VlaSize {
         kv_heads: 2,
     };
 
+    /// [`Self::TINY`] with patches of 16: 16 patches → 4 tokens per frame.
+    pub const TINY_P16: Self = Self {
+        patch_size: 16,
+        ..Self::TINY
+    };
+    /// [`Self::TINY`] with patches of 32: 4 patches → 1 token per frame.
+    pub const TINY_P32: Self = Self {
+        patch_size: 32,
+        ..Self::TINY
+    };
+
     pub fn named(name: &str) -> Option<Self> {
         match name {
             "tiny" => Some(Self::TINY),
+            "tiny-p16" => Some(Self::TINY_P16),
+            "tiny-p32" => Some(Self::TINY_P32),
             "base" => Some(Self::BASE),
             _ => None,
         }
