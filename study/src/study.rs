@@ -17,7 +17,7 @@ use crate::labels::{EpisodeCategory, GtLabel, LabelRow, LabelerConfig, Labels, l
 use crate::r2r::R2rIndex;
 use crate::select::{HeadRanking, HtmpAccumulator, HtmpRanking, SelectionAccumulator};
 use navheads_heads::log::LoggedEpisode;
-use navheads_heads::{AlarmRule, DetectorConfig, HeadId, HeadsError};
+use navheads_heads::{AlarmRule, DetectorConfig, Direction, HeadId, HeadsError};
 
 pub use crate::report::{ReportFiles, report};
 pub use crate::sweep::run_sweep as sweep;
@@ -177,7 +177,7 @@ pub fn study_set(
 /// One detector's line of the comparison.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ComparisonRow {
-    /// "Stagnation", "Act.Failure", "Uncertainty" or "Ours".
+    /// "Stagnation", "Act.Failure", "Uncertainty", "Step count" or "Ours".
     pub method: String,
     /// The rule it alarms by.
     pub rule: AlarmRule,
@@ -234,7 +234,25 @@ impl Comparison {
     }
 }
 
-/// Stage 5: ours (with `config`) and the three baselines on the same labelled steps. `set` must
+/// The control for ours: its rule on a signal that passes τ at every step where R_t exists, so it
+/// fires at the first step ours could (W + P − 1 scored steps in) in every episode that lasts that
+/// long. What ours detects beyond it, the heads detect; what it matches, the episode's length does.
+fn step_count_scores(ours: &[Vec<f64>], rule: &AlarmRule) -> Vec<Vec<f64>> {
+    let pass = match rule.direction {
+        Direction::Above => rule.threshold + 1.0,
+        Direction::Below => rule.threshold - 1.0,
+    };
+    ours.iter()
+        .map(|r| {
+            r.iter()
+                .map(|v| if v.is_nan() { f64::NAN } else { pass })
+                .collect()
+        })
+        .collect()
+}
+
+/// Stage 5: ours (with `config`), the three baselines and the step-count control on the same
+/// labelled steps. `set` must
 /// have been built over `config.heads` (its K = all its heads).
 pub fn compare(set: &StudySet, config: &DetectorConfig) -> Result<Comparison, StudyError> {
     config.validate()?;
@@ -265,10 +283,12 @@ pub fn compare(set: &StudySet, config: &DetectorConfig) -> Result<Comparison, St
         .map(|e| uncertainty_scores(&e.action_probs))
         .collect();
     let ours_rule = AlarmRule::from(config);
-    let methods: [(&str, &[Vec<f64>], AlarmRule); 4] = [
+    let step_count = step_count_scores(&ours, &ours_rule);
+    let methods: [(&str, &[Vec<f64>], AlarmRule); 5] = [
         ("Stagnation", &stagnation, BASELINE_RULE),
         ("Act.Failure", &failure, BASELINE_RULE),
         ("Uncertainty", &uncertainty, BASELINE_RULE),
+        ("Step count", &step_count, ours_rule),
         ("Ours", &ours, ours_rule),
     ];
     let rows = methods

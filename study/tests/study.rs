@@ -100,6 +100,11 @@ fn planted_heads_are_found_and_deviations_detected() {
             r.method
         );
     }
+    // The step-count control fires wherever ours could first: every normal episode ours
+    // false-alarms in, it does too.
+    let step_count = cmp.rows.iter().find(|r| r.method == "Step count").unwrap();
+    assert_eq!(step_count.rule, ours.rule);
+    assert!(step_count.all.fer >= ours.all.fer, "{step_count:?}");
 
     let out = std::env::var("NAVHEADS_KEEP_REPORT")
         .map_or_else(|_| dir.path().join("report"), std::path::PathBuf::from);
