@@ -197,9 +197,23 @@ fn demo_names_bad_arguments() {
 }
 
 fn landmark_demo(index: u32, out: &std::path::Path) -> (String, serde_json::Value) {
-    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/vla-tiny");
+    landmark_demo_of("vla-tiny", &[], index, out)
+}
+
+/// The landmark mode on committed checkpoint `name` with its `detector.json`, the expert driving,
+/// on test episode `index` of the worlds `worlds` names (`vla-data`'s flags).
+fn landmark_demo_of(
+    name: &str,
+    worlds: &[&str],
+    index: u32,
+    out: &std::path::Path,
+) -> (String, serde_json::Value) {
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models")
+        .join(name);
     let run = Command::new(BIN)
         .args(["demo", "--vla-episode", &format!("test:{index}")])
+        .args(worlds)
         .args([
             "--deviation",
             "mixed",
@@ -260,4 +274,35 @@ fn the_landmark_mode_runs_the_studys_detector_on_the_trained_vla() {
     let (_, outcome) = landmark_demo(2, &out.path().join("clean-long"));
     assert!(outcome["deviation"].is_null(), "{outcome}");
     assert_eq!(outcome["fired_at"][0], 25, "{outcome}");
+}
+
+/// The same on `lab/models/vla-nav` in its single-landmark worlds, with the study's detector
+/// (K = 8, W = 6, P = 9, τ = 0.9 above: a threshold every scored step passes). It keeps on record
+/// what study/README.md#the-vla-that-navigates-a-little finds: the alarm comes at the first step the
+/// patience allows (step 14) whether or not the episode deviated. A wrong turn at step 5 (test 1)
+/// and a clean episode that runs long (test 10) are both alarmed at step 14; a clean episode that
+/// ends at step 11 (test 4) raises none.
+#[test]
+fn the_navigating_vlas_detector_counts_steps() {
+    let out = tempfile::tempdir().unwrap();
+    let worlds = ["--route-landmarks", "1", "--world-landmarks", "1-1"];
+    let (stdout, outcome) = landmark_demo_of("vla-nav", &worlds, 1, &out.path().join("turned"));
+    assert!(
+        stdout.contains("deviation: WrongTurn { at_step: 5"),
+        "{stdout}"
+    );
+    assert_eq!(outcome["fired_at"][0], 14, "{outcome}");
+    assert!(
+        stdout.contains("ALARM at step 14: rolled back to the checkpoint of step 5"),
+        "{stdout}"
+    );
+
+    let (_, outcome) = landmark_demo_of("vla-nav", &worlds, 10, &out.path().join("clean-long"));
+    assert!(outcome["deviation"].is_null(), "{outcome}");
+    assert_eq!(outcome["fired_at"][0], 14, "{outcome}");
+
+    let (stdout, outcome) = landmark_demo_of("vla-nav", &worlds, 4, &out.path().join("clean"));
+    assert!(stdout.contains("no deviation, no alarm"), "{stdout}");
+    assert_eq!(outcome["success"], true, "{outcome}");
+    assert_eq!(outcome["rollbacks"], 0, "{outcome}");
 }
