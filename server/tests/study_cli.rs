@@ -156,12 +156,25 @@ fn study_pipeline_through_the_cli() {
         "--out-json",
         s(&json),
     ]);
-    for method in ["Stagnation", "Act.Failure", "Uncertainty", "Ours"] {
+    let methods = [
+        "Stagnation",
+        "Act.Failure",
+        "Uncertainty",
+        "Step count",
+        "Ours",
+    ];
+    for method in methods {
         assert!(out.contains(&format!("| {method} |")), "{out}");
     }
     let c: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    assert_eq!(c["rows"].as_array().unwrap().len(), 4);
+    let rows: Vec<&str> = c["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(rows, methods);
 
     let report = dir.join("report");
     navheads(&[
