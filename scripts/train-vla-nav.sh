@@ -5,9 +5,9 @@
 #   scripts/train-vla-nav.sh OUT_DIR
 #
 # Seeds: the data's world seeds are the splits' (train episodes 0..3999, validation 0..99), the
-# run's seed is 0. Everything
-# runs on one thread (RAYON_NUM_THREADS=1: the run is bit for bit reproducible at a fixed thread
-# count, and the figures of lab/models/vla-nav/README.md were measured so). Release binaries are
+# run's seed is 0. Everything runs on one thread (RAYON_NUM_THREADS=1: the run is bit for bit
+# reproducible at a fixed thread count, and the figures of lab/models/vla-nav/README.md were
+# measured so). Release binaries are
 # built first. On the 2-core development VM the whole script takes about 55 minutes.
 set -euo pipefail
 

@@ -1,6 +1,8 @@
-//! The three rule-based detectors of Table 2 (`docs/conventions.md#baseline-rules`), as per-step scores for [`crate::evaluate`].
-//! Each runs over the labelled steps of an episode only, in order, and alarms on score > 0.5 with
-//! patience 1 ([`BASELINE_RULE`]). Positions are 3-D, after each step's action.
+//! The three rule-based detectors of Table 2 (`docs/conventions.md#baseline-rules`) and the step-count
+//! control (`docs/method.md#baselines`), as per-step scores for [`crate::evaluate`].
+//! Each runs over the labelled steps of an episode only, in order; the three rules alarm on a score
+//! above 0.5 with patience 1 ([`BASELINE_RULE`]), the control under the detector's own rule.
+//! Positions are 3-D, after each step's action.
 
 use crate::labels::distance;
 use navheads_heads::AlarmRule;
@@ -65,6 +67,23 @@ pub fn uncertainty_scores(action_probs: &[Option<f64>]) -> Vec<f64> {
         .collect()
 }
 
+/// The control for ours: its rule on a signal that passes τ at every step where R_t exists, so it
+/// fires at the first step ours could (W + P − 1 scored steps in) in every episode that lasts that
+/// long. What ours detects beyond it, the heads detect; what it matches, the episode's length does.
+pub fn step_count_scores(ours: &[Vec<f64>], rule: &AlarmRule) -> Vec<Vec<f64>> {
+    let pass = match rule.direction {
+        Direction::Above => rule.threshold + 1.0,
+        Direction::Below => rule.threshold - 1.0,
+    };
+    ours.iter()
+        .map(|r| {
+            r.iter()
+                .map(|v| if v.is_nan() { f64::NAN } else { pass })
+                .collect()
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -107,5 +126,25 @@ mod tests {
             uncertainty_scores(&[Some(0.25), None, Some(1.0)]),
             vec![0.75, 0.0, 0.0]
         );
+    }
+
+    #[test]
+    fn step_count_passes_wherever_r_t_exists() {
+        let r_t = vec![vec![f64::NAN, f64::NAN, 0.97, 1.02], vec![]];
+        for (direction, threshold) in [(Direction::Above, 0.9), (Direction::Below, 1.1)] {
+            let rule = AlarmRule {
+                threshold,
+                direction,
+                patience: 2,
+            };
+            let s = step_count_scores(&r_t, &rule);
+            assert!(s[0][0].is_nan() && s[0][1].is_nan() && s[1].is_empty());
+            for v in &s[0][2..] {
+                assert!(match direction {
+                    Direction::Above => *v > threshold,
+                    Direction::Below => *v < threshold,
+                });
+            }
+        }
     }
 }

@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use serde::{Deserialize, Serialize};
 
 use crate::baselines::{
-    BASELINE_RULE, action_failure_scores, stagnation_scores, uncertainty_scores,
+    BASELINE_RULE, action_failure_scores, stagnation_scores, step_count_scores, uncertainty_scores,
 };
 use crate::dataset::{StudySet, detect, r_t_series};
 use crate::error::StudyError;
@@ -17,7 +17,7 @@ use crate::labels::{EpisodeCategory, GtLabel, LabelRow, LabelerConfig, Labels, l
 use crate::r2r::R2rIndex;
 use crate::select::{HeadRanking, HtmpAccumulator, HtmpRanking, SelectionAccumulator};
 use navheads_heads::log::LoggedEpisode;
-use navheads_heads::{AlarmRule, DetectorConfig, Direction, HeadId, HeadsError};
+use navheads_heads::{AlarmRule, DetectorConfig, HeadId, HeadsError};
 
 pub use crate::report::{ReportFiles, report};
 pub use crate::sweep::run_sweep as sweep;
@@ -234,26 +234,8 @@ impl Comparison {
     }
 }
 
-/// The control for ours: its rule on a signal that passes τ at every step where R_t exists, so it
-/// fires at the first step ours could (W + P − 1 scored steps in) in every episode that lasts that
-/// long. What ours detects beyond it, the heads detect; what it matches, the episode's length does.
-fn step_count_scores(ours: &[Vec<f64>], rule: &AlarmRule) -> Vec<Vec<f64>> {
-    let pass = match rule.direction {
-        Direction::Above => rule.threshold + 1.0,
-        Direction::Below => rule.threshold - 1.0,
-    };
-    ours.iter()
-        .map(|r| {
-            r.iter()
-                .map(|v| if v.is_nan() { f64::NAN } else { pass })
-                .collect()
-        })
-        .collect()
-}
-
 /// Stage 5: ours (with `config`), the three baselines and the step-count control on the same
-/// labelled steps. `set` must
-/// have been built over `config.heads` (its K = all its heads).
+/// labelled steps. `set` must have been built over `config.heads` (its K = all its heads).
 pub fn compare(set: &StudySet, config: &DetectorConfig) -> Result<Comparison, StudyError> {
     config.validate()?;
     if set.heads != config.heads {
